@@ -1,0 +1,130 @@
+//! Eq. 5: the subtractive-clustering density
+//! D_i = sum_j exp(-sum_axis (dx / (ra_axis / 2))^2).
+//!
+//! `cutoff = Some(c)` sums over the points whose normalised distance
+//! sqrt(sum_axis (dx / ra_axis)^2) is at most `c` (the point itself included), found with a
+//! k-d tree radius query; `None` sums over all points (see [`crate::exact`]).
+
+use crate::error::{check_finite, check_positive, check_radii, Interrupt, Point, Result};
+use crate::exact::density_exact;
+use crate::spatial::{normalised_sq, SortedCloud};
+
+/// Beyond this normalised distance every term underflows to exactly 0 in f64
+/// (exp(-4 c^2) with 4 c^2 > 746), so a truncated sum equals the exact one.
+pub const EXACT_CUTOFF: f64 = 13.66;
+
+/// Validates `ra` and `cutoff` and computes Eq. 5, truncated or exact.
+pub fn density(points: &[Point], ra: [f64; 3], cutoff: Option<f64>, interrupt: Interrupt) -> Result<Vec<f64>> {
+    check_radii(ra, "ra")?;
+    check_finite(points, "xyz")?;
+    match cutoff {
+        None => density_exact(points, ra, interrupt),
+        Some(c) => {
+            check_positive(c, "cutoff")?;
+            if c >= EXACT_CUTOFF {
+                density_exact(points, ra, interrupt)
+            } else {
+                let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
+                truncated_density(&cloud, ra, c, interrupt)
+            }
+        }
+    }
+}
+
+/// Eq. 5 truncated at `cutoff` over a cloud whose tree is in ra-normalised units
+/// (`cloud.scale == 1 / ra`). The tree gathers candidates with a radius inflated by 1e-9
+/// relative; each candidate is then tested with the exact formula on the caller's
+/// coordinates, so the inclusion rule is the contract's, not the tree's rounding.
+pub fn truncated_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interrupt: Interrupt) -> Result<Vec<f64>> {
+    let gather = cutoff * (1.0 + 1e-9);
+    cloud.map_in_original_order(interrupt, |p| {
+        let centre = &cloud.raw[p];
+        let mut sum = 0.0;
+        for q in cloud.within(&cloud.scaled[p], gather) {
+            let d2 = normalised_sq(centre, &cloud.raw[q], &ra);
+            if d2.sqrt() <= cutoff {
+                sum += (-4.0 * d2).exp();
+            }
+        }
+        sum
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::never;
+
+    pub(crate) fn brute(points: &[Point], ra: [f64; 3], cutoff: Option<f64>) -> Vec<f64> {
+        points
+            .iter()
+            .map(|p| {
+                points
+                    .iter()
+                    .map(|q| {
+                        let d2 = normalised_sq(p, q, &ra);
+                        match cutoff {
+                            Some(c) if d2.sqrt() > c => 0.0,
+                            _ => (-4.0 * d2).exp(),
+                        }
+                    })
+                    .sum()
+            })
+            .collect()
+    }
+
+    pub(crate) fn blobs(n: usize) -> Vec<Point> {
+        (0..n)
+            .map(|i| {
+                let f = i as f64;
+                let c = (i % 5) as f64 * 0.08;
+                [c + (f * 0.731).sin() * 0.03, (f * 1.37).cos() * 0.03, (f * 0.291).sin() * 0.02]
+            })
+            .collect()
+    }
+
+    fn close(a: &[f64], b: &[f64], rel: f64) {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() <= rel * y.abs(), "{x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn truncated_matches_brute_force() {
+        let pts = blobs(700);
+        for (ra, c) in [([0.02; 3], 1.0), ([0.02, 0.03, 0.015], 2.5), ([0.05; 3], 0.5)] {
+            close(&density(&pts, ra, Some(c), &never).unwrap(), &brute(&pts, ra, Some(c)), 1e-12);
+        }
+    }
+
+    #[test]
+    fn exact_matches_brute_force() {
+        let pts = blobs(333);
+        for ra in [[0.02; 3], [0.02, 0.03, 0.015], [0.5; 3]] {
+            close(&density(&pts, ra, None, &never).unwrap(), &brute(&pts, ra, None), 1e-12);
+        }
+    }
+
+    #[test]
+    fn boundary_is_inclusive() {
+        // Points exactly one ra apart along x: included with cutoff = 1.
+        let pts = [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]];
+        let d = density(&pts, [0.5; 3], Some(1.0), &never).unwrap();
+        assert_eq!(d, vec![1.0 + (-4.0f64).exp(); 2]);
+    }
+
+    #[test]
+    fn self_counts_once() {
+        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], Some(1.0), &never).unwrap(), vec![1.0]);
+        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], None, &never).unwrap(), vec![1.0]);
+    }
+
+    #[test]
+    fn rejects_bad_radii_and_cutoff() {
+        let pts = blobs(10);
+        assert!(density(&pts, [0.0, 1.0, 1.0], None, &never).is_err());
+        assert!(density(&pts, [0.02; 3], Some(-1.0), &never).is_err());
+        assert!(density(&pts, [0.02; 3], Some(f64::NAN), &never).is_err());
+    }
+}

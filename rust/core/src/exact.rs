@@ -1,0 +1,297 @@
+//! The exact Eq. 5 density, summed over all pairs without an N x N buffer.
+//!
+//! Points are Morton-sorted into tiles of [`TILE`] points stored axis by axis (SoA), in
+//! half-ra units (u = (x - mid) / (ra / 2)), so a term is exp(-|u_i - u_j|^2). A tile pair
+//! whose bounding boxes are farther apart than sqrt(746) contributes exactly 0 in f64
+//! (exp underflows below -745.1) and is skipped; the rest goes through a lane-parallel
+//! kernel with a polynomial exp that the compiler vectorises. On x86-64 the kernel is
+//! compiled three times (baseline, AVX2+FMA, AVX-512) and picked at run time, so one wheel
+//! runs everywhere and uses the wide units where they exist.
+
+use crate::error::{Error, Interrupt, Point, Result};
+use crate::spatial::morton_order;
+use rayon::prelude::*;
+
+/// Points per tile.
+pub const TILE: usize = 64;
+/// Independent accumulators per row (two AVX-512 vectors of f64).
+const LANES: usize = 16;
+/// Tile pairs farther apart than this squared distance (half-ra units) add exactly 0.
+const SKIP_SQ: f64 = 746.0;
+/// Coordinate of padding points: far from everything, with a finite square.
+const PAD: f64 = 1e150;
+
+/// The points of one cloud, tiled.
+struct Tiles {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    lo: Vec<[f64; 3]>,
+    hi: Vec<[f64; 3]>,
+}
+
+impl Tiles {
+    fn new(points: &[Point], order: &[usize], ra: [f64; 3]) -> Tiles {
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let mid: [f64; 3] = std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]));
+        let ntiles = points.len().div_ceil(TILE);
+        let padded = ntiles * TILE;
+        let axis = |a: usize| -> Vec<f64> {
+            let mut v: Vec<f64> = order.iter().map(|&i| (points[i][a] - mid[a]) / (0.5 * ra[a])).collect();
+            v.resize(padded, PAD);
+            v
+        };
+        let (x, y, z) = (axis(0), axis(1), axis(2));
+        let n = points.len();
+        let mut tlo = Vec::with_capacity(ntiles);
+        let mut thi = Vec::with_capacity(ntiles);
+        for t in 0..ntiles {
+            let range = t * TILE..((t + 1) * TILE).min(n);
+            let mut l = [f64::INFINITY; 3];
+            let mut h = [f64::NEG_INFINITY; 3];
+            for i in range {
+                for (a, v) in [x[i], y[i], z[i]].into_iter().enumerate() {
+                    l[a] = l[a].min(v);
+                    h[a] = h[a].max(v);
+                }
+            }
+            tlo.push(l);
+            thi.push(h);
+        }
+        Tiles { x, y, z, lo: tlo, hi: thi }
+    }
+
+    fn ntiles(&self) -> usize {
+        self.lo.len()
+    }
+
+    /// Squared gap between the bounding boxes of tiles `a` and `b`.
+    fn gap_sq(&self, a: usize, b: usize) -> f64 {
+        (0..3)
+            .map(|k| {
+                let g = (self.lo[b][k] - self.hi[a][k]).max(self.lo[a][k] - self.hi[b][k]).max(0.0);
+                g * g
+            })
+            .sum()
+    }
+
+    fn tile(&self, t: usize) -> (&[f64; TILE], &[f64; TILE], &[f64; TILE]) {
+        let r = t * TILE..(t + 1) * TILE;
+        // The vectors are padded to whole tiles, so these conversions cannot fail.
+        (as_tile(&self.x[r.clone()]), as_tile(&self.y[r.clone()]), as_tile(&self.z[r]))
+    }
+}
+
+fn as_tile(v: &[f64]) -> &[f64; TILE] {
+    // The vectors are padded to whole tiles, so every tile slice has TILE entries.
+    v.try_into().unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// exp(x) for x <= 0, to a few ulp; arguments below -708 give about 3e-308 (invisible
+/// next to a density >= 1). Branch-free so that it vectorises.
+#[inline(always)]
+pub(crate) fn exp_neg<const FMA: bool>(x: f64) -> f64 {
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const SHIFT: f64 = 6755399441055744.0; // 1.5 * 2^52: adding it rounds to an integer
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    let x = if x < -708.0 { -708.0 } else { x };
+    let t = madd::<FMA>(x, LOG2E, SHIFT);
+    let n = t - SHIFT;
+    let r = madd::<FMA>(-n, LN2_LO, madd::<FMA>(-n, LN2_HI, x));
+    // Taylor series to degree 12 on |r| <= ln2 / 2: truncation below 2e-16 relative.
+    let mut p = 1.0 / 479_001_600.0;
+    p = madd::<FMA>(p, r, 1.0 / 39_916_800.0);
+    p = madd::<FMA>(p, r, 1.0 / 3_628_800.0);
+    p = madd::<FMA>(p, r, 1.0 / 362_880.0);
+    p = madd::<FMA>(p, r, 1.0 / 40_320.0);
+    p = madd::<FMA>(p, r, 1.0 / 5_040.0);
+    p = madd::<FMA>(p, r, 1.0 / 720.0);
+    p = madd::<FMA>(p, r, 1.0 / 120.0);
+    p = madd::<FMA>(p, r, 1.0 / 24.0);
+    p = madd::<FMA>(p, r, 1.0 / 6.0);
+    p = madd::<FMA>(p, r, 0.5);
+    p = madd::<FMA>(p, r, 1.0);
+    p = madd::<FMA>(p, r, 1.0);
+    // 2^n from the integer sitting in t's low mantissa bits (n is in -1022 ..= 0).
+    let n_int = (t.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
+    let scale = f64::from_bits((n_int.wrapping_add(1023) as u64) << 52);
+    p * scale
+}
+
+/// The density sums of tile `t`'s points over all tiles.
+#[inline(always)]
+fn tile_sums<const FMA: bool>(tiles: &Tiles, t: usize) -> [f64; TILE] {
+    let mut acc = [0.0f64; TILE];
+    let (xi, yi, zi) = tiles.tile(t);
+    for jt in 0..tiles.ntiles() {
+        if tiles.gap_sq(t, jt) > SKIP_SQ {
+            continue;
+        }
+        let (xj, yj, zj) = tiles.tile(jt);
+        for ii in 0..TILE {
+            let (px, py, pz) = (xi[ii], yi[ii], zi[ii]);
+            let mut lanes = [0.0f64; LANES];
+            for c in 0..TILE / LANES {
+                for l in 0..LANES {
+                    let j = c * LANES + l;
+                    let dx = px - xj[j];
+                    let dy = py - yj[j];
+                    let dz = pz - zj[j];
+                    let e = madd::<FMA>(dz, dz, madd::<FMA>(dy, dy, dx * dx));
+                    lanes[l] += exp_neg::<FMA>(-e);
+                }
+            }
+            acc[ii] += lanes.iter().sum::<f64>();
+        }
+    }
+    acc
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+fn tile_sums_avx512(tiles: &Tiles, t: usize) -> [f64; TILE] {
+    tile_sums::<true>(tiles, t)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tile_sums_avx2(tiles: &Tiles, t: usize) -> [f64; TILE] {
+    tile_sums::<true>(tiles, t)
+}
+
+/// Which compiled kernel this CPU runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// The portable build (SSE2 on x86-64).
+    Baseline,
+    /// AVX2 with FMA.
+    Avx2,
+    /// AVX-512 (F and DQ) with FMA.
+    Avx512,
+}
+
+/// The widest kernel the running CPU supports.
+pub fn kernel() -> Kernel {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq") && is_x86_feature_detected!("fma") {
+            return Kernel::Avx512;
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return Kernel::Avx2;
+        }
+    }
+    Kernel::Baseline
+}
+
+fn run_tile(level: Kernel, tiles: &Tiles, t: usize) -> [f64; TILE] {
+    match level {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
+        Kernel::Avx512 => unsafe { tile_sums_avx512(tiles, t) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
+        Kernel::Avx2 => unsafe { tile_sums_avx2(tiles, t) },
+        _ => tile_sums::<false>(tiles, t),
+    }
+}
+
+/// Eq. 5 over all pairs, with the kernel chosen for this CPU.
+pub fn density_exact(points: &[Point], ra: [f64; 3], interrupt: Interrupt) -> Result<Vec<f64>> {
+    density_exact_with(points, ra, kernel(), interrupt)
+}
+
+/// Eq. 5 over all pairs with a given kernel (`Kernel::Baseline` always works; a wider one
+/// must be supported by the CPU, else it falls back to the baseline).
+pub fn density_exact_with(points: &[Point], ra: [f64; 3], level: Kernel, interrupt: Interrupt) -> Result<Vec<f64>> {
+    let n = points.len();
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let level = if level == Kernel::Baseline || kernel_supported(level) { level } else { Kernel::Baseline };
+    let order = morton_order(points);
+    let tiles = Tiles::new(points, &order, ra);
+    let ntiles = tiles.ntiles();
+    let group = (4 * rayon::current_num_threads()).max(8);
+    let mut sorted = vec![[0.0f64; TILE]; ntiles];
+    for (g, chunk) in sorted.chunks_mut(group).enumerate() {
+        if interrupt() {
+            return Err(Error::Interrupted);
+        }
+        chunk.par_iter_mut().enumerate().for_each(|(k, out)| *out = run_tile(level, &tiles, g * group + k));
+    }
+    let mut out = vec![0.0; n];
+    for (p, &i) in order.iter().enumerate() {
+        out[i] = sorted[p / TILE][p % TILE];
+    }
+    Ok(out)
+}
+
+fn kernel_supported(level: Kernel) -> bool {
+    match (level, kernel()) {
+        (Kernel::Baseline, _) => true,
+        (Kernel::Avx2, Kernel::Avx2 | Kernel::Avx512) => true,
+        (Kernel::Avx512, Kernel::Avx512) => true,
+        _ => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::never;
+
+    #[test]
+    fn exp_is_accurate() {
+        let mut x: f64 = 0.0;
+        while x > -707.0 {
+            let want = x.exp();
+            for got in [exp_neg::<false>(x), exp_neg::<true>(x)] {
+                assert!((got - want).abs() <= 4e-16 * want, "exp({x}) = {got}, want {want}");
+            }
+            x -= 0.0137;
+        }
+        assert!(exp_neg::<false>(-1e300) < 1e-307);
+        assert_eq!(exp_neg::<false>(0.0), 1.0);
+    }
+
+    #[test]
+    fn every_kernel_agrees() {
+        let pts: Vec<Point> = (0..517)
+            .map(|i| {
+                let f = i as f64;
+                [(f * 0.731).sin() * 0.1, (f * 1.37).cos() * 0.1, (f * 0.291).sin() * 0.03]
+            })
+            .collect();
+        let base = density_exact_with(&pts, [0.02, 0.03, 0.025], Kernel::Baseline, &never).unwrap();
+        for level in [Kernel::Avx2, Kernel::Avx512] {
+            let got = density_exact_with(&pts, [0.02, 0.03, 0.025], level, &never).unwrap();
+            for (g, b) in got.iter().zip(&base) {
+                assert!((g - b).abs() <= 1e-13 * b);
+            }
+        }
+    }
+
+    #[test]
+    fn interrupt_stops() {
+        let pts = vec![[0.0; 3]; 10_000];
+        assert_eq!(density_exact(&pts, [0.02; 3], &|| true), Err(Error::Interrupted));
+    }
+}

@@ -1,0 +1,100 @@
+//! Eq. 2: the mean Euclidean distance from each point to its k nearest other points.
+
+use crate::error::{check_finite, invalid, Interrupt, Point, Result};
+use crate::spatial::SortedCloud;
+use kiddo::SquaredEuclidean;
+use std::num::NonZero;
+
+/// Mean distance (caller units) from each point to its `k` nearest other points, the point
+/// itself excluded; `k` is clamped to `N - 1` (a single point gets 0). Output in input order.
+///
+/// The tree is built once over the Morton-sorted cloud and queried in that order, so the
+/// walk stays in cache whatever order the caller's points come in.
+pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
+    if k < 1 {
+        return Err(invalid("k", format!("must be >= 1, got {k}")));
+    }
+    check_finite(points, "xyz")?;
+    let n = points.len();
+    let k = k.min(n.saturating_sub(1));
+    if k == 0 {
+        return Ok(vec![0.0; n]);
+    }
+    let cloud = SortedCloud::new(points, [1.0; 3])?;
+    // k + 1 results: the point itself (or a duplicate of it) comes first at distance 0.
+    let want = NonZero::new(k + 1).ok_or_else(|| invalid("k", "must be >= 1"))?;
+    cloud.map_in_original_order(interrupt, |p| {
+        let found = cloud.tree.nearest_n::<SquaredEuclidean>(&cloud.raw[p], want);
+        // Sorted ascending: drop the first (a zero distance: itself or an identical point).
+        let sum: f64 = found.iter().skip(1).map(|nn| nn.distance.sqrt()).sum();
+        sum / k as f64
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::never;
+
+    fn brute(points: &[Point], k: usize) -> Vec<f64> {
+        let k = k.min(points.len().saturating_sub(1));
+        points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                if k == 0 {
+                    return 0.0;
+                }
+                let mut d: Vec<f64> = points
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, q)| crate::spatial::euclidean_sq(p, q).sqrt())
+                    .collect();
+                d.sort_by(|a, b| a.total_cmp(b));
+                d[..k].iter().sum::<f64>() / k as f64
+            })
+            .collect()
+    }
+
+    fn cloud(n: usize) -> Vec<Point> {
+        (0..n)
+            .map(|i| {
+                let f = i as f64;
+                [(f * 0.731).sin() * 0.2, (f * 1.37).cos() * 0.1, (f * 0.291).sin() * 0.05]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_brute_force() {
+        let pts = cloud(500);
+        for k in [1, 4, 16] {
+            let got = knn_mean_distance(&pts, k, &never).unwrap();
+            let want = brute(&pts, k);
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-12 * w.abs().max(1e-300), "{g} vs {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn clamps_k_and_handles_tiny_inputs() {
+        assert!(knn_mean_distance(&[], 16, &never).unwrap().is_empty());
+        assert_eq!(knn_mean_distance(&[[1.0, 2.0, 3.0]], 16, &never).unwrap(), vec![0.0]);
+        let two = [[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]];
+        assert_eq!(knn_mean_distance(&two, 16, &never).unwrap(), vec![5.0, 5.0]);
+    }
+
+    #[test]
+    fn duplicates_give_zero() {
+        let pts = vec![[0.5, 0.5, 0.5]; 100];
+        assert!(knn_mean_distance(&pts, 16, &never).unwrap().iter().all(|&d| d == 0.0));
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        assert!(knn_mean_distance(&cloud(5), 0, &never).is_err());
+        assert!(knn_mean_distance(&[[f64::NAN, 0.0, 0.0]], 1, &never).is_err());
+    }
+}

@@ -1,0 +1,195 @@
+//! Spatial ordering and the k-d tree shared by the kernels.
+//!
+//! Points are sorted along a Morton (Z-order) curve before they are queried, so that
+//! consecutive queries touch the same tree leaves and cache lines; results are always
+//! returned in the caller's order.
+
+use crate::error::{Interrupt, Point, Result, Error};
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use kiddo::SquaredEuclidean;
+use rayon::prelude::*;
+
+/// Bucket size of the trees (kiddo's default).
+const BUCKET: usize = 32;
+
+/// The tree type used everywhere: f64 coordinates, u32 item indices.
+pub type Tree = ImmutableKdTree<f64, u32, 3, BUCKET>;
+
+/// How many points a parallel chunk holds between two interrupt checks.
+pub const CHUNK: usize = 1 << 15;
+
+/// Largest number of points the u32 tree items can address.
+pub const MAX_POINTS: usize = u32::MAX as usize;
+
+fn spread_bits(v: u64) -> u64 {
+    // Spreads the low 21 bits of v so that there are two zero bits between each.
+    let mut x = v & 0x1f_ffff;
+    x = (x | (x << 32)) & 0x001f_0000_0000_ffff;
+    x = (x | (x << 16)) & 0x001f_0000_ff00_00ff;
+    x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
+    x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
+    x = (x | (x << 2)) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// The permutation that sorts `points` along a Morton curve: `order[p]` is the index of the
+/// point at sorted position `p`. Ties (equal keys) keep index order, so it is deterministic.
+pub fn morton_order(points: &[Point]) -> Vec<usize> {
+    if points.is_empty() {
+        return Vec::new();
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
+    let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
+    let mut keyed: Vec<(u64, usize)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut key = 0u64;
+            for a in 0..3 {
+                let q = ((p[a] - lo[a]) * scale) as u64; // in 0 ..= 2^21 - 1
+                key |= spread_bits(q) << a;
+            }
+            (key, i)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+/// Points in Morton order, optionally scaled per axis, with a k-d tree over them.
+pub struct SortedCloud {
+    /// `order[p]`: original index of the point at sorted position `p`.
+    pub order: Vec<usize>,
+    /// The points in sorted order, in the caller's units.
+    pub raw: Vec<Point>,
+    /// The points in sorted order, each axis multiplied by `scale[a]` (the tree's space).
+    pub scaled: Vec<Point>,
+    /// The per-axis factor from caller units to tree units.
+    pub scale: [f64; 3],
+    /// The k-d tree over `scaled`; its items are sorted positions.
+    pub tree: Tree,
+}
+
+impl SortedCloud {
+    /// Sorts `points` and builds the tree over `points * scale` (per axis).
+    pub fn new(points: &[Point], scale: [f64; 3]) -> Result<Self> {
+        if points.len() > MAX_POINTS {
+            return Err(Error::InvalidArgument {
+                name: "xyz",
+                message: format!("at most {MAX_POINTS} points are supported, got {}", points.len()),
+            });
+        }
+        let order = morton_order(points);
+        let raw: Vec<Point> = order.iter().map(|&i| points[i]).collect();
+        let scaled: Vec<Point> =
+            raw.iter().map(|p| [p[0] * scale[0], p[1] * scale[1], p[2] * scale[2]]).collect();
+        let tree = Tree::new_from_slice(&scaled);
+        Ok(SortedCloud { order, raw, scaled, scale, tree })
+    }
+
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.raw.len()
+    }
+
+    /// True when there are no points.
+    pub fn is_empty(&self) -> bool {
+        self.raw.is_empty()
+    }
+
+    /// Sorted positions of the points within `radius` (tree units, inclusive) of `query`
+    /// (tree units), in no particular but deterministic order.
+    pub fn within(&self, query: &Point, radius: f64) -> impl Iterator<Item = usize> {
+        self.tree
+            .within_unsorted::<SquaredEuclidean>(query, radius * radius)
+            .into_iter()
+            .map(|nn| nn.item as usize)
+    }
+
+    /// Runs `f` for every sorted position in parallel, in chunks with an interrupt check
+    /// between them, and returns the values in the caller's (original) order.
+    pub fn map_in_original_order<T, F>(&self, interrupt: Interrupt, f: F) -> Result<Vec<T>>
+    where
+        T: Send + Copy + Default,
+        F: Fn(usize) -> T + Sync,
+    {
+        let n = self.len();
+        let mut sorted = vec![T::default(); n];
+        for (c, chunk) in sorted.chunks_mut(CHUNK).enumerate() {
+            if interrupt() {
+                return Err(Error::Interrupted);
+            }
+            let start = c * CHUNK;
+            chunk.par_iter_mut().enumerate().for_each(|(i, out)| *out = f(start + i));
+        }
+        let mut out = vec![T::default(); n];
+        for (p, &i) in self.order.iter().enumerate() {
+            out[i] = sorted[p];
+        }
+        Ok(out)
+    }
+}
+
+/// The squared distance between `a` and `b` with each axis divided by `radius[a]`:
+/// sum_axis ((a - b) / radius)^2, the normalised metric of the contract.
+#[inline]
+pub fn normalised_sq(a: &Point, b: &Point, radius: &[f64; 3]) -> f64 {
+    let dx = (a[0] - b[0]) / radius[0];
+    let dy = (a[1] - b[1]) / radius[1];
+    let dz = (a[2] - b[2]) / radius[2];
+    dx * dx + dy * dy + dz * dz
+}
+
+/// The number of threads rayon runs the kernels on.
+pub fn current_threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// Plain squared Euclidean distance.
+#[inline]
+pub fn euclidean_sq(a: &Point, b: &Point) -> f64 {
+    let dx = a[0] - b[0];
+    let dy = a[1] - b[1];
+    let dz = a[2] - b[2];
+    dx * dx + dy * dy + dz * dz
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn morton_order_is_a_permutation() {
+        let pts: Vec<Point> = (0..1000).map(|i| {
+            let f = i as f64;
+            [(f * 0.37).sin(), (f * 0.11).cos(), f * 1e-3]
+        }).collect();
+        let mut order = morton_order(&pts);
+        order.sort_unstable();
+        assert_eq!(order, (0..1000).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn identical_points_sort_in_index_order() {
+        let pts = vec![[1.0, 2.0, 3.0]; 50];
+        assert_eq!(morton_order(&pts), (0..50).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn within_is_inclusive_and_maps_back() {
+        let pts: Vec<Point> = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.5, 0.5, 0.0]];
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        let mut found: Vec<usize> =
+            cloud.within(&[0.0, 0.0, 0.0], 1.0).map(|p| cloud.order[p]).collect();
+        found.sort_unstable();
+        assert_eq!(found, vec![0, 1, 3]);
+    }
+}

@@ -1,0 +1,355 @@
+//! Subtractive clustering (Chiu 1994), Eqs. 5-7 of the paper, as the contract states it.
+//!
+//! Densities come from [`crate::density`]; the loop then repeatedly takes the point of
+//! highest current density (a tournament tree gives it in O(log N)), applies the ratio and
+//! distance tests, and subtracts the accepted centre's Gaussian from the points near it only
+//! (a k-d tree radius query: points whose term is below 1e-12 D_cl are left alone, as the
+//! contract allows).
+
+use crate::density::{truncated_density, EXACT_CUTOFF};
+use crate::error::{check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result};
+use crate::exact::density_exact;
+use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
+use std::collections::HashMap;
+
+/// The parameters of the clustering (metres, per axis where an array).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Params {
+    /// Density radii R_a (Eq. 5).
+    pub ra: [f64; 3],
+    /// Subtraction radii R_b (Eq. 6).
+    pub rb: [f64; 3],
+    /// Stop when D_candidate / D_previous_centre <= t_min (Eq. 7).
+    pub t_min: f64,
+    /// Discard candidates within this Euclidean distance of an accepted centre (Eq. 7).
+    pub r: f64,
+    /// Density truncation in ra-normalised distance; `None` is the exact all-pairs sum.
+    pub cutoff: Option<f64>,
+}
+
+impl Params {
+    /// The paper's parameters with rb = 1.5 ra.
+    pub fn paper(t_min: f64) -> Params {
+        Params { ra: [0.02; 3], rb: [0.03; 3], t_min, r: 0.04, cutoff: Some(1.0) }
+    }
+
+    fn validate(&self) -> Result<()> {
+        check_radii(self.ra, "ra")?;
+        check_radii(self.rb, "rb")?;
+        check_positive(self.r, "r")?;
+        if !(self.t_min.is_finite() && self.t_min >= 0.0) {
+            return Err(invalid("t_min", format!("must be finite and >= 0, got {}", self.t_min)));
+        }
+        if let Some(c) = self.cutoff {
+            check_positive(c, "cutoff")?;
+        }
+        Ok(())
+    }
+}
+
+/// The result, with indices into the caller's points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Clusters {
+    /// Index of each accepted centre, in acceptance order.
+    pub center_indices: Vec<usize>,
+    /// The density each centre had when it was chosen.
+    pub potentials: Vec<f64>,
+    /// Per point: the nearest centre in the rb-normalised metric, or -1 beyond distance 1.
+    pub labels: Vec<i64>,
+}
+
+/// sqrt(ln(1e12) / 4): beyond this rb-normalised distance a subtraction term is below
+/// 1e-12 D_cl.
+const SUBTRACT_REACH: f64 = 2.628_401_8;
+
+const NONE: usize = usize::MAX;
+
+/// A tournament tree over the densities: the root is the position of the largest value,
+/// ties broken to the lowest original index.
+struct MaxTree {
+    size: usize,
+    node: Vec<usize>,
+    value: Vec<f64>,
+    key: Vec<usize>,
+}
+
+impl MaxTree {
+    fn new(value: Vec<f64>, key: Vec<usize>) -> MaxTree {
+        let size = value.len().next_power_of_two();
+        let mut node = vec![NONE; 2 * size];
+        for p in 0..value.len() {
+            node[size + p] = p;
+        }
+        let mut t = MaxTree { size, node, value, key };
+        for i in (1..size).rev() {
+            t.node[i] = t.better(t.node[2 * i], t.node[2 * i + 1]);
+        }
+        t
+    }
+
+    fn better(&self, a: usize, b: usize) -> usize {
+        if a == NONE {
+            return b;
+        }
+        if b == NONE {
+            return a;
+        }
+        let (va, vb) = (self.value[a], self.value[b]);
+        if va > vb || (va == vb && self.key[a] < self.key[b]) {
+            a
+        } else {
+            b
+        }
+    }
+
+    fn top(&self) -> usize {
+        self.node[1]
+    }
+
+    fn set(&mut self, p: usize, v: f64) {
+        self.value[p] = v;
+        let mut i = (p + self.size) / 2;
+        while i >= 1 {
+            self.node[i] = self.better(self.node[2 * i], self.node[2 * i + 1]);
+            i /= 2;
+        }
+    }
+}
+
+/// Accepted centres hashed on a grid of cell `r`, for the Eq. 7 distance test.
+struct CentreGrid {
+    r: f64,
+    cells: HashMap<[i64; 3], Vec<Point>>,
+}
+
+impl CentreGrid {
+    fn cell(&self, p: &Point) -> [i64; 3] {
+        p.map(|v| (v / self.r).floor() as i64)
+    }
+
+    fn insert(&mut self, p: Point) {
+        let c = self.cell(&p);
+        self.cells.entry(c).or_default().push(p);
+    }
+
+    /// True when some accepted centre lies within `r` (Euclidean, inclusive) of `p`.
+    fn near(&self, p: &Point) -> bool {
+        let c = self.cell(p);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(list) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        if list.iter().any(|q| euclidean_sq(p, q).sqrt() <= self.r) {
+                            return true;
+                        }
+                    }
+                }
+            }
+        }
+        false
+    }
+}
+
+/// Runs subtractive clustering on `points` (metres).
+pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Interrupt) -> Result<Clusters> {
+    params.validate()?;
+    check_finite(points, "xyz")?;
+    let n = points.len();
+    if n == 0 {
+        return Ok(Clusters { center_indices: vec![], potentials: vec![], labels: vec![] });
+    }
+    let ra = params.ra;
+    let rb = params.rb;
+    let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
+    let density = match params.cutoff {
+        Some(c) if c < EXACT_CUTOFF => truncated_density(&cloud, ra, c, interrupt)?,
+        _ => density_exact(points, ra, interrupt)?,
+    };
+    let sorted_density: Vec<f64> = cloud.order.iter().map(|&i| density[i]).collect();
+    let mut heap = MaxTree::new(sorted_density, cloud.order.clone());
+
+    // rb-space balls, gathered in the tree's ra-space with the widest axis ratio.
+    let widest = (0..3).map(|a| rb[a] / ra[a]).fold(0.0_f64, f64::max);
+    let subtract_gather = SUBTRACT_REACH * widest * (1.0 + 1e-9);
+
+    let mut grid = CentreGrid { r: params.r, cells: HashMap::new() };
+    let mut centres: Vec<usize> = Vec::new(); // sorted positions
+    let mut potentials: Vec<f64> = Vec::new();
+    let mut steps: usize = 0;
+    loop {
+        steps += 1;
+        if steps % 1024 == 0 && interrupt() {
+            return Err(Error::Interrupted);
+        }
+        let c = heap.top();
+        if c == NONE {
+            break;
+        }
+        let dc = heap.value[c];
+        if dc <= 0.0 {
+            break;
+        }
+        if let Some(&previous) = potentials.last() {
+            if dc / previous <= params.t_min {
+                break;
+            }
+        }
+        let pc = cloud.raw[c];
+        if grid.near(&pc) {
+            heap.set(c, 0.0);
+            continue;
+        }
+        grid.insert(pc);
+        centres.push(c);
+        potentials.push(dc);
+        for q in cloud.within(&cloud.scaled[c], subtract_gather) {
+            let e = normalised_sq(&pc, &cloud.raw[q], &rb);
+            let v = heap.value[q] - dc * (-4.0 * e).exp();
+            heap.set(q, v);
+        }
+    }
+
+    // Labels: nearest centre in the rb-normalised metric, within distance 1.
+    let label_gather = widest * (1.0 + 1e-9);
+    let mut best = vec![f64::INFINITY; n];
+    let mut sorted_labels = vec![-1i64; n];
+    for (k, &c) in centres.iter().enumerate() {
+        let pc = cloud.raw[c];
+        for q in cloud.within(&cloud.scaled[c], label_gather) {
+            let e = normalised_sq(&pc, &cloud.raw[q], &rb);
+            if e.sqrt() <= 1.0 && e < best[q] {
+                best[q] = e;
+                sorted_labels[q] = k as i64;
+            }
+        }
+    }
+    let mut labels = vec![-1i64; n];
+    for (p, &i) in cloud.order.iter().enumerate() {
+        labels[i] = sorted_labels[p];
+    }
+    Ok(Clusters { center_indices: centres.iter().map(|&c| cloud.order[c]).collect(), potentials, labels })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::never;
+
+    /// The contract's loop, literally: O(N^2) and no skipping.
+    fn brute(points: &[Point], p: &Params) -> Clusters {
+        let n = points.len();
+        let mut d: Vec<f64> = points
+            .iter()
+            .map(|a| {
+                points
+                    .iter()
+                    .map(|b| {
+                        let e = normalised_sq(a, b, &p.ra);
+                        match p.cutoff {
+                            Some(c) if e.sqrt() > c => 0.0,
+                            _ => (-4.0 * e).exp(),
+                        }
+                    })
+                    .sum()
+            })
+            .collect();
+        let mut centres: Vec<usize> = vec![];
+        let mut pots: Vec<f64> = vec![];
+        loop {
+            let mut c = 0;
+            for i in 1..n {
+                if d[i] > d[c] {
+                    c = i;
+                }
+            }
+            let dc = d[c];
+            if dc <= 0.0 {
+                break;
+            }
+            if let Some(&prev) = pots.last() {
+                if dc / prev <= p.t_min {
+                    break;
+                }
+            }
+            if centres.iter().any(|&k| euclidean_sq(&points[k], &points[c]).sqrt() <= p.r) {
+                d[c] = 0.0;
+                continue;
+            }
+            centres.push(c);
+            pots.push(dc);
+            for i in 0..n {
+                d[i] -= dc * (-4.0 * normalised_sq(&points[i], &points[c], &p.rb)).exp();
+            }
+        }
+        let labels = points
+            .iter()
+            .map(|a| {
+                let mut best = (f64::INFINITY, -1i64);
+                for (k, &c) in centres.iter().enumerate() {
+                    let e = normalised_sq(a, &points[c], &p.rb);
+                    if e.sqrt() <= 1.0 && e < best.0 {
+                        best = (e, k as i64);
+                    }
+                }
+                best.1
+            })
+            .collect();
+        Clusters { center_indices: centres, potentials: pots, labels }
+    }
+
+    fn blobs(n: usize, seed: u64) -> Vec<Point> {
+        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut rnd = move || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 11) as f64) / ((1u64 << 53) as f64) - 0.5
+        };
+        (0..n)
+            .map(|i| {
+                let c = (i % 6) as f64;
+                [c * 0.07 + rnd() * 0.06, (c * 1.3).sin() * 0.1 + rnd() * 0.06, rnd() * 0.05]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_literal_loop() {
+        for seed in 0..4 {
+            let pts = blobs(600, seed);
+            for params in [
+                Params::paper(0.15),
+                Params { cutoff: None, ..Params::paper(0.3) },
+                Params { ra: [0.02, 0.03, 0.015], rb: [0.035, 0.04, 0.02], t_min: 0.1, r: 0.03, cutoff: Some(2.5) },
+            ] {
+                let got = subtractive_clustering(&pts, &params, &never).unwrap();
+                let want = brute(&pts, &params);
+                assert_eq!(got.center_indices, want.center_indices, "seed {seed} {params:?}");
+                assert_eq!(got.labels, want.labels);
+                for (g, w) in got.potentials.iter().zip(&want.potentials) {
+                    assert!((g - w).abs() <= 1e-9 * w);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tiny_and_degenerate_inputs() {
+        let p = Params::paper(0.15);
+        let empty = subtractive_clustering(&[], &p, &never).unwrap();
+        assert!(empty.center_indices.is_empty() && empty.labels.is_empty());
+        let one = subtractive_clustering(&[[1.0, 2.0, 3.0]], &p, &never).unwrap();
+        assert_eq!(one.center_indices, vec![0]);
+        assert_eq!(one.potentials, vec![1.0]);
+        assert_eq!(one.labels, vec![0]);
+        let same = subtractive_clustering(&vec![[0.1, 0.2, 0.3]; 1000], &p, &never).unwrap();
+        assert_eq!(same.center_indices, vec![0]);
+        assert!(same.labels.iter().all(|&l| l == 0));
+    }
+
+    #[test]
+    fn rejects_bad_parameters() {
+        let pts = blobs(10, 1);
+        assert!(subtractive_clustering(&pts, &Params { r: 0.0, ..Params::paper(0.1) }, &never).is_err());
+        assert!(subtractive_clustering(&pts, &Params { t_min: f64::NAN, ..Params::paper(0.1) }, &never).is_err());
+        assert!(subtractive_clustering(&pts, &Params { rb: [0.0; 3], ..Params::paper(0.1) }, &never).is_err());
+    }
+}

@@ -1,0 +1,178 @@
+//! The pyo3 binding of fruitcluster-core, imported as `fruitcluster._native`.
+//!
+//! Each function borrows its numpy arrays (float32 or float64, any memory order or
+//! strides), copies the rows into the core's point type, releases the GIL and calls the
+//! core. Core errors become `ValueError`; a Ctrl-C during a long call stops the kernel at its
+//! next check and raises `KeyboardInterrupt`. The user-facing validation lives in Python
+//! (fruitcluster/_checks.py); the checks here only keep the binding safe on its own.
+
+use fruitcluster_core as fc;
+use numpy::ndarray::{Array2, ArrayView2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use std::sync::Mutex;
+
+fn rows<T: Copy + Into<f64>>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
+    if a.ncols() != 3 {
+        return Err(PyValueError::new_err(format!("{name}: expected shape (N, 3), got {:?}", a.shape())));
+    }
+    Ok(a.rows().into_iter().map(|r| [r[0].into(), r[1].into(), r[2].into()]).collect())
+}
+
+/// Reads an (N, 3) float32 or float64 array without a Python-side copy.
+fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<fc::Point>> {
+    if let Ok(a) = obj.extract::<PyReadonlyArray2<'_, f64>>() {
+        return rows(a.as_array(), name);
+    }
+    if let Ok(a) = obj.extract::<PyReadonlyArray2<'_, f32>>() {
+        return rows(a.as_array(), name);
+    }
+    Err(PyTypeError::new_err(format!("{name}: expected a float32 or float64 numpy array of shape (N, 3)")))
+}
+
+fn to_py(err: fc::Error, pending: &Mutex<Option<PyErr>>) -> PyErr {
+    match err {
+        fc::Error::Interrupted => pending
+            .lock()
+            .ok()
+            .and_then(|mut p| p.take())
+            .unwrap_or_else(|| PyKeyboardInterrupt::new_err("interrupted")),
+        other => PyValueError::new_err(other.to_string()),
+    }
+}
+
+/// Runs `work` with the GIL released; the interrupt check re-takes the GIL briefly to run
+/// Python's signal handlers, and a raised exception (Ctrl-C) stops the kernel.
+fn detached<T, F>(py: Python<'_>, work: F) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce(fc::Interrupt) -> fc::Result<T> + Send,
+{
+    let pending: Mutex<Option<PyErr>> = Mutex::new(None);
+    let result = py.detach(|| {
+        let check = || {
+            Python::attach(|py| match py.check_signals() {
+                Ok(()) => false,
+                Err(e) => {
+                    if let Ok(mut p) = pending.lock() {
+                        *p = Some(e);
+                    }
+                    true
+                }
+            })
+        };
+        work(&check)
+    });
+    result.map_err(|e| to_py(e, &pending))
+}
+
+fn as_i64(v: Vec<usize>) -> Vec<i64> {
+    v.into_iter().map(|x| x as i64).collect()
+}
+
+/// Mean distance to the k nearest other points (Eq. 2).
+#[pyfunction]
+fn knn_mean_distance<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, k: usize) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let pts = points(xyz, "xyz")?;
+    let d = detached(py, |stop| fc::knn_mean_distance(&pts, k, stop))?;
+    Ok(d.into_pyarray(py))
+}
+
+/// Inlier mask of the sparse outlier removal (Eqs. 2-4).
+#[pyfunction]
+fn remove_outliers<'py>(
+    py: Python<'py>,
+    xyz: &Bound<'py, PyAny>,
+    k: usize,
+    alpha: f64,
+    two_sided: bool,
+) -> PyResult<Bound<'py, PyArray1<bool>>> {
+    let pts = points(xyz, "xyz")?;
+    let mask = detached(py, |stop| fc::remove_outliers(&pts, k, alpha, two_sided, stop))?;
+    Ok(mask.into_pyarray(py))
+}
+
+/// Inlier mask (Eq. 4) of given distances.
+#[pyfunction]
+fn inlier_mask<'py>(py: Python<'py>, d: PyReadonlyArray1<'py, f64>, alpha: f64, two_sided: bool) -> PyResult<Bound<'py, PyArray1<bool>>> {
+    let d: Vec<f64> = d.as_array().iter().copied().collect();
+    let mask = fc::inlier_mask(&d, alpha, two_sided).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    Ok(mask.into_pyarray(py))
+}
+
+/// The Eq. 5 density; `cutoff=None` is the exact all-pairs sum.
+#[pyfunction]
+#[pyo3(signature = (xyz, ra, cutoff))]
+fn density<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, ra: [f64; 3], cutoff: Option<f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let pts = points(xyz, "xyz")?;
+    let d = detached(py, |stop| fc::density(&pts, ra, cutoff, stop))?;
+    Ok(d.into_pyarray(py))
+}
+
+type ClusterArrays<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>);
+
+/// Subtractive clustering (Eqs. 5-7): (center_indices, potentials, labels).
+#[pyfunction]
+#[pyo3(signature = (xyz, ra, rb, t_min, r, cutoff))]
+fn subtractive_clustering<'py>(
+    py: Python<'py>,
+    xyz: &Bound<'py, PyAny>,
+    ra: [f64; 3],
+    rb: [f64; 3],
+    t_min: f64,
+    r: f64,
+    cutoff: Option<f64>,
+) -> PyResult<ClusterArrays<'py>> {
+    let pts = points(xyz, "xyz")?;
+    let params = fc::Params { ra, rb, t_min, r, cutoff };
+    let c = detached(py, |stop| fc::subtractive_clustering(&pts, &params, stop))?;
+    Ok((as_i64(c.center_indices).into_pyarray(py), c.potentials.into_pyarray(py), c.labels.into_pyarray(py)))
+}
+
+type VoxelArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
+
+/// Voxel-grid down-sampling: (centroids (M, 3), inverse (N,), counts (M,)).
+#[pyfunction]
+fn voxel_downsample<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, voxel_size: f64) -> PyResult<VoxelArrays<'py>> {
+    let pts = points(xyz, "xyz")?;
+    let v = detached(py, |_| fc::voxel_downsample(&pts, voxel_size))?;
+    let m = v.centroids.len();
+    let flat: Vec<f64> = v.centroids.into_iter().flatten().collect();
+    let centroids = Array2::from_shape_vec((m, 3), flat).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    Ok((centroids.into_pyarray(py), as_i64(v.inverse).into_pyarray(py), as_i64(v.counts).into_pyarray(py)))
+}
+
+/// The exact-density kernel this CPU runs: "avx512", "avx2" or "baseline".
+#[pyfunction]
+fn exact_kernel() -> &'static str {
+    match fc::exact::kernel() {
+        fc::Kernel::Avx512 => "avx512",
+        fc::Kernel::Avx2 => "avx2",
+        fc::Kernel::Baseline => "baseline",
+    }
+}
+
+/// The number of threads the kernels use (rayon's pool; set RAYON_NUM_THREADS before import).
+#[pyfunction]
+fn num_threads() -> usize {
+    rayon_threads()
+}
+
+fn rayon_threads() -> usize {
+    fc::spatial::current_threads()
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(knn_mean_distance, m)?)?;
+    m.add_function(wrap_pyfunction!(remove_outliers, m)?)?;
+    m.add_function(wrap_pyfunction!(inlier_mask, m)?)?;
+    m.add_function(wrap_pyfunction!(density, m)?)?;
+    m.add_function(wrap_pyfunction!(subtractive_clustering, m)?)?;
+    m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
+    m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}
