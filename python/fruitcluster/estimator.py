@@ -1,0 +1,191 @@
+"""A scikit-learn estimator for subtractive clustering (needs the ``sklearn`` extra).
+
+``SubtractiveClustering`` follows the scikit-learn clusterer conventions (``fit``, ``predict``,
+``fit_predict``, ``cluster_centers_``, ``labels_``, ``get_params`` / ``set_params``), so it can be
+used in a ``Pipeline``, cloned, grid-searched and pickled::
+
+    from fruitcluster import SubtractiveClustering
+    model = SubtractiveClustering(ra=0.02).fit(fruit_xyz)      # (N, 3) metres
+    model.cluster_centers_                                     # (K, 3)
+
+For 3-D data (point clouds) it calls :func:`fruitcluster.subtractive_clustering`, the Rust core.
+Data with fewer than three features is padded with zero columns, which changes no distance, and
+goes the same way. Data with more than three features (never a point cloud, but scikit-learn's
+generic checks use it) is clustered by a plain NumPy version of the same equations, exact
+(O(N^2) time, memory in row blocks), which is only meant for small inputs.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+try:
+    from sklearn.base import BaseEstimator, ClusterMixin
+    from sklearn.utils.validation import check_is_fitted, validate_data
+except ImportError as exc:  # pragma: no cover - exercised only without scikit-learn
+    raise ImportError("fruitcluster.SubtractiveClustering needs scikit-learn >= 1.6: "
+                      "pip install 'fruitcluster[sklearn]'") from exc
+
+__all__ = ["SubtractiveClustering"]
+
+Radius = Union[float, Sequence[float]]
+
+_BLOCK = 1024  # rows per block in the NumPy fallback
+
+
+def _per_axis(value: Radius, d: int, name: str) -> np.ndarray:
+    """A positive finite radius (scalar or one per feature) as a (d,) float64 array."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(d, float(arr))
+    if arr.shape != (d,):
+        raise ValueError(f"{name} must be a scalar or have one value per feature ({d}), "
+                         f"got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return arr
+
+
+def _subtractive_numpy(x: np.ndarray, ra: np.ndarray, rb: np.ndarray, t_min: float, r: float,
+                       cutoff: Optional[float]) -> Tuple[np.ndarray, np.ndarray]:
+    """Subtractive clustering (Eqs. 5-7 of the contract) for any number of features.
+
+    Returns (center_indices (K,) int64, potentials (K,) float64).
+    """
+    n = x.shape[0]
+    dens = np.zeros(n)
+    ha = ra / 2.0
+    for start in range(0, n, _BLOCK):
+        block = x[start:start + _BLOCK]
+        diff = block[:, None, :] - x[None, :, :]
+        terms = np.exp(-np.sum((diff / ha) ** 2, axis=2))
+        if cutoff is not None:
+            terms[np.sqrt(np.sum((diff / ra) ** 2, axis=2)) > cutoff] = 0.0
+        dens[start:start + _BLOCK] = terms.sum(axis=1)
+    hb = rb / 2.0
+    centers: list[int] = []
+    potentials: list[float] = []
+    for _ in range(n):
+        c = int(np.argmax(dens))  # first maximum: ties go to the lowest index
+        dc = float(dens[c])
+        if dc <= 0.0 or (potentials and dc / potentials[-1] <= t_min):
+            break
+        if centers and np.min(np.linalg.norm(x[centers] - x[c], axis=1)) <= r:
+            dens[c] = 0.0
+            continue
+        centers.append(c)
+        potentials.append(dc)
+        dens -= dc * np.exp(-np.sum(((x - x[c]) / hb) ** 2, axis=1))
+        dens[c] = 0.0
+    return np.asarray(centers, dtype=np.int64), np.asarray(potentials, dtype=np.float64)
+
+
+def _assign(x: np.ndarray, centers: np.ndarray, rb: np.ndarray) -> np.ndarray:
+    """Index of the nearest centre in the rb-normalised metric, -1 where it is farther than 1.
+
+    x: (N, d); centers: (K, d); returns (N,) int64.
+    """
+    labels = np.full(x.shape[0], -1, dtype=np.int64)
+    if centers.shape[0] == 0:
+        return labels
+    for start in range(0, x.shape[0], _BLOCK):
+        block = x[start:start + _BLOCK]
+        d2 = np.sum(((block[:, None, :] - centers[None, :, :]) / rb) ** 2, axis=2)
+        best = np.argmin(d2, axis=1)
+        ok = d2[np.arange(block.shape[0]), best] <= 1.0
+        labels[start:start + _BLOCK] = np.where(ok, best, -1)
+    return labels
+
+
+class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
+    """Subtractive clustering (Zhao et al. 2020, Eqs. 5-7) as a scikit-learn clusterer.
+
+    Parameters:
+        ra: neighbourhood radius of the density (Eq. 5), in data units (metres for point
+            clouds); a scalar or one value per feature. The paper's sweet peppers use 0.02 m.
+        rb: radius of the subtraction (Eq. 6) and of the label assignment; None = 1.5 * ra.
+        t_min: stop when a candidate's density over the last accepted centre's density is at
+            most ``t_min`` (Eq. 7); None = the default of
+            :func:`fruitcluster.subtractive_clustering`.
+        r: a candidate within this Euclidean distance of an accepted centre is discarded;
+            None = 2 * ra (the largest value when ``ra`` is per feature).
+        cutoff: density truncation in ra-normalised distance (None = exact, all pairs).
+
+    Attributes:
+        cluster_centers_: (K, n_features) float64, each one a sample of the fitted data.
+        center_indices_: (K,) int64 indices of the centres in the fitted data.
+        potentials_: (K,) float64 density of each centre when it was chosen.
+        labels_: (n_samples,) int64 nearest centre in the rb-normalised metric, -1 where that
+            distance exceeds 1 (noise).
+        n_clusters_: K.
+        n_features_in_: number of features seen in ``fit``.
+    """
+
+    def __init__(self, ra: Radius = 0.02, rb: Optional[Radius] = None,
+                 t_min: Optional[float] = None, r: Optional[float] = None,
+                 cutoff: Optional[float] = 1.0) -> None:
+        self.ra = ra
+        self.rb = rb
+        self.t_min = t_min
+        self.r = r
+        self.cutoff = cutoff
+
+    def _radii(self, d: int) -> Tuple[np.ndarray, np.ndarray, float]:
+        ra = _per_axis(self.ra, d, "ra")
+        rb = _per_axis(self.rb, d, "rb") if self.rb is not None else 1.5 * ra
+        r = float(self.r) if self.r is not None else 2.0 * float(ra.max())
+        if not np.isfinite(r) or r <= 0:
+            raise ValueError(f"r must be positive and finite, got {self.r!r}")
+        return ra, rb, r
+
+    def fit(self, X: Any, y: Any = None) -> "SubtractiveClustering":
+        """Cluster X, (n_samples, n_features); ``y`` is ignored."""
+        x = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=1)
+        n, d = x.shape
+        ra, rb, r = self._radii(d)
+        if self.cutoff is not None and (not isinstance(self.cutoff, numbers.Real)
+                                        or not np.isfinite(self.cutoff) or self.cutoff <= 0):
+            raise ValueError(f"cutoff must be a positive number or None, got {self.cutoff!r}")
+        if d <= 3:
+            from . import subtractive_clustering
+
+            pad = 3 - d
+            x3 = np.hstack([x, np.zeros((n, pad), dtype=x.dtype)]) if pad else x
+            ra3 = np.concatenate([ra, np.ones(pad)])
+            rb3 = np.concatenate([rb, np.ones(pad)])
+            kwargs: dict[str, Any] = {"ra": tuple(ra3), "rb": tuple(rb3), "r": r,
+                                      "cutoff": self.cutoff}
+            if self.t_min is not None:
+                kwargs["t_min"] = float(self.t_min)
+            res = subtractive_clustering(x3, **kwargs)
+            idx = np.asarray(res.center_indices, dtype=np.int64)
+            pot = np.asarray(res.potentials, dtype=np.float64)
+            labels = np.asarray(res.labels, dtype=np.int64)
+        else:
+            t_min = self.t_min
+            if t_min is None:
+                import inspect
+
+                from . import subtractive_clustering
+
+                t_min = inspect.signature(subtractive_clustering).parameters["t_min"].default
+            idx, pot = _subtractive_numpy(np.asarray(x, dtype=np.float64), ra, rb,
+                                          float(t_min), r, self.cutoff)
+            labels = _assign(np.asarray(x, dtype=np.float64), x[idx].astype(np.float64), rb)
+        self.center_indices_ = idx
+        self.potentials_ = pot
+        self.cluster_centers_ = np.asarray(x[idx], dtype=np.float64)
+        self.labels_ = labels
+        self.n_clusters_ = int(idx.shape[0])
+        self.rb_ = rb
+        return self
+
+    def predict(self, X: Any) -> np.ndarray:
+        """Label new samples, (n_samples, n_features): nearest centre in the rb-normalised
+        metric, -1 where it is farther than 1. Returns (n_samples,) int64."""
+        check_is_fitted(self, "cluster_centers_")
+        x = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
+        return _assign(np.asarray(x, dtype=np.float64), self.cluster_centers_, self.rb_)
