@@ -155,11 +155,11 @@ def normalize_colors(values: np.ndarray, what: str = "colour") -> np.ndarray:
         f = arr.astype(np.float64)
         if not np.all(np.isfinite(f)):
             raise ValueError(f"{what} contains NaN or infinite values")
-        lo, hi = float(f.min()), float(f.max())
-        if lo < 0.0 or hi > 255.0:
+        flo, fhi = float(f.min()), float(f.max())
+        if flo < 0.0 or fhi > 255.0:
             raise ValueError(f"{what} float values must lie in [0, 1] or [0, 255] "
-                             f"(found {lo:g}..{hi:g})")
-        if hi <= 1.0:
+                             f"(found {flo:g}..{fhi:g})")
+        if fhi <= 1.0:
             f = f * 255.0
         return np.rint(f).astype(np.uint8)
     if arr.dtype.kind == "b":
@@ -936,14 +936,15 @@ def write_npz(path: PathLike, xyz: Any, rgb: Any = None, *,
     """Write ``xyz`` (dtype kept), ``rgb`` (uint8) and extra fields to a ``.npz`` archive."""
     pts = _as_xyz(xyz)
     colors = _as_rgb(rgb, pts.shape[0])
-    arrays: Dict[str, np.ndarray] = {"xyz": pts}
+    arrays: Dict[str, Any] = {"xyz": pts}
     if colors is not None:
         arrays["rgb"] = colors
     arrays.update(_as_fields(fields, pts.shape[0]))
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as out:
-            (np.savez_compressed if compress else np.savez)(out, **arrays)
+            saver: Any = np.savez_compressed if compress else np.savez
+            saver(out, **arrays)
 
     _atomic_write(path, write)
 

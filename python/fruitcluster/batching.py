@@ -1,0 +1,228 @@
+"""Many scans at once (``fruitcluster.batch`` is :func:`run_batch`): it runs :func:`fruitcluster.detect` over a list of files or
+arrays on Dask (needs the ``batch`` extra: ``dask[distributed]``).
+
+A greenhouse survey is thousands of plant scans, each of them small: the natural unit of work is
+one scan, so every input becomes one Dask task, and the tasks run on
+
+* an embedded ``distributed.LocalCluster`` when ``scheduler`` is None (made for the call and shut
+  down after it; ``cluster_kwargs`` are passed to it),
+* the cluster at ``scheduler`` when it is an address such as ``"tcp://10.0.0.5:8786"``, or
+* an existing ``distributed.Client``.
+
+Files are read on the workers (only paths travel), so the inputs need to be visible to them.
+
+The result is a :class:`BatchResult`: one table of detections (a row per detected fruit over all
+scans) and one table of scans (a row per input), each a ``dict`` of equal-length NumPy columns;
+``to_pandas()`` turns them into DataFrames when pandas is installed.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+__all__ = ["BatchResult", "run_batch", "DETECTION_COLUMNS", "SCAN_COLUMNS"]
+
+Input = Union[str, "os.PathLike[str]", Tuple[Any, Any]]
+
+DETECTION_COLUMNS = ("scan", "source", "x", "y", "z", "potential",
+                     "refined_x", "refined_y", "refined_z", "radius")
+"""Columns of :attr:`BatchResult.detections`: ``scan`` (int64, index of the input), ``source``
+(str: the path, or ``array[i]``), the centre ``x, y, z`` (float64, metres), its ``potential``,
+and ``refined_x/y/z`` and ``radius`` (metres; NaN when the detection gave no refinement)."""
+
+SCAN_COLUMNS = ("scan", "source", "n_points", "n_fruit_points", "n_inliers", "n_detections",
+                "seconds", "error")
+"""Columns of :attr:`BatchResult.scans`: counts per stage (int64), wall time of ``detect`` in
+seconds, and ``error`` (str, empty on success) when ``errors="record"``."""
+
+
+@dataclass
+class BatchResult:
+    """Detections of a batch run.
+
+    Attributes:
+        detections: column name -> (D,) array, one row per detection, see DETECTION_COLUMNS.
+        scans: column name -> (S,) array, one row per input in input order, see SCAN_COLUMNS.
+        seconds: wall time of the whole run.
+    """
+
+    detections: Dict[str, np.ndarray]
+    scans: Dict[str, np.ndarray]
+    seconds: float = 0.0
+    params: Dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.detections["scan"].shape[0])
+
+    def to_pandas(self) -> Tuple[Any, Any]:
+        """(detections DataFrame, scans DataFrame); needs pandas."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("BatchResult.to_pandas needs pandas: pip install pandas") from None
+        return pd.DataFrame(self.detections), pd.DataFrame(self.scans)
+
+
+def _detect_one(index: int, item: Input, params: Mapping[str, Any], errors: str
+                ) -> Dict[str, Any]:
+    """Run detect on one input (a path or an (xyz, rgb) pair); return plain arrays."""
+    from . import detect
+    from .io import read_cloud
+
+    if isinstance(item, tuple):
+        source = f"array[{index}]"
+    else:
+        source = os.fspath(item)
+    row: Dict[str, Any] = {"scan": index, "source": source, "n_points": 0, "n_fruit_points": 0,
+                           "n_inliers": 0, "n_detections": 0, "seconds": 0.0, "error": "",
+                           "centers": np.zeros((0, 3)), "potentials": np.zeros(0),
+                           "refined": np.full((0, 3), np.nan), "radii": np.zeros(0)}
+    try:
+        if isinstance(item, tuple):
+            xyz, rgb = item
+        else:
+            cloud = read_cloud(item)
+            xyz, rgb = cloud.xyz, cloud.require_rgb()
+        t0 = time.perf_counter()
+        det = detect(xyz, rgb, **params)
+        row["seconds"] = time.perf_counter() - t0
+    except (ValueError, TypeError, OSError) as exc:
+        if errors == "raise":
+            msg = " ".join(str(exc).split())
+            raise ValueError(msg if source in msg else f"{source}: {msg}") from exc
+        row["error"] = " ".join(str(exc).split()) or type(exc).__name__
+        return row
+    k = int(det.centers.shape[0])
+    row.update(n_points=int(np.asarray(xyz).shape[0]), n_fruit_points=int(det.fruit_mask.sum()),
+               n_inliers=int(det.inlier_mask.sum()), n_detections=k,
+               centers=np.asarray(det.centers, dtype=np.float64),
+               potentials=np.asarray(det.potentials, dtype=np.float64))
+    refined = getattr(det, "refined_centers", None)
+    radii = getattr(det, "radii", None)
+    row["refined"] = (np.asarray(refined, dtype=np.float64) if refined is not None
+                      else np.full((k, 3), np.nan))
+    row["radii"] = (np.asarray(radii, dtype=np.float64) if radii is not None
+                    else np.full(k, np.nan))
+    return row
+
+
+def _tables(rows: Sequence[Dict[str, Any]]) -> Tuple[Dict[str, np.ndarray], Dict[str, np.ndarray]]:
+    scans: Dict[str, np.ndarray] = {
+        "scan": np.array([r["scan"] for r in rows], dtype=np.int64),
+        "source": np.array([r["source"] for r in rows], dtype=str),
+        "n_points": np.array([r["n_points"] for r in rows], dtype=np.int64),
+        "n_fruit_points": np.array([r["n_fruit_points"] for r in rows], dtype=np.int64),
+        "n_inliers": np.array([r["n_inliers"] for r in rows], dtype=np.int64),
+        "n_detections": np.array([r["n_detections"] for r in rows], dtype=np.int64),
+        "seconds": np.array([r["seconds"] for r in rows], dtype=np.float64),
+        "error": np.array([r["error"] for r in rows], dtype=str),
+    }
+    if not rows:
+        scans["source"] = np.zeros(0, dtype=str)
+        scans["error"] = np.zeros(0, dtype=str)
+    counts = [r["centers"].shape[0] for r in rows]
+
+    def stack(key: str, width: int) -> np.ndarray:
+        parts = [np.asarray(r[key], dtype=np.float64).reshape(-1, width) for r in rows]
+        return np.vstack(parts) if parts else np.zeros((0, width))
+
+    centers, refined = stack("centers", 3), stack("refined", 3)
+    detections: Dict[str, np.ndarray] = {
+        "scan": np.repeat(scans["scan"], counts).astype(np.int64),
+        "source": np.repeat(scans["source"], counts),
+        "x": centers[:, 0], "y": centers[:, 1], "z": centers[:, 2],
+        "potential": stack("potentials", 1)[:, 0],
+        "refined_x": refined[:, 0], "refined_y": refined[:, 1], "refined_z": refined[:, 2],
+        "radius": stack("radii", 1)[:, 0],
+    }
+    return detections, scans
+
+
+def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
+              cluster_kwargs: Optional[Mapping[str, Any]] = None, errors: str = "raise",
+              progress: bool = False, **detect_params: Any) -> BatchResult:
+    """Run :func:`fruitcluster.detect` on every input, in parallel on Dask.
+
+    Args:
+        inputs: paths of point-cloud files (any format :func:`fruitcluster.io.read_cloud`
+            reads) and/or ``(xyz, rgb)`` pairs of arrays ((N, 3) metres, (N, 3) colours).
+        scheduler: None (an embedded ``distributed.LocalCluster``), a scheduler address
+            (str), or a ``distributed.Client``.
+        cluster_kwargs: keyword arguments of the embedded LocalCluster (default: up to 4
+            worker processes of one thread each, no dashboard); ignored otherwise.
+        errors: ``"raise"`` (default: the first failing input raises ValueError naming it) or
+            ``"record"`` (the failure goes into the scans table's ``error`` column and the run
+            goes on).
+        progress: show a tqdm progress bar while tasks finish.
+        **detect_params: passed to :func:`fruitcluster.detect` (``delta``, ``ra``, ``t_min``...).
+
+    Returns:
+        A :class:`BatchResult` with rows in input order.
+    """
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise ImportError("fruitcluster.batch needs dask.distributed: "
+                          "pip install 'fruitcluster[batch]'") from None
+    if errors not in ("raise", "record"):
+        raise ValueError(f"errors must be 'raise' or 'record', got {errors!r}")
+    items: List[Input] = []
+    for i, item in enumerate(inputs):
+        if isinstance(item, (list, tuple)):
+            if len(item) != 2:
+                raise ValueError(f"inputs[{i}] must be a path or an (xyz, rgb) pair")
+            items.append((item[0], item[1]))
+        elif isinstance(item, (str, os.PathLike)):
+            items.append(os.fspath(item))
+        else:
+            raise TypeError(f"inputs[{i}] must be a path or an (xyz, rgb) pair, "
+                            f"got {type(item).__name__}")
+    params = dict(detect_params)
+    t0 = time.perf_counter()
+    cluster = None
+    own_client = False
+    if scheduler is None:
+        kwargs: Dict[str, Any] = {"n_workers": max(1, min(4, os.cpu_count() or 1)),
+                                  "threads_per_worker": 1, "dashboard_address": None}
+        kwargs.update(cluster_kwargs or {})
+        cluster = LocalCluster(**kwargs)
+        client = Client(cluster)
+        own_client = True
+    elif isinstance(scheduler, str):
+        client = Client(scheduler)
+        own_client = True
+    elif isinstance(scheduler, Client):
+        client = scheduler
+    else:
+        raise TypeError("scheduler must be None, an address string or a distributed.Client")
+    try:
+        futures = [client.submit(_detect_one, i, item, params, errors, pure=False)
+                   for i, item in enumerate(items)]
+        rows: List[Dict[str, Any]] = [{} for _ in items]
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(futures), unit="scan", desc="detect")
+        try:
+            for fut in as_completed(futures):
+                row = fut.result()
+                rows[row["scan"]] = row
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
+    finally:
+        if own_client:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    detections, scans = _tables(rows)
+    return BatchResult(detections=detections, scans=scans, seconds=time.perf_counter() - t0,
+                       params=params)
