@@ -1,0 +1,56 @@
+"""fruitcluster: find and count fruit in coloured 3D point clouds.
+
+After Zhao et al., "Automatic sweet pepper detection based on point cloud images using
+subtractive clustering", IJABE 2020, 13(3):154-160. Coordinates are metres; arrays are
+NumPy; the kernels run in Rust (``fruitcluster._native``).
+"""
+
+from __future__ import annotations
+
+from ._native import __version__
+from .clustering import (
+    Clusters,
+    VoxelGrid,
+    color_filter,
+    density,
+    knn_mean_distance,
+    remove_outliers,
+    subtractive_clustering,
+    voxel_downsample,
+)
+from .evaluate import Score, evaluate
+from .pipeline import Detection, detect
+
+
+
+def __getattr__(name: str) -> object:
+    # Optional parts load on first use, so that importing fruitcluster needs neither
+    # scikit-learn nor dask.
+    if name == "SubtractiveClustering":
+        from .estimator import SubtractiveClustering
+
+        return SubtractiveClustering
+    if name == "batch":
+        from .batching import run_batch
+
+        return run_batch
+    raise AttributeError(f"module 'fruitcluster' has no attribute {name!r}")
+
+
+__all__ = [
+    "Clusters",
+    "Detection",
+    "Score",
+    "SubtractiveClustering",
+    "VoxelGrid",
+    "__version__",
+    "batch",
+    "color_filter",
+    "density",
+    "detect",
+    "evaluate",
+    "knn_mean_distance",
+    "remove_outliers",
+    "subtractive_clustering",
+    "voxel_downsample",
+]

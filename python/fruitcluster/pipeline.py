@@ -1,0 +1,148 @@
+"""The whole pipeline: colour filter, voxel down-sampling, outlier removal, clustering."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+
+from . import _checks
+from ._checks import Radius
+from .clustering import (
+    DEFAULT_T_MIN,
+    red_minus_green_above,
+    remove_outliers,
+    subtractive_clustering,
+    voxel_downsample,
+)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Result of :func:`detect`. Per-point arrays are over the caller's input points.
+
+    Attributes:
+        centers: (K, 3) float64, one point per detected fruit (metres, input frame).
+        potentials: (K,) float64 density of each centre when it was chosen.
+        fruit_mask: (N,) bool, points that passed the colour filter (Eq. 1).
+        inlier_mask: (N,) bool, fruit points that survived outlier removal (Eqs. 2-4).
+        labels: (N,) int64, the detection each point belongs to, -1 for none.
+        n_dropped: number of input points removed as NaN/inf (``drop_invalid=True``).
+        counts: points left after each stage (input, valid, fruit, voxels, inliers).
+        timings: seconds spent in each stage.
+        params: the parameters used.
+    """
+
+    centers: np.ndarray
+    potentials: np.ndarray
+    fruit_mask: np.ndarray
+    inlier_mask: np.ndarray
+    labels: np.ndarray
+    n_dropped: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.centers.shape[0])
+
+
+def detect(
+    xyz: Any,
+    rgb: Any,
+    *,
+    delta: float = 30.0,
+    voxel_size: Optional[float] = 0.004,
+    k: int = 16,
+    alpha: Optional[float] = 0.6,
+    two_sided: bool = True,
+    ra: Radius = 0.02,
+    rb: Optional[Radius] = None,
+    t_min: float = DEFAULT_T_MIN,
+    r: float = 0.04,
+    cutoff: Optional[float] = 1.0,
+    drop_invalid: bool = False,
+) -> Detection:
+    """Detects fruit in a coloured point cloud (metres, any frame: no axis is assumed up).
+
+    Stages: the Eq. 1 colour filter on every input point; voxel down-sampling of the
+    fruit-coloured points (``voxel_size`` metres, ``None`` to skip), as the paper
+    down-sampled its scenes; sparse outlier removal on the voxels (``k``, ``alpha``,
+    ``two_sided``; ``alpha=None`` skips it); subtractive clustering of the inliers (``ra``,
+    ``rb``, ``t_min``, ``r``, ``cutoff``). Each accepted centre is one fruit.
+
+    Args:
+        xyz: (N, 3) float32/float64 coordinates, metres.
+        rgb: (N, 3) uint8 colours, or float in [0, 1].
+        drop_invalid: drop points with NaN/inf coordinates (counted in ``n_dropped``)
+            instead of raising ``ValueError``.
+
+    Returns:
+        :class:`Detection` with the centres and the per-stage masks over the input points.
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    pts = _checks.points(xyz, allow_nonfinite=_checks.flag(drop_invalid, "drop_invalid"))
+    n = pts.shape[0]
+    col = _checks.colors(rgb, n=n)
+    valid = np.isfinite(pts).all(axis=1) if drop_invalid else np.ones(n, dtype=bool)
+    n_dropped = int(n - np.count_nonzero(valid))
+    vs = None if voxel_size is None else _checks.real(voxel_size, "voxel_size", positive=True)
+    kk = _checks.integer(k, "k")
+    al = None if alpha is None else _checks.real(alpha, "alpha", minimum=0.0)
+    timings["validate"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    fruit_mask = red_minus_green_above(col, _checks.real(delta, "delta")) & valid
+    fruit_idx = np.flatnonzero(fruit_mask)
+    fruit_pts = np.asarray(pts[fruit_idx], dtype=np.float64)
+    timings["color_filter"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if vs is not None:
+        grid = voxel_downsample(fruit_pts, vs)
+        cloud, inverse = grid.xyz, grid.inverse
+    else:
+        cloud, inverse = fruit_pts, np.arange(fruit_idx.size, dtype=np.int64)
+    timings["voxel"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    keep = remove_outliers(cloud, kk, al, two_sided) if al is not None else np.ones(cloud.shape[0], dtype=bool)
+    timings["outliers"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    clusters = subtractive_clustering(cloud[keep], ra=ra, rb=rb, t_min=t_min, r=r, cutoff=cutoff)
+    timings["clustering"] = time.perf_counter() - t0
+
+    inlier_mask = np.zeros(n, dtype=bool)
+    inlier_mask[fruit_idx] = keep[inverse]
+    cloud_labels = np.full(cloud.shape[0], -1, dtype=np.int64)
+    cloud_labels[keep] = clusters.labels
+    labels = np.full(n, -1, dtype=np.int64)
+    labels[fruit_idx] = cloud_labels[inverse]
+
+    counts = {
+        "input": n,
+        "valid": n - n_dropped,
+        "fruit": int(fruit_idx.size),
+        "voxels": int(cloud.shape[0]),
+        "inliers": int(np.count_nonzero(keep)),
+        "detections": len(clusters),
+    }
+    params: dict[str, Any] = dict(
+        delta=delta, voxel_size=vs, k=kk, alpha=al, two_sided=two_sided, ra=ra, rb=rb,
+        t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid,
+    )
+    return Detection(
+        centers=clusters.centers,
+        potentials=clusters.potentials,
+        fruit_mask=fruit_mask,
+        inlier_mask=inlier_mask,
+        labels=labels,
+        n_dropped=n_dropped,
+        counts=counts,
+        timings=timings,
+        params=params,
+    )
