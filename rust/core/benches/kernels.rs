@@ -131,7 +131,7 @@ fn fma_probe() {
     let iters = 20_000_000u64; // ~0.1 s per run at ~3 GHz, 2 FMA/cycle
     for kind in ["avx512_f32", "avx512_f64", "avx2_f32"] {
         for threads in [1, all] {
-            match best_of(5, || fma_rate(kind, threads, iters)) {
+            match best_of(7, || fma_rate(kind, threads, iters)) {
                 Some(r) => {
                     println!("fma probe {kind:>10} threads={threads}: {:.3e} FMA instr/s ({:.2} per ns)", r, r / 1e9);
                     println!(
