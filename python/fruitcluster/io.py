@@ -29,10 +29,9 @@ colour gives ``rgb = None`` (use :meth:`PointCloud.require_rgb` where colour is 
 
 from __future__ import annotations
 
-import math
 import os
+import secrets
 import struct
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -199,15 +198,21 @@ def _as_fields(fields: Optional[Mapping[str, Any]], n: int) -> Dict[str, np.ndar
     return out
 
 
+def _temp_name(target: str) -> str:
+    """A fresh name next to ``target`` for a temporary file (created later by the writer, so
+    it gets the usual permissions)."""
+    directory = os.path.dirname(os.path.abspath(target))
+    base = os.path.basename(target)
+    return os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp{Path(target).suffix}")
+
+
 def _atomic_write(path: PathLike, writer: Callable[[str], None]) -> None:
     """Write via ``writer(tmp_path)`` into a temporary file next to ``path``, then rename.
 
-    A failed write leaves no partial file at ``path``.
+    A failed write leaves no partial file at ``path`` (and no temporary file).
     """
     target = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(prefix=".fc-", suffix=Path(target).suffix, dir=directory)
-    os.close(fd)
+    tmp = _temp_name(target)
     try:
         writer(tmp)
         os.replace(tmp, target)

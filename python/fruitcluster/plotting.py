@@ -5,11 +5,13 @@ the scan's depth) and a top view (looking down) -- with every point in its own c
 detection marked. It uses matplotlib's object API with the Agg canvas, so it never opens a
 window and touches no global pyplot state.
 
-Scans come in any frame, so no axis is assumed to be "up". With ``up=None`` the views come
+Scans come in any frame, so no axis is assumed to be "up". Give ``up`` (``"z"`` for a map
+frame, ``"-y"`` for a camera frame whose y points down, or a vector) and, if known, ``forward``
+(the viewing direction of the scanner, ``"z"`` in a camera frame). Whatever is not given comes
 from the principal axes of the cloud: the widest direction is horizontal, the second widest
-vertical (a plant row scanned from one side is wide and tall, and thin along the depth). Give
-``up`` (``"z"``, ``"-y"`` for a camera frame whose y points down, ...) to fix the vertical
-direction explicitly; the horizontal one is then the widest direction orthogonal to it.
+vertical (a row of plants scanned from one side is wide and tall, and thin along the depth), the
+thinnest the depth. Principal axes have no sign, so such a picture may be mirrored or upside
+down: pass ``up`` for an upright one.
 """
 
 from __future__ import annotations
@@ -30,13 +32,14 @@ AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0),
 class ViewBasis:
     """Orthonormal directions of the two views (unit (3,) vectors in input coordinates).
 
-    Front view: ``horizontal`` right, ``vertical`` up. Top view: ``horizontal`` right,
-    ``depth`` up the page (looking down along ``-vertical``).
+    ``forward`` points from the viewer into the scene (the scan's depth), ``vertical`` up and
+    ``horizontal`` = forward x vertical to the right. Front view: horizontal right, vertical up,
+    looking along forward. Top view: horizontal right, forward up the page, looking down.
     """
 
     horizontal: np.ndarray
     vertical: np.ndarray
-    depth: np.ndarray
+    forward: np.ndarray
 
 
 def _principal(points: np.ndarray) -> np.ndarray:
@@ -51,43 +54,56 @@ def _principal(points: np.ndarray) -> np.ndarray:
     return out
 
 
-def view_basis(xyz: np.ndarray, up: Optional[Union[str, np.ndarray]] = None) -> ViewBasis:
-    """Choose the view directions for (N, 3) points (metres); see the module docstring."""
+def _direction(value: Union[str, np.ndarray], name: str) -> np.ndarray:
+    if isinstance(value, str):
+        if value not in AXES:
+            raise ValueError(f"{name} must be one of {', '.join(AXES)}, got {value!r}")
+        return np.array(AXES[value])
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise ValueError(f"{name} must be a non-zero (3,) vector")
+    return v / np.linalg.norm(v)
+
+
+def view_basis(xyz: np.ndarray, up: Optional[Union[str, np.ndarray]] = None,
+               forward: Optional[Union[str, np.ndarray]] = None) -> ViewBasis:
+    """Choose the view directions for (N, 3) points (metres).
+
+    ``up`` and ``forward`` (axis names such as ``"-y"`` or (3,) vectors) fix the vertical and
+    the viewing direction; what is not given comes from the principal axes of the points:
+    without ``up`` the second widest direction is vertical; without ``forward`` the thinnest
+    direction orthogonal to the vertical is the depth.
+    """
     pts = np.asarray(xyz, dtype=np.float64)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if up is None:
-        if pts.shape[0] < 3:
-            return ViewBasis(np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), np.array([0, 1.0, 0]))
-        pcs = _principal(pts)
-        h, v = pcs[0], pcs[1]
+    enough = pts.shape[0] >= 3
+    if up is not None:
+        v = _direction(up, "up")
+    elif enough:
+        v = _principal(pts)[1]
     else:
-        if isinstance(up, str):
-            if up not in AXES:
-                raise ValueError(f"up must be one of {', '.join(AXES)}, got {up!r}")
-            v = np.array(AXES[up])
-        else:
-            v = np.asarray(up, dtype=np.float64)
-            if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
-                raise ValueError("up must be a non-zero (3,) vector")
-            v = v / np.linalg.norm(v)
+        v = np.array([0.0, 0.0, 1.0])
+    if forward is not None:
+        f = _direction(forward, "forward")
+    elif enough:
         flat = pts - np.outer(pts @ v, v)
-        if flat.shape[0] >= 2:
-            h = _principal(flat)[0]
-        else:
-            h = np.array([1.0, 0, 0])
-        h = h - (h @ v) * v
-        if np.linalg.norm(h) < 1e-9:  # degenerate: pick any direction orthogonal to up
-            h = np.cross(v, [1.0, 0, 0] if abs(v[0]) < 0.9 else [0, 1.0, 0])
-        h = h / np.linalg.norm(h)
-    d = np.cross(h, v)
-    return ViewBasis(horizontal=h, vertical=v, depth=d / np.linalg.norm(d))
+        f = _principal(flat)[2 if up is None else 1]
+    else:
+        f = np.array([0.0, 1.0, 0.0])
+    f = f - (f @ v) * v
+    if np.linalg.norm(f) < 1e-9:  # forward along up: take any direction orthogonal to up
+        f = np.cross(v, [1.0, 0, 0] if abs(v[0]) < 0.9 else [0, 1.0, 0])
+    f = f / np.linalg.norm(f)
+    h = np.cross(f, v)
+    return ViewBasis(horizontal=h / np.linalg.norm(h), vertical=v, forward=f)
 
 
 def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optional[np.ndarray]
                     = None, *, radii: Optional[np.ndarray] = None,
                     refined_centers: Optional[np.ndarray] = None,
                     gt_centers: Optional[np.ndarray] = None,
-                    up: Optional[Union[str, np.ndarray]] = None, title: str = "",
+                    up: Optional[Union[str, np.ndarray]] = None,
+                    forward: Optional[Union[str, np.ndarray]] = None, title: str = "",
                     max_points: int = 200_000, out: Optional[Union[str, "os.PathLike[str]"]]
                     = None, dpi: int = 150, seed: int = 0) -> Any:
     """Draw the front and top views of a scan with its detections.
@@ -101,6 +117,7 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
         refined_centers: (K, 3) refined fruit centres, drawn as rings.
         gt_centers: (F, 3) ground-truth fruit centres, drawn as hollow squares.
         up: the vertical direction (see :func:`view_basis`).
+        forward: the viewing direction of the front view (see :func:`view_basis`).
         title: figure title.
         max_points: at most this many points are drawn (a seeded random subset).
         out: if given, save the figure there (PNG by extension, via the Agg canvas).
@@ -127,13 +144,13 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
     if pts.shape[0] > max_points:
         keep = np.random.default_rng(seed).choice(pts.shape[0], max_points, replace=False)
         pts, colours = pts[keep], colours[keep]
-    basis = view_basis(pts, up)
+    basis = view_basis(pts, up, forward)
 
     fig = Figure(figsize=(12, 5.5), layout="constrained")
     FigureCanvasAgg(fig)
     views: Tuple[Tuple[str, np.ndarray, np.ndarray, np.ndarray], ...] = (
-        ("front view", basis.horizontal, basis.vertical, basis.depth),
-        ("top view", basis.horizontal, basis.depth, -basis.vertical),
+        ("front view", basis.horizontal, basis.vertical, basis.forward),
+        ("top view", basis.horizontal, basis.forward, -basis.vertical),
     )
     marker_size = float(np.clip(4e4 / max(pts.shape[0], 1), 0.3, 6.0))
     for k, (name, ax_h, ax_v, ax_d) in enumerate(views):
@@ -148,8 +165,8 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
                        marker="s", linewidths=1.2, label="ground truth")
         if centers is not None and len(centers):
             c = np.asarray(centers, dtype=np.float64)
-            ax.scatter(c @ ax_h, c @ ax_v, s=90, c="white", marker="+", linewidths=3.0)
-            ax.scatter(c @ ax_h, c @ ax_v, s=70, c="black", marker="+", linewidths=1.5,
+            ax.scatter(c @ ax_h, c @ ax_v, s=40, c="white", marker="+", linewidths=2.2)
+            ax.scatter(c @ ax_h, c @ ax_v, s=30, c="black", marker="+", linewidths=1.0,
                        label=f"detections ({len(c)})")
         if refined_centers is not None and len(refined_centers):
             rc = np.asarray(refined_centers, dtype=np.float64)
@@ -160,13 +177,23 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
                     if np.isfinite(rad) and rad > 0:
                         ax.add_patch(Circle((float(p @ ax_h), float(p @ ax_v)), float(rad),
                                             fill=False, edgecolor="yellow", linewidth=0.8))
-        ax.set_aspect("equal", adjustable="datalim")
+        if pts.shape[0]:
+            # frame the bulk of the scan: sparse outliers far away would shrink it
+            u, w = pts @ ax_h, pts @ ax_v
+            (u0, u1), (w0, w1) = np.percentile(u, [0.5, 99.5]), np.percentile(w, [0.5, 99.5])
+            pad = 0.08 * max(u1 - u0, w1 - w0, 1e-6)
+            ax.set_xlim(u0 - pad, u1 + pad)
+            ax.set_ylim(w0 - pad, w1 + pad)
+        ax.set_aspect("equal", adjustable="box")
         ax.set_title(name)
         ax.set_xlabel(f"horizontal {_axis_label(ax_h)} (m)")
         ax.set_ylabel(f"{'vertical' if k == 0 else 'depth'} {_axis_label(ax_v)} (m)")
         ax.set_facecolor("0.92")
-        if k == 0 and (centers is not None or gt_centers is not None):
-            ax.legend(loc="upper right", fontsize=8)
+        if k == 0:
+            handles, labels = ax.get_legend_handles_labels()
+            if handles:
+                fig.legend(handles, labels, loc="outside lower center", ncols=len(handles),
+                           fontsize=9, frameon=False)
     if title:
         fig.suptitle(title)
     if out is not None:
