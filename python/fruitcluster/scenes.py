@@ -50,9 +50,9 @@ KIND_NAMES = ("red", "bicolour", "green")
 RED, BICOLOUR, GREEN = range(3)
 #: A target fruit counts as ground truth when at least this share of its camera-facing
 #: surface is seen ("at least partially visible", as the paper counts).
-MIN_VISIBLE = 0.05
+MIN_VISIBLE = 0.0
 #: ... and it left at least this many points in the down-sampled scan.
-MIN_POINTS = 5
+MIN_POINTS = 10
 
 _BASE_W, _BASE_H, _VFOV_DEG = 640, 480, 60.0
 
