@@ -5,6 +5,7 @@
 //!     cargo bench -p fruitcluster-core --bench kernels            # everything
 //!     cargo bench -p fruitcluster-core --bench kernels -- fma     # only the FMA probe
 //!     cargo bench -p fruitcluster-core --bench kernels -- kernels # only the kernels
+//!     FC_BENCH_MAX_N=1e7 cargo bench ...                          # kernels up to 1e7 (default 1e6)
 //!
 //! Every figure is printed as a human line and as one `BENCH {json}` line, which
 //! benches/run.py parses (the FMA probe gives the stated hardware limit of the exact density).
@@ -145,8 +146,143 @@ fn fma_probe() {
 }
 
 // ------------------------------------------------------------------------------ kernels
+use fruitcluster_core::{density, knn_mean_distance, never, remove_outliers, subtractive_clustering, voxel_downsample, Params, Point};
+
+/// xorshift64*: a small deterministic generator so the bench needs no dependency.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+    /// Uniform in [0, 1).
+    fn uniform(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Standard normal (Box-Muller).
+    fn normal(&mut self) -> f64 {
+        let u = self.uniform().max(1e-300);
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
+    }
+}
+
+/// A plant-row-like cloud of n points (metres): per 1.2e5 points one plant, 0.45 m along x,
+/// with 4 fruit hemispheres (r 3.5-5 cm) and 30 leaf discs (r 3-8 cm), 1 mm noise, 1 %
+/// uniform outliers; in scanner order (0.5 m frames along x, 2 mm rows in y, x in a row).
+/// The same surface density at every n, like benches/run.py's fallback scene.
+fn plant_row(n: usize, seed: u64) -> Vec<Point> {
+    let mut rng = Rng(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1);
+    let plants = ((n as f64 / 120_000.0).round() as usize).max(1);
+    struct Part {
+        c: Point,
+        r: f64,
+        fruit: bool,
+        u: Point,
+        v: Point,
+    }
+    let mut parts = Vec::new();
+    for p in 0..plants {
+        let x0 = 0.45 * p as f64;
+        for i in 0..34 {
+            let fruit = i < 4;
+            let c = [x0 + (rng.uniform() - 0.5) * 0.3, 0.2 + rng.uniform() * 0.9, 0.9 + rng.uniform() * 0.3];
+            let r = if fruit { 0.035 + rng.uniform() * 0.015 } else { 0.03 + rng.uniform() * 0.05 };
+            // an orthonormal pair spanning the leaf plane
+            let a = [rng.normal(), rng.normal(), rng.normal()];
+            let na = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+            let u = a.map(|v| v / na);
+            let t = if u[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+            let w = [u[1] * t[2] - u[2] * t[1], u[2] * t[0] - u[0] * t[2], u[0] * t[1] - u[1] * t[0]];
+            let nw = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+            let v = w.map(|x| x / nw);
+            parts.push(Part { c, r, fruit, u, v });
+        }
+    }
+    let area: Vec<f64> = parts.iter().map(|p| if p.fruit { 2.0 } else { 1.0 } * std::f64::consts::PI * p.r * p.r).collect();
+    let total: f64 = area.iter().sum();
+    let n_out = n / 100;
+    let mut pts: Vec<Point> = Vec::with_capacity(n);
+    let mut cum = 0.0;
+    for (part, a) in parts.iter().zip(&area) {
+        cum += a / total;
+        let upto = ((n - n_out) as f64 * cum).round() as usize;
+        while pts.len() < upto.min(n - n_out) {
+            let noise = 0.001 * rng.normal();
+            if part.fruit {
+                let d = [rng.normal(), rng.normal(), -rng.normal().abs()];
+                let nd = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-12);
+                let s = (part.r + noise) / nd;
+                pts.push([part.c[0] + d[0] * s, part.c[1] + d[1] * s, part.c[2] + d[2] * s]);
+            } else {
+                let rad = part.r * rng.uniform().sqrt();
+                let ang = std::f64::consts::TAU * rng.uniform();
+                let (a, b) = (rad * ang.cos(), rad * ang.sin());
+                let nrm = [part.u[1] * part.v[2] - part.u[2] * part.v[1], part.u[2] * part.v[0] - part.u[0] * part.v[2], part.u[0] * part.v[1] - part.u[1] * part.v[0]];
+                pts.push(std::array::from_fn(|k| part.c[k] + a * part.u[k] + b * part.v[k] + noise * nrm[k]));
+            }
+        }
+    }
+    let xmax = 0.45 * plants as f64;
+    while pts.len() < n {
+        pts.push([-0.2 + rng.uniform() * (xmax + 0.2), rng.uniform() * 1.3, 0.8 + rng.uniform() * 0.5]);
+    }
+    let key = |p: &Point| ((p[0] / 0.5).floor() as i64, (p[1] / 0.002).floor() as i64);
+    pts.sort_by(|a, b| key(a).cmp(&key(b)).then(a[0].total_cmp(&b[0])));
+    pts
+}
+
+/// Median of `rounds` timed calls (after one untimed warm-up), stopping early past `budget` s.
+fn time_it<T>(rounds: usize, budget: f64, mut f: impl FnMut() -> T) -> (f64, usize) {
+    black_box(f());
+    let start = Instant::now();
+    let mut ts = Vec::with_capacity(rounds);
+    for _ in 0..rounds {
+        let t0 = Instant::now();
+        black_box(f());
+        ts.push(t0.elapsed().as_secs_f64());
+        if start.elapsed().as_secs_f64() > budget {
+            break;
+        }
+    }
+    ts.sort_by(f64::total_cmp);
+    (ts[ts.len() / 2], ts.len())
+}
+
+fn report(bench: &str, n: usize, secs: f64, rounds: usize, extra: &str) {
+    println!("{bench:>24} N={n:>9}: {:>10.3} ms (median of {rounds}){}", secs * 1e3, if extra.is_empty() { String::new() } else { format!("  {extra}") });
+    println!("BENCH {{\"bench\":\"{bench}\",\"n\":{n},\"median_s\":{secs:.6e},\"rounds\":{rounds}}}");
+}
+
 fn kernels() {
-    println!("kernel benches: waiting for the core's public API");
+    let max_n: usize = std::env::var("FC_BENCH_MAX_N").ok().and_then(|v| v.parse::<f64>().ok()).map_or(1_000_000, |v| v as usize);
+    let budget = 5.0;
+    let ra = [0.02; 3];
+    println!("threads: {}, exact kernel: {:?}", rayon::current_num_threads(), fruitcluster_core::exact::kernel());
+    for n in [2_000usize, 5_000, 20_000] {
+        let pts = plant_row(n, 1);
+        let (t, r) = time_it(5, budget, || density(&pts, ra, None, &never).unwrap());
+        let pairs = (n * n) as f64 / t;
+        report("density_exact_f64", n, t, r, &format!("{pairs:.3e} pairs/s"));
+    }
+    let mut n = 10_000usize;
+    while n <= max_n {
+        let pts = plant_row(n, 1);
+        let (t, r) = time_it(5, budget, || knn_mean_distance(&pts, 16, &never).unwrap());
+        report("knn_mean_distance_k16", n, t, r, "");
+        let (t, r) = time_it(5, budget, || remove_outliers(&pts, 16, 0.6, true, &never).unwrap());
+        report("remove_outliers_k16", n, t, r, "");
+        let (t, r) = time_it(5, budget, || density(&pts, ra, Some(1.0), &never).unwrap());
+        report("density_truncated", n, t, r, "");
+        let params = Params::paper(0.15);
+        let (t, r) = time_it(5, budget, || subtractive_clustering(&pts, &params, &never).unwrap());
+        report("subtractive_clustering", n, t, r, "");
+        let (t, r) = time_it(5, budget, || voxel_downsample(&pts, 0.004).unwrap());
+        report("voxel_downsample", n, t, r, "");
+        n *= 10;
+    }
 }
 
 fn main() {
