@@ -573,7 +573,9 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
         if avail["sklearn"]:
             ims.append(Impl("sklearn MeanShift(bandwidth=0.04, bin_seeding)", "peer",
                             lambda: peers.sklearn_meanshift(pts, 0.04),
-                            lambda k: {"clusters": k}))
+                            lambda k: {"clusters": k}) if not args.quick else
+                       skipped("sklearn MeanShift(bandwidth=0.04, bin_seeding)",
+                               "quick mode (~5-10 s already at 1e4): full run only"))
             ims.append(Impl("sklearn DBSCAN(eps=0.012, min_samples=10)", "peer",
                             lambda: peers.sklearn_dbscan(pts, 0.012, 10),
                             lambda k: {"clusters": k}))
@@ -829,10 +831,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--max-rounds", type=int)
     ap.add_argument("--mem-gb", type=float, default=6.0,
                     help="skip a peer that holds every pair in memory beyond this (GB)")
-    ap.add_argument("--unclamped-max-n", type=float, default=2e4)
+    ap.add_argument("--unclamped-max-n", type=float,
+                    help="largest N for the unclamped exact-density peer (5e3 quick, 2e4 full)")
     ap.add_argument("--no-rss", action="store_true")
     ap.add_argument("--rss-sizes", nargs="+", type=float)
-    ap.add_argument("--no-probe", action="store_true", help="use the cached/stated FMA peak")
+    ap.add_argument("--no-probe", action="store_true",
+                    help="use the cached (benches/out/fma_probe.json) or stated FMA peak; "
+                    "implied by --quick when a cached probe exists")
     ap.add_argument("--out", type=Path, default=HERE / "out")
     ap.add_argument("--scene", choices=("auto", "scenes", "fallback"), default="auto",
                     help="benchmark clouds: fruitcluster.scenes (auto when importable) or "
@@ -849,7 +854,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     a.budget_s = a.budget_s if a.budget_s is not None else (1.5 if q else 15.0)
     a.max_rounds = a.max_rounds or (3 if q else 5)
     a.rss_sizes = [int(s) for s in (a.rss_sizes or ([1e5] if q else [1e6, 1e7]))]
-    a.unclamped_max_n = int(a.unclamped_max_n)
+    a.unclamped_max_n = int(a.unclamped_max_n if a.unclamped_max_n is not None
+                            else (5e3 if q else 2e4))
     return a
 
 
@@ -891,7 +897,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                                                for k, v in vars(args).items()},
         "cells": {}, "skipped": {}, "notes": {},
     }
-    res["hardware_limit"] = fma_probe(args.out, use_cache=args.no_probe)
+    cached = (args.out / "fma_probe.json").exists()
+    res["hardware_limit"] = fma_probe(args.out, use_cache=args.no_probe or (args.quick and cached))
     hl = res["hardware_limit"]
     print(f"exact-density limit: float32 {hl['float32']:.3e}, float64 {hl['float64']:.3e} "
           f"pairs/s ({hl['source']})", flush=True)
