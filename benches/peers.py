@@ -177,12 +177,15 @@ def numpy_exact_density(xyz: np.ndarray, ra: Radius = 0.02, clamp: bool = True,
             np.exp(arg, out=arg)
             np.sum(arg, axis=1, out=out[a:b])
 
+    from threadpoolctl import threadpool_limits
+
     if threads <= 1:
-        rows(0, n)
+        # the (chunk, 5) @ (5, N) products are far too small for BLAS threads: an idle
+        # OpenBLAS pool spinning next to the caller costs 5-20x on a loaded 2-core machine
+        with threadpool_limits(limits=1, user_api="blas"):
+            rows(0, n)
         return out
     from concurrent.futures import ThreadPoolExecutor
-
-    from threadpoolctl import threadpool_limits
 
     step = -(-n // (threads * 8))                    # 8 blocks per thread: balance
     bounds = [(a, min(a + step, n)) for a in range(0, n, step)]
@@ -336,7 +339,7 @@ def numpy_color_filter(rgb: np.ndarray, delta: float = 30.0) -> np.ndarray:
 
 
 def numpy_detect(xyz: np.ndarray, rgb: np.ndarray, *, delta: float = 30.0,
-                 voxel_size: Optional[float] = 0.004, k: int = 16, alpha: float = 0.6,
+                 voxel_size: Optional[float] = 0.004, k: int = 16, alpha: Optional[float] = 0.6,
                  two_sided: bool = True, ra: Radius = 0.02, rb: Optional[Radius] = None,
                  t_min: float = 0.15, r: float = 0.04, cutoff: float = 1.0,
                  **_ignored: object) -> PeerDetection:
@@ -360,7 +363,8 @@ def numpy_detect(xyz: np.ndarray, rgb: np.ndarray, *, delta: float = 30.0,
         pts, inv = p[fi], np.arange(len(fi))
     t["voxel"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    inl_v = scipy_outliers(pts, k, alpha, two_sided)
+    inl_v = (scipy_outliers(pts, k, alpha, two_sided) if alpha is not None
+             else np.ones(len(pts), dtype=bool))
     t["outliers"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     vi = np.flatnonzero(inl_v)

@@ -594,14 +594,26 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
     def s_det(sc: Scene, n: int) -> list[Impl]:
         x, c = sc.xyz, sc.rgb
         ims = [Impl("fruitcluster.detect", "project", lambda: fc.detect(x, c),
-                    lambda d: {"centers": len(d.centers), "fruits": len(sc.gt_radii)})]
+                    lambda d: {"centers": len(d.centers), "fruits": len(sc.gt_radii),
+                               "timings": dict(getattr(d, "timings", {}))})]
+        if has_refine:   # equal work: the paper's pipeline without the refinement stage
+            ims.append(Impl("fruitcluster.detect(refine=False)", "project",
+                            lambda: fc.detect(x, c, refine=False),
+                            lambda d: {"centers": len(d.centers),
+                                       "timings": dict(getattr(d, "timings", {}))}))
         ims.append(Impl("numpy/scipy pipeline", "peer",
                         lambda: peers.numpy_detect(x, c, **params),
                         lambda d: {"centers": len(d.centers), "timings": d.timings})
                    if avail["scipy"] else skipped("scipy", "scipy not installed"))
         return ims
+    import inspect
+
+    has_refine = "refine" in inspect.signature(fc.detect).parameters
     cases.append(Case("detect", big, s_det, 1.0, "numpy/scipy pipeline",
-                      [f"defaults of fruitcluster.detect: {params}"]))
+                      [f"defaults of fruitcluster.detect: {params}",
+                       "the NumPy/SciPy pipeline is the paper's (no refinement stage): "
+                       "detect(refine=False) is the equal-work comparison, default detect "
+                       "(what a user calls, more work) the one the target is checked on"]))
     if args.only:
         cases = [c for c in cases if c.kernel in args.only]
     return cases

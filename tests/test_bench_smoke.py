@@ -8,6 +8,7 @@ benches/RESULTS.md is a speed-up on equal work. Peers whose library is not insta
 
 from __future__ import annotations
 
+import inspect
 import sys
 from pathlib import Path
 
@@ -133,7 +134,9 @@ def test_numpy_pipeline_matches_detect() -> None:
     rgb = np.clip(rgb + rng.integers(-10, 10, rgb.shape), 0, 255).astype(np.uint8)
     params = harness.detect_params(fc)
     a = peers.numpy_detect(x, rgb, **params)
-    b = fc.detect(x, rgb)
+    # the peer is the paper's pipeline: compare with detect's refinement stage switched off
+    extra = {"refine": False} if "refine" in inspect.signature(fc.detect).parameters else {}
+    b = fc.detect(x, rgb, **extra)
     np.testing.assert_array_equal(a.fruit_mask, np.asarray(b.fruit_mask))
     np.testing.assert_array_equal(a.inlier_mask, np.asarray(b.inlier_mask))
     assert len(a.centers) == len(b.centers) > 0
