@@ -55,10 +55,22 @@ class Score:
         }
 
 
+def _real_dtype(value: object, name: str) -> None:
+    """Refuse arrays whose values are not real numbers (bool, complex, strings, dates)."""
+    if isinstance(value, (list, tuple)):
+        try:
+            value = np.asarray(value)
+        except ValueError:
+            return  # ragged: refused by the conversion that follows
+    if isinstance(value, np.ndarray) and value.dtype.kind in "bcUSVMm":
+        raise ValueError(f"{name} must hold real numbers, got dtype {value.dtype}")
+
+
 def _points(value: object, name: str) -> np.ndarray:
     """Validate an (n, 3) array of finite coordinates (metres); empty input gives (0, 3)."""
     if isinstance(value, (str, bytes)) or value is None:
         raise TypeError(f"{name} must be an array of shape (n, 3), got {type(value).__name__}")
+    _real_dtype(value, name)
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -75,9 +87,10 @@ def _points(value: object, name: str) -> np.ndarray:
 
 
 def _radii(value: object, n: int) -> np.ndarray:
-    """Validate an (n,) array of finite non-negative radii (metres)."""
+    """Validate an (n,) array of finite positive radii (metres)."""
     if isinstance(value, (str, bytes)) or value is None:
         raise TypeError(f"gt_radii must be an array of shape (n,), got {type(value).__name__}")
+    _real_dtype(value, "gt_radii")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -90,8 +103,8 @@ def _radii(value: object, n: int) -> np.ndarray:
         raise ValueError(f"gt_radii must have shape ({n},) to match gt_centers, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError("gt_radii contains NaN or infinite values")
-    if np.any(arr < 0):
-        raise ValueError("gt_radii must be non-negative")
+    if np.any(arr <= 0):
+        raise ValueError("gt_radii must be positive (non-positive radii are bad input)")
     return arr
 
 
@@ -130,7 +143,7 @@ def evaluate(centers: object, gt_centers: object, gt_radii: object,
     gt_centers:
         (F, 3) true fruit centres, metres, in the same frame as ``centers`` (F = 0 allowed).
     gt_radii:
-        (F,) true fruit radii, metres, non-negative.
+        (F,) true fruit radii, metres, positive.
     tolerance:
         Extra distance allowed beyond a fruit's radius, metres (>= 0).
 
@@ -144,7 +157,7 @@ def evaluate(centers: object, gt_centers: object, gt_radii: object,
     Raises
     ------
     ValueError
-        Naming the argument, for a wrong shape, NaN/inf values, negative radii, mismatched
+        Naming the argument, for a wrong shape, NaN/inf values, non-positive radii, mismatched
         lengths or a negative/non-finite tolerance.
     TypeError
         For a value that is not an array at all.

@@ -44,6 +44,14 @@ class Detection:
     counts: dict[str, int] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     params: dict[str, Any] = field(default_factory=dict)
+    #: With ``refine=True`` (see :mod:`fruitcluster.refine`); None otherwise.
+    #: refined_centers (K, 3) sphere-fit fruit centres (= ``centers``), radii (K,) fitted fruit
+    #: radii, n_points (K,) inlier voxels per fruit, paper_centers (K, 3) the subtractive
+    #: cluster centre (a surface point, as the paper reports) of each fruit; metres.
+    refined_centers: Optional[np.ndarray] = None
+    radii: Optional[np.ndarray] = None
+    n_points: Optional[np.ndarray] = None
+    paper_centers: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])
@@ -64,6 +72,12 @@ def detect(
     r: float = 0.04,
     cutoff: Optional[float] = 1.0,
     drop_invalid: bool = False,
+    refine: bool = True,
+    min_redness: float = 60.0,
+    r_min: float = 0.015,
+    r_max: float = 0.075,
+    method: str = "subtractive",
+    seed: int = 0,
 ) -> Detection:
     """Detects fruit in a coloured point cloud (metres, any frame: no axis is assumed up).
 
@@ -72,6 +86,21 @@ def detect(
     down-sampled its scenes; sparse outlier removal on the voxels (``k``, ``alpha``,
     ``two_sided``; ``alpha=None`` skips it); subtractive clustering of the inliers (``ra``,
     ``rb``, ``t_min``, ``r``, ``cutoff``). Each accepted centre is one fruit.
+
+    With ``refine=True`` (the default) the clusters are then turned into one detection per
+    fruit by :func:`fruitcluster.refine.refine_detections`: centres lying on one fruit surface
+    are merged, a robust sphere is fitted to each fruit's points (``centers`` are then the
+    sphere centres, inside the fruit; ``paper_centers`` the paper's cluster centres), and groups
+    that are not fruit-shaped (fitted radius outside [``r_min``, ``r_max``] metres, poor fit)
+    or not red enough on average (mean R - G below ``min_redness``) are dropped.
+    ``refine=False`` is the paper's method as published. ``method="ransac"`` runs the RANSAC
+    sphere-fitting baseline of the paper's Table 2 instead (:func:`fruitcluster.ransac.detect_ransac`,
+    seeded by ``seed``).
+
+    Defaults: ``k``, ``alpha``, ``two_sided``, ``ra``, ``rb`` and ``r`` are the paper's values; ``delta``,
+    ``t_min``, ``voxel_size`` and ``min_redness`` were chosen with ``scripts/tune.py`` on
+    the tuning seeds of :mod:`fruitcluster.scenes` only (validation seeds are kept apart; the
+    numbers are in docs/ACCURACY.md).
 
     Args:
         xyz: (N, 3) float32/float64 coordinates, metres.
@@ -82,6 +111,14 @@ def detect(
     Returns:
         :class:`Detection` with the centres and the per-stage masks over the input points.
     """
+    if method not in ("subtractive", "ransac"):
+        raise ValueError(f"method must be 'subtractive' or 'ransac', got {method!r}")
+    if method == "ransac":
+        from .ransac import detect_ransac
+
+        return detect_ransac(xyz, rgb, delta=delta, voxel_size=voxel_size, k=k, alpha=alpha,
+                             two_sided=two_sided, r_min=r_min, r_max=r_max, seed=seed,
+                             drop_invalid=drop_invalid)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     pts = _checks.points(xyz, allow_nonfinite=_checks.flag(drop_invalid, "drop_invalid"))
@@ -116,10 +153,34 @@ def detect(
     clusters = subtractive_clustering(cloud[keep], ra=ra, rb=rb, t_min=t_min, r=r, cutoff=cutoff)
     timings["clustering"] = time.perf_counter() - t0
 
+    centers, potentials, point_labels = clusters.centers, clusters.potentials, clusters.labels
+    extra: dict[str, Any] = {}
+    if _checks.flag(refine, "refine"):
+        from .refine import refine_detections
+
+        t0 = time.perf_counter()
+        fruit_col = col[fruit_idx]
+        if vs is not None:
+            cnt = np.maximum(np.bincount(inverse, minlength=cloud.shape[0]), 1)
+            cloud_col = np.column_stack(
+                [np.bincount(inverse, weights=fruit_col[:, j], minlength=cloud.shape[0]) for j in range(3)]
+            ) / cnt[:, None]
+        else:
+            cloud_col = fruit_col
+        ref = refine_detections(
+            cloud[keep], clusters, rgb=cloud_col[keep],
+            min_redness=_checks.real(min_redness, "min_redness"),
+            r_min=_checks.real(r_min, "r_min", positive=True), r_max=_checks.real(r_max, "r_max", positive=True),
+        )
+        centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
+        extra = dict(refined_centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
+                     paper_centers=ref.paper_centers)
+        timings["refine"] = time.perf_counter() - t0
+
     inlier_mask = np.zeros(n, dtype=bool)
     inlier_mask[fruit_idx] = keep[inverse]
     cloud_labels = np.full(cloud.shape[0], -1, dtype=np.int64)
-    cloud_labels[keep] = clusters.labels
+    cloud_labels[keep] = point_labels
     labels = np.full(n, -1, dtype=np.int64)
     labels[fruit_idx] = cloud_labels[inverse]
 
@@ -129,15 +190,17 @@ def detect(
         "fruit": int(fruit_idx.size),
         "voxels": int(cloud.shape[0]),
         "inliers": int(np.count_nonzero(keep)),
-        "detections": len(clusters),
+        "clusters": len(clusters),
+        "detections": int(centers.shape[0]),
     }
     params: dict[str, Any] = dict(
         delta=delta, voxel_size=vs, k=kk, alpha=al, two_sided=two_sided, ra=ra, rb=rb,
-        t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid,
+        t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=bool(refine),
+        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method,
     )
     return Detection(
-        centers=clusters.centers,
-        potentials=clusters.potentials,
+        centers=centers,
+        potentials=potentials,
         fruit_mask=fruit_mask,
         inlier_mask=inlier_mask,
         labels=labels,
@@ -145,4 +208,5 @@ def detect(
         counts=counts,
         timings=timings,
         params=params,
+        **extra,
     )

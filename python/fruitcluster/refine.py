@@ -271,7 +271,8 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     accept_rms:
         A final group's sphere-fit residual RMS must be at most this (metres).
     rgb, min_redness:
-        Optional (M, 3) colours of the points (0..255); a final group's mean R - G must be at
+        Optional (M, 3) colours of the points on the 0..255 scale (any dtype; not rescaled);
+        a final group's mean R - G must be at
         least ``min_redness`` (brownish leaf patches pass a low colour threshold point by point
         but are far less red on average than a ripe fruit).
     duplicate_distance:
@@ -285,14 +286,12 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     centers = np.zeros((0, 3)) if centers is None else np.asarray(centers, np.float64).reshape(-1, 3)
     potentials = np.ones(centers.shape[0]) if potentials is None else np.asarray(potentials, np.float64)
     n_c, m = centers.shape[0], p.shape[0]
-    fit_kw = dict(radius_prior=radius_prior, prior_weight=prior_weight)
+    fit_kw: dict[str, Any] = dict(radius_prior=radius_prior, prior_weight=prior_weight)
     redness = None
     if rgb is not None:
         col = np.asarray(rgb, dtype=np.float64)
         if col.shape != (m, 3):
             raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
-        if col.size and col.max() <= 1.0 and np.issubdtype(np.asarray(rgb).dtype, np.floating):
-            col = col * 255.0
         redness = col[:, 0] - col[:, 1]
 
     def empty() -> Refined:
@@ -444,7 +443,13 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         del groups[kb]
         keys.remove(kb)
 
-    out_c, out_r, out_pc, out_pot, out_n, out_rms, out_frac = [], [], [], [], [], [], []
+    out_c: list[np.ndarray] = []
+    out_pc: list[np.ndarray] = []
+    out_r: list[float] = []
+    out_pot: list[float] = []
+    out_n: list[int] = []
+    out_rms: list[float] = []
+    out_frac: list[float] = []
     group_of = np.full(n_c, -1, np.int64)
     labels = np.full(m, -1, np.int64)
     for k in keys:
