@@ -341,9 +341,25 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
                         rates.setdefault(d["kind"], {})[int(d["threads"])] = d["fma_instr_per_s"]
             source = "measured: " + " ".join(cmd)
             if rates:
-                cache.write_text(json.dumps({"when": time.strftime("%Y-%m-%d %H:%M:%S UTC",
-                                                                   time.gmtime()),
-                                             "rates": rates}, indent=1))
+                # The peak cannot be exceeded, only missed under load from other processes:
+                # keep the best figure of this and earlier probes on this machine.
+                now = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+                this_run = {k: dict(d) for k, d in rates.items()}
+                history: list[Any] = []
+                if cache.exists():
+                    old = json.loads(cache.read_text())
+                    history = old.get("history", [])
+                    if old.get("cpu_model") == machine_info().get("cpu_model"):
+                        for k, d in old["rates"].items():
+                            for t, r in d.items():
+                                cur = rates.setdefault(k, {}).get(int(t), 0.0)
+                                rates[k][int(t)] = max(cur, r)
+                history.append({"when": now, "rates": this_run, "loadavg": os.getloadavg()})
+                cache.write_text(json.dumps({"when": now, "rates": rates,
+                                             "cpu_model": machine_info().get("cpu_model"),
+                                             "history": history}, indent=1))
+                source += (f" (best of {len(history)} probe runs on this machine; "
+                           f"this run: {this_run})")
             else:
                 source = f"probe failed (exit {r.returncode}): {r.stderr[-400:]}"
         except (OSError, subprocess.TimeoutExpired) as e:
@@ -830,6 +846,83 @@ def plot(res: dict[str, Any], path: Path) -> Optional[str]:
     return None
 
 
+def render_markdown(res: dict[str, Any]) -> str:
+    """The run as Markdown tables (what benches/RESULTS.md quotes)."""
+    m, v, b, hl = res["machine"], res["versions"], res["backends"], res["hardware_limit"]
+    out = [f"Command: `{res['command']}`  ",
+           f"Started {res['started_utc']} UTC, wall time {res.get('wall_s', 0):.0f} s, load "
+           f"average at start {tuple(round(x, 2) for x in m['loadavg_start'])}, at end "
+           f"{tuple(round(x, 2) for x in m.get('loadavg_end', ()))}  ",
+           f"Machine: {m.get('cpu_model')}, {m.get('logical_cpus')} logical CPUs "
+           f"({m.get('physical_cores_seen')} cores seen), flags "
+           + ", ".join(f for f, on in m.get("flags", {}).items() if on)
+           + f", {m.get('mem_total_kb', 0) / 2 ** 20:.0f} GB  ",
+           f"Versions: fruitcluster {v.get('fruitcluster')} (commit "
+           f"{str(v.get('git_commit'))[:10]}), numpy {v.get('numpy')}, scipy {v.get('scipy')}, "
+           f"open3d {v.get('open3d')}, scikit-learn {v.get('sklearn')}  ",
+           f"Threads: {b.get('threads_used')} (rayon default pool; SciPy workers=-1; "
+           f"OpenBLAS {[t.get('architecture') for t in b.get('threadpools', []) if isinstance(t, dict)]});"
+           f" OpenBLAS env found {b.get('openblas_env_found') or 'none'}, unset for the run",
+           "",
+           f"Exact-density limit: float32 {hl['float32']:.3g} pairs/s "
+           f"({hl.get('float32_basis')}), float64 {hl['float64']:.3g} pairs/s "
+           f"({hl.get('float64_basis')}); {hl.get('source')}.", ""]
+    for kernel, cells in res["cells"].items():
+        out += [f"### {kernel}", ""]
+        for note in res["notes"].get(kernel, []):
+            out.append(f"- {note}")
+        out += ["", "| N | implementation | median | project / peer (median of rounds) | rounds |",
+                "|---|---|---|---|---|"]
+        for n, cell in cells.items():
+            rat = cell["ratio_project_over_peer"]
+            for name, d in cell["impls"].items():
+                if d["role"] == "project":
+                    rr = "project"
+                else:
+                    rr = "; ".join(f"{pj.replace('fruitcluster.', '')}: {rs[name]:.3g} "
+                                   f"({1 / rs[name]:.1f}x)" for pj, rs in rat.items()
+                                   if name in rs)
+                extra = ""
+                if "pairs_per_s" in d:
+                    extra = f", {d['pairs_per_s']:.2e} pairs/s"
+                    if "fraction_of_limit" in d:
+                        extra += f" = {100 * d['fraction_of_limit']:.0f} % of limit"
+                chk = d.get("check") or {}
+                if isinstance(chk, dict) and ("clusters" in chk or "centers" in chk):
+                    extra += f", {chk.get('clusters', chk.get('centers'))} found"
+                    if "fruits" in chk:
+                        extra += f" ({chk['fruits']} fruits)"
+                out.append(f"| {int(n):.0e} | {name} | {fmt_t(d['median_s'])}{extra} | {rr} "
+                           f"| {cell['rounds']} |")
+            for name, why in cell.get("skipped", {}).items():
+                out.append(f"| {int(n):.0e} | {name} | skipped: {why} | | |")
+        for n, sk in res.get("skipped", {}).get(kernel, {}).items():
+            for name, why in sk.items():
+                out.append(f"| {int(n):.0e} | {name} | skipped: {why} | | |")
+        out.append("")
+    if res.get("rss"):
+        out += ["### peak RSS of detect (fresh subprocess, VmHWM)", "",
+                "| N | pipeline | time | centres | peak RSS | input arrays |", "|---|---|---|---|---|---|"]
+        for r in res["rss"]:
+            if "error" in r:
+                out.append(f"| {r['n']:.0e} | {r['which']} | error: {r['error'][:80]} | | | |")
+            else:
+                out.append(f"| {r['n']:.0e} | {r['which']} | {fmt_t(r['seconds'])} | "
+                           f"{r['centers']} | {r['peak_rss_mb']:.0f} MB | {r['input_mb']:.0f} MB |")
+        out.append("")
+    out += ["### targets (issue 5)", "", "| target | value | met |", "|---|---|---|"]
+    for t in res.get("targets", []):
+        val = t["value"]
+        if isinstance(val, dict):
+            val = ", ".join(f"{k} {x:.3g}" if isinstance(x, float) else f"{k} {x}"
+                            for k, x in val.items())
+        elif isinstance(val, float):
+            val = f"{val:.3g}"
+        met = {True: "yes", False: "**no**", None: "not measured"}[t["met"]]
+        out.append(f"| {t['target']} | {val} | {met} |")
+    return "\n".join(out) + "\n"
+
+
 # ================================================================== main
 def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -857,6 +950,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--make-scenes", action="store_true",
                     help="only generate and cache the scenes of the chosen sizes")
     ap.add_argument("--keep-openblas-env", action="store_true")
+    ap.add_argument("--render", type=Path, metavar="JSON",
+                    help="print a results JSON as the Markdown tables of RESULTS.md")
     ap.add_argument("--rss-child", nargs=2, metavar=("NPZ", "WHICH"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     q = a.quick
@@ -886,6 +981,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = parse_args(argv)
     if args.rss_child:
         rss_child(*args.rss_child)
+        return 0
+    if args.render:
+        print(render_markdown(json.loads(args.render.read_text())), end="")
         return 0
     if not args.keep_openblas_env:
         reexec_without_openblas_env(argv)
@@ -1001,7 +1099,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     err = plot(res, png)
     res["png"] = err or str(png)
     json_path.write_text(json.dumps(res, indent=1, default=str))
-    print(f"\nwrote {json_path} and {res['png']} in {res['wall_s']:.0f} s")
+    (args.out / f"results-{mode}.md").write_text(render_markdown(res))
+    print(f"\nwrote {json_path}, results-{mode}.md and {res['png']} in {res['wall_s']:.0f} s")
     return 0
 
 
