@@ -146,15 +146,19 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
         pts, colours = pts[keep], colours[keep]
     basis = view_basis(pts, up, forward)
 
-    fig = Figure(figsize=(12, 5.5), layout="constrained")
-    FigureCanvasAgg(fig)
     views: Tuple[Tuple[str, np.ndarray, np.ndarray, np.ndarray], ...] = (
         ("front view", basis.horizontal, basis.vertical, basis.forward),
         ("top view", basis.horizontal, basis.forward, -basis.vertical),
     )
+    limits = [_frame(pts, ax_h, ax_v) for _, ax_h, ax_v, _ in views]
+    ratios = [max(0.3, min(3.0, (xl[1] - xl[0]) / (yl[1] - yl[0]))) for xl, yl in limits]
+    height = 6.0
+    fig = Figure(figsize=(min(18.0, 1.5 + height * sum(ratios)), height), layout="constrained")
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(1, 2, width_ratios=ratios)
     marker_size = float(np.clip(4e4 / max(pts.shape[0], 1), 0.3, 6.0))
     for k, (name, ax_h, ax_v, ax_d) in enumerate(views):
-        ax = fig.add_subplot(1, 2, k + 1)
+        ax = fig.add_subplot(grid[0, k])
         # far points first so the near ones are drawn on top (a painter's z-buffer)
         order = np.argsort(-(pts @ ax_d)) if pts.shape[0] else np.zeros(0, dtype=np.int64)
         ax.scatter(pts[order] @ ax_h, pts[order] @ ax_v, c=colours[order], s=marker_size,
@@ -171,19 +175,15 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
         if refined_centers is not None and len(refined_centers):
             rc = np.asarray(refined_centers, dtype=np.float64)
             ax.scatter(rc @ ax_h, rc @ ax_v, s=30, facecolors="none", edgecolors="yellow",
-                       linewidths=1.2, label="refined centres")
+                       linewidths=1.2, label="refined centres" + (" and radii" if radii is not None
+                                                                  else ""))
             if radii is not None:
                 for p, rad in zip(rc, np.asarray(radii, dtype=np.float64)):
                     if np.isfinite(rad) and rad > 0:
                         ax.add_patch(Circle((float(p @ ax_h), float(p @ ax_v)), float(rad),
                                             fill=False, edgecolor="yellow", linewidth=0.8))
-        if pts.shape[0]:
-            # frame the bulk of the scan: sparse outliers far away would shrink it
-            u, w = pts @ ax_h, pts @ ax_v
-            (u0, u1), (w0, w1) = np.percentile(u, [0.5, 99.5]), np.percentile(w, [0.5, 99.5])
-            pad = 0.08 * max(u1 - u0, w1 - w0, 1e-6)
-            ax.set_xlim(u0 - pad, u1 + pad)
-            ax.set_ylim(w0 - pad, w1 + pad)
+        ax.set_xlim(*limits[k][0])
+        ax.set_ylim(*limits[k][1])
         ax.set_aspect("equal", adjustable="box")
         ax.set_title(name)
         ax.set_xlabel(f"horizontal {_axis_label(ax_h)} (m)")
@@ -199,6 +199,19 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
     if out is not None:
         fig.savefig(os.fspath(out), dpi=dpi)
     return fig
+
+
+def _frame(pts: np.ndarray, ax_h: np.ndarray, ax_v: np.ndarray
+           ) -> Tuple[Tuple[float, float], Tuple[float, float]]:
+    """Axis limits framing the bulk of the points (0.5..99.5 percentiles plus a margin):
+    sparse outliers far away would otherwise shrink the scan to a dot."""
+    if pts.shape[0] == 0:
+        return (-1.0, 1.0), (-1.0, 1.0)
+    u, w = pts @ ax_h, pts @ ax_v
+    u0, u1 = (float(v) for v in np.percentile(u, [0.5, 99.5]))
+    w0, w1 = (float(v) for v in np.percentile(w, [0.5, 99.5]))
+    pad = 0.08 * max(u1 - u0, w1 - w0, 1e-3)
+    return (u0 - pad, u1 + pad), (w0 - pad, w1 + pad)
 
 
 def _axis_label(v: np.ndarray) -> str:
