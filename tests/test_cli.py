@@ -197,6 +197,14 @@ def test_detection_parameters_are_passed(scans: dict[str, Any]) -> None:
     proc = run("detect", str(scans["paths"][0]), "--delta", "255")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "x,y,z\n"
+    # the paper's method as published, with per-axis radii
+    proc = run("detect", str(scans["paths"][0]), "--no-refine", "--ra", "0.02,0.02,0.025",
+               "--voxel-size", "none")
+    assert proc.returncode == 0, proc.stderr
+    cloud = read_ply(scans["paths"][0])
+    det = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), refine=False,
+                              ra=(0.02, 0.02, 0.025), voxel_size=None)
+    assert proc.stdout == expected_csv(det.centers)
 
 
 def test_other_formats(scans: dict[str, Any], tmp_path: Path) -> None:

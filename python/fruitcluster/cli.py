@@ -101,6 +101,7 @@ class ScanResult:
     potentials: np.ndarray                   # (K,)
     refined_centers: Optional[np.ndarray]    # (K, 3) metres or None
     radii: Optional[np.ndarray]              # (K,) metres or None
+    paper_centers: Optional[np.ndarray] = None  # (K, 3) the paper's cluster centres, or None
     counts: Dict[str, int] = field(default_factory=dict)
     timings: Dict[str, float] = field(default_factory=dict)
     params: Dict[str, Any] = field(default_factory=dict)
@@ -115,6 +116,8 @@ class ScanResult:
                 d["refined_center"] = [float(v) for v in self.refined_centers[i]]
             if self.radii is not None:
                 d["radius"] = float(self.radii[i])
+            if self.paper_centers is not None:
+                d["paper_center"] = [float(v) for v in self.paper_centers[i]]
             dets.append(d)
         out: Dict[str, Any] = {"source": self.source, "n_detections": len(dets),
                                "detections": dets, "counts": self.counts,
@@ -144,12 +147,14 @@ def _detect_file(path: str, params: Dict[str, Any]) -> ScanResult:
         raise CliError(f"{path}: {exc}") from None
     refined = getattr(det, "refined_centers", None)
     radii = getattr(det, "radii", None)
+    paper = getattr(det, "paper_centers", None)
     timings = {"read": t_read, **{k: float(v) for k, v in det.timings.items()}}
     counts = {k: int(v) for k, v in getattr(det, "counts", {}).items()}
     return ScanResult(source=path, centers=np.asarray(det.centers, dtype=np.float64),
                       potentials=np.asarray(det.potentials, dtype=np.float64),
                       refined_centers=None if refined is None else np.asarray(refined, np.float64),
                       radii=None if radii is None else np.asarray(radii, np.float64),
+                      paper_centers=None if paper is None else np.asarray(paper, np.float64),
                       counts=counts, timings=timings, params=dict(det.params))
 
 
@@ -245,7 +250,8 @@ def _parse_optional_float(text: str) -> Optional[float]:
 def _detect_params(args: argparse.Namespace) -> Dict[str, Any]:
     """The detect() keyword arguments given on the command line (the others keep defaults)."""
     params: Dict[str, Any] = {}
-    for name in ("delta", "voxel_size", "k", "alpha", "ra", "rb", "t_min", "r", "cutoff"):
+    for name in ("delta", "voxel_size", "k", "alpha", "ra", "rb", "t_min", "r", "cutoff",
+                 "min_redness", "r_min", "r_max", "method", "seed"):
         value = getattr(args, name, argparse.SUPPRESS)
         if value is not argparse.SUPPRESS:
             params[name] = value
@@ -253,6 +259,8 @@ def _detect_params(args: argparse.Namespace) -> Dict[str, Any]:
         params["two_sided"] = False
     if getattr(args, "drop_invalid", False):
         params["drop_invalid"] = True
+    if getattr(args, "no_refine", False):
+        params["refine"] = False
     return params
 
 
@@ -463,6 +471,19 @@ def _add_detect_options(p: argparse.ArgumentParser) -> None:
                    help="density truncation in units of ra, 'none' for exact (default 1.0)")
     g.add_argument("--drop-invalid", action="store_true",
                    help="drop points with NaN/inf coordinates instead of failing")
+    g.add_argument("--no-refine", dest="no_refine", action="store_true",
+                   help="report the paper's cluster centres as published, without merging "
+                        "centres per fruit and fitting a sphere to each")
+    g.add_argument("--min-redness", dest="min_redness", type=float, default=s,
+                   help="refinement: drop fruit whose mean R - G is below this (default 60)")
+    g.add_argument("--r-min", dest="r_min", type=float, default=s, metavar="M",
+                   help="refinement: smallest fitted fruit radius kept (default 0.015)")
+    g.add_argument("--r-max", dest="r_max", type=float, default=s, metavar="M",
+                   help="refinement: largest fitted fruit radius kept (default 0.075)")
+    g.add_argument("--method", choices=["subtractive", "ransac"], default=s,
+                   help="subtractive clustering (the paper's method, default) or the RANSAC "
+                        "sphere-fitting baseline")
+    g.add_argument("--seed", type=int, default=s, help="seed of the RANSAC baseline")
 
 
 def build_parser() -> argparse.ArgumentParser:
