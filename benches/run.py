@@ -417,10 +417,12 @@ def _timed(fn: Callable[[], Any]) -> tuple[float, Any]:
         gc.enable()
 
 
-def run_cell(impls: list[Impl], budget: float, max_rounds: int, min_rounds: int
-             ) -> dict[str, Any]:
+def run_cell(impls: list[Impl], budget: float, max_rounds: int, min_rounds: int,
+             cap: float = float("inf")) -> dict[str, Any]:
     """Alternate the implementations (order reversed every other round) until the budget
-    (seconds of wall time) is spent and min_rounds are done, or max_rounds are done."""
+    (seconds of wall time) is spent and min_rounds are done, or max_rounds are done.
+    When one round takes long, min_rounds drops so that the cell stays within about
+    `cap` seconds (never below 1 round)."""
     times: dict[str, list[float]] = {im.name: [] for im in impls}
     checks: dict[str, Any] = {}
     t_warm = time.perf_counter()
@@ -431,8 +433,9 @@ def run_cell(impls: list[Impl], budget: float, max_rounds: int, min_rounds: int
         del res
         if dt > 2.0:                              # too slow to waste: keep it as round 0
             times[im.name].append(dt)
-    if time.perf_counter() - t_warm > budget:     # one round already exceeds the budget
-        min_rounds = 1
+    w = time.perf_counter() - t_warm
+    if w > budget:                                # one round already exceeds the budget
+        min_rounds = max(1, min(min_rounds, int(cap // w)))
     t_start = time.perf_counter()
     rounds = 0
     while rounds < max_rounds:
@@ -705,6 +708,10 @@ def rss_child(path: str, which: str) -> None:
         import fruitcluster as fc
 
         k = len(fc.detect(xyz, rgb).centers)
+    elif which == "fruitcluster(refine=False)":
+        import fruitcluster as fc
+
+        k = len(fc.detect(xyz, rgb, refine=False).centers)
     else:
         import fruitcluster as fc
 
@@ -780,21 +787,32 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     c = cell("detect", 1_000_000)
     rss = {(d.get("which"), d.get("n")): d for d in res.get("rss", [])}
     r1 = rss.get(("fruitcluster", 1_000_000), {})
+    r1f = rss.get(("fruitcluster(refine=False)", 1_000_000), {})
     if c and "numpy/scipy pipeline" in c["impls"]:
-        r = c["ratio_project_over_peer"]["fruitcluster.detect"]["numpy/scipy pipeline"]
+        rat = c["ratio_project_over_peer"]
+        r = rat.get("fruitcluster.detect", {}).get("numpy/scipy pipeline")
+        rf = rat.get("fruitcluster.detect(refine=False)", {}).get("numpy/scipy pipeline")
         peak = r1.get("peak_rss_mb")
+        val = {"speedup": 1 / r if r else None, "peak_rss_mb": peak,
+               "speedup_refine_false": 1 / rf if rf else None,
+               "peak_rss_mb_refine_false": r1f.get("peak_rss_mb")}
         out.append({"target": "detect 1e6 >= 10x numpy/scipy pipeline, peak RSS < 2 GB",
-                    "value": {"speedup": 1 / r, "peak_rss_mb": peak},
-                    "met": (1 / r >= 10) and (peak is not None and peak < 2048)})
+                    "value": val,
+                    "met": bool(r and 1 / r >= 10 and peak is not None and peak < 2048)})
     else:
         out.append({"target": "detect 1e6 >= 10x numpy/scipy pipeline, peak RSS < 2 GB",
                     "value": None, "met": None})
     r7 = rss.get(("fruitcluster", 10_000_000), {})
-    c7 = cell("detect", 10_000_000)
+    r7f = rss.get(("fruitcluster(refine=False)", 10_000_000), {})
+    c7 = (cell("detect", 10_000_000) or {}).get("impls", {})
+    t7 = c7.get("fruitcluster.detect", {}).get("median_s", r7.get("seconds"))
+    t7f = c7.get("fruitcluster.detect(refine=False)", {}).get("median_s", r7f.get("seconds"))
     out.append({"target": "detect 1e7 completes (time, peak RSS)",
-                "value": {"median_s": c7["impls"]["fruitcluster.detect"]["median_s"] if c7
-                          else r7.get("seconds"), "peak_rss_mb": r7.get("peak_rss_mb")},
-                "met": bool(c7 or "seconds" in r7) if (c7 or r7) else None})
+                "value": {"seconds": t7, "peak_rss_mb": r7.get("peak_rss_mb"),
+                          "seconds_refine_false": t7f,
+                          "peak_rss_mb_refine_false": r7f.get("peak_rss_mb"),
+                          "error": r7.get("error")},
+                "met": (t7 is not None) if (c7 or r7) else None})
     return out
 
 
@@ -934,12 +952,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--cutoff-s", type=float, help="skip a run predicted to take longer")
     ap.add_argument("--budget-s", type=float, help="wall time per cell before stopping rounds")
     ap.add_argument("--max-rounds", type=int)
+    ap.add_argument("--cell-cap-s", type=float,
+                    help="a cell whose rounds are slow runs only as many of its 3 minimum "
+                    "rounds as fit in this (120 s; 6 s in --quick), at least 1")
     ap.add_argument("--mem-gb", type=float, default=6.0,
                     help="skip a peer that holds every pair in memory beyond this (GB)")
     ap.add_argument("--unclamped-max-n", type=float,
                     help="largest N for the unclamped exact-density peer (5e3 quick, 2e4 full)")
     ap.add_argument("--no-rss", action="store_true")
     ap.add_argument("--rss-sizes", nargs="+", type=float)
+    ap.add_argument("--rss-timeout-s", type=float, default=600.0)
     ap.add_argument("--no-probe", action="store_true",
                     help="use the cached (benches/out/fma_probe.json) or stated FMA peak; "
                     "implied by --quick when a cached probe exists")
@@ -960,6 +982,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     a.cutoff_s = a.cutoff_s if a.cutoff_s is not None else (8.0 if q else 150.0)
     a.budget_s = a.budget_s if a.budget_s is not None else (1.5 if q else 15.0)
     a.max_rounds = a.max_rounds or (3 if q else 5)
+    a.cell_cap_s = a.cell_cap_s if a.cell_cap_s is not None else (6.0 if q else 120.0)
     a.rss_sizes = [int(s) for s in (a.rss_sizes or ([1e5] if q else [1e6, 1e7]))]
     a.unclamped_max_n = int(a.unclamped_max_n if a.unclamped_max_n is not None
                             else (5e3 if q else 2e4))
@@ -1055,7 +1078,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                 continue
             try:
                 cell = run_cell(run, args.budget_s, args.max_rounds,
-                                min_rounds=1 if n >= 1_000_000 else min(3, args.max_rounds))
+                                min_rounds=min(3, args.max_rounds), cap=args.cell_cap_s)
             except MemoryError as e:
                 res["skipped"].setdefault(case.kernel, {})[str(n)] = {"all": f"MemoryError {e}"}
                 continue
@@ -1082,10 +1105,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     if not args.no_rss:
         res["rss"] = []
         for n in args.rss_sizes:
-            for which in (("fruitcluster", "numpy") if n <= 1_000_000 else ("fruitcluster",)):
+            whichs = ["fruitcluster", "fruitcluster(refine=False)"] + (
+                ["numpy"] if n <= 1_000_000 else [])
+            for which in whichs:
                 if which == "numpy" and not avail["scipy"]:
                     continue
-                r = measure_rss(args.out, n, which, timeout=900, source=args.scene)
+                r = measure_rss(args.out, n, which, timeout=args.rss_timeout_s, source=args.scene)
                 res["rss"].append(r)
                 print(f"\npeak RSS detect[{which}] N={n:.0e}: {r}", flush=True)
     res["targets"] = targets(res)
