@@ -363,3 +363,44 @@ def test_failed_write_leaves_no_file(tmp_path: Path) -> None:
         fio.write_ply(target, np.zeros((2, 3)), np.zeros((3, 3), np.uint8))
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_ascii_ply_with_other_elements(tmp_path: Path) -> None:
+    # an element before the vertices and faces (list property) after them
+    text = (b"ply\nformat ascii 1.0\ncomment made by hand\nelement camera 1\nproperty float f\n"
+            b"element vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            b"property uchar red\nproperty uchar green\nproperty uchar blue\n"
+            b"property int label\n"
+            b"element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+            b"500\n0 0 0 255 0 0 7\n1 0.5 0 0 255 0 -2\n0 1 2.25 0 0 255 3\n3 0 1 2\n")
+    path = _bad(tmp_path, "mesh.ply", text)
+    cloud = fio.read_ply(path)
+    np.testing.assert_array_equal(cloud.xyz, [[0, 0, 0], [1, 0.5, 0], [0, 1, 2.25]])
+    np.testing.assert_array_equal(cloud.rgb, [[255, 0, 0], [0, 255, 0], [0, 0, 255]])
+    assert cloud.fields["label"].tolist() == [7, -2, 3]
+    assert cloud.fields["label"].dtype == np.int32
+    # the same file read by plyfile agrees
+    from plyfile import PlyData
+
+    ref = PlyData.read(str(path))["vertex"]
+    np.testing.assert_array_equal(cloud.xyz[:, 1], ref["y"])
+    bad = text.replace(b"0 1 2.25 0 0 255 3", b"0 1 2.25 0 0 255 3.5")
+    _assert_refused(_bad(tmp_path, "frac.ply", bad), "label")
+
+
+def test_large_clouds_round_trip_quickly(tmp_path: Path) -> None:
+    """2e5 points through binary and ASCII PLY, PCD and text: exact, and each step well under
+    the time the pure-Python paths took."""
+    import time
+
+    xyz, rgb = _cloud(200_000, seed=7)
+    for name, binary in [("big.ply", True), ("big_txt.ply", False), ("big.pcd", False),
+                         ("big.xyz", True)]:
+        path = tmp_path / name
+        t0 = time.perf_counter()
+        fio.write_cloud(path, xyz, rgb, binary=binary)
+        cloud = fio.read_cloud(path)
+        elapsed = time.perf_counter() - t0
+        np.testing.assert_array_equal(cloud.xyz, xyz)
+        np.testing.assert_array_equal(cloud.rgb, rgb)
+        assert elapsed < 30.0, (name, elapsed)

@@ -359,8 +359,13 @@ def read_ply(path: PathLike) -> PointCloud:
                     raise _fail(path, f"the header declares {el.count} '{el.name}' records "
                                       f"(at least {el.count * per} bytes) but the file has only "
                                       f"{body} bytes after the header (truncated?)")
-            fh.seek(0)
-            ply = PlyData.read(fh, mmap=False)
+            if binary or vertex.lists:
+                # plyfile memory-maps binary data (copy-on-write); the columns are copied below
+                fh.seek(0)
+                data = PlyData.read(fh)["vertex"].data
+            else:
+                fh.seek(header_len)
+                data = _ply_ascii_vertices(path, fh.read(), elements, vertex)
     except CloudReadError:
         raise
     except MemoryError:
@@ -369,7 +374,6 @@ def read_ply(path: PathLike) -> PointCloud:
         raise _fail(path, exc.strerror or str(exc)) from None
     except Exception as exc:  # plyfile raises its own parse errors, ValueError, struct errors...
         raise _fail(path, f"malformed PLY data ({type(exc).__name__}: {exc})") from None
-    data = ply["vertex"].data
     if data.shape[0] != vertex.count:
         raise _fail(path, f"expected {vertex.count} vertices, read {data.shape[0]}")
     xyz = np.empty((data.shape[0], 3), dtype=np.float64)
@@ -385,9 +389,76 @@ def read_ply(path: PathLike) -> PointCloud:
                 raise _fail(path, str(exc)) from None
             used.update(triple)
             break
-    fields = {n: np.asarray(data[n]).astype(np.dtype(data[n].dtype).newbyteorder("="))
+    fields = {n: np.array(data[n], dtype=np.dtype(data[n].dtype).newbyteorder("="))
               for n in names if n not in used}
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields, path=os.fspath(path))
+
+
+def _text_table(lines: List[str], ncols: int) -> Optional[np.ndarray]:
+    """Parse whitespace-separated numeric rows into (len(lines), ncols) float64 with NumPy,
+    or return None if any row is malformed (the caller then finds and reports it)."""
+    if not lines:
+        return np.zeros((0, ncols))
+    try:
+        table = np.loadtxt(lines, dtype=np.float64, ndmin=2, comments=None)
+    except ValueError:
+        return None
+    if table.shape != (len(lines), ncols):
+        return None
+    return table
+
+
+def _ply_ascii_vertices(path: PathLike, body: bytes, elements: List[_PlyElement],
+                        vertex: _PlyElement) -> np.ndarray:
+    """The vertex records of an ASCII PLY body (one record per line) as a structured array."""
+    try:
+        text = body.decode("ascii")
+    except UnicodeDecodeError:
+        raise _fail(path, "ASCII PLY data holds non-ASCII bytes") from None
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    start = 0
+    for el in elements:
+        if el is vertex:
+            break
+        start += el.count
+    rows = lines[start:start + vertex.count]
+    if len(rows) != vertex.count:
+        raise _fail(path, f"the header declares {vertex.count} vertices but the data has only "
+                          f"{len(rows)} vertex lines (truncated?)")
+    ncols = len(vertex.scalars)
+    table = _text_table(rows, ncols)
+    if table is None:
+        for i, row in enumerate(rows):
+            tokens = row.split()
+            try:
+                [float(t) for t in tokens]
+            except ValueError:
+                raise _fail(path, f"vertex {i}: not a row of numbers: {row[:60]!r}") from None
+            if len(tokens) != ncols:
+                raise _fail(path, f"vertex {i}: expected {ncols} values, found {len(tokens)}")
+        raise _fail(path, "malformed ASCII vertex data")
+    rec = np.empty(vertex.count, dtype=[(n, code) for n, code in vertex.scalars])
+    for j, (name, code) in enumerate(vertex.scalars):
+        col = table[:, j]
+        if np.dtype(code).kind in "iu":
+            info = np.iinfo(np.dtype(code))
+            if col.size and (np.any(col != np.floor(col)) or col.min() < info.min
+                             or col.max() > info.max):
+                raise _fail(path, f"vertex property {name!r} holds values that are not "
+                                  f"{np.dtype(code).name}")
+        rec[name] = col
+    return rec
+
+
+def _write_ascii_rows(out: IO[str], columns: List[np.ndarray], sep: str = " ") -> None:
+    """Write one line per row of the (N,) columns: floats as their shortest round-trip repr
+    (float64 and float32 read back exactly), integers as integers; 65536 rows at a time."""
+    n = columns[0].shape[0] if columns else 0
+    fmt = sep.join("%r" if c.dtype.kind == "f" else "%d" for c in columns) + "\n"
+    for start in range(0, n, 65536):
+        stop = min(n, start + 65536)
+        parts = [c[start:stop].tolist() for c in columns]
+        out.write("".join(fmt % row for row in zip(*parts)))
 
 
 def write_ply(path: PathLike, xyz: Any, rgb: Any = None, *, binary: bool = True,
@@ -424,9 +495,22 @@ def write_ply(path: PathLike, xyz: Any, rgb: Any = None, *, binary: bool = True,
         rec["red"], rec["green"], rec["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
     for name, arr in extra.items():
         rec[name] = arr
-    el = PlyElement.describe(rec, "vertex")
-    ply = PlyData([el], text=not binary, byte_order="<")
-    _atomic_write(path, lambda tmp: ply.write(tmp))
+    if binary:
+        ply = PlyData([PlyElement.describe(rec, "vertex")], text=False, byte_order="<")
+        _atomic_write(path, lambda tmp: ply.write(tmp))
+        return
+    names = {"f4": "float", "f8": "double", "u1": "uchar", "i1": "char", "u2": "ushort",
+             "i2": "short", "u4": "uint", "i4": "int"}
+    header = "".join(["ply\nformat ascii 1.0\n", f"element vertex {n}\n"]
+                     + [f"property {names[code]} {name}\n" for name, code in dtype]
+                     + ["end_header\n"])
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", encoding="ascii", newline="\n") as out:
+            out.write(header)
+            _write_ascii_rows(out, [rec[name] for name, _ in dtype])
+
+    _atomic_write(path, write)
 
 
 # --------------------------------------------------------------------------------------------
@@ -619,12 +703,11 @@ def _pcd_ascii(path: PathLike, body: bytes, dtype: np.dtype, npoints: int) -> np
     rec = np.zeros(npoints, dtype=dtype)
     if npoints == 0:
         return rec
-    try:
-        table = np.array([ln.split() for ln in lines], dtype=np.float64)
-    except ValueError:
-        raise _fail(path, f"PCD ascii data rows must each hold {ncols} numbers") from None
-    if table.ndim != 2 or table.shape[1] != ncols:
-        raise _fail(path, f"PCD ascii data rows must each hold {ncols} numbers")
+    table = _text_table(lines, ncols)
+    if table is None:
+        bad = next((i for i, ln in enumerate(lines) if len(ln.split()) != ncols), None)
+        where = f" (point {bad} has {len(lines[bad].split())})" if bad is not None else ""
+        raise _fail(path, f"PCD ascii data rows must each hold {ncols} numbers{where}")
     col = 0
     for name in dtype.names or ():
         width = int(np.prod(dtype[name].shape or (1,)))
@@ -736,28 +819,22 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
               f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n").encode("ascii")
 
     def write(tmp: str) -> None:
+        if data == "ascii":
+            with open(tmp, "w", encoding="ascii", newline="\n") as text:
+                text.write(header.decode("ascii"))
+                _write_ascii_rows(text, [rec[name].view("<u4") if name == "rgb" else rec[name]
+                                         for name in dtype.names or ()])
+            return
         with open(tmp, "wb") as out:
             out.write(header)
             if data == "binary":
                 out.write(rec.tobytes())
-            elif data == "binary_compressed":
+            else:
                 raw = b"".join(np.ascontiguousarray(rec[name]).tobytes()
                                for name in dtype.names or ())
                 comp = _lzf_literal(raw)
                 out.write(struct.pack("<II", len(comp), len(raw)))
                 out.write(comp)
-            else:
-                for row in rec:
-                    vals = []
-                    for name in dtype.names or ():
-                        v = row[name]
-                        if name == "rgb":
-                            vals.append(str(int(np.array(v, "<f4").view("<u4"))))
-                        elif dtype[name].kind == "f":
-                            vals.append(repr(float(v)))
-                        else:
-                            vals.append(str(int(v)))
-                    out.write((" ".join(vals) + "\n").encode("ascii"))
 
     _atomic_write(path, write)
 
@@ -970,38 +1047,38 @@ def read_xyz(path: PathLike) -> PointCloud:
         CloudReadError: a missing or malformed file.
     """
     _file_size(path)
-    rows: List[List[float]] = []
-    ncols = -1
     try:
         with open(path, "r", encoding="utf-8", errors="strict") as fh:
-            for lineno, line in enumerate(fh, start=1):
-                text = line.strip()
-                if not text or text.startswith("#") or text.startswith("//"):
-                    continue
-                tokens = text.replace(",", " ").split()
-                try:
-                    values = [float(t) for t in tokens]
-                except ValueError:
-                    if not rows and ncols < 0:  # a header line of column names
-                        ncols = 0
-                        continue
-                    raise _fail(path, f"line {lineno}: not a row of numbers: {text[:60]!r}")
-                if ncols <= 0:
-                    ncols = len(values)
-                    if ncols not in (3, 6) and ncols < 7:
-                        raise _fail(path, f"line {lineno}: expected 3 (x y z) or 6 (x y z r g b)"
-                                          f" columns, found {ncols}")
-                elif len(values) != ncols:
-                    raise _fail(path, f"line {lineno}: expected {ncols} columns, found "
-                                      f"{len(values)}")
-                rows.append(values)
-    except CloudReadError:
-        raise
+            content = fh.read()
     except UnicodeDecodeError:
         raise _fail(path, "not a text file") from None
     except OSError as exc:
         raise _fail(path, exc.strerror or str(exc)) from None
-    table = np.array(rows, dtype=np.float64).reshape(len(rows), max(ncols, 3))
+    data: List[Tuple[int, str]] = []
+    header_done = False
+    for lineno, line in enumerate(content.splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#") or text.startswith("//"):
+            continue
+        text = text.replace(",", " ")
+        if not data and not header_done:
+            header_done = True
+            if not _numeric_tokens(text):  # a first line of column names
+                continue
+        data.append((lineno, text))
+    ncols = len(data[0][1].split()) if data else 3
+    if ncols not in (3, 6) and ncols < 7:
+        raise _fail(path, f"line {data[0][0]}: expected 3 (x y z) or 6 (x y z r g b) columns, "
+                          f"found {ncols}")
+    table = _text_table([t for _, t in data], ncols)
+    if table is None:
+        for lineno, text in data:
+            if not _numeric_tokens(text):
+                raise _fail(path, f"line {lineno}: not a row of numbers: {text[:60]!r}")
+            if len(text.split()) != ncols:
+                raise _fail(path, f"line {lineno}: expected {ncols} columns, found "
+                                  f"{len(text.split())}")
+        raise _fail(path, "malformed text data")
     rgb: Optional[np.ndarray] = None
     if table.shape[1] >= 6:
         try:
@@ -1013,10 +1090,19 @@ def read_xyz(path: PathLike) -> PointCloud:
                       path=os.fspath(path))
 
 
+def _numeric_tokens(text: str) -> bool:
+    """True if every whitespace-separated token of ``text`` is a number."""
+    try:
+        [float(t) for t in text.split()]
+    except ValueError:
+        return False
+    return True
+
+
 def write_xyz(path: PathLike, xyz: Any, rgb: Any = None) -> None:
     """Write a text cloud, one ``x y z [r g b]`` line per point (comma separated for
-    ``.csv``), with a ``# x y z r g b`` comment header; coordinates use 17 significant digits so
-    float64 values read back exactly."""
+    ``.csv``), with a ``# x y z r g b`` comment header; coordinates are written as their
+    shortest round-trip representation, so float64 values read back exactly."""
     pts = np.asarray(_as_xyz(xyz), dtype=np.float64)
     colors = _as_rgb(rgb, pts.shape[0])
     sep = "," if os.fspath(path).lower().endswith(".csv") else " "
@@ -1025,11 +1111,10 @@ def write_xyz(path: PathLike, xyz: Any, rgb: Any = None) -> None:
     def write(tmp: str) -> None:
         with open(tmp, "w", encoding="ascii", newline="\n") as out:
             out.write("# " + " ".join(names) + "\n")
-            for i in range(pts.shape[0]):
-                vals = [repr(float(v)) for v in pts[i]]
-                if colors is not None:
-                    vals += [str(int(v)) for v in colors[i]]
-                out.write(sep.join(vals) + "\n")
+            cols = [pts[:, 0], pts[:, 1], pts[:, 2]]
+            if colors is not None:
+                cols += [colors[:, 0], colors[:, 1], colors[:, 2]]
+            _write_ascii_rows(out, cols, sep)
 
     _atomic_write(path, write)
 
