@@ -1,0 +1,65 @@
+"""Issue 6, interruption: a long exact-density call (2e5 points, ~4e10 pairs) stops with
+KeyboardInterrupt within ~2 s of Ctrl-C (SIGINT), long before it could have finished."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import EXPERT_KWARGS, HERE
+
+CHILD = r"""
+import json, sys, time
+import numpy as np
+import fruitcluster as fc
+from conftest import EXPERT_KWARGS, find_kwarg
+
+name = find_kwarg(fc.density, EXPERT_KWARGS)
+kw = {} if name is None else {name: (10**14 if name == "max_pairs" else True)}
+small = np.random.default_rng(1).random((20000, 3)) * 0.3
+t = time.perf_counter(); fc.density(small, cutoff=None, **kw); t_small = time.perf_counter() - t
+xyz = np.random.default_rng(0).random((200000, 3)) * 0.3
+print(json.dumps({"expert_kwarg": name, "estimate_s": t_small * 100}), flush=True)
+fc.density(xyz, cutoff=None, **kw)
+print("FINISHED", flush=True)
+"""
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a child process is POSIX")
+def test_sigint_stops_exact_density_quickly():
+    env = dict(os.environ, PYTHONPATH=str(HERE))
+    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        assert line, f"child died before starting: {proc.communicate(timeout=30)[1][-3000:]}"
+        info = json.loads(line)
+        time.sleep(1.0)  # let the long call get going
+        assert proc.poll() is None, f"the exact density returned or failed at once: {proc.communicate()}"
+        sent = time.perf_counter()
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, err = proc.communicate()
+            pytest.fail("no reaction to SIGINT within 30 s")
+        latency = time.perf_counter() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    print(f"\nexpert kwarg: {info['expert_kwarg']}; estimated full run {info['estimate_s']:.1f} s; "
+          f"exit {proc.returncode} {latency:.2f} s after SIGINT")
+    assert "FINISHED" not in out
+    assert info["estimate_s"] > 5 * (latency + 1.0), "the call would have finished anyway"
+    assert "KeyboardInterrupt" in err, f"no KeyboardInterrupt traceback:\n{err[-3000:]}"
+    assert proc.returncode != 0
+    assert latency < 2.5, f"took {latency:.2f} s to stop after SIGINT"
