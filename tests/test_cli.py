@@ -277,3 +277,16 @@ def test_demo_runs() -> None:
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines()[1] == "x,y,z"
     assert "detections:" in proc.stdout
+
+
+def test_folder_ignores_result_tables(scans: dict[str, Any], tmp_path: Path) -> None:
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    shutil.copy(scans["paths"][0], folder / "plant.ply")
+    (folder / "centers.csv").write_text("x,y,z\n0.1,0.2,0.3\n")
+    (folder / "notes.txt").write_text("scanned on Monday\n")
+    proc = run("detect", str(folder))
+    assert proc.returncode == 0, proc.stderr
+    rows = proc.stdout.splitlines()
+    assert rows[0] == "file,x,y,z" and len(rows) > 1
+    assert all(r.startswith(str(folder / "plant.ply") + ",") for r in rows[1:])

@@ -10,6 +10,9 @@ one scan, so every input becomes one Dask task, and the tasks run on
 * an existing ``distributed.Client``.
 
 Files are read on the workers (only paths travel), so the inputs need to be visible to them.
+The embedded cluster uses worker processes by default: call it from a script guarded by
+``if __name__ == "__main__":``, or pass ``cluster_kwargs={"processes": False}`` for threads (the
+Rust kernels release the GIL, so threads run in parallel too).
 
 The result is a :class:`BatchResult`: one table of detections (a row per detected fruit over all
 scans) and one table of scans (a row per input), each a ``dict`` of equal-length NumPy columns;

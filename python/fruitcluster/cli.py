@@ -158,20 +158,23 @@ def _detect_file(path: str, params: Dict[str, Any]) -> ScanResult:
                       counts=counts, timings=timings, params=dict(det.params))
 
 
+#: Extensions picked up from folders. ``.csv`` and ``.txt`` are readable when named
+#: explicitly, but a folder of scans often holds result tables with those extensions.
+FOLDER_EXTENSIONS = (".las", ".laz", ".npz", ".pcd", ".ply", ".xyz", ".xyzrgb")
+
+
 def _expand_inputs(inputs: Sequence[str], recursive: bool) -> List[str]:
     """Files as given, folders replaced by the point-cloud files inside them (sorted)."""
-    from .io import FORMATS
-
     files: List[str] = []
     for item in inputs:
         if os.path.isdir(item):
             pattern = "**/*" if recursive else "*"
             found = sorted(str(p) for p in Path(item).glob(pattern)
-                           if p.is_file() and p.suffix.lower() in FORMATS
+                           if p.is_file() and p.suffix.lower() in FOLDER_EXTENSIONS
                            and not p.name.startswith("."))
             if not found:
                 raise CliError(f"{item}: no point-cloud files in this folder "
-                               f"(known extensions: {', '.join(sorted(FORMATS))})")
+                               f"(looked for {', '.join(FOLDER_EXTENSIONS)})")
             files.extend(found)
         else:
             files.append(item)
@@ -519,7 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(LAS/LAZ need the 'las' extra). Every file needs colour (red/green/blue)."),
         epilog=_exit_text())
     p.add_argument("inputs", nargs="+", metavar="SCAN",
-                   help="point-cloud file(s) or folder(s) of them")
+                   help="point-cloud file(s) or folder(s) of them (from folders: "
+                        f"{' '.join(FOLDER_EXTENSIONS)})")
     p.add_argument("--out", metavar="PATH", help="write here instead of stdout (atomically)")
     p.add_argument("--json", action="store_true", help="JSON output instead of CSV")
     p.add_argument("--recursive", action="store_true", help="look into sub-folders too")
