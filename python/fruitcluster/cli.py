@@ -108,16 +108,21 @@ class ScanResult:
     error: str = ""
 
     def as_json(self) -> Dict[str, Any]:
+        """The scan as plain JSON data (lengths in metres; NaN/inf become null)."""
+        def num(v: Any) -> Optional[float]:
+            f = float(v)
+            return f if math.isfinite(f) else None
+
         dets = []
         for i in range(self.centers.shape[0]):
-            d: Dict[str, Any] = {"center": [float(v) for v in self.centers[i]],
-                                 "potential": float(self.potentials[i])}
+            d: Dict[str, Any] = {"center": [num(v) for v in self.centers[i]],
+                                 "potential": num(self.potentials[i])}
             if self.refined_centers is not None:
-                d["refined_center"] = [float(v) for v in self.refined_centers[i]]
+                d["refined_center"] = [num(v) for v in self.refined_centers[i]]
             if self.radii is not None:
-                d["radius"] = float(self.radii[i])
+                d["radius"] = num(self.radii[i])
             if self.paper_centers is not None:
-                d["paper_center"] = [float(v) for v in self.paper_centers[i]]
+                d["paper_center"] = [num(v) for v in self.paper_centers[i]]
             dets.append(d)
         out: Dict[str, Any] = {"source": self.source, "n_detections": len(dets),
                                "detections": dets, "counts": self.counts,
