@@ -103,3 +103,20 @@ def test_bad_parameters_raise_value_error() -> None:
     for bad in ({"ra": -1.0}, {"ra": (0.1, 0.1)}, {"r": 0.0}, {"cutoff": -2.0}):
         with pytest.raises(ValueError):
             SubtractiveClustering(**bad).fit(x)  # type: ignore[arg-type]
+
+
+def test_exported_lazily_from_the_package() -> None:
+    import subprocess
+    import sys
+
+    assert fruitcluster.SubtractiveClustering is SubtractiveClustering
+    from fruitcluster.batching import run_batch
+
+    assert fruitcluster.batch is run_batch
+    # importing fruitcluster loads none of the optional dependencies
+    code = ("import sys, fruitcluster; "
+            "print(sorted(m for m in ('sklearn', 'distributed', 'dask', 'matplotlib', 'laspy', "
+            "'open3d') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.strip()
+    assert out == "[]"
