@@ -319,7 +319,9 @@ def numeric_backends() -> dict[str, Any]:
 # ================================================================== hardware limit
 def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
     """Run the Rust FMA probe (rust/core/benches/kernels.rs) and derive the exact-density
-    limit: pairs/s = (512-bit FMA instr/s on all threads) x lanes / INSTR_PER_VECTOR."""
+    limit: pairs/s = (512-bit FMA instr/s on all threads) x lanes / INSTR_PER_VECTOR.
+    The same call times the minimal AVX-512 kernel of that budget (`roofline`), which shows
+    how much of the limit such a kernel reaches on this machine."""
     cache = out_dir / "fma_probe.json"
     rates: dict[str, dict[int, float]] = {}
     source = None
@@ -331,7 +333,7 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
         source = f"cached {cache.name} ({data.get('when')})"
     else:
         cmd = ["cargo", "bench", "-q", "-p", "fruitcluster-core", "--bench", "kernels", "--",
-               "fma"]
+               "fma", "roofline"]
         try:
             r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
             for line in r.stdout.splitlines():
@@ -339,6 +341,9 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
                     d = json.loads(line[6:])
                     if d.get("bench") == "fma_probe":
                         rates.setdefault(d["kind"], {})[int(d["threads"])] = d["fma_instr_per_s"]
+                    elif d.get("bench") == "roofline_exact":
+                        rates.setdefault("roofline_" + d["precision"], {})[int(d["threads"])] = \
+                            d["pairs_per_s"]
             source = "measured: " + " ".join(cmd)
             if rates:
                 # The peak cannot be exceeded, only missed under load from other processes:
@@ -378,6 +383,10 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
         else:
             limit[prec] = STATED_PAIRS_PER_S[prec]
             limit[prec + "_basis"] = "issue 5's stated figure (probe unavailable)"
+        roof = rates.get("roofline_" + prec)
+        if roof:   # what a minimal hand-written AVX-512 kernel of that budget reaches here
+            limit[prec + "_roofline_kernel_pairs_per_s"] = roof
+            limit[prec + "_roofline_fraction"] = roof[max(roof)] / limit[prec]
     limit["note"] = ("pairs/s counts all N^2 ordered pairs; a kernel that evaluates each "
                      "unordered pair once can reach twice the limit in these units")
     return limit
@@ -884,7 +893,11 @@ def render_markdown(res: dict[str, Any]) -> str:
            "",
            f"Exact-density limit: float32 {hl['float32']:.3g} pairs/s "
            f"({hl.get('float32_basis')}), float64 {hl['float64']:.3g} pairs/s "
-           f"({hl.get('float64_basis')}); {hl.get('source')}.", ""]
+           f"({hl.get('float64_basis')}); {hl.get('source')}.",
+           "Minimal hand-written AVX-512 exact-density kernel (kernels.rs `roofline`, best of "
+           "5): " + ", ".join(
+               f"{p} {hl[p + '_roofline_kernel_pairs_per_s']}" for p in ("float32", "float64")
+               if p + "_roofline_kernel_pairs_per_s" in hl) + " pairs/s by thread count.", ""]
     for kernel, cells in res["cells"].items():
         out += [f"### {kernel}", ""]
         for note in res["notes"].get(kernel, []):

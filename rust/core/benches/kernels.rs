@@ -5,6 +5,7 @@
 //!     cargo bench -p fruitcluster-core --bench kernels            # everything
 //!     cargo bench -p fruitcluster-core --bench kernels -- fma     # only the FMA probe
 //!     cargo bench -p fruitcluster-core --bench kernels -- kernels # only the kernels
+//!     cargo bench -p fruitcluster-core --bench kernels -- roofline # a minimal AVX-512 exact density
 //!     FC_BENCH_MAX_N=1e7 cargo bench ...                          # kernels up to 1e7 (default 1e6)
 //!
 //! Every figure is printed as a human line and as one `BENCH {json}` line, which
@@ -285,12 +286,185 @@ fn kernels() {
     }
 }
 
+// ------------------------------------------------------------------------------ roofline
+/// A minimal hand-vectorised exact density (AVX-512): how many pairs/s a kernel of the
+/// instruction budget the stated limit assumes (~17 vector instructions per 16 float32
+/// pairs, ~22 per 8 float64 pairs) really reaches here. Not the project's kernel: a yardstick
+/// for it. Points are pre-scaled by 2/ra, so each term is exp(-|s_i - s_j|^2) =
+/// 2^(-|d|^2 log2 e), computed as 2^n * p(f) with n = round(y), f = y - n and a Taylor
+/// polynomial p (degree 5 in float32, 10 in float64; relative error < 3e-6 / 3e-13).
+#[cfg(target_arch = "x86_64")]
+mod roofline {
+    use std::arch::x86_64::*;
+
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const LN2: f64 = std::f64::consts::LN_2;
+
+    fn taylor(deg: usize) -> Vec<f64> {
+        // coefficients of 2^f = sum (f ln2)^k / k!
+        let mut c = vec![1.0f64];
+        for k in 1..=deg {
+            let prev = c[k - 1];
+            c.push(prev * LN2 / k as f64);
+        }
+        c
+    }
+
+    /// Row sums for rows lo..hi of the float32 SoA cloud (n padded to a multiple of 16
+    /// with far-away points whose terms underflow to 0 after the clamp).
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn rows_f32(x: &[f32], y: &[f32], z: &[f32], lo: usize, hi: usize, out: &mut [f64]) {
+        let c: Vec<f32> = taylor(5).iter().map(|&v| v as f32).collect();
+        let (c0, c1, c2, c3, c4, c5) = (_mm512_set1_ps(c[0]), _mm512_set1_ps(c[1]), _mm512_set1_ps(c[2]), _mm512_set1_ps(c[3]), _mm512_set1_ps(c[4]), _mm512_set1_ps(c[5]));
+        let nl2e = _mm512_set1_ps(-LOG2E as f32);
+        let floor = _mm512_set1_ps(-125.0); // 2^-125.5 and up: never a denormal
+        let n = x.len();
+        for i in lo..hi {
+            let (xi, yi, zi) = (_mm512_set1_ps(x[i]), _mm512_set1_ps(y[i]), _mm512_set1_ps(z[i]));
+            let mut total = 0.0f64;
+            let mut j = 0;
+            while j < n {
+                // float32 partial sums over blocks of 256 columns, then into float64
+                let end = (j + 256).min(n);
+                let mut acc = _mm512_setzero_ps();
+                while j < end {
+                    let dx = _mm512_sub_ps(_mm512_loadu_ps(x.as_ptr().add(j)), xi);
+                    let dy = _mm512_sub_ps(_mm512_loadu_ps(y.as_ptr().add(j)), yi);
+                    let dz = _mm512_sub_ps(_mm512_loadu_ps(z.as_ptr().add(j)), zi);
+                    let mut s = _mm512_mul_ps(dx, dx);
+                    s = _mm512_fmadd_ps(dy, dy, s);
+                    s = _mm512_fmadd_ps(dz, dz, s);
+                    let t = _mm512_max_ps(_mm512_mul_ps(s, nl2e), floor);
+                    let k = _mm512_roundscale_ps::<0>(t);
+                    let f = _mm512_sub_ps(t, k);
+                    let mut p = _mm512_fmadd_ps(c5, f, c4);
+                    p = _mm512_fmadd_ps(p, f, c3);
+                    p = _mm512_fmadd_ps(p, f, c2);
+                    p = _mm512_fmadd_ps(p, f, c1);
+                    p = _mm512_fmadd_ps(p, f, c0);
+                    acc = _mm512_add_ps(acc, _mm512_scalef_ps(p, k));
+                    j += 16;
+                }
+                total += _mm512_reduce_add_ps(acc) as f64;
+            }
+            out[i - lo] = total;
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn rows_f64(x: &[f64], y: &[f64], z: &[f64], lo: usize, hi: usize, out: &mut [f64]) {
+        let c = taylor(10);
+        let cv: Vec<__m512d> = c.iter().map(|&v| _mm512_set1_pd(v)).collect();
+        let nl2e = _mm512_set1_pd(-LOG2E);
+        let floor = _mm512_set1_pd(-1021.0);
+        let n = x.len();
+        for i in lo..hi {
+            let (xi, yi, zi) = (_mm512_set1_pd(x[i]), _mm512_set1_pd(y[i]), _mm512_set1_pd(z[i]));
+            let mut acc = _mm512_setzero_pd();
+            let mut j = 0;
+            while j < n {
+                let dx = _mm512_sub_pd(_mm512_loadu_pd(x.as_ptr().add(j)), xi);
+                let dy = _mm512_sub_pd(_mm512_loadu_pd(y.as_ptr().add(j)), yi);
+                let dz = _mm512_sub_pd(_mm512_loadu_pd(z.as_ptr().add(j)), zi);
+                let mut s = _mm512_mul_pd(dx, dx);
+                s = _mm512_fmadd_pd(dy, dy, s);
+                s = _mm512_fmadd_pd(dz, dz, s);
+                let t = _mm512_max_pd(_mm512_mul_pd(s, nl2e), floor);
+                let k = _mm512_roundscale_pd::<0>(t);
+                let f = _mm512_sub_pd(t, k);
+                let mut p = _mm512_fmadd_pd(cv[10], f, cv[9]);
+                for ck in cv[..9].iter().rev() {
+                    p = _mm512_fmadd_pd(p, f, *ck);
+                }
+                acc = _mm512_add_pd(acc, _mm512_scalef_pd(p, k));
+                j += 8;
+            }
+            out[i - lo] = _mm512_reduce_add_pd(acc);
+        }
+    }
+}
+
+/// Scaled SoA coordinates padded to `lanes` with points 1e6 away (terms underflow to 0).
+fn soa(points: &[Point], lanes: usize) -> [Vec<f64>; 3] {
+    let scale = 2.0 / 0.02;
+    let m = points.len().div_ceil(lanes) * lanes;
+    std::array::from_fn(|ax| (0..m).map(|i| if i < points.len() { points[i][ax] * scale } else { 1e6 + i as f64 }).collect())
+}
+
+fn roofline() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !is_x86_feature_detected!("avx512f") {
+            println!("roofline kernel: needs AVX-512F");
+            return;
+        }
+        let all = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let n = 20_000usize;
+        let pts = plant_row(n, 1);
+        // exact float64 reference on a few rows
+        let check_rows: Vec<usize> = (0..n).step_by(997).collect();
+        let s = soa(&pts, 16);
+        let reference: Vec<f64> = check_rows
+            .iter()
+            .map(|&i| (0..n).map(|j| (-((0..3).map(|a| (s[a][i] - s[a][j]).powi(2)).sum::<f64>())).exp()).sum())
+            .collect();
+        for prec in ["float32", "float64"] {
+            for threads in [1, all] {
+                let run = || -> Vec<f64> {
+                    let mut out = vec![0.0f64; n];
+                    let chunk = n.div_ceil(threads);
+                    std::thread::scope(|sc| {
+                        for (t, o) in out.chunks_mut(chunk).enumerate() {
+                            let lo = t * chunk;
+                            let hi = lo + o.len();
+                            let s = &s;
+                            sc.spawn(move || {
+                                // SAFETY: AVX-512F was detected above.
+                                unsafe {
+                                    if prec == "float32" {
+                                        let f: [Vec<f32>; 3] = std::array::from_fn(|a| s[a].iter().map(|&v| v as f32).collect());
+                                        roofline::rows_f32(&f[0], &f[1], &f[2], lo, hi, o)
+                                    } else {
+                                        let p = soa_pad8(s);
+                                        roofline::rows_f64(&p[0], &p[1], &p[2], lo, hi, o)
+                                    }
+                                }
+                            });
+                        }
+                    });
+                    out
+                };
+                let got = run();
+                let err = check_rows.iter().zip(&reference).map(|(&i, r)| ((got[i] - r) / r).abs()).fold(0.0, f64::max);
+                // best of 5, not the median: a capability, which load from others only lowers
+                let mut t = f64::INFINITY;
+                for _ in 0..5 {
+                    let t0 = Instant::now();
+                    black_box(run());
+                    t = t.min(t0.elapsed().as_secs_f64());
+                }
+                let pairs = (n * n) as f64 / t;
+                println!("roofline {prec} threads={threads} N={n}: {:.3} s, {pairs:.3e} pairs/s (best of 5), max rel err {err:.1e}", t);
+                println!("BENCH {{\"bench\":\"roofline_exact\",\"precision\":\"{prec}\",\"threads\":{threads},\"n\":{n},\"best_s\":{t:.6e},\"pairs_per_s\":{pairs:.6e},\"max_rel_err\":{err:.3e}}}");
+            }
+        }
+    }
+}
+
+/// The float32-padded SoA (multiple of 16) trimmed to a multiple of 8 is still padded: reuse.
+fn soa_pad8(s: &[Vec<f64>; 3]) -> [Vec<f64>; 3] {
+    s.clone()
+}
+
 fn main() {
     // `cargo bench` passes `--bench`; any other argument selects a group.
     let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
     let want = |g: &str| args.is_empty() || args.iter().any(|a| a == g);
     if want("fma") {
         fma_probe();
+    }
+    if want("roofline") {
+        roofline();
     }
     if want("kernels") {
         kernels();
