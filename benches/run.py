@@ -434,14 +434,20 @@ def run_cell(impls: list[Impl], budget: float, max_rounds: int, min_rounds: int,
     `cap` seconds (never below 1 round)."""
     times: dict[str, list[float]] = {im.name: [] for im in impls}
     checks: dict[str, Any] = {}
+    failed: dict[str, str] = {}
     t_warm = time.perf_counter()
     for im in impls:                              # one untimed warm-up when cheap
-        dt, res = _timed(im.fn)
+        try:
+            dt, res = _timed(im.fn)
+        except Exception as e:  # noqa: BLE001 - a failing peer is reported, not fatal
+            failed[im.name] = f"{type(e).__name__}: {e}"[:300]
+            continue
         if im.check is not None:
             checks[im.name] = im.check(res)
         del res
         if dt > 2.0:                              # too slow to waste: keep it as round 0
             times[im.name].append(dt)
+    impls = [im for im in impls if im.name not in failed]
     w = time.perf_counter() - t_warm
     if w > budget:                                # one round already exceeds the budget
         min_rounds = max(1, min(min_rounds, int(cap // w)))
@@ -458,7 +464,7 @@ def run_cell(impls: list[Impl], budget: float, max_rounds: int, min_rounds: int,
         rounds += 1
         if rounds >= min_rounds and time.perf_counter() - t_start > budget:
             break
-    cell: dict[str, Any] = {"rounds": rounds, "impls": {}}
+    cell: dict[str, Any] = {"rounds": rounds, "impls": {}, "failed": failed}
     projects = [im for im in impls if im.role == "project"]
     for im in impls:
         ts = times[im.name]
@@ -993,7 +999,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     a.sizes = [int(s) for s in (a.sizes or ([1e4, 1e5] if q else [1e4, 1e5, 1e6, 1e7]))]
     a.exact_sizes = [int(s) for s in (a.exact_sizes or [2e3, 5e3, 2e4])]
     a.cutoff_s = a.cutoff_s if a.cutoff_s is not None else (8.0 if q else 150.0)
-    a.budget_s = a.budget_s if a.budget_s is not None else (1.5 if q else 15.0)
+    a.budget_s = a.budget_s if a.budget_s is not None else (1.5 if q else 10.0)
     a.max_rounds = a.max_rounds or (3 if q else 5)
     a.cell_cap_s = a.cell_cap_s if a.cell_cap_s is not None else (6.0 if q else 120.0)
     a.rss_sizes = [int(s) for s in (a.rss_sizes or ([1e5] if q else [1e6, 1e7]))]
@@ -1095,7 +1101,11 @@ def main(argv: Optional[list[str]] = None) -> int:
             except MemoryError as e:
                 res["skipped"].setdefault(case.kernel, {})[str(n)] = {"all": f"MemoryError {e}"}
                 continue
+            skipped.update({k: "failed: " + v for k, v in cell.pop("failed").items()})
             cell["skipped"] = skipped
+            if not any(d["role"] == "project" for d in cell["impls"].values()):
+                res["skipped"].setdefault(case.kernel, {})[str(n)] = skipped
+                continue
             cell["loadavg"] = os.getloadavg()
             for name, d in cell["impls"].items():
                 last[(case.kernel, name)] = (n, d["median_s"])
