@@ -404,3 +404,26 @@ def test_large_clouds_round_trip_quickly(tmp_path: Path) -> None:
         np.testing.assert_array_equal(cloud.xyz, xyz)
         np.testing.assert_array_equal(cloud.rgb, rgb)
         assert elapsed < 30.0, (name, elapsed)
+
+
+def test_pcd_binary_with_padding_fields_and_normals(tmp_path: Path) -> None:
+    # PCL's PointXYZRGBNormal layout: x y z _ rgb _ normal_x ... with "_" padding fields
+    n = 4
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_a", "u1", (4,)),
+                      ("rgb", "<f4"), ("_b", "u1", (12,)), ("normal_x", "<f4")])
+    rec = np.zeros(n, dtype=dtype)
+    rec["x"] = np.arange(n, dtype=np.float32) / 4
+    rec["z"] = 1.5
+    rec["rgb"] = (np.array([(10 << 16) | (20 << 8) | 30] * n, dtype="<u4")).view("<f4")
+    rec["normal_x"] = -1.0
+    header = ("VERSION .7\nFIELDS x y z _ rgb _ normal_x\nSIZE 4 4 4 1 4 1 4\n"
+              "TYPE F F F U F U F\nCOUNT 1 1 1 4 1 12 1\nWIDTH 4\nHEIGHT 1\n"
+              "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\nDATA binary\n")
+    path = tmp_path / "normals.pcd"
+    path.write_bytes(header.encode() + rec.tobytes())
+    cloud = fio.read_pcd(path)
+    np.testing.assert_array_equal(cloud.xyz[:, 0], [0, 0.25, 0.5, 0.75])
+    np.testing.assert_array_equal(cloud.xyz[:, 2], 1.5)
+    np.testing.assert_array_equal(cloud.rgb, [[10, 20, 30]] * n)
+    assert sorted(cloud.fields) == ["normal_x"]
+    np.testing.assert_array_equal(cloud.fields["normal_x"], -1.0)

@@ -654,7 +654,9 @@ def _pcd_layout(path: PathLike, header: Mapping[str, List[str]]
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in header:
             raise _fail(path, f"PCD header has no {key} line")
-    names = header["FIELDS"]
+    # PCL pads records with fields named "_" (possibly several): give them unique names
+    pads = iter(range(len(header["FIELDS"])))
+    names = [f"_pad{next(pads)}" if n == "_" else n for n in header["FIELDS"]]
     nf = len(names)
     try:
         sizes = [int(s) for s in header["SIZE"]]
@@ -770,7 +772,7 @@ def _pcd_cloud(path: PathLike, rec: np.ndarray, names: List[str], counts: List[i
                 used.update(triple)
                 break
     fields = {name: np.ascontiguousarray(rec[name]).astype(rec[name].dtype.newbyteorder("="))
-              for name in names if name not in used and name != "_"}
+              for name in names if name not in used and not name.startswith("_pad")}
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields, path=os.fspath(path))
 
 
