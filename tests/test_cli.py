@@ -290,3 +290,14 @@ def test_folder_ignores_result_tables(scans: dict[str, Any], tmp_path: Path) -> 
     rows = proc.stdout.splitlines()
     assert rows[0] == "file,x,y,z" and len(rows) > 1
     assert all(r.startswith(str(folder / "plant.ply") + ",") for r in rows[1:])
+
+
+def test_plot_takes_up_and_viewing_direction_from_a_camera_frame_scene(tmp_path: Path) -> None:
+    from fruitcluster.cli import _ground_truth
+
+    path, _ = save_scene(make_scene(seed=4, resolution=0.3, frame="camera"), tmp_path / "c.ply")
+    gt, up, forward = _ground_truth(str(path), "auto")
+    assert gt is not None and gt[0].shape[1] == 3 and len(gt[0]) == len(gt[1])
+    assert up[1] < -0.9  # camera y points down, so up is about -y
+    assert forward[2] / np.linalg.norm(forward) > 0.9  # the cameras look along +z
+    assert _ground_truth(str(path), "none") == (None, None, None)

@@ -408,8 +408,8 @@ def _ground_truth(scene: str, mode: str
     forward = None
     cams = np.asarray(sc.cameras, dtype=np.float64).reshape(-1, 4, 4)
     if cams.shape[0]:
-        # camera-to-map poses with z forward; the scene frame is map -> to_map^-1
-        forward = np.asarray(sc.to_map, dtype=np.float64)[:3, :3].T @ cams[:, :3, 2].mean(axis=0)
+        # camera poses in the scene's own frame (scenes.to_frame moves them along), z forward
+        forward = cams[:, :3, 2].mean(axis=0)
     return (np.asarray(sc.gt_centers), np.asarray(sc.gt_radii)), np.asarray(sc.up), forward
 
 
