@@ -301,3 +301,20 @@ def test_plot_takes_up_and_viewing_direction_from_a_camera_frame_scene(tmp_path:
     assert up[1] < -0.9  # camera y points down, so up is about -y
     assert forward[2] / np.linalg.norm(forward) > 0.9  # the cameras look along +z
     assert _ground_truth(str(path), "none") == (None, None, None)
+
+
+def test_convert_between_formats(scans: dict[str, Any], tmp_path: Path) -> None:
+    src = scans["paths"][0]
+    cloud = read_ply(src)
+    pcd, ply = tmp_path / "a.pcd", tmp_path / "b.ply"
+    assert run("convert", str(src), str(pcd)).returncode == 0
+    proc = run("convert", str(pcd), str(ply), "--ascii")
+    assert proc.returncode == 0, proc.stderr
+    assert b"format ascii" in ply.read_bytes()[:40]
+    back = read_ply(ply)
+    np.testing.assert_array_equal(back.xyz, cloud.xyz)
+    np.testing.assert_array_equal(back.rgb, cloud.rgb)
+    proc = run("convert", str(src), str(tmp_path / "c.obj"))
+    assert proc.returncode == 1 and "extension" in _one_line(proc.stderr)
+    assert not (tmp_path / "c.obj").exists()
+    assert run("convert", str(tmp_path / "none.ply"), str(tmp_path / "d.ply")).returncode == 1

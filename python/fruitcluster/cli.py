@@ -416,6 +416,30 @@ def _ground_truth(scene: str, mode: str
 # ---------------------------------------------------------------------------------- demo
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from .io import CloudReadError, read_cloud, write_cloud
+
+    try:
+        cloud = read_cloud(args.source)
+    except CloudReadError as exc:
+        raise CliError(str(exc)) from None
+    except ImportError as exc:
+        raise CliError(f"cannot read {args.source}: {exc}", EXIT_MISSING_DEPENDENCY) from None
+    try:
+        write_cloud(args.target, cloud.xyz, cloud.rgb, binary=not args.ascii)
+    except ImportError as exc:
+        raise CliError(f"cannot write {args.target}: {exc}", EXIT_MISSING_DEPENDENCY) from None
+    except (ValueError, TypeError) as exc:
+        msg = str(exc)
+        raise CliError(msg if msg.startswith("cannot write") else
+                       f"cannot write {args.target}: {msg}") from None
+    except OSError as exc:
+        raise CliError(f"cannot write {args.target}: {exc.strerror or exc}") from None
+    colour = "with colour" if cloud.rgb is not None else "without colour"
+    print(f"wrote {args.target} ({len(cloud)} points, {colour})", file=sys.stderr)
+    return EXIT_OK
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
     from .pipeline import detect
@@ -512,6 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  fruitcluster detect scan.ply --out centers.csv\n"
                "  fruitcluster detect scans/ --json --out all.json --progress\n"
                "  fruitcluster plot scan.ply --out fig.png\n"
+               "  fruitcluster convert scan.pcd scan.ply\n"
                "  fruitcluster demo\n\n" + _exit_text(),
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -568,6 +593,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw at most N points (a fixed random subset)")
     _add_detect_options(q)
     q.set_defaults(handler=_cmd_plot)
+
+    c = sub.add_parser(
+        "convert", help="convert a point cloud between formats (by extension)",
+        description=_para("Read SOURCE and write its points and colours to TARGET, the formats "
+                          f"chosen by the extensions ({formats}). Other per-point properties "
+                          "are not carried over."),
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_exit_text())
+    c.add_argument("source", metavar="SOURCE", help="point-cloud file to read")
+    c.add_argument("target", metavar="TARGET", help="point-cloud file to write (atomically)")
+    c.add_argument("--ascii", action="store_true", help="ASCII PLY / PCD instead of binary")
+    c.set_defaults(handler=_cmd_convert)
 
     d = sub.add_parser("demo", help="run the pipeline on the embedded synthetic scene and "
                                     "score it",
