@@ -784,8 +784,10 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
         path: destination; written atomically.
         xyz: (N, 3) coordinates, metres; float32 input is stored as F4, anything else as F8.
         rgb: optional (N, 3) colours, stored as PCL's packed float32 ``rgb`` field.
-        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (valid LZF made
-            of literal runs only, i.e. not smaller than ``binary``).
+        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (valid LZF that
+            PCL reads, made of literal runs only: a pure-Python LZF matcher costs seconds per MB
+            and gains almost nothing on float coordinates, so the file is 3 % larger than
+            ``binary``).
         fields: optional extra (N,) numeric fields.
     """
     if data not in ("ascii", "binary", "binary_compressed"):
