@@ -150,6 +150,8 @@ def _detect_file(path: str, params: Dict[str, Any]) -> ScanResult:
         det = detect(cloud.xyz, rgb, **params)
     except (ValueError, TypeError) as exc:
         raise CliError(f"{path}: {exc}") from None
+    except MemoryError:
+        raise CliError(f"{path}: not enough memory to detect in {len(cloud)} points") from None
     refined = getattr(det, "refined_centers", None)
     radii = getattr(det, "radii", None)
     paper = getattr(det, "paper_centers", None)
