@@ -149,7 +149,8 @@ def _detect_file(path: str, params: Dict[str, Any]) -> ScanResult:
     try:
         det = detect(cloud.xyz, rgb, **params)
     except (ValueError, TypeError) as exc:
-        raise CliError(f"{path}: {exc}") from None
+        hint = " (on the command line: --drop-invalid)" if "drop_invalid" in str(exc) else ""
+        raise CliError(f"{path}: {exc}{hint}") from None
     except MemoryError:
         raise CliError(f"{path}: not enough memory to detect in {len(cloud)} points") from None
     refined = getattr(det, "refined_centers", None)
