@@ -174,7 +174,7 @@ def test_bad_input_raises_naming_the_argument(call, name):
     assert not isinstance(info.value, MemoryError)
     msg = str(info.value)
     assert name in msg, f"message does not name {name!r}: {msg!r}"
-    assert "\n" not in msg.strip() or len(msg) < 2000, "message should be short"
+    assert len(msg) < 2000, "message should be short, not a dump of the input"
 
 
 # ------------------------------------------------------------ good inputs stay accepted
