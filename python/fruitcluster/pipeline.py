@@ -61,12 +61,12 @@ def detect(
     xyz: Any,
     rgb: Any,
     *,
-    delta: float = 30.0,
+    delta: float = 40.0,
     voxel_size: Optional[float] = 0.004,
     k: int = 16,
     alpha: Optional[float] = 0.6,
     two_sided: bool = True,
-    ra: Radius = 0.02,
+    ra: Radius = 0.015,
     rb: Optional[Radius] = None,
     t_min: float = DEFAULT_T_MIN,
     r: float = 0.04,
@@ -97,10 +97,13 @@ def detect(
     sphere-fitting baseline of the paper's Table 2 instead (:func:`fruitcluster.ransac.detect_ransac`,
     seeded by ``seed``).
 
-    Defaults: ``k``, ``alpha``, ``two_sided``, ``ra``, ``rb`` and ``r`` are the paper's values; ``delta``,
-    ``t_min``, ``voxel_size`` and ``min_redness`` were chosen with ``scripts/tune.py`` on
-    the tuning seeds of :mod:`fruitcluster.scenes` only (validation seeds are kept apart; the
-    numbers are in docs/ACCURACY.md).
+    Defaults: ``k``, ``alpha``, ``two_sided``, ``r`` and ``rb = 1.5 ra`` are the paper's values;
+    ``delta = 40``, ``ra = 0.015`` m and ``min_redness = 60`` were chosen by best F1 with
+    ``python scripts/tune.py tune`` on the 12 tuning plants of :mod:`fruitcluster.scenes`
+    (``TUNING_SEEDS``) only; the 5 validation plants (``VALIDATION_SEEDS``) were never used for
+    choosing. ``t_min`` changed nothing in the tuned range (the ratio test hardly ever fires on
+    voxel-down-sampled clouds), so it keeps the clustering default. ``voxel_size`` (4 mm) follows
+    the paper's down-sampling. Numbers and a parameter sweep: docs/ACCURACY.md.
 
     Args:
         xyz: (N, 3) float32/float64 coordinates, metres.

@@ -10,6 +10,8 @@ round starts. Samples are drawn locally (a random seed point and three more from
 ``2 * r_max`` of it), as a global draw almost never lands four points on one of many fruits.
 
 Seeded (``seed``, a NumPy Generator), so results are reproducible. Metres, any frame.
+``threshold`` = 5 mm and ``min_inliers`` = 80 were chosen by best F1 on 6 tuning plants
+(``python scripts/tune.py tune-ransac``); the front end uses detect()'s tuned ``delta``.
 """
 
 from __future__ import annotations
@@ -50,15 +52,15 @@ def detect_ransac(
     xyz: Any,
     rgb: Any,
     *,
-    delta: float = 30.0,
+    delta: float = 40.0,
     voxel_size: Optional[float] = 0.004,
     k: int = 16,
     alpha: Optional[float] = 0.6,
     two_sided: bool = True,
     r_min: float = 0.02,
     r_max: float = 0.07,
-    threshold: float = 0.004,
-    min_inliers: int = 40,
+    threshold: float = 0.005,
+    min_inliers: int = 80,
     iterations: int = 400,
     max_failures: int = 3,
     max_models: int = 1000,

@@ -18,7 +18,10 @@ pixels) get centres too. This module turns those centres into one detection per 
    occluded fruit stay well posed) — the point a gripper aims at, reported alongside the paper's
    centre (the highest-potential cluster centre of the group).
 5. **Rejection** of groups that are not fruit: fewer than ``min_points`` points, a fitted radius
-   outside ``[r_min, r_max]`` or too few points on the fitted sphere (flat leaf patches, noise).
+   outside ``[r_min, r_max]``, too few points on the fitted sphere or too large a residual
+   (noise, flying pixels), a plane fitting better than the sphere (flat leaf patches), and,
+   when colours are given, a mean R - G below ``min_redness`` (brownish leaves pass a low
+   per-point colour threshold in patches, but are far less red on average than a ripe fruit).
 
 Everything is in metres and works in any frame (no axis is assumed to be up). Pure NumPy.
 """
@@ -136,7 +139,8 @@ class Refined:
     data point on the fruit surface, as the paper reports); ``potentials`` (K,) its density;
     ``n_points`` (K,) inlier points of each fruit; ``rms`` (K,) sphere-fit residual RMS;
     ``inlier_fraction`` (K,); ``group`` (C,) int64 the detection each input cluster was merged
-    into (-1: rejected); ``labels`` (M,) int64 the detection of each input point (-1: none).
+    into (-1: rejected); ``labels`` (M,) int64 the detection of each input point (-1: none);
+    ``redness`` (K,) mean R - G of each fruit's points (0..255 scale) when colours were given.
     """
 
     centers: np.ndarray
@@ -148,6 +152,7 @@ class Refined:
     inlier_fraction: np.ndarray
     group: np.ndarray
     labels: np.ndarray
+    redness: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])
@@ -191,6 +196,12 @@ def _nearest(points: np.ndarray, sites: np.ndarray, max_dist: float,
     return best, bestd
 
 
+def _plane_rms(xyz: np.ndarray) -> float:
+    """RMS distance (metres) of points (n, 3) to their least-squares plane."""
+    q = xyz - xyz.mean(axis=0)
+    return float(np.sqrt(max(np.linalg.eigvalsh(q.T @ q / max(q.shape[0], 1))[0], 0.0)))
+
+
 def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tuple[int, int]]:
     """Pairs (a, b), a < b, of labels >= 0 having points in the same or touching cells of size h."""
     ok = labels >= 0
@@ -232,8 +243,9 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       inlier_tol: float = 0.25, merge_fraction: float = 0.8, accept_fraction: float = 0.6,
                       min_points: int = 12, reassign: int = 2, adjacency_distance: float = 0.012,
                           duplicate_distance: float = 0.5, merge_rms_ratio: float = 1.6,
-                      absorb_fraction: float = 0.6, accept_rms: float = 0.0045,
-                      rgb: Optional[np.ndarray] = None, min_redness: float = 0.0) -> Refined:
+                      absorb_fraction: float = 0.6, accept_rms: float = 0.006,
+                      rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
+                      flat_ratio: float = 0.8, merge_max_rms: float = 0.0045) -> Refined:
     """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
 
     Parameters
@@ -270,6 +282,11 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying pixels) and joins it.
     accept_rms:
         A final group's sphere-fit residual RMS must be at most this (metres).
+    merge_max_rms:
+        No merge makes a group whose sphere-fit RMS exceeds this (metres).
+    flat_ratio:
+        A final group is flat (a leaf, not a fruit) when the RMS distance of its points to
+        their best plane is below ``flat_ratio`` times the sphere-fit RMS (0 disables).
     rgb, min_redness:
         Optional (M, 3) colours of the points on the 0..255 scale (any dtype; not rescaled);
         a final group's mean R - G must be at
@@ -332,6 +349,8 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         own = [f.rms for f in (groups[i][2], groups[j][2]) if f.ok]
         if own and fit.rms > merge_rms_ratio * max(max(own), 0.0015):
             return None
+        if fit.rms > merge_max_rms:
+            return None  # never merge into a group that would then be rejected
         return fit.rms, fit
 
     # segments touch when their points come within adjacency (cells of that size)
@@ -399,28 +418,34 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         groups = {k: v for k, v in new_groups.items() if v[1].size > 0}
         keys = sorted(groups)
 
-    # fragments: a smaller group lying mostly inside / on a bigger valid sphere joins it
+    # fragments: a smaller group whose points lie mostly inside / on bigger valid spheres (one
+    # or several: edges between touching fruits, flying pixels) is split among them
     changed = True
     while changed:
         changed = False
         valid = [k for k in keys if groups[k][2].ok and r_min <= groups[k][2].radius <= r_max]
         for kb in sorted(keys, key=lambda k: groups[k][1].size):
             ib = groups[kb][1]
-            for ka in valid:
-                if ka == kb or groups[ka][1].size <= ib.size:
-                    continue
-                fa = groups[ka][2]
-                inside = np.sqrt(((p[ib] - fa.center) ** 2).sum(axis=1)) <= (1 + inlier_tol) * fa.radius
-                if np.mean(inside) >= absorb_fraction:
-                    ids = groups[ka][0] + groups[kb][0]
-                    idx = np.concatenate([groups[ka][1], ib])
-                    groups[ka] = (ids, idx, fit_sphere(p[idx], init=fa, **fit_kw))
-                    del groups[kb]
-                    keys.remove(kb)
-                    changed = True
-                    break
-            if changed:
-                break
+            bigger = [k for k in valid if k != kb and groups[k][1].size > ib.size]
+            if not bigger or ib.size == 0:
+                continue
+            cen = np.array([groups[k][2].center for k in bigger])
+            rad = np.array([groups[k][2].radius for k in bigger])
+            rel = np.sqrt(((p[ib][:, None, :] - cen[None, :, :]) ** 2).sum(axis=2)) / rad[None, :]
+            owner = np.argmin(rel, axis=1)
+            covered = rel[np.arange(ib.size), owner] <= 1 + inlier_tol
+            if np.mean(covered) < absorb_fraction:
+                continue
+            for o in np.unique(owner[covered]):
+                ka = bigger[int(o)]
+                take = ib[covered & (owner == o)]
+                ids = groups[ka][0] + (groups[kb][0] if o == owner[covered][0] else [])
+                idx = np.concatenate([groups[ka][1], take])
+                groups[ka] = (ids, idx, fit_sphere(p[idx], init=groups[ka][2], **fit_kw))
+            del groups[kb]
+            keys.remove(kb)
+            changed = True
+            break
 
     # duplicates: valid spheres whose centres nearly coincide describe one fruit
     while True:
@@ -450,6 +475,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     out_n: list[int] = []
     out_rms: list[float] = []
     out_frac: list[float] = []
+    out_red: list[float] = []
     group_of = np.full(n_c, -1, np.int64)
     labels = np.full(m, -1, np.int64)
     for k in keys:
@@ -459,7 +485,10 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         frac = on_sphere(idx, fit)
         if frac < accept_fraction or fit.rms > accept_rms:
             continue
-        if redness is not None and float(np.mean(redness[idx])) < min_redness:
+        if flat_ratio > 0 and _plane_rms(p[idx]) < flat_ratio * fit.rms:
+            continue  # a plane explains the points better than the sphere: not a fruit
+        red = float(np.mean(redness[idx])) if redness is not None else float("nan")
+        if redness is not None and red < min_redness:
             continue
         det = len(out_c)
         lead = ids[int(np.argmax(potentials[ids]))]
@@ -470,6 +499,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         out_n.append(idx.size)
         out_rms.append(fit.rms)
         out_frac.append(frac)
+        out_red.append(red)
         group_of[ids] = det
         labels[idx] = det
     if not out_c:
@@ -485,4 +515,5 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         potentials=np.array(out_pot)[perm], n_points=np.array(out_n, np.int64)[perm],
         rms=np.array(out_rms)[perm], inlier_fraction=np.array(out_frac)[perm],
         group=group_of, labels=labels,
+        redness=np.array(out_red)[perm] if redness is not None else None,
     )

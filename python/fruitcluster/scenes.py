@@ -25,7 +25,7 @@ below 0.5 is "occluded > 50 %" in the paper's Table 1).
 Scenes come in a map frame (z up, the row along x, cameras at negative y looking +y) or a camera
 frame (the reference camera of the row: x right, y down, z depth; it is pitched, so no axis is
 exactly vertical). All coordinates are metres. Everything is vectorised NumPy; a plant costs
-about a second, memory stays bounded for rows of many plants (they are scanned one at a time
+a few seconds, memory stays bounded for rows of many plants (they are scanned one at a time
 with their neighbours as occluders), so 1e4 to 1e7 points are a matter of ``n_plants``,
 ``resolution`` and ``voxel_size``.
 """
@@ -109,8 +109,8 @@ class Scene:
     fruit, outliers, flying pixels ...); ``part`` (N,) int64 index into ``PART_NAMES``;
     ``fruits`` the per-fruit ground truth (in the same frame as ``xyz``); ``frame`` "map" or
     "camera"; ``to_map`` (4, 4) the rigid transform from this frame to the map frame;
-    ``cameras`` (V, 4, 4) camera-to-map poses of the scan views; ``params`` the generator's
-    arguments.
+    ``cameras`` (V, 4, 4) the poses of the scan views, camera to *this scene's* frame (camera
+    axes x right, y down, z forward); ``params`` the generator's arguments.
     """
 
     xyz: np.ndarray
@@ -576,8 +576,11 @@ def make_scene(seed: int = 0, n_plants: int = 1, *, frame: str = "map", voxel_si
         at a depth edge becomes a flying pixel. registration_sd: per-view shift sigma.
     progress: show a tqdm bar over plants.
 
-    Size: about 4e4 points per plant at the defaults; ~1e7 points for a row of ~60 plants at
-    ``resolution=2, voxel_size=0.0015``.
+    Size (measured): about 9e4 points per plant at the defaults (~3 s per plant); about 7e5
+    points per plant at ``resolution=2, voxel_size=0.0015``, so ``n_plants=15`` with those
+    settings gives ~1e7 points (~15 s per plant on a loaded 2-core machine; peak memory about
+    1.4 GB, independent of the row length since plants are scanned one window at a time).
+    ``resolution=0.5`` gives ~3e4 points per plant.
     """
     if frame not in ("map", "camera"):
         raise ValueError(f"frame must be 'map' or 'camera', got {frame!r}")
@@ -708,7 +711,7 @@ def to_frame(scene: Scene, frame: str) -> Scene:
 
 
 def default_scene() -> Scene:
-    """The embedded demo scene: one plant, seed 0, map frame (deterministic, ~4e4 points)."""
+    """The embedded demo scene: one plant, seed 0, map frame (deterministic, ~9.5e4 points)."""
     return make_scene(seed=0, n_plants=1)
 
 

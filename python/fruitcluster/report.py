@@ -1,0 +1,311 @@
+"""The paper's Tables 1 and 2 on synthetic (or saved) scenes, and the ``evaluate`` / ``report``
+/ ``scene`` command-line verbs.
+
+:func:`run_report` runs :func:`fruitcluster.detect` on each scene (one plant per scene, as the
+paper's 5 trees), with the refined subtractive pipeline, the paper's method as published and
+the RANSAC baseline, and counts with :func:`fruitcluster.evaluate`. :meth:`Report.table1` and
+:meth:`Report.table2` print the paper's layouts (per plant: fruits, occluded < 50 %, occluded
+> 50 %, TP, FP, FN; totals with TPR / FPR / FNR over the fruits), plus precision / recall / F1
+and the median distance of the refined centres to the true centres for fruits more than half
+visible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from .evaluate import Score, evaluate
+from .scenes import VALIDATION_SEEDS, Scene, load_scene, make_scene, save_scene
+
+__all__ = ["PlantRow", "MethodResult", "Report", "run_report", "add_parser", "METHODS"]
+
+#: name -> extra detect() keywords ("paper" = as published: no refinement, the paper's ra,
+#: a colour threshold in its recommended 20-50 range)
+METHODS: dict[str, dict[str, Any]] = {
+    "refined": {},
+    "paper": {"refine": False, "ra": 0.02, "delta": 30.0, "t_min": 0.15},
+    "ransac": {"method": "ransac"},
+}
+
+
+@dataclass(frozen=True)
+class PlantRow:
+    """One plant (scene) of one method: counts as in the paper's Table 1."""
+
+    name: str
+    fruits: int
+    occluded_lt50: int
+    occluded_gt50: int
+    tp: int
+    fp: int
+    fn: int
+    center_errors: tuple[float, ...] = ()  # metres, detected fruits more than half visible
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    """All plants of one method, and the totals."""
+
+    method: str
+    rows: tuple[PlantRow, ...]
+    params: dict[str, Any]
+
+    @property
+    def total(self) -> Score:
+        """Summed counts as a :class:`Score` (rates over the ground-truth fruits)."""
+        tp = sum(r.tp for r in self.rows)
+        fp = sum(r.fp for r in self.rows)
+        fn = sum(r.fn for r in self.rows)
+        g = tp + fn
+        prec = tp / (tp + fp) if tp + fp else 0.0
+        rec = tp / g if g else 0.0
+        f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+        return Score(tp=tp, fp=fp, fn=fn, tpr=tp / g if g else 0.0, fpr=fp / g if g else 0.0,
+                     fnr=fn / g if g else 0.0, precision=prec, recall=rec, f1=f1,
+                     n_fruits=g, n_detections=tp + fp)
+
+    @property
+    def median_error(self) -> float:
+        """Median centre error (metres) over detected fruits more than half visible (NaN if none)."""
+        e = [x for r in self.rows for x in r.center_errors]
+        return float(np.median(e)) if e else float("nan")
+
+
+@dataclass
+class Report:
+    """Results of :func:`run_report`: one :class:`MethodResult` per method."""
+
+    results: dict[str, MethodResult] = field(default_factory=dict)
+    scene_names: list[str] = field(default_factory=list)
+
+    def table1(self, method: str = "refined") -> str:
+        """The paper's Table 1 layout for ``method``, as Markdown."""
+        res = self.results[method]
+        lines = [f"Table 1 ({method}): recognition performance per plant", "",
+                 "| Plant | Total fruits | Occlusion area <50% | Occlusion area >50% | TP | FP | FN |",
+                 "|---|---|---|---|---|---|---|"]
+        for r in res.rows:
+            lines.append(f"| {r.name} | {r.fruits} | {r.occluded_lt50} | {r.occluded_gt50} | {r.tp} | {r.fp} | {r.fn} |")
+        t = res.total
+        lines.append(f"| Total | {t.n_fruits} | {sum(r.occluded_lt50 for r in res.rows)} | "
+                     f"{sum(r.occluded_gt50 for r in res.rows)} | {t.tp} ({100 * t.tpr:.2f}%) | "
+                     f"{t.fp} ({100 * t.fpr:.2f}%) | {t.fn} ({100 * t.fnr:.2f}%) |")
+        lines.append("")
+        lines.append(self._summary(method))
+        return "\n".join(lines)
+
+    def table2(self, method: str = "ransac") -> str:
+        """The paper's Table 2 layout (no occlusion columns) for ``method``, as Markdown."""
+        res = self.results[method]
+        lines = [f"Table 2 ({method}): recognition results per plant", "",
+                 "| Plant | Total fruits | TP | FP | FN |", "|---|---|---|---|---|"]
+        for r in res.rows:
+            lines.append(f"| {r.name} | {r.fruits} | {r.tp} | {r.fp} | {r.fn} |")
+        t = res.total
+        lines.append(f"| Total | {t.n_fruits} | {t.tp} ({100 * t.tpr:.2f}%) | {t.fp} ({100 * t.fpr:.2f}%) | "
+                     f"{t.fn} ({100 * t.fnr:.2f}%) |")
+        lines.append("")
+        lines.append(self._summary(method))
+        return "\n".join(lines)
+
+    def _summary(self, method: str) -> str:
+        res = self.results[method]
+        t = res.total
+        secs = sum(r.seconds for r in res.rows)
+        return (f"{method}: TPR {100 * t.tpr:.2f}%, FPR {100 * t.fpr:.2f}%, FNR {100 * t.fnr:.2f}%; "
+                f"precision {t.precision:.3f}, recall {t.recall:.3f}, F1 {t.f1:.3f}; median centre error "
+                f"(fruits > 50% visible) {1000 * res.median_error:.1f} mm; detect time {secs:.1f} s")
+
+    def to_markdown(self) -> str:
+        """Table 1 for the first method, Table 2 for each other (in insertion order)."""
+        parts = []
+        for i, m in enumerate(self.results):
+            parts.append(self.table1(m) if i == 0 or m != "ransac" else self.table2(m))
+        return "\n\n".join(parts)
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for m, res in self.results.items():
+            out[m] = {"total": res.total.as_dict(), "median_error_m": res.median_error, "params": res.params,
+                      "plants": [{k: (list(v) if isinstance(v, tuple) else v) for k, v in r.__dict__.items()}
+                                 for r in res.rows]}
+        return out
+
+
+def _plant_row(name: str, scene: Scene, centers: np.ndarray, seconds: float) -> PlantRow:
+    g = scene.gt_mask()
+    vis = scene.fruits.visible_fraction[g]
+    s = evaluate(centers, scene.gt_centers, scene.gt_radii)
+    hit = s.fruit_detection >= 0
+    errs: tuple[float, ...] = ()
+    if np.any(hit):
+        e = np.linalg.norm(np.asarray(centers)[s.fruit_detection[hit]] - scene.gt_centers[hit], axis=1)
+        errs = tuple(float(x) for x in e[vis[hit] > 0.5])
+    return PlantRow(name=name, fruits=int(g.sum()), occluded_lt50=int((vis >= 0.5).sum()),
+                    occluded_gt50=int((vis < 0.5).sum()), tp=s.tp, fp=s.fp, fn=s.fn,
+                    center_errors=errs, seconds=seconds)
+
+
+def run_report(scenes: Sequence[Scene], params: Optional[dict[str, Any]] = None, *,
+               methods: Sequence[str] = ("refined", "paper", "ransac"),
+               names: Optional[Sequence[str]] = None) -> Report:
+    """Run ``detect(**params, **METHODS[m])`` for each method on each scene and count.
+
+    ``params`` are detect() keywords shared by all methods (e.g. ``delta``); ``names`` label
+    the plants (default: "seed S").
+    """
+    from .pipeline import detect
+
+    params = dict(params or {})
+    names = list(names) if names is not None else [f"seed {s.params.get('seed', i)}" for i, s in enumerate(scenes)]
+    rep = Report(scene_names=names)
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"methods: unknown method {m!r} (known: {', '.join(METHODS)})")
+        kw = {**params, **METHODS[m]}
+        rows = []
+        for name, sc in zip(names, scenes):
+            t = time.perf_counter()
+            det = detect(sc.xyz, sc.rgb, **kw)
+            rows.append(_plant_row(name, sc, det.centers, time.perf_counter() - t))
+        rep.results[m] = MethodResult(method=m, rows=tuple(rows), params=kw)
+    return rep
+
+
+def write_figure(scene: Scene, path: str, **detect_params: Any) -> None:
+    """Front and top views of ``scene`` with its detections and ground truth (needs matplotlib)."""
+    from .pipeline import detect
+    from .plotting import plot_detections
+
+    det = detect(scene.xyz, scene.rgb, **detect_params)
+    s = evaluate(det.centers, scene.gt_centers, scene.gt_radii)
+    cams = scene.cameras
+    forward = cams[:, :3, 2].mean(axis=0) if cams.size else None
+    plot_detections(scene.xyz, scene.rgb, det.paper_centers if det.paper_centers is not None else det.centers,
+                    radii=det.radii, refined_centers=det.refined_centers, gt_centers=scene.gt_centers,
+                    up=scene.up, forward=forward, out=path,
+                    title=f"seed {scene.params.get('seed')} ({scene.frame} frame): {len(det)} detections, "
+                          f"{len(scene.gt_centers)} fruits (TP {s.tp}, FP {s.fp}, FN {s.fn})")
+
+
+# ------------------------------------------------------------------------------------- CLI
+
+def _scenes_from_args(args: argparse.Namespace) -> tuple[list[Scene], list[str]]:
+    if args.scenes:
+        out, names = [], []
+        for p in args.scenes:
+            try:
+                out.append(load_scene(p))
+            except (OSError, ValueError, KeyError) as exc:
+                from .cli import CliError
+
+                raise CliError(f"cannot read scene {p}: {exc}") from None
+            names.append(Path(p).name)
+        return out, names
+    seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    return [make_scene(seed=s, frame=args.frame) for s in seeds], [f"seed {s}" for s in seeds]
+
+
+def _detect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kw: dict[str, Any] = {}
+    for name in ("delta", "t_min", "ra", "voxel_size", "min_redness"):
+        v = getattr(args, name, None)
+        if v is not None:
+            kw[name] = v
+    return kw
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    scenes, names = _scenes_from_args(args)
+    rep = run_report(scenes, _detect_kwargs(args), methods=[args.method], names=names)
+    res = rep.results[args.method]
+    if args.json:
+        print(json.dumps(rep.to_json(), indent=2, default=float))
+        return 0
+    for r in res.rows:
+        print(f"{r.name}: fruits {r.fruits}, TP {r.tp}, FP {r.fp}, FN {r.fn}")
+    t = res.total
+    print(f"total: TP {t.tp}, FP {t.fp}, FN {t.fn}; TPR {t.tpr:.4f}, FPR {t.fpr:.4f}, FNR {t.fnr:.4f}; "
+          f"precision {t.precision:.4f}, recall {t.recall:.4f}, F1 {t.f1:.4f}; "
+          f"median centre error {1000 * res.median_error:.1f} mm")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    scenes, names = _scenes_from_args(args)
+    methods = [m for m in ("refined", "paper", "ransac") if m not in (args.skip or [])]
+    rep = run_report(scenes, _detect_kwargs(args), methods=methods, names=names)
+    print(json.dumps(rep.to_json(), indent=2, default=float) if args.json else rep.to_markdown())
+    if args.figure:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            from .cli import EXIT_MISSING_DEPENDENCY, CliError
+
+            raise CliError("--figure needs matplotlib: pip install 'fruitcluster[plot]'",
+                           EXIT_MISSING_DEPENDENCY) from None
+        write_figure(scenes[0], args.figure, **_detect_kwargs(args))
+        print(f"wrote {args.figure}", file=sys.stderr)
+    return 0
+
+
+def _cmd_scene(args: argparse.Namespace) -> int:
+    sc = make_scene(seed=args.seed, n_plants=args.plants, frame=args.frame, resolution=args.resolution,
+                    voxel_size=args.voxel_size, progress=args.progress)
+    ply, gt = save_scene(sc, args.out)
+    print(f"wrote {ply} ({len(sc)} points, {len(sc.fruits)} fruits, {len(sc.gt_centers)} targets) and {gt}",
+          file=sys.stderr)
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenes", nargs="*", help="saved scenes (PLY with a .gt.json side file); "
+                                             "default: generate the plants of --seeds")
+    p.add_argument("--seeds", default=",".join(str(s) for s in VALIDATION_SEEDS),
+                   help="comma-separated scene seeds to generate (default: the 5 validation plants)")
+    p.add_argument("--frame", choices=("map", "camera"), default="map", help="frame of generated scenes")
+    p.add_argument("--delta", type=float, help="colour threshold R - G (0..255)")
+    p.add_argument("--t-min", dest="t_min", type=float, help="subtractive clustering ratio threshold")
+    p.add_argument("--ra", type=float, help="density radius, metres")
+    p.add_argument("--voxel-size", dest="voxel_size", type=float, help="voxel size, metres")
+    p.add_argument("--min-redness", dest="min_redness", type=float, help="mean R - G a fruit needs (refined)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+
+
+def add_parser(subparsers: Any) -> None:
+    """Register ``evaluate``, ``report`` and ``scene`` on an argparse subparsers object."""
+    p = subparsers.add_parser("evaluate", help="detect on scenes with ground truth and print the score",
+                              description="Run detect() on scenes with ground truth and count with the "
+                                          "paper's rule (TP, FP, FN, rates over the fruits, precision/recall/F1).")
+    _common(p)
+    p.add_argument("--method", choices=tuple(METHODS), default="refined",
+                   help="refined (default), paper (as published) or ransac")
+    p.set_defaults(handler=_cmd_evaluate)
+
+    p = subparsers.add_parser("report", help="the paper's Tables 1 and 2 on scenes",
+                              description="Table 1 (refined pipeline and the paper's method as published) and "
+                                          "Table 2 (RANSAC) on the same scenes, optionally a PNG figure.")
+    _common(p)
+    p.add_argument("--skip", action="append", choices=tuple(METHODS), help="leave a method out (repeatable)")
+    p.add_argument("--figure", metavar="PNG", help="write front and top views of the first scene with detections")
+    p.set_defaults(handler=_cmd_report)
+
+    p = subparsers.add_parser("scene", help="generate a synthetic scan and save it (PLY + .gt.json)",
+                              description="Generate a seeded synthetic sweet-pepper scan with ground truth.")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plants", type=int, default=1, help="plants in the row")
+    p.add_argument("--frame", choices=("map", "camera"), default="map")
+    p.add_argument("--resolution", type=float, default=1.0, help="image size factor (1 = 640 x 480)")
+    p.add_argument("--voxel-size", dest="voxel_size", type=float, default=0.004)
+    p.add_argument("--progress", action="store_true")
+    p.add_argument("--out", required=True, help="output PLY path")
+    p.set_defaults(handler=_cmd_scene)

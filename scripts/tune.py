@@ -1,0 +1,173 @@
+#!/usr/bin/env python
+"""Choose detect()'s defaults on the tuning plants; measure them on the validation plants.
+
+The two seed sets never overlap (``fruitcluster.scenes.TUNING_SEEDS`` = 100..111,
+``VALIDATION_SEEDS`` = 9001..9005); defaults are picked from ``tune`` output only.
+
+    python scripts/tune.py tune            # grid over delta, ra, min_redness on the tuning plants
+    python scripts/tune.py tune-ransac     # the RANSAC baseline's threshold / min_inliers (tuning)
+    python scripts/tune.py sweep           # docs/ACCURACY.md table: validation plants, defaults,
+                                           # one-at-a-time sweep of delta, t_min, ra, + baseline, RANSAC
+
+Both print Markdown. ``--plants N`` uses the first N plants of the set (smaller, quicker runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+import fruitcluster as fc
+from fruitcluster.refine import refine_detections
+from fruitcluster.scenes import TUNING_SEEDS, VALIDATION_SEEDS, Scene, make_scene
+
+
+@dataclass
+class Tally:
+    """Summed counts over plants plus the refined-centre errors (metres) of > 50 % visible fruits."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    errors: list[float] | None = None
+
+    def add(self, centers: np.ndarray, scene: Scene) -> None:
+        s = fc.evaluate(centers, scene.gt_centers, scene.gt_radii)
+        self.tp += s.tp
+        self.fp += s.fp
+        self.fn += s.fn
+        vis = scene.fruits.visible_fraction[scene.gt_mask()]
+        hit = s.fruit_detection >= 0
+        if self.errors is None:
+            self.errors = []
+        if np.any(hit):
+            e = np.linalg.norm(np.asarray(centers)[s.fruit_detection[hit]] - scene.gt_centers[hit], axis=1)
+            self.errors.extend(e[vis[hit] > 0.5].tolist())
+
+    def row(self) -> dict[str, float]:
+        g = max(self.tp + self.fn, 1)
+        prec = self.tp / max(self.tp + self.fp, 1)
+        rec = self.tp / g
+        f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+        med = float(np.median(self.errors)) if self.errors else float("nan")
+        return dict(tp=self.tp, fp=self.fp, fn=self.fn, tpr=self.tp / g, fpr=self.fp / g, fnr=self.fn / g,
+                    precision=prec, recall=rec, f1=f1, median_error_mm=1000 * med)
+
+
+def fmt(label: str, r: dict[str, float]) -> str:
+    return (f"| {label} | {r['tp']} | {r['fp']} | {r['fn']} | {100 * r['tpr']:.1f} | {100 * r['fpr']:.1f} | "
+            f"{100 * r['fnr']:.1f} | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | "
+            f"{r['median_error_mm']:.1f} |")
+
+
+HEADER = ("| setting | TP | FP | FN | TPR % | FPR % | FNR % | precision | recall | F1 | median centre error mm |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def scenes_for(seeds: Sequence[int]) -> list[Scene]:
+    t = time.perf_counter()
+    out = [make_scene(seed=s) for s in seeds]
+    print(f"<!-- generated {len(out)} plants in {time.perf_counter() - t:.0f} s -->", file=sys.stderr)
+    return out
+
+
+def tune(plants: int) -> None:
+    """Grid on the tuning plants with the stages cached; prints the best settings."""
+    scenes = scenes_for(TUNING_SEEDS[:plants])
+    # t_min is swept on the validation plants in `sweep`: in a first grid (0.15, 0.3, 0.5) on these
+    # plants it changed nothing, since the ratio test hardly ever fires (the issue's point).
+    deltas, ras, t_mins, rednesses = (30.0, 40.0, 50.0), (0.015, 0.02, 0.025), (0.15,), (0.0, 40.0, 60.0, 80.0)
+    results: list[tuple[dict[str, Any], dict[str, float]]] = []
+    for delta in deltas:
+        staged = []
+        for s in scenes:
+            fm = fc.color_filter(s.rgb, delta)
+            g = fc.voxel_downsample(s.xyz[fm], 0.004)
+            cnt = np.maximum(g.counts, 1)[:, None]
+            col = np.column_stack([np.bincount(g.inverse, s.rgb[fm][:, j].astype(float), len(g.xyz))
+                                   for j in range(3)]) / cnt
+            keep = fc.remove_outliers(g.xyz, 16, 0.6, True)
+            staged.append((g.xyz[keep], col[keep]))
+        for ra, t_min in itertools.product(ras, t_mins):
+            refined = []
+            for (pts, col) in staged:
+                cl = fc.subtractive_clustering(pts, ra=ra, t_min=t_min, r=0.04)
+                refined.append(refine_detections(pts, cl, rgb=col, min_redness=0.0))
+            for mr in rednesses:
+                tally = Tally()
+                for s, ref in zip(scenes, refined):
+                    ok = ref.redness >= mr if ref.redness is not None else np.ones(len(ref), bool)
+                    tally.add(ref.centers[ok], s)
+                results.append((dict(delta=delta, ra=ra, t_min=t_min, min_redness=mr), tally.row()))
+            print(f"<!-- delta={delta} ra={ra} t_min={t_min} done -->", file=sys.stderr)
+    # best F1; ties broken toward the paper's values (delta 30, ra 0.02) and a larger t_min
+    def key(item: tuple[dict[str, Any], dict[str, float]]) -> tuple[float, float, float]:
+        p, r = item
+        return (round(r["f1"], 4), -abs(p["ra"] - 0.02) - abs(p["delta"] - 30) / 1000, p["t_min"])
+    results.sort(key=key, reverse=True)
+    print(f"Tuning plants: seeds {list(TUNING_SEEDS[:plants])} (refined pipeline, voxel 4 mm, paper k/alpha/r)\n")
+    print(HEADER)
+    for p, r in results[:15]:
+        print(fmt(", ".join(f"{k}={v:g}" for k, v in p.items()), r))
+    print(f"\nBest: {results[0][0]}")
+
+
+def tune_ransac(plants: int) -> None:
+    """The RANSAC baseline's inlier threshold and support on the tuning plants."""
+    from fruitcluster.ransac import detect_ransac
+
+    scenes = scenes_for(TUNING_SEEDS[:plants])
+    print(HEADER)
+    for thr, mi in itertools.product((0.003, 0.005), (40, 80, 120)):
+        tally = Tally()
+        for s in scenes:
+            tally.add(detect_ransac(s.xyz, s.rgb, threshold=thr, min_inliers=mi).centers, s)
+        print(fmt(f"threshold={thr:g}, min_inliers={mi}", tally.row()), flush=True)
+
+
+def sweep(plants: int) -> None:
+    """The validation table: defaults, one-at-a-time sweeps, the paper as published, RANSAC."""
+    scenes = scenes_for(VALIDATION_SEEDS[:plants])
+    rows: list[tuple[str, dict[str, Any]]] = [("**defaults** (refined)", {})]
+    rows += [(f"delta = {d:g}", dict(delta=d)) for d in (20.0, 30.0, 40.0, 50.0, 60.0)]
+    rows += [(f"t_min = {t:g}", dict(t_min=t)) for t in (0.05, 0.15, 0.3, 0.5, 0.7)]
+    rows += [(f"ra = {a:g} m", dict(ra=a)) for a in (0.01, 0.015, 0.02, 0.03)]
+    paper = dict(refine=False, delta=30.0, ra=0.02, t_min=0.15)
+    rows += [("paper as published (refine=False, delta 30, ra 0.02, t_min 0.15)", paper)]
+    rows += [(f"paper as published, t_min = {t:g}", {**paper, "t_min": t}) for t in (0.5, 0.8, 0.9, 0.95)]
+    rows += [("RANSAC spheres (Table 2 baseline)", dict(method="ransac"))]
+    print(f"Validation plants: seeds {list(VALIDATION_SEEDS[:plants])}; "
+          f"{sum(len(s.gt_centers) for s in scenes)} target fruits, "
+          f"{sum(int((s.fruits.visible_fraction[s.gt_mask()] < 0.5).sum()) for s in scenes)} of them more than half occluded\n")
+    print(HEADER)
+    for label, kw in rows:
+        t = time.perf_counter()
+        tally = Tally()
+        for s in scenes:
+            tally.add(fc.detect(s.xyz, s.rgb, **kw).centers, s)
+        print(fmt(label, tally.row()), flush=True)
+        print(f"<!-- {label}: {time.perf_counter() - t:.1f} s -->", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=("tune", "tune-ransac", "sweep"))
+    ap.add_argument("--plants", type=int, default=None, help="use the first N plants of the set")
+    a = ap.parse_args(argv)
+    if a.what == "tune":
+        tune(a.plants or len(TUNING_SEEDS))
+    elif a.what == "tune-ransac":
+        tune_ransac(a.plants or 6)
+    else:
+        sweep(a.plants or len(VALIDATION_SEEDS))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
