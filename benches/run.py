@@ -497,7 +497,11 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
     cases: list[Case] = []
     params = detect_params(fc)
     vsize = params.get("voxel_size") or 0.004
-    ra, cutoff = params.get("ra", 0.02), params.get("cutoff", 1.0)
+    # the kernels run with their own defaults (the contract's), detect with detect's
+    dens_def = defaults(fc.density)
+    ra, cutoff = dens_def.get("ra", 0.02), dens_def.get("cutoff", 1.0)
+    sc_kernel = {k: v for k, v in defaults(fc.subtractive_clustering).items()
+                 if k in ("ra", "rb", "t_min", "r", "cutoff")}
     sc_params = {k: params[k] for k in ("ra", "rb", "t_min", "r", "cutoff") if k in params}
 
     def skipped(name: str, why: str) -> Impl:
@@ -537,7 +541,8 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
             ims.append(Impl("scipy query_pairs + bincount", "peer",
                             lambda: peers.scipy_density(x, ra, cutoff), _summ_den))
         return ims
-    cases.append(Case("density_truncated", big, s_den, 1.0, "scipy query_pairs + bincount"))
+    cases.append(Case("density_truncated", big, s_den, 1.0, "scipy query_pairs + bincount",
+                      [f"ra = {ra} m, cutoff = {cutoff} (density's defaults)"]))
 
     # -- exact density
     def s_exact(sc: Scene, n: int) -> list[Impl]:
@@ -562,13 +567,14 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
             ims.append(skipped("numpy unclamped", f"N > {args.unclamped_max_n:.0e} "
                                "(3-5x slower than clamped; measured at the smaller N)"))
         return ims
-    cases.append(Case("density_exact", exact_sizes, s_exact, 2.0, "best numpy clamped"))
+    cases.append(Case("density_exact", exact_sizes, s_exact, 2.0, "best numpy clamped",
+                      [f"ra = {ra} m, cutoff=None; pairs/s = N^2 / median time"]))
 
     # -- subtractive clustering (density + loop) on the whole cloud
     def s_sub(sc: Scene, n: int) -> list[Impl]:
         x = sc.xyz
         ims = [Impl("fruitcluster.subtractive_clustering", "project",
-                    lambda: fc.subtractive_clustering(x, **sc_params), _summ_clusters)]
+                    lambda: fc.subtractive_clustering(x, **sc_kernel), _summ_clusters)]
         if not avail["scipy"]:
             ims.append(skipped("scipy", "scipy not installed"))
         elif pair_bytes(sc) > args.mem_gb * 2 ** 30:
@@ -577,11 +583,11 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
                                f" GB > --mem-gb {args.mem_gb:g}"))
         else:
             ims.append(Impl("numpy/scipy subtractive", "peer",
-                            lambda: peers.scipy_subtractive_clustering(x, **sc_params),
+                            lambda: peers.scipy_subtractive_clustering(x, **sc_kernel),
                             _summ_clusters))
         return ims
     cases.append(Case("subtractive_clustering", big, s_sub, 1.5, "numpy/scipy subtractive",
-                      ["on the whole cloud (leaves too), the contract's defaults"]))
+                      [f"on the whole cloud (leaves too), the function's defaults {sc_kernel}"]))
 
     # -- voxel grid
     def s_vox(sc: Scene, n: int) -> list[Impl]:
@@ -674,6 +680,14 @@ def _o3d_voxel(x: np.ndarray, size: float) -> int:
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(x)
     return len(pc.voxel_down_sample(size).points)
+
+
+def defaults(fn: Callable[..., Any]) -> dict[str, Any]:
+    """Keyword defaults of a function."""
+    import inspect
+
+    return {name: p.default for name, p in inspect.signature(fn).parameters.items()
+            if p.default is not inspect.Parameter.empty}
 
 
 def detect_params(fc: Any) -> dict[str, Any]:
@@ -1063,7 +1077,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         scene = make_scene(n, source=args.scene, cache_dir=args.out)
         t_make = time.perf_counter() - t0
         if avail["scipy"]:
-            p = detect_params(fc)
+            p = defaults(fc.density)
             scene.pairs = estimate_pairs(scene.xyz, p.get("ra", 0.02), p.get("cutoff", 1.0))
         res.setdefault("scenes", {})[str(n)] = {
             "seconds_to_make_or_load": t_make, "source": scene.source,
