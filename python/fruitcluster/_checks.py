@@ -41,6 +41,9 @@ def points(xyz: Any, name: str = "xyz", *, allow_nonfinite: bool = False) -> np.
     arr = _as_array(xyz, name)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name}: expected shape (N, 3), got {arr.shape}")
+    if arr.dtype.kind == "f" and arr.dtype.itemsize in (4, 8) and not arr.dtype.isnative:
+        # Big-endian floats (binary PLY from some scanners): one copy to native order.
+        arr = arr.astype(arr.dtype.newbyteorder("="))
     if arr.dtype not in _FLOATS:
         if isinstance(xyz, (list, tuple)) and arr.dtype.kind in "iu":
             arr = arr.astype(np.float64)
@@ -69,7 +72,7 @@ def colors(rgb: Any, name: str = "rgb", *, n: Optional[int] = None) -> np.ndarra
         raise ValueError(f"{name}: has {arr.shape[0]} rows but xyz has {n}; the lengths must match")
     if arr.dtype == np.uint8:
         return arr.astype(np.float64)
-    if arr.dtype in _FLOATS:
+    if arr.dtype.kind == "f" and arr.dtype.itemsize in (4, 8):
         if arr.size:
             ok = np.isfinite(arr) & (arr >= 0.0) & (arr <= 1.0)
             if not ok.all():

@@ -7,6 +7,7 @@
 
 use crate::error::{check_finite, check_positive, check_radii, Interrupt, Point, Result};
 use crate::exact::density_exact;
+use crate::grid::grid_density;
 use crate::spatial::{normalised_sq, SortedCloud};
 
 /// Beyond this normalised distance every term underflows to exactly 0 in f64
@@ -17,17 +18,22 @@ pub const EXACT_CUTOFF: f64 = 13.66;
 pub fn density(points: &[Point], ra: [f64; 3], cutoff: Option<f64>, interrupt: Interrupt) -> Result<Vec<f64>> {
     check_radii(ra, "ra")?;
     check_finite(points, "xyz")?;
+    if let Some(c) = cutoff {
+        check_positive(c, "cutoff")?;
+    }
+    let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
+    cloud_density(&cloud, ra, cutoff, interrupt)
+}
+
+/// Eq. 5 on a prepared cloud (tree in ra-normalised units), truncated or exact; the
+/// result is in the caller's order.
+pub fn cloud_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: Option<f64>, interrupt: Interrupt) -> Result<Vec<f64>> {
     match cutoff {
-        None => density_exact(points, ra, interrupt),
-        Some(c) => {
-            check_positive(c, "cutoff")?;
-            if c >= EXACT_CUTOFF {
-                density_exact(points, ra, interrupt)
-            } else {
-                let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
-                truncated_density(&cloud, ra, c, interrupt)
-            }
-        }
+        Some(c) if c < EXACT_CUTOFF => match grid_density(cloud, ra, c, interrupt) {
+            Some(sorted) => Ok(cloud.to_original(&sorted?)),
+            None => truncated_density(cloud, ra, c, interrupt),
+        },
+        _ => density_exact(cloud, ra, interrupt),
     }
 }
 
@@ -43,7 +49,7 @@ pub fn truncated_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interru
         for q in cloud.within(&cloud.scaled[p], gather) {
             let d2 = normalised_sq(centre, &cloud.raw[q], &ra);
             if d2.sqrt() <= cutoff {
-                sum += (-4.0 * d2).exp();
+                sum += cloud.weight[q] * (-4.0 * d2).exp();
             }
         }
         sum
@@ -104,6 +110,16 @@ mod tests {
         for ra in [[0.02; 3], [0.02, 0.03, 0.015], [0.5; 3]] {
             close(&density(&pts, ra, None, &never).unwrap(), &brute(&pts, ra, None), 1e-12);
         }
+    }
+
+    #[test]
+    fn grid_and_tree_agree() {
+        let pts = blobs(900);
+        let ra = [0.02, 0.025, 0.015];
+        let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
+        let tree = truncated_density(&cloud, ra, 1.0, &never).unwrap();
+        let grid = cloud.to_original(&grid_density(&cloud, ra, 1.0, &never).unwrap().unwrap());
+        close(&grid, &tree, 1e-13);
     }
 
     #[test]

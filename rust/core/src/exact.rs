@@ -9,13 +9,11 @@
 //! runs everywhere and uses the wide units where they exist.
 
 use crate::error::{Error, Interrupt, Point, Result};
-use crate::spatial::morton_order;
+use crate::spatial::{midpoint, SortedCloud};
 use rayon::prelude::*;
 
 /// Points per tile.
 pub const TILE: usize = 64;
-/// Independent accumulators per row (two AVX-512 vectors of f64).
-const LANES: usize = 16;
 /// Tile pairs farther apart than this squared distance (half-ra units) add exactly 0.
 const SKIP_SQ: f64 = 746.0;
 /// Coordinate of padding points: far from everything, with a finite square.
@@ -26,29 +24,26 @@ struct Tiles {
     x: Vec<f64>,
     y: Vec<f64>,
     z: Vec<f64>,
+    /// Multiplicity of each (distinct) point; 0 for padding.
+    w: Vec<f64>,
     lo: Vec<[f64; 3]>,
     hi: Vec<[f64; 3]>,
 }
 
 impl Tiles {
-    fn new(points: &[Point], order: &[usize], ra: [f64; 3]) -> Tiles {
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        let mid: [f64; 3] = std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]));
+    /// Tiles of `points` (already spatially sorted) with multiplicities `weight`.
+    fn new(points: &[Point], weight: &[f64], ra: [f64; 3]) -> Tiles {
+        let mid = midpoint(points);
         let ntiles = points.len().div_ceil(TILE);
         let padded = ntiles * TILE;
         let axis = |a: usize| -> Vec<f64> {
-            let mut v: Vec<f64> = order.iter().map(|&i| (points[i][a] - mid[a]) / (0.5 * ra[a])).collect();
+            let mut v: Vec<f64> = points.iter().map(|p| (p[a] - mid[a]) / (0.5 * ra[a])).collect();
             v.resize(padded, PAD);
             v
         };
         let (x, y, z) = (axis(0), axis(1), axis(2));
+        let mut w = weight.to_vec();
+        w.resize(padded, 0.0);
         let n = points.len();
         let mut tlo = Vec::with_capacity(ntiles);
         let mut thi = Vec::with_capacity(ntiles);
@@ -65,7 +60,7 @@ impl Tiles {
             tlo.push(l);
             thi.push(h);
         }
-        Tiles { x, y, z, lo: tlo, hi: thi }
+        Tiles { x, y, z, w, lo: tlo, hi: thi }
     }
 
     fn ntiles(&self) -> usize {
@@ -84,8 +79,11 @@ impl Tiles {
 
     fn tile(&self, t: usize) -> (&[f64; TILE], &[f64; TILE], &[f64; TILE]) {
         let r = t * TILE..(t + 1) * TILE;
-        // The vectors are padded to whole tiles, so these conversions cannot fail.
         (as_tile(&self.x[r.clone()]), as_tile(&self.y[r.clone()]), as_tile(&self.z[r]))
+    }
+
+    fn weights(&self, t: usize) -> &[f64; TILE] {
+        as_tile(&self.w[t * TILE..(t + 1) * TILE])
     }
 }
 
@@ -95,7 +93,7 @@ fn as_tile(v: &[f64]) -> &[f64; TILE] {
 }
 
 #[inline(always)]
-fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
+pub(crate) fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
     if FMA {
         a.mul_add(b, c)
     } else {
@@ -145,20 +143,18 @@ fn tile_sums<const FMA: bool>(tiles: &Tiles, t: usize) -> [f64; TILE] {
             continue;
         }
         let (xj, yj, zj) = tiles.tile(jt);
-        for ii in 0..TILE {
-            let (px, py, pz) = (xi[ii], yi[ii], zi[ii]);
-            let mut lanes = [0.0f64; LANES];
-            for c in 0..TILE / LANES {
-                for l in 0..LANES {
-                    let j = c * LANES + l;
-                    let dx = px - xj[j];
-                    let dy = py - yj[j];
-                    let dz = pz - zj[j];
-                    let e = madd::<FMA>(dz, dz, madd::<FMA>(dy, dy, dx * dx));
-                    lanes[l] += exp_neg::<FMA>(-e);
-                }
+        let wj = tiles.weights(jt);
+        // For each point j of the far tile, one element-wise pass over the 64 rows: the
+        // compiler vectorises it over i, and each row's sum runs over j in a fixed order.
+        for j in 0..TILE {
+            let (qx, qy, qz, w) = (xj[j], yj[j], zj[j], wj[j]);
+            for ii in 0..TILE {
+                let dx = xi[ii] - qx;
+                let dy = yi[ii] - qy;
+                let dz = zi[ii] - qz;
+                let e = madd::<FMA>(dz, dz, madd::<FMA>(dy, dy, dx * dx));
+                acc[ii] = madd::<FMA>(w, exp_neg::<FMA>(-e), acc[ii]);
             }
-            acc[ii] += lanes.iter().sum::<f64>();
         }
     }
     acc
@@ -213,21 +209,20 @@ fn run_tile(level: Kernel, tiles: &Tiles, t: usize) -> [f64; TILE] {
     }
 }
 
-/// Eq. 5 over all pairs, with the kernel chosen for this CPU.
-pub fn density_exact(points: &[Point], ra: [f64; 3], interrupt: Interrupt) -> Result<Vec<f64>> {
-    density_exact_with(points, ra, kernel(), interrupt)
+/// Eq. 5 over all pairs of a prepared cloud, with the kernel chosen for this CPU; the
+/// result is in the caller's order.
+pub fn density_exact(cloud: &SortedCloud, ra: [f64; 3], interrupt: Interrupt) -> Result<Vec<f64>> {
+    density_exact_with(cloud, ra, kernel(), interrupt)
 }
 
 /// Eq. 5 over all pairs with a given kernel (`Kernel::Baseline` always works; a wider one
 /// must be supported by the CPU, else it falls back to the baseline).
-pub fn density_exact_with(points: &[Point], ra: [f64; 3], level: Kernel, interrupt: Interrupt) -> Result<Vec<f64>> {
-    let n = points.len();
-    if n == 0 {
+pub fn density_exact_with(cloud: &SortedCloud, ra: [f64; 3], level: Kernel, interrupt: Interrupt) -> Result<Vec<f64>> {
+    if cloud.is_empty() {
         return Ok(Vec::new());
     }
     let level = if level == Kernel::Baseline || kernel_supported(level) { level } else { Kernel::Baseline };
-    let order = morton_order(points);
-    let tiles = Tiles::new(points, &order, ra);
+    let tiles = Tiles::new(&cloud.raw, &cloud.weight, ra);
     let ntiles = tiles.ntiles();
     let group = (4 * rayon::current_num_threads()).max(8);
     let mut sorted = vec![[0.0f64; TILE]; ntiles];
@@ -237,11 +232,8 @@ pub fn density_exact_with(points: &[Point], ra: [f64; 3], level: Kernel, interru
         }
         chunk.par_iter_mut().enumerate().for_each(|(k, out)| *out = run_tile(level, &tiles, g * group + k));
     }
-    let mut out = vec![0.0; n];
-    for (p, &i) in order.iter().enumerate() {
-        out[i] = sorted[p / TILE][p % TILE];
-    }
-    Ok(out)
+    let flat: Vec<f64> = sorted.into_iter().flatten().collect();
+    Ok(cloud.to_original(&flat))
 }
 
 fn kernel_supported(level: Kernel) -> bool {
@@ -280,9 +272,11 @@ mod tests {
                 [(f * 0.731).sin() * 0.1, (f * 1.37).cos() * 0.1, (f * 0.291).sin() * 0.03]
             })
             .collect();
-        let base = density_exact_with(&pts, [0.02, 0.03, 0.025], Kernel::Baseline, &never).unwrap();
+        let ra = [0.02, 0.03, 0.025];
+        let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
+        let base = density_exact_with(&cloud, ra, Kernel::Baseline, &never).unwrap();
         for level in [Kernel::Avx2, Kernel::Avx512] {
-            let got = density_exact_with(&pts, [0.02, 0.03, 0.025], level, &never).unwrap();
+            let got = density_exact_with(&cloud, ra, level, &never).unwrap();
             for (g, b) in got.iter().zip(&base) {
                 assert!((g - b).abs() <= 1e-13 * b);
             }
@@ -291,7 +285,8 @@ mod tests {
 
     #[test]
     fn interrupt_stops() {
-        let pts = vec![[0.0; 3]; 10_000];
-        assert_eq!(density_exact(&pts, [0.02; 3], &|| true), Err(Error::Interrupted));
+        let pts: Vec<Point> = (0..10_000).map(|i| [i as f64 * 1e-4, 0.0, 0.0]).collect();
+        let cloud = SortedCloud::new(&pts, [50.0; 3]).unwrap();
+        assert_eq!(density_exact(&cloud, [0.02; 3], &|| true), Err(Error::Interrupted));
     }
 }

@@ -1,15 +1,14 @@
 //! Eq. 2: the mean Euclidean distance from each point to its k nearest other points.
 
 use crate::error::{check_finite, invalid, Interrupt, Point, Result};
+use crate::grid::grid_knn;
 use crate::spatial::SortedCloud;
-use kiddo::SquaredEuclidean;
-use std::num::NonZero;
 
 /// Mean distance (caller units) from each point to its `k` nearest other points, the point
 /// itself excluded; `k` is clamped to `N - 1` (a single point gets 0). Output in input order.
 ///
-/// The tree is built once over the Morton-sorted cloud and queried in that order, so the
-/// walk stays in cache whatever order the caller's points come in.
+/// Answered from a cell grid (see [`crate::grid`]), with the k-d tree as the exact fallback;
+/// both walk the cloud in spatial order, whatever order the caller's points come in.
 pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
     if k < 1 {
         return Err(invalid("k", format!("must be >= 1, got {k}")));
@@ -21,14 +20,10 @@ pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Re
         return Ok(vec![0.0; n]);
     }
     let cloud = SortedCloud::new(points, [1.0; 3])?;
-    // k + 1 results: the point itself (or a duplicate of it) comes first at distance 0.
-    let want = NonZero::new(k + 1).ok_or_else(|| invalid("k", "must be >= 1"))?;
-    cloud.map_in_original_order(interrupt, |p| {
-        let found = cloud.tree.nearest_n::<SquaredEuclidean>(&cloud.raw[p], want);
-        // Sorted ascending: drop the first (a zero distance: itself or an identical point).
-        let sum: f64 = found.iter().skip(1).map(|nn| nn.distance.sqrt()).sum();
-        sum / k as f64
-    })
+    // Duplicates are merged into weighted points: the k nearest others of an original are
+    // its own copies (distance 0), then the nearest distinct points, each up to its weight.
+    let sorted = grid_knn(&cloud, k, interrupt)?;
+    Ok(cloud.to_original(&sorted))
 }
 
 #[cfg(test)]
@@ -84,6 +79,20 @@ mod tests {
         assert_eq!(knn_mean_distance(&[[1.0, 2.0, 3.0]], 16, &never).unwrap(), vec![0.0]);
         let two = [[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]];
         assert_eq!(knn_mean_distance(&two, 16, &never).unwrap(), vec![5.0, 5.0]);
+    }
+
+    #[test]
+    fn partial_duplicates_count_each_copy() {
+        let mut pts = cloud(200);
+        pts.extend_from_slice(&pts.clone()[..50]);
+        pts.push(pts[3]);
+        for k in [1, 2, 5, 16] {
+            let got = knn_mean_distance(&pts, k, &never).unwrap();
+            let want = brute(&pts, k);
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-12 * w.abs().max(1e-300), "k={k}: {g} vs {w}");
+            }
+        }
     }
 
     #[test]

@@ -6,7 +6,7 @@
 //! - [`density`] and [`exact`]: the subtractive-clustering density (Eq. 5);
 //! - [`subtractive`]: the clustering loop (Eqs. 6-7);
 //! - [`voxel`]: voxel-grid down-sampling;
-//! - [`spatial`]: the Morton ordering and k-d tree they share.
+//! - [`spatial`] and [`grid`]: the Morton ordering, k-d tree and cell grid they share.
 //!
 //! Every entry point takes an [`Interrupt`] check, called on the calling thread between
 //! chunks of work, and returns [`Result`].
@@ -14,6 +14,7 @@
 pub mod density;
 pub mod error;
 pub mod exact;
+pub mod grid;
 pub mod knn;
 pub mod outliers;
 pub mod spatial;

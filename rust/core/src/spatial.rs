@@ -7,6 +7,7 @@
 use crate::error::{Interrupt, Point, Result, Error};
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
+use nalgebra::{Rotation3, Vector3};
 use rayon::prelude::*;
 
 /// Bucket size of the trees (kiddo's default).
@@ -35,6 +36,13 @@ fn spread_bits(v: u64) -> u64 {
 /// The permutation that sorts `points` along a Morton curve: `order[p]` is the index of the
 /// point at sorted position `p`. Ties (equal keys) keep index order, so it is deterministic.
 pub fn morton_order(points: &[Point]) -> Vec<usize> {
+    let mut keyed: Vec<(u64, usize)> = morton_keys(points).into_iter().enumerate().map(|(i, k)| (k, i)).collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+/// The Morton (Z-order) key of each point, 21 bits per axis over the cloud's bounding cube.
+pub fn morton_keys(points: &[Point]) -> Vec<u64> {
     if points.is_empty() {
         return Vec::new();
     }
@@ -48,29 +56,38 @@ pub fn morton_order(points: &[Point]) -> Vec<usize> {
     }
     let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
     let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
-    let mut keyed: Vec<(u64, usize)> = points
+    points
         .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
+        .map(|p| {
             let mut key = 0u64;
             for a in 0..3 {
                 let q = ((p[a] - lo[a]) * scale) as u64; // in 0 ..= 2^21 - 1
                 key |= spread_bits(q) << a;
             }
-            (key, i)
+            key
         })
-        .collect();
-    keyed.par_sort_unstable();
-    keyed.into_iter().map(|(_, i)| i).collect()
+        .collect()
 }
 
-/// Points in Morton order, optionally scaled per axis, with a k-d tree over them.
+/// A cloud prepared for queries: duplicate points merged into one weighted point, the
+/// distinct points sorted along a Morton curve and scaled per axis, with a k-d tree.
+///
+/// Merging duplicates keeps degenerate input fast (200k copies of one point are one tree
+/// point of weight 200k, not a tree whose every query visits every leaf) without changing
+/// any result: duplicates have the same neighbours, the same density and the same fate in
+/// the clustering loop.
 pub struct SortedCloud {
-    /// `order[p]`: original index of the point at sorted position `p`.
+    /// `order[p]`: lowest original index among the points merged into sorted position `p`.
     pub order: Vec<usize>,
-    /// The points in sorted order, in the caller's units.
+    /// `slot[i]`: the sorted position holding original point `i`.
+    pub slot: Vec<usize>,
+    /// How many original points each sorted position stands for.
+    pub weight: Vec<f64>,
+    /// The distinct points in sorted order, in the caller's units.
     pub raw: Vec<Point>,
-    /// The points in sorted order, each axis multiplied by `scale[a]` (the tree's space).
+    /// The same points in the tree's space: centred on the bounding box, each axis
+    /// multiplied by `scale[a]`, then
+    /// turned by the fixed rotation [`tree_rotation`] (distances are unchanged by it).
     pub scaled: Vec<Point>,
     /// The per-axis factor from caller units to tree units.
     pub scale: [f64; 3],
@@ -79,7 +96,7 @@ pub struct SortedCloud {
 }
 
 impl SortedCloud {
-    /// Sorts `points` and builds the tree over `points * scale` (per axis).
+    /// Merges duplicates, sorts, and builds the tree over `points * scale` (per axis).
     pub fn new(points: &[Point], scale: [f64; 3]) -> Result<Self> {
         if points.len() > MAX_POINTS {
             return Err(Error::InvalidArgument {
@@ -87,15 +104,46 @@ impl SortedCloud {
                 message: format!("at most {MAX_POINTS} points are supported, got {}", points.len()),
             });
         }
-        let order = morton_order(points);
+        // Morton order; equal coordinates are then adjacent once sorted by their bits too.
+        let mut keyed: Vec<(u64, [u64; 3], usize)> = morton_keys(points)
+            .into_iter()
+            .enumerate()
+            .map(|(i, k)| (k, points[i].map(|v| (v + 0.0).to_bits()), i))
+            .collect();
+        keyed.par_sort_unstable();
+        let mut order = Vec::with_capacity(points.len());
+        let mut weight: Vec<f64> = Vec::with_capacity(points.len());
+        let mut slot = vec![0usize; points.len()];
+        let mut previous: Option<(u64, [u64; 3])> = None;
+        for &(key, bits, i) in &keyed {
+            if previous == Some((key, bits)) {
+                if let Some(w) = weight.last_mut() {
+                    *w += 1.0;
+                }
+            } else {
+                order.push(i);
+                weight.push(1.0);
+                previous = Some((key, bits));
+            }
+            slot[i] = order.len() - 1;
+        }
         let raw: Vec<Point> = order.iter().map(|&i| points[i]).collect();
-        let scaled: Vec<Point> =
-            raw.iter().map(|p| [p[0] * scale[0], p[1] * scale[1], p[2] * scale[2]]).collect();
+        let turn = tree_rotation();
+        // Centred first, so that far-off coordinates (1e6 m) keep their digits in tree units.
+        let mid = midpoint(&raw);
+        let scaled: Vec<Point> = raw
+            .par_iter()
+            .map(|p| {
+                let v = turn
+                    * Vector3::new((p[0] - mid[0]) * scale[0], (p[1] - mid[1]) * scale[1], (p[2] - mid[2]) * scale[2]);
+                [v.x, v.y, v.z]
+            })
+            .collect();
         let tree = Tree::new_from_slice(&scaled);
-        Ok(SortedCloud { order, raw, scaled, scale, tree })
+        Ok(SortedCloud { order, slot, weight, raw, scaled, scale, tree })
     }
 
-    /// Number of points.
+    /// Number of distinct points.
     pub fn len(&self) -> usize {
         self.raw.len()
     }
@@ -106,12 +154,17 @@ impl SortedCloud {
     }
 
     /// Sorted positions of the points within `radius` (tree units, inclusive) of `query`
-    /// (tree units), in no particular but deterministic order.
+    /// (tree units, e.g. `self.scaled[p]`), in no particular but deterministic order.
     pub fn within(&self, query: &Point, radius: f64) -> impl Iterator<Item = usize> {
         self.tree
             .within_unsorted::<SquaredEuclidean>(query, radius * radius)
             .into_iter()
             .map(|nn| nn.item as usize)
+    }
+
+    /// Spreads per-sorted-position values to the original points.
+    pub fn to_original<T: Copy>(&self, sorted: &[T]) -> Vec<T> {
+        self.slot.iter().map(|&p| sorted[p]).collect()
     }
 
     /// Runs `f` for every sorted position in parallel, in chunks with an interrupt check
@@ -121,8 +174,7 @@ impl SortedCloud {
         T: Send + Copy + Default,
         F: Fn(usize) -> T + Sync,
     {
-        let n = self.len();
-        let mut sorted = vec![T::default(); n];
+        let mut sorted = vec![T::default(); self.len()];
         for (c, chunk) in sorted.chunks_mut(CHUNK).enumerate() {
             if interrupt() {
                 return Err(Error::Interrupted);
@@ -130,12 +182,32 @@ impl SortedCloud {
             let start = c * CHUNK;
             chunk.par_iter_mut().enumerate().for_each(|(i, out)| *out = f(start + i));
         }
-        let mut out = vec![T::default(); n];
-        for (p, &i) in self.order.iter().enumerate() {
-            out[i] = sorted[p];
-        }
-        Ok(out)
+        Ok(self.to_original(&sorted))
     }
+}
+
+/// The midpoint of the bounding box of `points` (the origin for none).
+pub fn midpoint(points: &[Point]) -> Point {
+    if points.is_empty() {
+        return [0.0; 3];
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]))
+}
+
+/// The fixed rotation applied to tree coordinates. kiddo splits on the axes in turn, so a
+/// cloud with a constant coordinate (points on a plane z = c, on a line, a wall) would make
+/// every third split useless and queries slow; turned by a generic rotation, every axis
+/// varies. Euclidean distances do not change.
+pub fn tree_rotation() -> Rotation3<f64> {
+    Rotation3::from_euler_angles(0.6154, 0.9553, 0.3927)
 }
 
 /// The squared distance between `a` and `b` with each axis divided by `radius[a]`:
@@ -184,11 +256,23 @@ mod tests {
     }
 
     #[test]
+    fn duplicates_merge_into_weighted_points() {
+        let pts = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        assert_eq!(cloud.len(), 2);
+        let mut reps: Vec<(usize, f64)> = cloud.order.iter().copied().zip(cloud.weight.iter().copied()).collect();
+        reps.sort_by_key(|r| r.0);
+        assert_eq!(reps, vec![(0, 3.0), (1, 2.0)]);
+        assert_eq!(cloud.slot[0], cloud.slot[2]);
+        assert_eq!(cloud.slot[1], cloud.slot[4]);
+    }
+
+    #[test]
     fn within_is_inclusive_and_maps_back() {
         let pts: Vec<Point> = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.5, 0.5, 0.0]];
         let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
         let mut found: Vec<usize> =
-            cloud.within(&[0.0, 0.0, 0.0], 1.0).map(|p| cloud.order[p]).collect();
+            cloud.within(&cloud.scaled[cloud.slot[0]], 1.0).map(|p| cloud.order[p]).collect();
         found.sort_unstable();
         assert_eq!(found, vec![0, 1, 3]);
     }

@@ -6,9 +6,8 @@
 //! (a k-d tree radius query: points whose term is below 1e-12 D_cl are left alone, as the
 //! contract allows).
 
-use crate::density::{truncated_density, EXACT_CUTOFF};
+use crate::density::cloud_density;
 use crate::error::{check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result};
-use crate::exact::density_exact;
 use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
 use std::collections::HashMap;
 
@@ -161,10 +160,8 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
     let ra = params.ra;
     let rb = params.rb;
     let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
-    let density = match params.cutoff {
-        Some(c) if c < EXACT_CUTOFF => truncated_density(&cloud, ra, c, interrupt)?,
-        _ => density_exact(points, ra, interrupt)?,
-    };
+    let density = cloud_density(&cloud, ra, params.cutoff, interrupt)?;
+    // Duplicates share one sorted position (see SortedCloud): same density, same fate.
     let sorted_density: Vec<f64> = cloud.order.iter().map(|&i| density[i]).collect();
     let mut heap = MaxTree::new(sorted_density, cloud.order.clone());
 
@@ -211,8 +208,8 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
 
     // Labels: nearest centre in the rb-normalised metric, within distance 1.
     let label_gather = widest * (1.0 + 1e-9);
-    let mut best = vec![f64::INFINITY; n];
-    let mut sorted_labels = vec![-1i64; n];
+    let mut best = vec![f64::INFINITY; cloud.len()];
+    let mut sorted_labels = vec![-1i64; cloud.len()];
     for (k, &c) in centres.iter().enumerate() {
         let pc = cloud.raw[c];
         for q in cloud.within(&cloud.scaled[c], label_gather) {
@@ -223,10 +220,7 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
             }
         }
     }
-    let mut labels = vec![-1i64; n];
-    for (p, &i) in cloud.order.iter().enumerate() {
-        labels[i] = sorted_labels[p];
-    }
+    let labels = cloud.to_original(&sorted_labels);
     Ok(Clusters { center_indices: centres.iter().map(|&c| cloud.order[c]).collect(), potentials, labels })
 }
 
@@ -328,6 +322,18 @@ mod tests {
                     assert!((g - w).abs() <= 1e-9 * w);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn duplicates_behave_like_the_literal_loop() {
+        let mut pts = blobs(300, 7);
+        pts.extend_from_slice(&pts.clone()[..120]);
+        for params in [Params::paper(0.15), Params { cutoff: None, ..Params::paper(0.1) }] {
+            let got = subtractive_clustering(&pts, &params, &never).unwrap();
+            let want = brute(&pts, &params);
+            assert_eq!(got.center_indices, want.center_indices);
+            assert_eq!(got.labels, want.labels);
         }
     }
 
