@@ -108,3 +108,33 @@ def test_wrong_type() -> None:
         evaluate("abc", GT, RADII)
     with pytest.raises(TypeError, match="tolerance"):
         evaluate(GT, GT, RADII, tolerance="x")  # type: ignore[arg-type]
+
+
+def test_report_tables_and_cli_verbs(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """run_report counts like evaluate(); the evaluate / report / scene verbs run end to end."""
+    from fruitcluster.cli import main
+    from fruitcluster.report import run_report
+    from fruitcluster.scenes import make_scene
+
+    s = make_scene(seed=105, resolution=0.6)
+    rep = run_report([s], methods=("refined", "paper"))
+    import fruitcluster as fc
+
+    direct = fc.evaluate(fc.detect(s.xyz, s.rgb).centers, s.gt_centers, s.gt_radii)
+    row = rep.results["refined"].rows[0]
+    assert (row.tp, row.fp, row.fn) == (direct.tp, direct.fp, direct.fn)
+    assert row.fruits == len(s.gt_centers) == row.occluded_lt50 + row.occluded_gt50
+    t1 = rep.table1("refined")
+    assert "Occlusion area >50%" in t1 and "| Total |" in t1
+    assert rep.results["paper"].total.fp > rep.results["refined"].total.fp
+
+    ply = tmp_path / "plant.ply"
+    assert main(["scene", "--seed", "105", "--resolution", "0.6", "--out", str(ply)]) == 0
+    assert ply.exists() and (tmp_path / "plant.gt.json").exists()
+    capsys.readouterr()
+    assert main(["evaluate", str(ply)]) == 0
+    out = capsys.readouterr().out
+    assert f"TP {direct.tp}, FP {direct.fp}, FN {direct.fn}" in out
+    assert main(["report", str(ply), "--skip", "ransac"]) == 0
+    out = capsys.readouterr().out
+    assert "Table 1 (refined)" in out and "Table 1 (paper)" in out
