@@ -1072,6 +1072,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     sizes = sorted({n for c in cases for n in c.sizes})
     json_path = args.out / f"results-{mode}.json"
     last: dict[tuple[str, str], tuple[int, float]] = {}   # (kernel, impl) -> (n, median)
+    last2: dict[tuple[str, str], tuple[int, float]] = {}  # the size before that
     for n in sizes:
         t0 = time.perf_counter()
         scene = make_scene(n, source=args.scene, cache_dir=args.out)
@@ -1098,11 +1099,19 @@ def main(argv: Optional[list[str]] = None) -> int:
                     continue
                 prev = last.get((case.kernel, im.name))
                 if prev:
-                    pred = prev[1] * (n / prev[0]) ** case.exponent
+                    # growth exponent: the case's, or this impl's own measured one between
+                    # its last two sizes (clamped to [1, 3]) once it has two
+                    p = case.exponent
+                    prev2 = last2.get((case.kernel, im.name))
+                    if prev2 and prev2[1] > 0.05 and prev[0] > prev2[0]:
+                        p = min(3.0, max(1.0, math.log(prev[1] / prev2[1])
+                                         / math.log(prev[0] / prev2[0])))
+                    pred = prev[1] * (n / prev[0]) ** p
                     if pred > args.cutoff_s:
                         skipped[im.name] = (f"predicted {pred:.0f} s per run > cut-off "
                                             f"{args.cutoff_s:.0f} s (from {fmt_t(prev[1])} "
-                                            f"at N={prev[0]:.0e}, ~N^{case.exponent:g})")
+                                            f"at N={prev[0]:.0e}, ~N^{p:.2g})")
+                        last2[(case.kernel, im.name)] = prev
                         last[(case.kernel, im.name)] = (n, pred)   # stays skipped above
                         continue
                 run.append(im)
@@ -1122,6 +1131,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                 continue
             cell["loadavg"] = os.getloadavg()
             for name, d in cell["impls"].items():
+                if (case.kernel, name) in last:
+                    last2[(case.kernel, name)] = last[(case.kernel, name)]
                 last[(case.kernel, name)] = (n, d["median_s"])
             if case.kernel == "density_exact":
                 for name, d in cell["impls"].items():
