@@ -576,11 +576,11 @@ def make_scene(seed: int = 0, n_plants: int = 1, *, frame: str = "map", voxel_si
         at a depth edge becomes a flying pixel. registration_sd: per-view shift sigma.
     progress: show a tqdm bar over plants.
 
-    Size (measured): about 9e4 points per plant at the defaults (~3 s per plant); about 7e5
-    points per plant at ``resolution=2, voxel_size=0.0015``, so ``n_plants=15`` with those
-    settings gives ~1e7 points (~15 s per plant on a loaded 2-core machine; peak memory about
-    1.4 GB, independent of the row length since plants are scanned one window at a time).
-    ``resolution=0.5`` gives ~3e4 points per plant.
+    Size (measured on a loaded 2-core machine): about 9e4 points per plant at the defaults
+    (~3 s per plant; ``n_plants=10`` gives 8.6e5 points in 39 s); ``resolution=0.5`` gives
+    ~4e4 points per plant; ``n_plants=15, resolution=2, voxel_size=0.0015`` gives 1.01e7 points
+    in 350 s with a peak memory of 4.5 GB (the scan itself is done one plant window at a time;
+    the peak is the fused output and its final voxel merge).
     """
     if frame not in ("map", "camera"):
         raise ValueError(f"frame must be 'map' or 'camera', got {frame!r}")
