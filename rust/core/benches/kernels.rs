@@ -147,7 +147,7 @@ fn fma_probe() {
 }
 
 // ------------------------------------------------------------------------------ kernels
-use fruitcluster_core::{density, knn_mean_distance, never, remove_outliers, subtractive_clustering, voxel_downsample, Params, Point};
+use fruitcluster_core::{density, knn_mean_distance, never, remove_outliers, subtractive_clustering, voxel_downsample, Params, Point, Precision};
 
 /// xorshift64*: a small deterministic generator so the bench needs no dependency.
 struct Rng(u64);
@@ -264,7 +264,7 @@ fn kernels() {
     println!("threads: {}, exact kernel: {:?}", rayon::current_num_threads(), fruitcluster_core::exact::kernel());
     for n in [2_000usize, 5_000, 20_000] {
         let pts = plant_row(n, 1);
-        let (t, r) = time_it(5, budget, || density(&pts, ra, None, &never).unwrap());
+        let (t, r) = time_it(5, budget, || density(&pts, ra, None, Precision::Double, &never).unwrap());
         let pairs = (n * n) as f64 / t;
         report("density_exact_f64", n, t, r, &format!("{pairs:.3e} pairs/s"));
     }
@@ -275,7 +275,7 @@ fn kernels() {
         report("knn_mean_distance_k16", n, t, r, "");
         let (t, r) = time_it(5, budget, || remove_outliers(&pts, 16, 0.6, true, &never).unwrap());
         report("remove_outliers_k16", n, t, r, "");
-        let (t, r) = time_it(5, budget, || density(&pts, ra, Some(1.0), &never).unwrap());
+        let (t, r) = time_it(5, budget, || density(&pts, ra, Some(1.0), Precision::Double, &never).unwrap());
         report("density_truncated", n, t, r, "");
         let params = Params::paper(0.15);
         let (t, r) = time_it(5, budget, || subtractive_clustering(&pts, &params, &never).unwrap());

@@ -6,7 +6,7 @@
 //! k-d tree radius query; `None` sums over all points (see [`crate::exact`]).
 
 use crate::error::{check_finite, check_positive, check_radii, Interrupt, Point, Result};
-use crate::exact::density_exact;
+use crate::exact::{density_exact, Precision};
 use crate::grid::grid_density;
 use crate::spatial::{normalised_sq, SortedCloud};
 
@@ -14,26 +14,39 @@ use crate::spatial::{normalised_sq, SortedCloud};
 /// (exp(-4 c^2) with 4 c^2 > 746), so a truncated sum equals the exact one.
 pub const EXACT_CUTOFF: f64 = 13.66;
 
-/// Validates `ra` and `cutoff` and computes Eq. 5, truncated or exact.
-pub fn density(points: &[Point], ra: [f64; 3], cutoff: Option<f64>, interrupt: Interrupt) -> Result<Vec<f64>> {
+/// Validates `ra` and `cutoff` and computes Eq. 5, truncated or exact. `precision` picks the
+/// exact kernel's arithmetic (the truncated sum is always f64).
+pub fn density(
+    points: &[Point],
+    ra: [f64; 3],
+    cutoff: Option<f64>,
+    precision: Precision,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
     check_radii(ra, "ra")?;
     check_finite(points, "xyz")?;
     if let Some(c) = cutoff {
         check_positive(c, "cutoff")?;
     }
     let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
-    cloud_density(&cloud, ra, cutoff, interrupt)
+    cloud_density(&cloud, ra, cutoff, precision, interrupt)
 }
 
 /// Eq. 5 on a prepared cloud (tree in ra-normalised units), truncated or exact; the
 /// result is in the caller's order.
-pub fn cloud_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: Option<f64>, interrupt: Interrupt) -> Result<Vec<f64>> {
+pub fn cloud_density(
+    cloud: &SortedCloud,
+    ra: [f64; 3],
+    cutoff: Option<f64>,
+    precision: Precision,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
     match cutoff {
         Some(c) if c < EXACT_CUTOFF => match grid_density(cloud, ra, c, interrupt) {
             Some(sorted) => Ok(cloud.to_original(&sorted?)),
             None => truncated_density(cloud, ra, c, interrupt),
         },
-        _ => density_exact(cloud, ra, interrupt),
+        _ => density_exact(cloud, ra, precision, interrupt),
     }
 }
 
@@ -100,7 +113,7 @@ mod tests {
     fn truncated_matches_brute_force() {
         let pts = blobs(700);
         for (ra, c) in [([0.02; 3], 1.0), ([0.02, 0.03, 0.015], 2.5), ([0.05; 3], 0.5)] {
-            close(&density(&pts, ra, Some(c), &never).unwrap(), &brute(&pts, ra, Some(c)), 1e-12);
+            close(&density(&pts, ra, Some(c), Precision::Double, &never).unwrap(), &brute(&pts, ra, Some(c)), 1e-12);
         }
     }
 
@@ -108,7 +121,7 @@ mod tests {
     fn exact_matches_brute_force() {
         let pts = blobs(333);
         for ra in [[0.02; 3], [0.02, 0.03, 0.015], [0.5; 3]] {
-            close(&density(&pts, ra, None, &never).unwrap(), &brute(&pts, ra, None), 1e-12);
+            close(&density(&pts, ra, None, Precision::Double, &never).unwrap(), &brute(&pts, ra, None), 1e-12);
         }
     }
 
@@ -126,21 +139,21 @@ mod tests {
     fn boundary_is_inclusive() {
         // Points exactly one ra apart along x: included with cutoff = 1.
         let pts = [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]];
-        let d = density(&pts, [0.5; 3], Some(1.0), &never).unwrap();
+        let d = density(&pts, [0.5; 3], Some(1.0), Precision::Double, &never).unwrap();
         assert_eq!(d, vec![1.0 + (-4.0f64).exp(); 2]);
     }
 
     #[test]
     fn self_counts_once() {
-        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], Some(1.0), &never).unwrap(), vec![1.0]);
-        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], None, &never).unwrap(), vec![1.0]);
+        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], Some(1.0), Precision::Double, &never).unwrap(), vec![1.0]);
+        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], None, Precision::Double, &never).unwrap(), vec![1.0]);
     }
 
     #[test]
     fn rejects_bad_radii_and_cutoff() {
         let pts = blobs(10);
-        assert!(density(&pts, [0.0, 1.0, 1.0], None, &never).is_err());
-        assert!(density(&pts, [0.02; 3], Some(-1.0), &never).is_err());
-        assert!(density(&pts, [0.02; 3], Some(f64::NAN), &never).is_err());
+        assert!(density(&pts, [0.0, 1.0, 1.0], None, Precision::Double, &never).is_err());
+        assert!(density(&pts, [0.02; 3], Some(-1.0), Precision::Double, &never).is_err());
+        assert!(density(&pts, [0.02; 3], Some(f64::NAN), Precision::Double, &never).is_err());
     }
 }

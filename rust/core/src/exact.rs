@@ -14,6 +14,10 @@ use rayon::prelude::*;
 
 /// Points per tile.
 pub const TILE: usize = 64;
+/// Rows the f64 kernel keeps in registers at once (two AVX-512 vectors).
+const ROWS: usize = 16;
+/// Rows the f32 kernel keeps in registers at once (two AVX-512 vectors).
+const ROWS32: usize = 32;
 /// Tile pairs farther apart than this squared distance (half-ra units) add exactly 0.
 const SKIP_SQ: f64 = 746.0;
 /// Coordinate of padding points: far from everything, with a finite square.
@@ -146,14 +150,25 @@ fn tile_sums<const FMA: bool>(tiles: &Tiles, t: usize) -> [f64; TILE] {
         let wj = tiles.weights(jt);
         // For each point j of the far tile, one element-wise pass over the 64 rows: the
         // compiler vectorises it over i, and each row's sum runs over j in a fixed order.
-        for j in 0..TILE {
-            let (qx, qy, qz, w) = (xj[j], yj[j], zj[j], wj[j]);
-            for ii in 0..TILE {
-                let dx = xi[ii] - qx;
-                let dy = yi[ii] - qy;
-                let dz = zi[ii] - qz;
-                let e = madd::<FMA>(dz, dz, madd::<FMA>(dy, dy, dx * dx));
-                acc[ii] = madd::<FMA>(w, exp_neg::<FMA>(-e), acc[ii]);
+        // Rows in blocks of ROWS (two AVX-512 vectors) so that the block's coordinates and
+        // sums stay in registers while the far tile's points stream past.
+        for ic in (0..TILE).step_by(ROWS) {
+            let mut a = [0.0f64; ROWS];
+            let px: [f64; ROWS] = std::array::from_fn(|l| xi[ic + l]);
+            let py: [f64; ROWS] = std::array::from_fn(|l| yi[ic + l]);
+            let pz: [f64; ROWS] = std::array::from_fn(|l| zi[ic + l]);
+            for j in 0..TILE {
+                let (qx, qy, qz, w) = (xj[j], yj[j], zj[j], wj[j]);
+                for l in 0..ROWS {
+                    let dx = px[l] - qx;
+                    let dy = py[l] - qy;
+                    let dz = pz[l] - qz;
+                    let e = madd::<FMA>(dz, dz, madd::<FMA>(dy, dy, dx * dx));
+                    a[l] = madd::<FMA>(w, exp_neg::<FMA>(-e), a[l]);
+                }
+            }
+            for l in 0..ROWS {
+                acc[ic + l] += a[l];
             }
         }
     }
@@ -170,6 +185,142 @@ fn tile_sums_avx512(tiles: &Tiles, t: usize) -> [f64; TILE] {
 #[target_feature(enable = "avx2,fma")]
 fn tile_sums_avx2(tiles: &Tiles, t: usize) -> [f64; TILE] {
     tile_sums::<true>(tiles, t)
+}
+
+/// The arithmetic of the exact kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    /// f64 throughout: within 1e-13 relative of the formula.
+    Double,
+    /// f32 pair terms, summed in f32 over one tile (64 terms) and then in f64: within about
+    /// 1e-5 relative; allowed by the contract for float32 input.
+    Single,
+}
+
+#[inline(always)]
+fn madd32<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// exp(x) for x <= 0 in f32, to about 2 ulp; arguments below -87 give about 1.6e-38.
+#[inline(always)]
+pub(crate) fn exp_neg32<const FMA: bool>(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const SHIFT: f32 = 12_582_912.0; // 1.5 * 2^23
+    const LN2_HI: f32 = 0.693_359_375;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = if x < -87.0 { -87.0 } else { x };
+    let t = madd32::<FMA>(x, LOG2E, SHIFT);
+    let n = t - SHIFT;
+    let r = madd32::<FMA>(-n, LN2_LO, madd32::<FMA>(-n, LN2_HI, x));
+    // Taylor series to degree 7 on |r| <= ln2 / 2: truncation below 6e-9 relative.
+    let mut p = 1.0 / 5040.0;
+    p = madd32::<FMA>(p, r, 1.0 / 720.0);
+    p = madd32::<FMA>(p, r, 1.0 / 120.0);
+    p = madd32::<FMA>(p, r, 1.0 / 24.0);
+    p = madd32::<FMA>(p, r, 1.0 / 6.0);
+    p = madd32::<FMA>(p, r, 0.5);
+    p = madd32::<FMA>(p, r, 1.0);
+    p = madd32::<FMA>(p, r, 1.0);
+    let n_int = (t.to_bits() as i32).wrapping_sub(SHIFT.to_bits() as i32); // in -126 ..= 0
+    let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
+    p * scale
+}
+
+/// Coordinate of f32 padding points (finite square).
+const PAD32: f32 = 1e18;
+
+/// The tiles again in f32, each relative to its own centre so that f32 keeps the digits
+/// that matter (differences of nearby points), whatever the cloud's extent or offset.
+struct Tiles32 {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    w: Vec<f32>,
+    centre: Vec<[f64; 3]>,
+}
+
+impl Tiles32 {
+    fn new(t: &Tiles) -> Tiles32 {
+        let n = t.x.len();
+        let centre: Vec<[f64; 3]> =
+            (0..t.ntiles()).map(|k| std::array::from_fn(|a| 0.5 * (t.lo[k][a] + t.hi[k][a]))).collect();
+        let local = |v: &[f64], a: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| if t.w[i] > 0.0 { (v[i] - centre[i / TILE][a]) as f32 } else { PAD32 })
+                .collect()
+        };
+        Tiles32 {
+            x: local(&t.x, 0),
+            y: local(&t.y, 1),
+            z: local(&t.z, 2),
+            w: t.w.iter().map(|&w| w as f32).collect(),
+            centre,
+        }
+    }
+
+    fn tile(v: &[f32], t: usize) -> &[f32; TILE] {
+        v[t * TILE..(t + 1) * TILE].try_into().unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
+    }
+}
+
+#[inline(always)]
+fn tile_sums32<const FMA: bool>(tiles: &Tiles, t32: &Tiles32, t: usize) -> [f64; TILE] {
+    let mut acc = [0.0f64; TILE];
+    let (xi, yi, zi) = (Tiles32::tile(&t32.x, t), Tiles32::tile(&t32.y, t), Tiles32::tile(&t32.z, t));
+    let mut xs = [0.0f32; TILE];
+    let mut ys = [0.0f32; TILE];
+    let mut zs = [0.0f32; TILE];
+    for jt in 0..tiles.ntiles() {
+        if tiles.gap_sq(t, jt) > SKIP_SQ {
+            continue;
+        }
+        // Tile jt's points relative to tile t's centre (one rounding each).
+        let o: [f64; 3] = std::array::from_fn(|a| t32.centre[jt][a] - t32.centre[t][a]);
+        let (xj, yj, zj) = (Tiles32::tile(&t32.x, jt), Tiles32::tile(&t32.y, jt), Tiles32::tile(&t32.z, jt));
+        for j in 0..TILE {
+            xs[j] = (xj[j] as f64 + o[0]) as f32;
+            ys[j] = (yj[j] as f64 + o[1]) as f32;
+            zs[j] = (zj[j] as f64 + o[2]) as f32;
+        }
+        let wj = Tiles32::tile(&t32.w, jt);
+        for ic in (0..TILE).step_by(ROWS32) {
+            let mut part = [0.0f32; ROWS32];
+            let px: [f32; ROWS32] = std::array::from_fn(|l| xi[ic + l]);
+            let py: [f32; ROWS32] = std::array::from_fn(|l| yi[ic + l]);
+            let pz: [f32; ROWS32] = std::array::from_fn(|l| zi[ic + l]);
+            for j in 0..TILE {
+                let (qx, qy, qz, w) = (xs[j], ys[j], zs[j], wj[j]);
+                for l in 0..ROWS32 {
+                    let dx = px[l] - qx;
+                    let dy = py[l] - qy;
+                    let dz = pz[l] - qz;
+                    let e = madd32::<FMA>(dz, dz, madd32::<FMA>(dy, dy, dx * dx));
+                    part[l] = madd32::<FMA>(w, exp_neg32::<FMA>(-e), part[l]);
+                }
+            }
+            for l in 0..ROWS32 {
+                acc[ic + l] += part[l] as f64;
+            }
+        }
+    }
+    acc
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+fn tile_sums32_avx512(tiles: &Tiles, t32: &Tiles32, t: usize) -> [f64; TILE] {
+    tile_sums32::<true>(tiles, t32, t)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tile_sums32_avx2(tiles: &Tiles, t32: &Tiles32, t: usize) -> [f64; TILE] {
+    tile_sums32::<true>(tiles, t32, t)
 }
 
 /// Which compiled kernel this CPU runs.
@@ -197,7 +348,18 @@ pub fn kernel() -> Kernel {
     Kernel::Baseline
 }
 
-fn run_tile(level: Kernel, tiles: &Tiles, t: usize) -> [f64; TILE] {
+fn run_tile(level: Kernel, tiles: &Tiles, t32: Option<&Tiles32>, t: usize) -> [f64; TILE] {
+    if let Some(t32) = t32 {
+        return match level {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
+            Kernel::Avx512 => unsafe { tile_sums32_avx512(tiles, t32, t) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
+            Kernel::Avx2 => unsafe { tile_sums32_avx2(tiles, t32, t) },
+            _ => tile_sums32::<false>(tiles, t32, t),
+        };
+    }
     match level {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
@@ -211,18 +373,25 @@ fn run_tile(level: Kernel, tiles: &Tiles, t: usize) -> [f64; TILE] {
 
 /// Eq. 5 over all pairs of a prepared cloud, with the kernel chosen for this CPU; the
 /// result is in the caller's order.
-pub fn density_exact(cloud: &SortedCloud, ra: [f64; 3], interrupt: Interrupt) -> Result<Vec<f64>> {
-    density_exact_with(cloud, ra, kernel(), interrupt)
+pub fn density_exact(cloud: &SortedCloud, ra: [f64; 3], precision: Precision, interrupt: Interrupt) -> Result<Vec<f64>> {
+    density_exact_with(cloud, ra, kernel(), precision, interrupt)
 }
 
 /// Eq. 5 over all pairs with a given kernel (`Kernel::Baseline` always works; a wider one
 /// must be supported by the CPU, else it falls back to the baseline).
-pub fn density_exact_with(cloud: &SortedCloud, ra: [f64; 3], level: Kernel, interrupt: Interrupt) -> Result<Vec<f64>> {
+pub fn density_exact_with(
+    cloud: &SortedCloud,
+    ra: [f64; 3],
+    level: Kernel,
+    precision: Precision,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
     if cloud.is_empty() {
         return Ok(Vec::new());
     }
     let level = if level == Kernel::Baseline || kernel_supported(level) { level } else { Kernel::Baseline };
     let tiles = Tiles::new(&cloud.raw, &cloud.weight, ra);
+    let t32 = (precision == Precision::Single).then(|| Tiles32::new(&tiles));
     let ntiles = tiles.ntiles();
     let group = (4 * rayon::current_num_threads()).max(8);
     let mut sorted = vec![[0.0f64; TILE]; ntiles];
@@ -230,7 +399,7 @@ pub fn density_exact_with(cloud: &SortedCloud, ra: [f64; 3], level: Kernel, inte
         if interrupt() {
             return Err(Error::Interrupted);
         }
-        chunk.par_iter_mut().enumerate().for_each(|(k, out)| *out = run_tile(level, &tiles, g * group + k));
+        chunk.par_iter_mut().enumerate().for_each(|(k, out)| *out = run_tile(level, &tiles, t32.as_ref(), g * group + k));
     }
     let flat: Vec<f64> = sorted.into_iter().flatten().collect();
     Ok(cloud.to_original(&flat))
@@ -261,6 +430,14 @@ mod tests {
             x -= 0.0137;
         }
         assert!(exp_neg::<false>(-1e300) < 1e-307);
+        let mut y: f32 = 0.0;
+        while y > -86.0 {
+            let want = (y as f64).exp();
+            for got in [exp_neg32::<false>(y), exp_neg32::<true>(y)] {
+                assert!((got as f64 - want).abs() <= 4e-7 * want, "exp32({y}) = {got}, want {want}");
+            }
+            y -= 0.0137;
+        }
         assert_eq!(exp_neg::<false>(0.0), 1.0);
     }
 
@@ -274,11 +451,15 @@ mod tests {
             .collect();
         let ra = [0.02, 0.03, 0.025];
         let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
-        let base = density_exact_with(&cloud, ra, Kernel::Baseline, &never).unwrap();
-        for level in [Kernel::Avx2, Kernel::Avx512] {
-            let got = density_exact_with(&cloud, ra, level, &never).unwrap();
+        let base = density_exact_with(&cloud, ra, Kernel::Baseline, Precision::Double, &never).unwrap();
+        for level in [Kernel::Baseline, Kernel::Avx2, Kernel::Avx512] {
+            let got = density_exact_with(&cloud, ra, level, Precision::Double, &never).unwrap();
             for (g, b) in got.iter().zip(&base) {
                 assert!((g - b).abs() <= 1e-13 * b);
+            }
+            let single = density_exact_with(&cloud, ra, level, Precision::Single, &never).unwrap();
+            for (g, b) in single.iter().zip(&base) {
+                assert!((g - b).abs() <= 2e-5 * b, "{level:?}: {g} vs {b}");
             }
         }
     }
@@ -287,6 +468,6 @@ mod tests {
     fn interrupt_stops() {
         let pts: Vec<Point> = (0..10_000).map(|i| [i as f64 * 1e-4, 0.0, 0.0]).collect();
         let cloud = SortedCloud::new(&pts, [50.0; 3]).unwrap();
-        assert_eq!(density_exact(&cloud, [0.02; 3], &|| true), Err(Error::Interrupted));
+        assert_eq!(density_exact(&cloud, [0.02; 3], Precision::Double, &|| true), Err(Error::Interrupted));
     }
 }

@@ -23,7 +23,7 @@ pub mod voxel;
 
 pub use density::density;
 pub use error::{never, Error, Interrupt, Point, Result};
-pub use exact::{density_exact, Kernel};
+pub use exact::{density_exact, Kernel, Precision};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, mean_std, remove_outliers};
 pub use subtractive::{subtractive_clustering, Clusters, Params};

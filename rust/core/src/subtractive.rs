@@ -7,6 +7,7 @@
 //! contract allows).
 
 use crate::density::cloud_density;
+use crate::exact::Precision;
 use crate::error::{check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result};
 use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
 use std::collections::HashMap;
@@ -24,12 +25,14 @@ pub struct Params {
     pub r: f64,
     /// Density truncation in ra-normalised distance; `None` is the exact all-pairs sum.
     pub cutoff: Option<f64>,
+    /// Arithmetic of the exact density (`Single` is allowed for float32 input).
+    pub precision: Precision,
 }
 
 impl Params {
     /// The paper's parameters with rb = 1.5 ra.
     pub fn paper(t_min: f64) -> Params {
-        Params { ra: [0.02; 3], rb: [0.03; 3], t_min, r: 0.04, cutoff: Some(1.0) }
+        Params { ra: [0.02; 3], rb: [0.03; 3], t_min, r: 0.04, cutoff: Some(1.0), precision: Precision::Double }
     }
 
     fn validate(&self) -> Result<()> {
@@ -160,7 +163,7 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
     let ra = params.ra;
     let rb = params.rb;
     let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
-    let density = cloud_density(&cloud, ra, params.cutoff, interrupt)?;
+    let density = cloud_density(&cloud, ra, params.cutoff, params.precision, interrupt)?;
     // Duplicates share one sorted position (see SortedCloud): same density, same fate.
     let sorted_density: Vec<f64> = cloud.order.iter().map(|&i| density[i]).collect();
     let mut heap = MaxTree::new(sorted_density, cloud.order.clone());
@@ -312,7 +315,7 @@ mod tests {
             for params in [
                 Params::paper(0.15),
                 Params { cutoff: None, ..Params::paper(0.3) },
-                Params { ra: [0.02, 0.03, 0.015], rb: [0.035, 0.04, 0.02], t_min: 0.1, r: 0.03, cutoff: Some(2.5) },
+                Params { ra: [0.02, 0.03, 0.015], rb: [0.035, 0.04, 0.02], t_min: 0.1, r: 0.03, cutoff: Some(2.5), precision: Precision::Double },
             ] {
                 let got = subtractive_clustering(&pts, &params, &never).unwrap();
                 let want = brute(&pts, &params);

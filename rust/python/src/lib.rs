@@ -31,6 +31,13 @@ fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<fc::Point>> {
     Err(PyTypeError::new_err(format!("{name}: expected a float32 or float64 numpy array of shape (N, 3)")))
 }
 
+/// The points, and the arithmetic the exact density may use for them: float32 input may be
+/// computed in float32 (the contract's 1e-4), float64 input is computed in float64.
+fn points_and_precision(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Vec<fc::Point>, fc::Precision)> {
+    let precision = if obj.extract::<PyReadonlyArray2<'_, f32>>().is_ok() { fc::Precision::Single } else { fc::Precision::Double };
+    Ok((points(obj, name)?, precision))
+}
+
 fn to_py(err: fc::Error, pending: &Mutex<Option<PyErr>>) -> PyErr {
     match err {
         fc::Error::Interrupted => pending
@@ -105,8 +112,8 @@ fn inlier_mask<'py>(py: Python<'py>, d: PyReadonlyArray1<'py, f64>, alpha: f64, 
 #[pyfunction]
 #[pyo3(signature = (xyz, ra, cutoff))]
 fn density<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, ra: [f64; 3], cutoff: Option<f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-    let pts = points(xyz, "xyz")?;
-    let d = detached(py, |stop| fc::density(&pts, ra, cutoff, stop))?;
+    let (pts, precision) = points_and_precision(xyz, "xyz")?;
+    let d = detached(py, |stop| fc::density(&pts, ra, cutoff, precision, stop))?;
     Ok(d.into_pyarray(py))
 }
 
@@ -124,8 +131,8 @@ fn subtractive_clustering<'py>(
     r: f64,
     cutoff: Option<f64>,
 ) -> PyResult<ClusterArrays<'py>> {
-    let pts = points(xyz, "xyz")?;
-    let params = fc::Params { ra, rb, t_min, r, cutoff };
+    let (pts, precision) = points_and_precision(xyz, "xyz")?;
+    let params = fc::Params { ra, rb, t_min, r, cutoff, precision };
     let c = detached(py, |stop| fc::subtractive_clustering(&pts, &params, stop))?;
     Ok((as_i64(c.center_indices).into_pyarray(py), c.potentials.into_pyarray(py), c.labels.into_pyarray(py)))
 }
