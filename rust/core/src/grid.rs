@@ -9,7 +9,7 @@
 
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{exp_neg, kernel, Kernel};
-use crate::spatial::SortedCloud;
+use crate::spatial::{spread_bits, SortedCloud};
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -22,8 +22,19 @@ const ROW_PAD: usize = 8;
 const PAD: f64 = 1e150;
 /// Cells processed between two interrupt checks.
 const CELL_CHUNK: usize = 1 << 13;
-/// Largest cell index per axis (keeps keys exact and the grid meaningful).
-const MAX_CELLS_PER_AXIS: f64 = 1e12;
+/// Cells per axis must fit the 21 bits of a packed key (else the tree answers).
+const MAX_CELLS_PER_AXIS: f64 = 2_000_000.0;
+
+/// The inverse of `spread_bits`: every third bit of `v`, packed.
+fn compact_bits(v: u64) -> u64 {
+    let mut x = v & 0x1249_2492_4924_9249;
+    x = (x | (x >> 2)) & 0x10c3_0c30_c30c_30c3;
+    x = (x | (x >> 4)) & 0x100f_00f0_0f00_f00f;
+    x = (x | (x >> 8)) & 0x001f_0000_ff00_00ff;
+    x = (x | (x >> 16)) & 0x001f_0000_0000_ffff;
+    x = (x | (x >> 32)) & 0x1f_ffff;
+    x
+}
 
 /// A small multiplicative hasher for integer cell keys (SipHash would dominate lookups).
 #[derive(Default)]
@@ -57,6 +68,11 @@ pub struct Grid {
     lo: [f64; 3],
     /// Cloud sorted positions, grouped by cell.
     members: Vec<usize>,
+    /// Coordinates and weights in `members` order, so that a cell's points are contiguous.
+    xs: Vec<f64>,
+    ys: Vec<f64>,
+    zs: Vec<f64>,
+    ws: Vec<f64>,
     /// Per occupied cell: its key and its range in `members`.
     cells: Vec<([i64; 3], usize, usize)>,
     map: CellMap,
@@ -65,7 +81,7 @@ pub struct Grid {
 impl Grid {
     /// Builds the grid, or `None` when cells of size `h` would be degenerate (zero, or so
     /// small against the cloud's extent that keys lose exactness).
-    pub fn new(raw: &[Point], h: [f64; 3]) -> Option<Grid> {
+    pub fn new(raw: &[Point], weight: &[f64], h: [f64; 3]) -> Option<Grid> {
         if raw.is_empty() || !h.iter().all(|v| v.is_finite() && *v > 0.0) {
             return None;
         }
@@ -80,9 +96,15 @@ impl Grid {
         if (0..3).any(|a| !((hi[a] - lo[a]) / h[a] < MAX_CELLS_PER_AXIS)) {
             return None;
         }
-        let key = |p: &Point| -> [i64; 3] { std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64) };
-        let mut keyed: Vec<([i64; 3], usize)> = raw.par_iter().enumerate().map(|(i, p)| (key(p), i)).collect();
+        // Cell indices of 21 bits per axis interleaved into one Morton key: cells sort along
+        // a Z-curve, so a cell's neighbours mostly sit nearby in memory.
+        let key = |p: &Point| -> u64 {
+            let c: [u64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as u64);
+            spread_bits(c[0]) | (spread_bits(c[1]) << 1) | (spread_bits(c[2]) << 2)
+        };
+        let mut keyed: Vec<(u64, u32)> = raw.par_iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
         keyed.par_sort_unstable();
+        let unpack = |k: u64| -> [i64; 3] { std::array::from_fn(|a| compact_bits(k >> a) as i64) };
         let mut cells = Vec::new();
         let mut start = 0;
         while start < keyed.len() {
@@ -91,12 +113,16 @@ impl Grid {
             while end < keyed.len() && keyed[end].0 == k {
                 end += 1;
             }
-            cells.push((k, start, end));
+            cells.push((unpack(k), start, end));
             start = end;
         }
         let map: CellMap = cells.iter().enumerate().map(|(c, &(k, _, _))| (k, c)).collect();
-        let members = keyed.into_iter().map(|(_, i)| i).collect();
-        Some(Grid { h, lo, members, cells, map })
+        let members: Vec<usize> = keyed.into_iter().map(|(_, i)| i as usize).collect();
+        let xs = members.iter().map(|&i| raw[i][0]).collect();
+        let ys = members.iter().map(|&i| raw[i][1]).collect();
+        let zs = members.iter().map(|&i| raw[i][2]).collect();
+        let ws = members.iter().map(|&i| weight[i]).collect();
+        Some(Grid { h, lo, members, xs, ys, zs, ws, cells, map })
     }
 
     fn members_of(&self, cell: usize) -> &[usize] {
@@ -104,68 +130,47 @@ impl Grid {
         &self.members[s..e]
     }
 
-    /// Copies the points of the 27 cells around `cell` into `scratch`.
-    fn gather(&self, cloud: &SortedCloud, cell: usize, scratch: &mut Scratch) {
-        scratch.clear();
-        let k = self.cells[cell].0;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
+    /// The `members` ranges of the occupied cells within `reach` cells of `cell` per axis.
+    /// The cell itself comes first (its points are the likeliest nearest).
+    fn block(&self, cell: usize, reach: i64, out: &mut Vec<(usize, usize)>) {
+        out.clear();
+        let (k, own_start, own_end) = self.cells[cell];
+        out.push((own_start, own_end));
+        for dx in -reach..=reach {
+            for dy in -reach..=reach {
+                for dz in -reach..=reach {
+                    if (dx, dy, dz) == (0, 0, 0) {
+                        continue;
+                    }
                     if let Some(&c) = self.map.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
-                        for &q in self.members_of(c) {
-                            scratch.push(cloud.raw[q], cloud.weight[q], q);
-                        }
+                        let (_, s, e) = self.cells[c];
+                        out.push((s, e));
                     }
                 }
             }
         }
     }
 
-    /// Distance from `p` (in cell `cell`) to the boundary of its 27-cell block: any point
-    /// outside the block is at least this far away.
-    fn certified_radius(&self, cell: usize, p: &Point) -> f64 {
+    /// Distance from `p` (in cell `cell`) to the boundary of the block of cells within
+    /// `reach` of it: any point outside the block is at least this far away.
+    fn certified_radius(&self, cell: usize, p: &Point, reach: i64) -> f64 {
         let k = self.cells[cell].0;
         (0..3)
             .map(|a| {
                 let cell_lo = self.lo[a] + k[a] as f64 * self.h[a];
                 let inside = (p[a] - cell_lo).min(cell_lo + self.h[a] - p[a]).max(0.0);
-                inside + self.h[a]
+                inside + reach as f64 * self.h[a]
             })
             .fold(f64::INFINITY, f64::min)
     }
 }
 
-/// The neighbourhood of one cell, axis by axis.
+/// Per-thread work space.
 #[derive(Default)]
 struct Scratch {
-    x: Vec<f64>,
-    y: Vec<f64>,
-    z: Vec<f64>,
-    w: Vec<f64>,
-    pos: Vec<usize>,
+    ranges: Vec<(usize, usize)>,
     rows: Vec<Point>,
     pick: Vec<(f64, usize)>,
-}
-
-impl Scratch {
-    fn clear(&mut self) {
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
-        self.w.clear();
-        self.pos.clear();
-    }
-    fn push(&mut self, p: Point, w: f64, pos: usize) {
-        self.x.push(p[0]);
-        self.y.push(p[1]);
-        self.z.push(p[2]);
-        self.w.push(w);
-        self.pos.push(pos);
-    }
-    /// Number of gathered points.
-    fn len(&self) -> usize {
-        self.pos.len()
-    }
 }
 
 /// Runs `per_cell` over every occupied cell in parallel (chunks of cells between interrupt
@@ -206,7 +211,7 @@ fn density_rows<const FMA: bool>(
     cutoff: f64,
     s: &mut Scratch,
 ) -> Vec<f64> {
-    grid.gather(cloud, cell, s);
+    grid.block(cell, 1, &mut s.ranges);
     let members = grid.members_of(cell);
     s.rows.clear();
     for &i in members {
@@ -217,16 +222,18 @@ fn density_rows<const FMA: bool>(
     let mut acc = vec![0.0f64; s.rows.len()];
     // For each neighbour j, one element-wise pass over the cell's rows i: the compiler
     // vectorises it over i; each row's sum runs over j in a fixed order.
-    for j in 0..s.len() {
-        let (qx, qy, qz, w) = (s.x[j], s.y[j], s.z[j], s.w[j]);
-        for (a, p) in acc.iter_mut().zip(s.rows.iter()) {
-            // The contract's formula, in the same operation order as the reference.
-            let dx = (p[0] - qx) / ra[0];
-            let dy = (p[1] - qy) / ra[1];
-            let dz = (p[2] - qz) / ra[2];
-            let d2 = dx * dx + dy * dy + dz * dz;
-            let term = w * exp_neg::<FMA>(-4.0 * d2);
-            *a += if d2.sqrt() <= cutoff { term } else { 0.0 };
+    for &(start, end) in &s.ranges {
+        for j in start..end {
+            let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
+            for (a, p) in acc.iter_mut().zip(s.rows.iter()) {
+                // The contract's formula, in the same operation order as the reference.
+                let dx = (p[0] - qx) / ra[0];
+                let dy = (p[1] - qy) / ra[1];
+                let dz = (p[2] - qz) / ra[2];
+                let d2 = dx * dx + dy * dy + dz * dz;
+                let term = w * exp_neg::<FMA>(-4.0 * d2);
+                *a += if d2.sqrt() <= cutoff { term } else { 0.0 };
+            }
         }
     }
     acc.truncate(members.len());
@@ -248,7 +255,7 @@ fn density_rows_avx2(cloud: &SortedCloud, grid: &Grid, cell: usize, ra: [f64; 3]
 /// Eq. 5 truncated at `cutoff` (ra-normalised), on cells of `cutoff * ra`; the result is
 /// per sorted position of `cloud`. `None` when the grid would be degenerate.
 pub fn grid_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interrupt: Interrupt) -> Option<Result<Vec<f64>>> {
-    let grid = Grid::new(&cloud.raw, ra.map(|r| r * cutoff))?;
+    let grid = Grid::new(&cloud.raw, &cloud.weight, ra.map(|r| r * cutoff))?;
     let level = kernel();
     Some(over_cells(&grid, cloud.len(), interrupt, |c, s| match level {
         #[cfg(target_arch = "x86_64")]
@@ -272,7 +279,7 @@ pub fn knn_tree(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     }
     let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
     let mut sum = 0.0;
-    for nn in cloud.tree.nearest_n::<SquaredEuclidean>(&cloud.scaled[p], want) {
+    for nn in cloud.tree().nearest_n::<SquaredEuclidean>(&cloud.scaled[p], want) {
         let q = nn.item as usize;
         if q == p {
             continue;
@@ -287,71 +294,152 @@ pub fn knn_tree(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     sum / k as f64
 }
 
-/// Mean k-NN distances of one cell's points from its 27-cell block, falling back to the
-/// tree where the block cannot certify the answer.
-fn knn_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, k: usize, s: &mut Scratch) -> Vec<f64> {
-    grid.gather(cloud, cell, s);
-    let m = s.len();
-    grid.members_of(cell)
-        .iter()
-        .map(|&i| {
-            let p = cloud.raw[i];
-            let mut remaining = k as f64 - (cloud.weight[i] - 1.0);
-            if remaining <= 0.0 {
-                return 0.0;
+/// The k + 1 nearest of the points in `ranges` to `p`, sorted, into `pick`.
+/// Candidates farther than `bound2` (squared) are known not to be among them.
+fn nearest_in(
+    grid: &Grid,
+    ranges: &[(usize, usize)],
+    p: &Point,
+    keep: usize,
+    bound2: f64,
+    pick: &mut Vec<(f64, usize)>,
+) {
+    pick.clear();
+    for &(start, end) in ranges {
+        for j in start..end {
+            let dx = p[0] - grid.xs[j];
+            let dy = p[1] - grid.ys[j];
+            let dz = p[2] - grid.zs[j];
+            let d2 = dx * dx + dy * dy + dz * dz;
+            if d2 > bound2 {
+                continue;
             }
-            // The k + 1 nearest candidates, kept sorted while scanning.
-            let keep = (k + 1).min(m);
-            s.pick.clear();
-            for j in 0..m {
-                let dx = p[0] - s.x[j];
-                let dy = p[1] - s.y[j];
-                let dz = p[2] - s.z[j];
-                let d2 = dx * dx + dy * dy + dz * dz;
-                if s.pick.len() == keep {
-                    match s.pick.last() {
-                        Some(&(worst, _)) if d2 < worst => {
-                            s.pick.pop();
-                        }
-                        _ => continue,
+            if pick.len() == keep {
+                match pick.last() {
+                    Some(&(worst, _)) if d2 < worst => {
+                        pick.pop();
                     }
-                }
-                let at = s.pick.partition_point(|&(e, _)| e <= d2);
-                s.pick.insert(at, (d2, j));
-            }
-            let mut sum = 0.0;
-            let mut last = 0.0f64;
-            for &(d2, j) in s.pick.iter() {
-                if s.pos[j] == i {
-                    continue;
-                }
-                let take = s.w[j].min(remaining);
-                let d = d2.sqrt();
-                sum += take * d;
-                last = d;
-                remaining -= take;
-                if remaining <= 0.0 {
-                    break;
+                    _ => continue,
                 }
             }
-            if remaining > 0.0 || last > grid.certified_radius(cell, &p) {
-                return knn_tree(cloud, i, k);
+            // Insertion into the short sorted list, shifting by hand (no memmove call).
+            pick.push((d2, j));
+            let mut t = pick.len() - 1;
+            while t > 0 && pick[t - 1].0 > d2 {
+                pick[t] = pick[t - 1];
+                t -= 1;
             }
-            sum / k as f64
-        })
-        .collect()
+            pick[t] = (d2, j);
+        }
+    }
+}
+
+/// Mean distance from the grid's `pick` (sorted candidates) to the k nearest others of
+/// sorted position `i`, and the largest distance used; `None` if the candidates run out.
+fn mean_of_pick(grid: &Grid, pick: &[(f64, usize)], i: usize, weight: f64, k: usize) -> Option<(f64, f64)> {
+    let mut remaining = k as f64 - (weight - 1.0);
+    if remaining <= 0.0 {
+        return Some((0.0, 0.0));
+    }
+    let mut sum = 0.0;
+    for &(d2, j) in pick {
+        if grid.members[j] == i {
+            continue;
+        }
+        let take = grid.ws[j].min(remaining);
+        let d = d2.sqrt();
+        sum += take * d;
+        remaining -= take;
+        if remaining <= 0.0 {
+            return Some((sum / k as f64, d));
+        }
+    }
+    None
+}
+
+/// Mean k-NN distances of one cell's points: from the 27-cell block, then the 125-cell
+/// block, then the tree, whichever first certifies the answer.
+fn knn_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, k: usize, s: &mut Scratch) -> Vec<f64> {
+    grid.block(cell, 1, &mut s.ranges);
+    let keep = k + 1;
+    let mut out = Vec::with_capacity(grid.members_of(cell).len());
+    let mut wide: Vec<(usize, usize)> = Vec::new();
+    // The previous point's k + 1 nearest candidates bound this point's: they all lie within
+    // (their farthest distance + the distance between the two points), by the triangle
+    // inequality, so farther candidates can be skipped without a look.
+    let mut previous: Option<(Point, f64)> = None;
+    for &i in grid.members_of(cell) {
+        let p = cloud.raw[i];
+        let bound2 = match previous {
+            Some((q, reach)) => {
+                let b = reach + crate::spatial::euclidean_sq(&p, &q).sqrt();
+                b * b * (1.0 + 1e-12)
+            }
+            None => f64::INFINITY,
+        };
+        nearest_in(grid, &s.ranges, &p, keep, bound2, &mut s.pick);
+        previous = match s.pick.last() {
+            Some(&(d2, _)) if s.pick.len() == keep => Some((p, d2.sqrt())),
+            _ => None,
+        };
+        let mut answer = mean_of_pick(grid, &s.pick, i, cloud.weight[i], k)
+            .filter(|&(_, last)| last <= grid.certified_radius(cell, &p, 1));
+        if answer.is_none() {
+            if wide.is_empty() {
+                grid.block(cell, 2, &mut wide);
+            }
+            nearest_in(grid, &wide, &p, keep, f64::INFINITY, &mut s.pick);
+            answer = mean_of_pick(grid, &s.pick, i, cloud.weight[i], k)
+                .filter(|&(_, last)| last <= grid.certified_radius(cell, &p, 2));
+        }
+        out.push(match answer {
+            Some((mean, _)) => mean,
+            None => knn_tree(cloud, i, k),
+        });
+    }
+    out
+}
+
+/// A cell size for k-NN: about k / 2 points per occupied cell, found from the occupancy
+/// of trial grids (surfaces: occupancy grows as the square of the cell size).
+fn knn_cell_size(raw: &[Point], k: usize) -> f64 {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in raw {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
+    let n = raw.len() as f64;
+    if !(extent > 0.0) {
+        return 0.0;
+    }
+    let target = (k as f64 / 2.0).max(1.0);
+    let mut h = (extent / n.sqrt()).max(extent / MAX_CELLS_PER_AXIS * 2.0);
+    for _ in 0..4 {
+        let mut occupied: std::collections::HashSet<u64, BuildHasherDefault<CellHasher>> = Default::default();
+        for p in raw {
+            let c: [u64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h).floor() as u64);
+            occupied.insert((c[0] << 42) | (c[1] << 21) | c[2]);
+        }
+        let occupancy = n / occupied.len() as f64;
+        let next = (h * (target / occupancy).sqrt()).max(extent / MAX_CELLS_PER_AXIS * 2.0);
+        if (next / h - 1.0).abs() < 0.1 {
+            return next;
+        }
+        h = next;
+    }
+    h
 }
 
 /// Mean distance to the k nearest other points for every sorted position of `cloud`
-/// (tree in caller units). The cell size is the 75th percentile of the k-NN distance of a
-/// sample, so most points are certified by their 27-cell block.
+/// (tree in caller units), from a cell grid sized for about k / 2 points per cell.
 pub fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
     let n = cloud.len();
-    let stride = (n / 2048).max(1);
-    let mut sample: Vec<f64> = (0..n).step_by(stride).map(|p| kth_distance(cloud, p, k)).collect();
-    sample.sort_by(|a, b| a.total_cmp(b));
-    let h = sample.get(sample.len() * 3 / 4).copied().unwrap_or(0.0);
-    match Grid::new(&cloud.raw, [h; 3]) {
+    let h = knn_cell_size(&cloud.raw, k);
+    match Grid::new(&cloud.raw, &cloud.weight, [h; 3]) {
         Some(grid) => over_cells(&grid, n, interrupt, |c, s| knn_rows(cloud, &grid, c, k, s)),
         None => {
             let mut out = vec![0.0; n];
@@ -366,15 +454,3 @@ pub fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> Result<V
         }
     }
 }
-
-/// Distance from sorted position `p` to its (k+1)-th nearest distinct point (itself first).
-fn kth_distance(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
-    let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
-    cloud
-        .tree
-        .nearest_n::<SquaredEuclidean>(&cloud.scaled[p], want)
-        .last()
-        .map(|nn| nn.distance.sqrt())
-        .unwrap_or(0.0)
-}
-

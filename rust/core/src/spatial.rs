@@ -9,6 +9,7 @@ use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
 use nalgebra::{Rotation3, Vector3};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 
 /// Bucket size of the trees (kiddo's default).
 const BUCKET: usize = 32;
@@ -22,7 +23,7 @@ pub const CHUNK: usize = 1 << 15;
 /// Largest number of points the u32 tree items can address.
 pub const MAX_POINTS: usize = u32::MAX as usize;
 
-fn spread_bits(v: u64) -> u64 {
+pub(crate) fn spread_bits(v: u64) -> u64 {
     // Spreads the low 21 bits of v so that there are two zero bits between each.
     let mut x = v & 0x1f_ffff;
     x = (x | (x << 32)) & 0x001f_0000_0000_ffff;
@@ -91,8 +92,9 @@ pub struct SortedCloud {
     pub scaled: Vec<Point>,
     /// The per-axis factor from caller units to tree units.
     pub scale: [f64; 3],
-    /// The k-d tree over `scaled`; its items are sorted positions.
-    pub tree: Tree,
+    /// The k-d tree over `scaled` (items are sorted positions), built on first use: the
+    /// grid kernels need it only for the rare point they cannot answer themselves.
+    tree: OnceLock<Tree>,
 }
 
 impl SortedCloud {
@@ -104,28 +106,39 @@ impl SortedCloud {
                 message: format!("at most {MAX_POINTS} points are supported, got {}", points.len()),
             });
         }
-        // Morton order; equal coordinates are then adjacent once sorted by their bits too.
-        let mut keyed: Vec<(u64, [u64; 3], usize)> = morton_keys(points)
-            .into_iter()
-            .enumerate()
-            .map(|(i, k)| (k, points[i].map(|v| (v + 0.0).to_bits()), i))
-            .collect();
+        // Morton order (ties by index); equal coordinates share a key, so within each run of
+        // equal keys a second sort by the coordinates' bits makes duplicates adjacent.
+        let keys = morton_keys(points);
+        let mut keyed: Vec<(u64, u32)> = keys.iter().enumerate().map(|(i, &k)| (k, i as u32)).collect();
         keyed.par_sort_unstable();
+        let bits = |i: u32| points[i as usize].map(|v| (v + 0.0).to_bits());
+        let mut start = 0;
+        while start < keyed.len() {
+            let mut end = start + 1;
+            while end < keyed.len() && keyed[end].0 == keyed[start].0 {
+                end += 1;
+            }
+            if end - start > 1 {
+                keyed[start..end].sort_unstable_by_key(|&(_, i)| (bits(i), i));
+            }
+            start = end;
+        }
         let mut order = Vec::with_capacity(points.len());
         let mut weight: Vec<f64> = Vec::with_capacity(points.len());
         let mut slot = vec![0usize; points.len()];
-        let mut previous: Option<(u64, [u64; 3])> = None;
-        for &(key, bits, i) in &keyed {
-            if previous == Some((key, bits)) {
+        let mut previous: Option<[u64; 3]> = None;
+        for &(_, i) in &keyed {
+            let b = bits(i);
+            if previous == Some(b) {
                 if let Some(w) = weight.last_mut() {
                     *w += 1.0;
                 }
             } else {
-                order.push(i);
+                order.push(i as usize);
                 weight.push(1.0);
-                previous = Some((key, bits));
+                previous = Some(b);
             }
-            slot[i] = order.len() - 1;
+            slot[i as usize] = order.len() - 1;
         }
         let raw: Vec<Point> = order.iter().map(|&i| points[i]).collect();
         let turn = tree_rotation();
@@ -139,8 +152,12 @@ impl SortedCloud {
                 [v.x, v.y, v.z]
             })
             .collect();
-        let tree = Tree::new_from_slice(&scaled);
-        Ok(SortedCloud { order, slot, weight, raw, scaled, scale, tree })
+        Ok(SortedCloud { order, slot, weight, raw, scaled, scale, tree: OnceLock::new() })
+    }
+
+    /// The k-d tree over `scaled`, built on first use.
+    pub fn tree(&self) -> &Tree {
+        self.tree.get_or_init(|| Tree::new_from_slice(&self.scaled))
     }
 
     /// Number of distinct points.
@@ -156,7 +173,7 @@ impl SortedCloud {
     /// Sorted positions of the points within `radius` (tree units, inclusive) of `query`
     /// (tree units, e.g. `self.scaled[p]`), in no particular but deterministic order.
     pub fn within(&self, query: &Point, radius: f64) -> impl Iterator<Item = usize> {
-        self.tree
+        self.tree()
             .within_unsorted::<SquaredEuclidean>(query, radius * radius)
             .into_iter()
             .map(|nn| nn.item as usize)
