@@ -19,5 +19,15 @@ def subtractive_clustering(
 def voxel_downsample(
     xyz: _Points, voxel_size: float
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+def fit_sphere(
+    xyz: _Points,
+    radius_prior: float,
+    prior_weight: float,
+    tol: Optional[float],
+    iterations: int,
+    huber: float,
+    init: Optional[tuple[tuple[float, float, float], float]],
+    max_points: int,
+) -> tuple[tuple[float, float, float], float, float, float, int, bool]: ...
 def exact_kernel() -> str: ...
 def num_threads() -> int: ...

@@ -23,7 +23,8 @@ pixels) get centres too. This module turns those centres into one detection per 
    when colours are given, a mean R - G below ``min_redness`` (brownish leaves pass a low
    per-point colour threshold in patches, but are far less red on average than a ripe fruit).
 
-Everything is in metres and works in any frame (no axis is assumed to be up). Pure NumPy.
+Everything is in metres and works in any frame (no axis is assumed to be up). NumPy, with the
+sphere fit in the Rust core.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
+
+from . import _native
 
 __all__ = ["SphereFit", "Refined", "fit_sphere", "refine_detections"]
 
@@ -65,69 +68,15 @@ def fit_sphere(xyz: np.ndarray, *, radius_prior: float = 0.04, prior_weight: flo
     ``init`` (a previous fit) replaces the algebraic start; ``max_points`` > 0 fits an evenly
     strided subset of at most that many points (deterministic).
     """
-    p = np.asarray(xyz, dtype=np.float64)
-    if max_points and p.shape[0] > max_points:
-        p = p[:: int(np.ceil(p.shape[0] / max_points))]
-    n = p.shape[0]
-    if n < 4:
+    p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    start = ((float(init.center[0]), float(init.center[1]), float(init.center[2])), float(init.radius)) \
+        if init is not None and init.ok else None
+    # The fit runs in the Rust core (rust/core/src/sphere.rs), the same algorithm step by step.
+    center, radius, rms, frac, n, ok = _native.fit_sphere(
+        p, radius_prior, prior_weight, tol, iterations, huber, start, max_points)
+    if not ok:
         return _BAD
-    mean = p.mean(axis=0)
-    q = p - mean
-    scale = float(np.sqrt((q**2).sum(axis=1).mean()))
-    if not np.isfinite(scale) or scale <= 0:
-        return _BAD
-    if init is not None and init.ok:
-        c, radius = init.center - mean, float(init.radius)
-    else:
-        # Kasa: |q|^2 = 2 c.q + d  (in centred coordinates for conditioning), normal equations
-        a = np.empty((n, 4))
-        a[:, :3] = 2 * q
-        a[:, 3] = 1.0
-        b = (q**2).sum(axis=1)
-        try:
-            sol = np.linalg.solve(a.T @ a + 1e-15 * np.eye(4), a.T @ b)
-        except np.linalg.LinAlgError:
-            return _BAD
-        c = sol[:3]
-        r2 = sol[3] + c @ c
-        if not np.isfinite(r2) or r2 <= 0:
-            return _BAD
-        radius = float(np.sqrt(r2))
-    if radius > 50 * max(radius_prior, scale):
-        # (nearly) flat: start on the concave side is unknown; start at the prior behind the
-        # plane along the direction Kasa chose, capped
-        c = c / np.linalg.norm(c) * radius_prior
-        radius = radius_prior
-    lam = prior_weight * n
-    for _ in range(iterations):
-        d = q - c
-        dist = np.sqrt((d**2).sum(axis=1))
-        dist = np.maximum(dist, 1e-9)
-        e = dist - radius
-        w = np.minimum(1.0, huber / np.maximum(np.abs(e), 1e-12))
-        jac = np.empty((n, 4))
-        jac[:, :3] = -d / dist[:, None]
-        jac[:, 3] = -1.0
-        jw = jac * w[:, None]
-        h = jac.T @ jw
-        g = jw.T @ e
-        h[3, 3] += lam
-        g[3] += lam * (radius - radius_prior)
-        try:
-            step = np.linalg.solve(h + 1e-12 * np.eye(4), -g)
-        except np.linalg.LinAlgError:
-            return _BAD
-        c = c + step[:3]
-        radius = float(radius + step[3])
-        if radius <= 0:
-            return _BAD
-        if np.abs(step).max() < 1e-5:
-            break
-    e = np.sqrt(((q - c) ** 2).sum(axis=1)) - radius
-    t = 0.25 * radius if tol is None else tol
-    rms = float(np.sqrt(np.mean(np.minimum(e**2, (3 * huber) ** 2))))
-    frac = float(np.mean(np.abs(e) <= t))
-    return SphereFit(c + mean, radius, rms, frac, n, bool(np.isfinite(radius)))
+    return SphereFit(np.array(center, dtype=np.float64), radius, rms, frac, n, ok)
 
 
 @dataclass(frozen=True)

@@ -150,6 +150,29 @@ fn voxel_downsample<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, voxel_size: f
     Ok((centroids.into_pyarray(py), as_i64(v.inverse).into_pyarray(py), as_i64(v.counts).into_pyarray(py)))
 }
 
+type SphereTuple = ([f64; 3], f64, f64, f64, usize, bool);
+
+/// Robust sphere fit: (center, radius, rms, inlier_fraction, n, ok).
+#[pyfunction]
+#[pyo3(signature = (xyz, radius_prior, prior_weight, tol, iterations, huber, init, max_points))]
+#[allow(clippy::too_many_arguments)]
+fn fit_sphere(
+    py: Python<'_>,
+    xyz: &Bound<'_, PyAny>,
+    radius_prior: f64,
+    prior_weight: f64,
+    tol: Option<f64>,
+    iterations: usize,
+    huber: f64,
+    init: Option<([f64; 3], f64)>,
+    max_points: usize,
+) -> PyResult<SphereTuple> {
+    let pts = points(xyz, "xyz")?;
+    let params = fc::SphereParams { radius_prior, prior_weight, tol, iterations, huber, init, max_points };
+    let f = py.detach(|| fc::fit_sphere(&pts, &params));
+    Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
+}
+
 /// The exact-density kernel this CPU runs: "avx512", "avx2" or "baseline".
 #[pyfunction]
 fn exact_kernel() -> &'static str {
@@ -178,6 +201,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(density, m)?)?;
     m.add_function(wrap_pyfunction!(subtractive_clustering, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_sphere, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
