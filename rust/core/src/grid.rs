@@ -9,7 +9,7 @@
 
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{exp_neg, kernel, Kernel};
-use crate::spatial::{spread_bits, SortedCloud};
+use crate::spatial::{bounds, spread_bits, SortedCloud};
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -85,14 +85,7 @@ impl Grid {
         if raw.is_empty() || !h.iter().all(|v| v.is_finite() && *v > 0.0) {
             return None;
         }
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in raw {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        let (lo, hi) = bounds(raw);
         if (0..3).any(|a| !((hi[a] - lo[a]) / h[a] < MAX_CELLS_PER_AXIS)) {
             return None;
         }
@@ -403,14 +396,7 @@ fn knn_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, k: usize, s: &mut Scr
 /// A cell size for k-NN: about k / 2 points per occupied cell, found from the occupancy
 /// of trial grids (surfaces: occupancy grows as the square of the cell size).
 fn knn_cell_size(raw: &[Point], k: usize) -> f64 {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in raw {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = bounds(raw);
     let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
     let n = raw.len() as f64;
     if !(extent > 0.0) {

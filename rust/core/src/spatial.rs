@@ -47,14 +47,7 @@ pub fn morton_keys(points: &[Point]) -> Vec<u64> {
     if points.is_empty() {
         return Vec::new();
     }
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = bounds(points);
     let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
     let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
     points
@@ -203,11 +196,8 @@ impl SortedCloud {
     }
 }
 
-/// The midpoint of the bounding box of `points` (the origin for none).
-pub fn midpoint(points: &[Point]) -> Point {
-    if points.is_empty() {
-        return [0.0; 3];
-    }
+/// The bounding box (lowest and highest coordinate per axis) of `points`; infinite for none.
+pub fn bounds(points: &[Point]) -> (Point, Point) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in points {
@@ -216,6 +206,15 @@ pub fn midpoint(points: &[Point]) -> Point {
             hi[a] = hi[a].max(p[a]);
         }
     }
+    (lo, hi)
+}
+
+/// The midpoint of the bounding box of `points` (the origin for none).
+pub fn midpoint(points: &[Point]) -> Point {
+    if points.is_empty() {
+        return [0.0; 3];
+    }
+    let (lo, hi) = bounds(points);
     std::array::from_fn(|a| 0.5 * (lo[a] + hi[a]))
 }
 
