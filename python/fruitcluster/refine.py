@@ -164,7 +164,7 @@ def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tup
     lin = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     keys = np.unique(lin * nl + lab)
     kc, kl = keys // nl, keys % nl
-    out: set[tuple[int, int]] = set()
+    found: list[np.ndarray] = []
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             for dz in (-1, 0, 1):
@@ -177,13 +177,18 @@ def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tup
                 has = hi > lo
                 if not np.any(has):
                     continue
-                src = np.repeat(np.flatnonzero(has), (hi - lo)[has])
-                dst = np.concatenate([np.arange(a, b) for a, b in zip(lo[has], hi[has])])
+                count = (hi - lo)[has]
+                src = np.repeat(np.flatnonzero(has), count)
+                # the ranges lo..hi of every source, concatenated without a Python loop
+                first = np.repeat(lo[has] - np.cumsum(count) + count, count)
+                dst = first + np.arange(int(count.sum()))
                 la, lb = kl[src], kl[dst]
                 diff = la != lb
-                for a, b in zip(np.minimum(la, lb)[diff].tolist(), np.maximum(la, lb)[diff].tolist()):
-                    out.add((a, b))
-    return out
+                found.append(np.minimum(la, lb)[diff] * nl + np.maximum(la, lb)[diff])
+    if not found:
+        return set()
+    pairs = np.unique(np.concatenate(found))
+    return {(int(a), int(b)) for a, b in zip((pairs // nl).tolist(), (pairs % nl).tolist())}
 
 
 def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optional[np.ndarray] = None,

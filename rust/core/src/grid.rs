@@ -1,20 +1,17 @@
-//! A uniform cell grid over a cloud's distinct points, for the two neighbourhood kernels
-//! that dominate the pipeline: the truncated Eq. 5 density and the Eq. 2 k-NN distances.
+//! A uniform cell grid over a cloud's distinct points, for the kernel that dominates the
+//! clustering: the truncated Eq. 5 density.
 //!
-//! Points are grouped by cell (cells in key order, so neighbouring cells are near in
-//! memory); a cell's 27-cell neighbourhood is copied once into a contiguous scratch buffer
-//! (structure of arrays) and streamed against the cell's points in a branch-free loop the
-//! compiler vectorises. The k-d tree stays as the
-//! exact fallback for the rare point whose answer the 27 cells cannot certify.
+//! Points are grouped by cells of size cutoff x ra (cells in Morton order, so neighbouring
+//! cells are near in memory, coordinates stored contiguously per cell); every neighbour in a
+//! cell's 27-cell block is streamed against the cell's points in a branch-free loop the
+//! compiler vectorises.
 
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{exp_neg, kernel, Kernel};
 use crate::spatial::{bounds, spread_bits, SortedCloud};
-use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
-use std::num::NonZero;
 
 /// Rows of a cell are padded to a multiple of this (one AVX-512 vector of f64).
 const ROW_PAD: usize = 8;
@@ -64,8 +61,6 @@ type CellMap = HashMap<[i64; 3], usize, BuildHasherDefault<CellHasher>>;
 
 /// The distinct points of a [`SortedCloud`] grouped by cells of size `h` (per axis).
 pub struct Grid {
-    h: [f64; 3],
-    lo: [f64; 3],
     /// Cloud sorted positions, grouped by cell.
     members: Vec<usize>,
     /// Coordinates and weights in `members` order, so that a cell's points are contiguous.
@@ -115,7 +110,7 @@ impl Grid {
         let ys = members.iter().map(|&i| raw[i][1]).collect();
         let zs = members.iter().map(|&i| raw[i][2]).collect();
         let ws = members.iter().map(|&i| weight[i]).collect();
-        Some(Grid { h, lo, members, xs, ys, zs, ws, cells, map })
+        Some(Grid { members, xs, ys, zs, ws, cells, map })
     }
 
     fn members_of(&self, cell: usize) -> &[usize] {
@@ -123,18 +118,13 @@ impl Grid {
         &self.members[s..e]
     }
 
-    /// The `members` ranges of the occupied cells within `reach` cells of `cell` per axis.
-    /// The cell itself comes first (its points are the likeliest nearest).
-    fn block(&self, cell: usize, reach: i64, out: &mut Vec<(usize, usize)>) {
+    /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`.
+    fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
         out.clear();
-        let (k, own_start, own_end) = self.cells[cell];
-        out.push((own_start, own_end));
-        for dx in -reach..=reach {
-            for dy in -reach..=reach {
-                for dz in -reach..=reach {
-                    if (dx, dy, dz) == (0, 0, 0) {
-                        continue;
-                    }
+        let k = self.cells[cell].0;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
                     if let Some(&c) = self.map.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
                         let (_, s, e) = self.cells[c];
                         out.push((s, e));
@@ -143,19 +133,6 @@ impl Grid {
             }
         }
     }
-
-    /// Distance from `p` (in cell `cell`) to the boundary of the block of cells within
-    /// `reach` of it: any point outside the block is at least this far away.
-    fn certified_radius(&self, cell: usize, p: &Point, reach: i64) -> f64 {
-        let k = self.cells[cell].0;
-        (0..3)
-            .map(|a| {
-                let cell_lo = self.lo[a] + k[a] as f64 * self.h[a];
-                let inside = (p[a] - cell_lo).min(cell_lo + self.h[a] - p[a]).max(0.0);
-                inside + reach as f64 * self.h[a]
-            })
-            .fold(f64::INFINITY, f64::min)
-    }
 }
 
 /// Per-thread work space.
@@ -163,7 +140,6 @@ impl Grid {
 struct Scratch {
     ranges: Vec<(usize, usize)>,
     rows: Vec<Point>,
-    pick: Vec<(f64, usize)>,
 }
 
 /// Runs `per_cell` over every occupied cell in parallel (chunks of cells between interrupt
@@ -204,7 +180,7 @@ fn density_rows<const FMA: bool>(
     cutoff: f64,
     s: &mut Scratch,
 ) -> Vec<f64> {
-    grid.block(cell, 1, &mut s.ranges);
+    grid.block(cell, &mut s.ranges);
     let members = grid.members_of(cell);
     s.rows.clear();
     for &i in members {
@@ -259,184 +235,4 @@ pub fn grid_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interrupt: I
         Kernel::Avx2 => unsafe { density_rows_avx2(cloud, &grid, c, ra, cutoff, s) },
         _ => density_rows::<false>(cloud, &grid, c, ra, cutoff, s),
     }))
-}
-
-// ---------------------------------------------------------------------------------------
-// k nearest neighbours
-
-/// Mean distance from sorted position `p` to its k nearest others, with the tree.
-pub fn knn_tree(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
-    let mut remaining = k as f64 - (cloud.weight[p] - 1.0);
-    if remaining <= 0.0 {
-        return 0.0;
-    }
-    let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
-    let mut sum = 0.0;
-    for nn in cloud.tree().nearest_n::<SquaredEuclidean>(&cloud.scaled[p], want) {
-        let q = nn.item as usize;
-        if q == p {
-            continue;
-        }
-        let take = cloud.weight[q].min(remaining);
-        sum += take * nn.distance.sqrt();
-        remaining -= take;
-        if remaining <= 0.0 {
-            break;
-        }
-    }
-    sum / k as f64
-}
-
-/// The k + 1 nearest of the points in `ranges` to `p`, sorted, into `pick`.
-/// Candidates farther than `bound2` (squared) are known not to be among them.
-fn nearest_in(
-    grid: &Grid,
-    ranges: &[(usize, usize)],
-    p: &Point,
-    keep: usize,
-    bound2: f64,
-    pick: &mut Vec<(f64, usize)>,
-) {
-    pick.clear();
-    for &(start, end) in ranges {
-        for j in start..end {
-            let dx = p[0] - grid.xs[j];
-            let dy = p[1] - grid.ys[j];
-            let dz = p[2] - grid.zs[j];
-            let d2 = dx * dx + dy * dy + dz * dz;
-            if d2 > bound2 {
-                continue;
-            }
-            if pick.len() == keep {
-                match pick.last() {
-                    Some(&(worst, _)) if d2 < worst => {
-                        pick.pop();
-                    }
-                    _ => continue,
-                }
-            }
-            // Insertion into the short sorted list, shifting by hand (no memmove call).
-            pick.push((d2, j));
-            let mut t = pick.len() - 1;
-            while t > 0 && pick[t - 1].0 > d2 {
-                pick[t] = pick[t - 1];
-                t -= 1;
-            }
-            pick[t] = (d2, j);
-        }
-    }
-}
-
-/// Mean distance from the grid's `pick` (sorted candidates) to the k nearest others of
-/// sorted position `i`, and the largest distance used; `None` if the candidates run out.
-fn mean_of_pick(grid: &Grid, pick: &[(f64, usize)], i: usize, weight: f64, k: usize) -> Option<(f64, f64)> {
-    let mut remaining = k as f64 - (weight - 1.0);
-    if remaining <= 0.0 {
-        return Some((0.0, 0.0));
-    }
-    let mut sum = 0.0;
-    for &(d2, j) in pick {
-        if grid.members[j] == i {
-            continue;
-        }
-        let take = grid.ws[j].min(remaining);
-        let d = d2.sqrt();
-        sum += take * d;
-        remaining -= take;
-        if remaining <= 0.0 {
-            return Some((sum / k as f64, d));
-        }
-    }
-    None
-}
-
-/// Mean k-NN distances of one cell's points: from the 27-cell block, then the 125-cell
-/// block, then the tree, whichever first certifies the answer.
-fn knn_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, k: usize, s: &mut Scratch) -> Vec<f64> {
-    grid.block(cell, 1, &mut s.ranges);
-    let keep = k + 1;
-    let mut out = Vec::with_capacity(grid.members_of(cell).len());
-    let mut wide: Vec<(usize, usize)> = Vec::new();
-    // The previous point's k + 1 nearest candidates bound this point's: they all lie within
-    // (their farthest distance + the distance between the two points), by the triangle
-    // inequality, so farther candidates can be skipped without a look.
-    let mut previous: Option<(Point, f64)> = None;
-    for &i in grid.members_of(cell) {
-        let p = cloud.raw[i];
-        let bound2 = match previous {
-            Some((q, reach)) => {
-                let b = reach + crate::spatial::euclidean_sq(&p, &q).sqrt();
-                b * b * (1.0 + 1e-12)
-            }
-            None => f64::INFINITY,
-        };
-        nearest_in(grid, &s.ranges, &p, keep, bound2, &mut s.pick);
-        previous = match s.pick.last() {
-            Some(&(d2, _)) if s.pick.len() == keep => Some((p, d2.sqrt())),
-            _ => None,
-        };
-        let mut answer = mean_of_pick(grid, &s.pick, i, cloud.weight[i], k)
-            .filter(|&(_, last)| last <= grid.certified_radius(cell, &p, 1));
-        if answer.is_none() {
-            if wide.is_empty() {
-                grid.block(cell, 2, &mut wide);
-            }
-            nearest_in(grid, &wide, &p, keep, f64::INFINITY, &mut s.pick);
-            answer = mean_of_pick(grid, &s.pick, i, cloud.weight[i], k)
-                .filter(|&(_, last)| last <= grid.certified_radius(cell, &p, 2));
-        }
-        out.push(match answer {
-            Some((mean, _)) => mean,
-            None => knn_tree(cloud, i, k),
-        });
-    }
-    out
-}
-
-/// A cell size for k-NN: about k / 2 points per occupied cell, found from the occupancy
-/// of trial grids (surfaces: occupancy grows as the square of the cell size).
-fn knn_cell_size(raw: &[Point], k: usize) -> f64 {
-    let (lo, hi) = bounds(raw);
-    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
-    let n = raw.len() as f64;
-    if !(extent > 0.0) {
-        return 0.0;
-    }
-    let target = (k as f64 / 2.0).max(1.0);
-    let mut h = (extent / n.sqrt()).max(extent / MAX_CELLS_PER_AXIS * 2.0);
-    for _ in 0..4 {
-        let mut occupied: std::collections::HashSet<u64, BuildHasherDefault<CellHasher>> = Default::default();
-        for p in raw {
-            let c: [u64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h).floor() as u64);
-            occupied.insert((c[0] << 42) | (c[1] << 21) | c[2]);
-        }
-        let occupancy = n / occupied.len() as f64;
-        let next = (h * (target / occupancy).sqrt()).max(extent / MAX_CELLS_PER_AXIS * 2.0);
-        if (next / h - 1.0).abs() < 0.1 {
-            return next;
-        }
-        h = next;
-    }
-    h
-}
-
-/// Mean distance to the k nearest other points for every sorted position of `cloud`
-/// (tree in caller units), from a cell grid sized for about k / 2 points per cell.
-pub fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
-    let n = cloud.len();
-    let h = knn_cell_size(&cloud.raw, k);
-    match Grid::new(&cloud.raw, &cloud.weight, [h; 3]) {
-        Some(grid) => over_cells(&grid, n, interrupt, |c, s| knn_rows(cloud, &grid, c, k, s)),
-        None => {
-            let mut out = vec![0.0; n];
-            for (chunk_index, chunk) in out.chunks_mut(crate::spatial::CHUNK).enumerate() {
-                if interrupt() {
-                    return Err(Error::Interrupted);
-                }
-                let start = chunk_index * crate::spatial::CHUNK;
-                chunk.par_iter_mut().enumerate().for_each(|(j, o)| *o = knn_tree(cloud, start + j, k));
-            }
-            Ok(out)
-        }
-    }
 }
