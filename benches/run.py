@@ -451,7 +451,8 @@ def run_cell(impls: list[Impl], budget: float, max_rounds: int, min_rounds: int,
     w = time.perf_counter() - t_warm
     if w > budget:                                # one round already exceeds the budget
         min_rounds = max(1, min(min_rounds, int(cap // w)))
-    t_start = time.perf_counter()
+    # the budget counts the warm-up when warm-ups stand in for the first round
+    t_start = t_warm if any(times.values()) else time.perf_counter()
     rounds = 0
     while rounds < max_rounds:
         order = impls if rounds % 2 == 0 else impls[::-1]
@@ -893,6 +894,22 @@ def plot(res: dict[str, Any], path: Path) -> Optional[str]:
     return None
 
 
+def relimit(res: dict[str, Any], out_dir: Path) -> None:
+    """Re-state a run's hardware limit from the best probe cached on this machine (the
+    probe during a run can be disturbed by other processes; the peak can only be missed,
+    not exceeded) and recompute the fractions of it and the targets."""
+    hl = fma_probe(out_dir, use_cache=True)
+    hl["source"] = f"{hl['source']}; re-stated after the run (--relimit)"
+    res["hardware_limit_during_run"] = res.get("hardware_limit")
+    res["hardware_limit"] = hl
+    for n, cell in res.get("cells", {}).get("density_exact", {}).items():
+        for name, d in cell["impls"].items():
+            for prec in ("float32", "float64"):
+                if name.endswith(prec) and "pairs_per_s" in d:
+                    d["fraction_of_limit"] = d["pairs_per_s"] / hl[prec]
+    res["targets"] = targets(res)
+
+
 def render_markdown(res: dict[str, Any]) -> str:
     """The run as Markdown tables (what benches/RESULTS.md quotes)."""
     m, v, b, hl = res["machine"], res["versions"], res["backends"], res["hardware_limit"]
@@ -1007,6 +1024,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--keep-openblas-env", action="store_true")
     ap.add_argument("--render", type=Path, metavar="JSON",
                     help="print a results JSON as the Markdown tables of RESULTS.md")
+    ap.add_argument("--relimit", action="store_true",
+                    help="with --render: re-state the limit from the best cached probe")
     ap.add_argument("--rss-child", nargs=2, metavar=("NPZ", "WHICH"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     q = a.quick
@@ -1039,7 +1058,10 @@ def main(argv: Optional[list[str]] = None) -> int:
         rss_child(*args.rss_child)
         return 0
     if args.render:
-        print(render_markdown(json.loads(args.render.read_text())), end="")
+        res = json.loads(args.render.read_text())
+        if args.relimit:
+            relimit(res, args.out)
+        print(render_markdown(res), end="")
         return 0
     if not args.keep_openblas_env:
         reexec_without_openblas_env(argv)
