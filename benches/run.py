@@ -866,6 +866,8 @@ def plot(res: dict[str, Any], path: Path) -> Optional[str]:
     except ImportError:
         return "matplotlib not installed: no PNG"
     kernels = list(res["cells"])
+    if not kernels:
+        return "no timed cells: no PNG"
     cols = 3
     rows = -(-len(kernels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4 * rows), squeeze=False)
