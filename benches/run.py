@@ -650,7 +650,9 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
     import inspect
 
     has_refine = "refine" in inspect.signature(fc.detect).parameters
-    cases.append(Case("detect", big, s_det, 1.0, "numpy/scipy pipeline",
+    # 1.5: the peer pipeline's subtractive loop (argmax over all points per candidate)
+    # grows towards N^2 once it dominates, faster than its growth at small N shows
+    cases.append(Case("detect", big, s_det, 1.5, "numpy/scipy pipeline",
                       [f"defaults of fruitcluster.detect: {params}",
                        "the NumPy/SciPy pipeline is the paper's (no refinement stage): "
                        "detect(refine=False) is the equal-work comparison, default detect "
@@ -1124,11 +1126,11 @@ def main(argv: Optional[list[str]] = None) -> int:
                 prev = last.get((case.kernel, im.name))
                 if prev:
                     # growth exponent: the case's, or this impl's own measured one between
-                    # its last two sizes (clamped to [1, 3]) once it has two
+                    # its last two sizes when larger (at most 3)
                     p = case.exponent
                     prev2 = last2.get((case.kernel, im.name))
                     if prev2 and prev2[1] > 0.05 and prev[0] > prev2[0]:
-                        p = min(3.0, max(1.0, math.log(prev[1] / prev2[1])
+                        p = min(3.0, max(case.exponent, math.log(prev[1] / prev2[1])
                                          / math.log(prev[0] / prev2[0])))
                     pred = prev[1] * (n / prev[0]) ** p
                     if pred > args.cutoff_s:
