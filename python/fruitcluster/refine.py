@@ -29,6 +29,7 @@ sphere fit in the Rust core.
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 from typing import Any, Optional
 
@@ -317,30 +318,38 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     def neighbours(i: int) -> list[int]:
         return sorted(adjacency[i])
 
-    cache: dict[tuple[int, int], Optional[tuple[float, SphereFit]]] = {}
+    # Greedy merging, best fit first: candidate merges in a heap, each entry stamped with the
+    # versions of its two groups; an entry whose group has changed since is stale and skipped.
+    version: dict[int, int] = {g: 0 for g in groups}
+    heap: list[tuple[float, int, int, int, int, int, SphereFit]] = []
+    pushed = 0
+
+    def push(a: int, b: int) -> None:
+        nonlocal pushed
+        found = try_merge(a, b)
+        if found is not None:
+            heapq.heappush(heap, (found[0], a, b, version[a], version[b], pushed, found[1]))
+            pushed += 1
+
     for i in list(groups):
         for j in neighbours(i):
             if i < j:
-                cache[(i, j)] = try_merge(i, j)
-    while True:
-        best_key, best_val = None, None
-        for key, val in cache.items():
-            if val is not None and (best_val is None or val[0] < best_val[0]):
-                best_key, best_val = key, val
-        if best_key is None or best_val is None:
-            break
-        i, j = best_key
+                push(i, j)
+    while heap:
+        _, i, j, vi, vj, _, fit = heapq.heappop(heap)
+        if i not in groups or j not in groups or version[i] != vi or version[j] != vj:
+            continue
         ids = groups[i][0] + groups[j][0]
         idx = np.concatenate([groups[i][1], groups[j][1]])
         del groups[j]
-        groups[i] = (ids, idx, best_val[1])
+        groups[i] = (ids, idx, fit)
+        version[i] += 1
         adjacency[i] = (adjacency[i] | adjacency.pop(j)) - {i, j}
         for nb in adjacency[i]:
             adjacency[nb].discard(j)
             adjacency[nb].add(i)
-        cache = {k: v for k, v in cache.items() if i not in k and j not in k}
         for nb in neighbours(i):
-            cache[(min(i, nb), max(i, nb))] = try_merge(min(i, nb), max(i, nb))
+            push(min(i, nb), max(i, nb))
 
     keys = sorted(groups)
     # re-assignment: each point to the fruit sphere it fits best (geometric residual)
