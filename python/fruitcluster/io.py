@@ -35,7 +35,7 @@ import struct
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Any, Callable, Dict, IO, List, Mapping, Optional, Set, Tuple, Union
 
 import numpy as np
 
@@ -242,6 +242,20 @@ _COLOR_NAMES: Tuple[Tuple[str, str, str], ...] = (
 )
 
 
+def _named_colors(path: PathLike, names: Any, columns: Any, used: Set[str]) -> Optional[np.ndarray]:
+    """The first colour triple of ``_COLOR_NAMES`` present in ``names`` as uint8 (N, 3), its
+    names added to ``used``; None when the file has no colour."""
+    for triple in _COLOR_NAMES:
+        if all(c in names for c in triple):
+            try:
+                rgb = normalize_colors(np.stack([columns[c] for c in triple], axis=1), "colour")
+            except ValueError as exc:
+                raise _fail(path, str(exc)) from None
+            used.update(triple)
+            return rgb
+    return None
+
+
 @dataclass
 class _PlyElement:
     name: str
@@ -380,15 +394,7 @@ def read_ply(path: PathLike) -> PointCloud:
     for j, c in enumerate(("x", "y", "z")):
         xyz[:, j] = data[c]
     used = {"x", "y", "z"}
-    rgb: Optional[np.ndarray] = None
-    for triple in _COLOR_NAMES:
-        if all(c in names for c in triple):
-            try:
-                rgb = normalize_colors(np.stack([data[c] for c in triple], axis=1), "colour")
-            except ValueError as exc:
-                raise _fail(path, str(exc)) from None
-            used.update(triple)
-            break
+    rgb = _named_colors(path, names, data, used)
     fields = {n: np.array(data[n], dtype=np.dtype(data[n].dtype).newbyteorder("="))
               for n in names if n not in used}
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields, path=os.fspath(path))
@@ -763,14 +769,7 @@ def _pcd_cloud(path: PathLike, rec: np.ndarray, names: List[str], counts: List[i
                        axis=1).astype(np.uint8)
         used.add(packed)
     else:
-        for triple in _COLOR_NAMES:
-            if all(c in names for c in triple):
-                try:
-                    rgb = normalize_colors(np.stack([rec[c] for c in triple], axis=1), "colour")
-                except ValueError as exc:
-                    raise _fail(path, str(exc)) from None
-                used.update(triple)
-                break
+        rgb = _named_colors(path, names, rec, used)
     fields = {name: np.ascontiguousarray(rec[name]).astype(rec[name].dtype.newbyteorder("="))
               for name in names if name not in used and not name.startswith("_pad")}
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields, path=os.fspath(path))
