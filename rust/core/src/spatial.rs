@@ -34,14 +34,6 @@ pub(crate) fn spread_bits(v: u64) -> u64 {
     x
 }
 
-/// The permutation that sorts `points` along a Morton curve: `order[p]` is the index of the
-/// point at sorted position `p`. Ties (equal keys) keep index order, so it is deterministic.
-pub fn morton_order(points: &[Point]) -> Vec<usize> {
-    let mut keyed: Vec<(u64, usize)> = morton_keys(points).into_iter().enumerate().map(|(i, k)| (k, i)).collect();
-    keyed.par_sort_unstable();
-    keyed.into_iter().map(|(_, i)| i).collect()
-}
-
 /// The Morton (Z-order) key of each point, 21 bits per axis over the cloud's bounding cube.
 pub fn morton_keys(points: &[Point]) -> Vec<u64> {
     if points.is_empty() {
@@ -255,20 +247,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn morton_order_is_a_permutation() {
+    fn sorted_cloud_is_a_permutation() {
         let pts: Vec<Point> = (0..1000).map(|i| {
             let f = i as f64;
             [(f * 0.37).sin(), (f * 0.11).cos(), f * 1e-3]
         }).collect();
-        let mut order = morton_order(&pts);
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        let mut order = cloud.order.clone();
         order.sort_unstable();
         assert_eq!(order, (0..1000).collect::<Vec<_>>());
-    }
-
-    #[test]
-    fn identical_points_sort_in_index_order() {
-        let pts = vec![[1.0, 2.0, 3.0]; 50];
-        assert_eq!(morton_order(&pts), (0..50).collect::<Vec<_>>());
+        assert!(cloud.order.iter().enumerate().all(|(p, &i)| cloud.slot[i] == p));
     }
 
     #[test]

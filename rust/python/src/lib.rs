@@ -186,10 +186,6 @@ fn exact_kernel() -> &'static str {
 /// The number of threads the kernels use (rayon's pool; set RAYON_NUM_THREADS before import).
 #[pyfunction]
 fn num_threads() -> usize {
-    rayon_threads()
-}
-
-fn rayon_threads() -> usize {
     fc::spatial::current_threads()
 }
 
