@@ -39,7 +39,14 @@ pub struct CellHasher(u64);
 
 impl Hasher for CellHasher {
     fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
+        // [i64; 3] keys arrive here as 24 bytes: take them 8 at a time, not byte by byte.
+        let mut words = bytes.chunks_exact(8);
+        for w in &mut words {
+            let mut a = [0u8; 8];
+            a.copy_from_slice(w);
+            self.write_u64(u64::from_le_bytes(a));
+        }
+        for &b in words.remainder() {
             self.write_u64(b as u64);
         }
     }
