@@ -23,13 +23,14 @@ pixels) get centres too. This module turns those centres into one detection per 
    when colours are given, a mean R - G below ``min_redness`` (brownish leaves pass a low
    per-point colour threshold in patches, but are far less red on average than a ripe fruit).
 
-Everything is in metres and works in any frame (no axis is assumed to be up). NumPy, with the
-sphere fit in the Rust core.
+Everything is in metres and works in any frame (no axis is assumed to be up). The work runs
+in the Rust core (rust/core/src/refine.rs: grids for the nearest-centre queries, a heap for
+the merges, fragment tests cached and re-run only near a change); the NumPy implementation it
+replaced is kept as the test reference (tests/reference_refine.py).
 """
 
 from __future__ import annotations
 
-import heapq
 from dataclasses import dataclass
 from typing import Any, Optional
 
@@ -108,90 +109,6 @@ class Refined:
         return int(self.centers.shape[0])
 
 
-def _nearest(points: np.ndarray, sites: np.ndarray, max_dist: float,
-             dist_fn: Any = None, reach: Optional[float] = None) -> tuple[np.ndarray, np.ndarray]:
-    """Index (M,) of the nearest site to each point (-1 beyond ``max_dist``) and the distance.
-
-    ``dist_fn(points_chunk, sites_subset_idx) -> (m, s)`` may replace the Euclidean distance
-    (sites farther than ``reach``, default ``max_dist``, from a point are never considered).
-    Work is split into spatial tiles so memory stays O(points) even for many sites.
-    """
-    reach = max_dist if reach is None else reach
-    m = points.shape[0]
-    best = np.full(m, -1, np.int64)
-    bestd = np.full(m, np.inf)
-    if m == 0 or sites.shape[0] == 0:
-        return best, bestd
-    tile = max(4 * reach, 0.25)
-    key = np.floor(points / tile).astype(np.int64)
-    order = np.lexsort(key.T[::-1])
-    ks = key[order]
-    starts = np.flatnonzero(np.r_[True, np.any(ks[1:] != ks[:-1], axis=1), True])
-    for a, b in zip(starts[:-1], starts[1:]):
-        idx = order[a:b]
-        lo = ks[a] * tile - reach
-        hi = (ks[a] + 1) * tile + reach
-        cand = np.flatnonzero(np.all((sites >= lo) & (sites <= hi), axis=1))
-        if cand.size == 0:
-            continue
-        if dist_fn is None:
-            d = np.sqrt(((points[idx, None, :] - sites[None, cand, :]) ** 2).sum(axis=2))
-        else:
-            d = dist_fn(points[idx], cand)
-        j = np.argmin(d, axis=1)
-        dj = d[np.arange(idx.size), j]
-        hit = dj <= max_dist
-        best[idx[hit]] = cand[j[hit]]
-        bestd[idx[hit]] = dj[hit]
-    return best, bestd
-
-
-def _plane_rms(xyz: np.ndarray) -> float:
-    """RMS distance (metres) of points (n, 3) to their least-squares plane."""
-    q = xyz - xyz.mean(axis=0)
-    return float(np.sqrt(max(np.linalg.eigvalsh(q.T @ q / max(q.shape[0], 1))[0], 0.0)))
-
-
-def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tuple[int, int]]:
-    """Pairs (a, b), a < b, of labels >= 0 having points in the same or touching cells of size h."""
-    ok = labels >= 0
-    if not np.any(ok):
-        return set()
-    cell = np.floor(points[ok] / h).astype(np.int64)
-    cell -= cell.min(axis=0) - 1
-    dims = cell.max(axis=0) + 2
-    lab = labels[ok]
-    nl = int(lab.max()) + 1
-    lin = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    keys = np.unique(lin * nl + lab)
-    kc, kl = keys // nl, keys % nl
-    found: list[np.ndarray] = []
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                off = (dx * dims[1] + dy) * dims[2] + dz
-                if off < 0:
-                    continue
-                target = kc + off
-                lo = np.searchsorted(kc, target, side="left")
-                hi = np.searchsorted(kc, target, side="right")
-                has = hi > lo
-                if not np.any(has):
-                    continue
-                count = (hi - lo)[has]
-                src = np.repeat(np.flatnonzero(has), count)
-                # the ranges lo..hi of every source, concatenated without a Python loop
-                first = np.repeat(lo[has] - np.cumsum(count) + count, count)
-                dst = first + np.arange(int(count.sum()))
-                la, lb = kl[src], kl[dst]
-                diff = la != lb
-                found.append(np.minimum(la, lb)[diff] * nl + np.maximum(la, lb)[diff])
-    if not found:
-        return set()
-    pairs = np.unique(np.concatenate(found))
-    return {(int(a), int(b)) for a, b in zip((pairs // nl).tolist(), (pairs % nl).tolist())}
-
-
 def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optional[np.ndarray] = None,
                       potentials: Optional[np.ndarray] = None, r_min: float = 0.015, r_max: float = 0.075,
                       radius_prior: float = 0.04, prior_weight: float = 0.02, assign_radius: float = 0.06,
@@ -251,232 +168,36 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         Two fitted spheres whose centres are closer than this times the smaller radius are one
         fruit (e.g. two visible parts of a fruit split by a leaf).
     """
-    p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64))
+    p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).reshape(-1, 3)
     if clusters is not None:
         centers = np.asarray(clusters.centers, np.float64)
         potentials = np.asarray(clusters.potentials, np.float64)
     centers = np.zeros((0, 3)) if centers is None else np.asarray(centers, np.float64).reshape(-1, 3)
-    potentials = np.ones(centers.shape[0]) if potentials is None else np.asarray(potentials, np.float64)
-    n_c, m = centers.shape[0], p.shape[0]
-    fit_kw: dict[str, Any] = dict(radius_prior=radius_prior, prior_weight=prior_weight)
+    potentials = np.ones(centers.shape[0]) if potentials is None else np.asarray(potentials, np.float64).reshape(-1)
+    if potentials.shape[0] != centers.shape[0]:
+        raise ValueError(f"potentials must have one value per centre ({centers.shape[0]}), got {potentials.shape[0]}")
+    m = p.shape[0]
     redness = None
     if rgb is not None:
         col = np.asarray(rgb, dtype=np.float64)
         if col.shape != (m, 3):
             raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
-        redness = col[:, 0] - col[:, 1]
-
-    def empty() -> Refined:
-        z3, z = np.zeros((0, 3)), np.zeros(0)
-        return Refined(z3, z, z3, z, np.zeros(0, np.int64), z, z, np.full(n_c, -1, np.int64),
-                       np.full(m, -1, np.int64))
-
-    if n_c == 0 or m == 0:
-        return empty()
-
-    seg, _ = _nearest(p, centers, assign_radius)
-    members: dict[int, np.ndarray] = {}
-    order = np.argsort(seg, kind="stable")
-    ss = seg[order]
-    bounds = np.flatnonzero(np.r_[True, ss[1:] != ss[:-1], True])
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if ss[a] >= 0:
-            members[int(ss[a])] = order[a:b]
-    # groups: id -> (cluster ids, point indices, fit)
-    groups: dict[int, tuple[list[int], np.ndarray, SphereFit]] = {}
-    for cid, idx in members.items():
-        groups[cid] = ([cid], idx, fit_sphere(p[idx], **fit_kw))
-
-    def on_sphere(idx: np.ndarray, fit: SphereFit) -> float:
-        e = np.abs(np.sqrt(((p[idx] - fit.center) ** 2).sum(axis=1)) - fit.radius)
-        return float(np.mean(e <= inlier_tol * fit.radius))
-
-    def try_merge(i: int, j: int) -> Optional[tuple[float, SphereFit]]:
-        _, ia, _ = groups[i]
-        _, ib, _ = groups[j]
-        union = np.concatenate([ia, ib])
-        fit = fit_sphere(p[union], max_points=400, **fit_kw)
-        if not fit.ok or not (r_min <= fit.radius <= r_max):
-            return None
-        fa, fb = on_sphere(ia, fit), on_sphere(ib, fit)
-        if min(fa, fb) < merge_fraction:
-            return None
-        own = [f.rms for f in (groups[i][2], groups[j][2]) if f.ok]
-        if own and fit.rms > merge_rms_ratio * max(max(own), 0.0015):
-            return None
-        if fit.rms > merge_max_rms:
-            return None  # never merge into a group that would then be rejected
-        return fit.rms, fit
-
-    # segments touch when their points come within adjacency (cells of that size)
-    adjacency: dict[int, set[int]] = {g: set() for g in groups}
-    for a, b in _adjacent_pairs(p, seg, adjacency_distance):
-        if a in adjacency and b in adjacency:
-            adjacency[a].add(b)
-            adjacency[b].add(a)
-
-    def neighbours(i: int) -> list[int]:
-        return sorted(adjacency[i])
-
-    # Greedy merging, best fit first: candidate merges in a heap, each entry stamped with the
-    # versions of its two groups; an entry whose group has changed since is stale and skipped.
-    version: dict[int, int] = {g: 0 for g in groups}
-    heap: list[tuple[float, int, int, int, int, int, SphereFit]] = []
-    pushed = 0
-
-    def push(a: int, b: int) -> None:
-        nonlocal pushed
-        found = try_merge(a, b)
-        if found is not None:
-            heapq.heappush(heap, (found[0], a, b, version[a], version[b], pushed, found[1]))
-            pushed += 1
-
-    for i in list(groups):
-        for j in neighbours(i):
-            if i < j:
-                push(i, j)
-    while heap:
-        _, i, j, vi, vj, _, fit = heapq.heappop(heap)
-        if i not in groups or j not in groups or version[i] != vi or version[j] != vj:
-            continue
-        ids = groups[i][0] + groups[j][0]
-        idx = np.concatenate([groups[i][1], groups[j][1]])
-        del groups[j]
-        groups[i] = (ids, idx, fit)
-        version[i] += 1
-        adjacency[i] = (adjacency[i] | adjacency.pop(j)) - {i, j}
-        for nb in adjacency[i]:
-            adjacency[nb].discard(j)
-            adjacency[nb].add(i)
-        for nb in neighbours(i):
-            push(min(i, nb), max(i, nb))
-
-    keys = sorted(groups)
-    # re-assignment: each point to the fruit sphere it fits best (geometric residual)
-    for _ in range(max(0, reassign)):
-        fits = [groups[k][2] for k in keys]
-        good = [i for i, f in enumerate(fits) if f.ok and r_min <= f.radius <= r_max]
-        if not good:
-            break
-        cen = np.array([fits[i].center for i in good])
-        rad = np.array([fits[i].radius for i in good])
-
-        def resid(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
-            d = np.sqrt(((pts[:, None, :] - cen[None, cand, :]) ** 2).sum(axis=2))
-            return np.abs(d - rad[None, cand])
-
-        near, _ = _nearest(p, cen, float(inlier_tol * r_max), dist_fn=resid,
-                           reach=float((1 + inlier_tol) * r_max))
-        new_groups: dict[int, tuple[list[int], np.ndarray, SphereFit]] = {}
-        for gi, k in enumerate(keys):
-            ids, idx, fit = groups[k]
-            if gi in good:
-                own = np.flatnonzero(near == good.index(gi))
-                if own.size >= 4:
-                    new_groups[k] = (ids, own, fit_sphere(p[own], **fit_kw))
-                    continue
-            # not a valid sphere: keep its points that no sphere claimed
-            rest = idx[near[idx] < 0]
-            new_groups[k] = (ids, rest, fit_sphere(p[rest], **fit_kw) if rest.size >= 4 else _BAD)
-        groups = {k: v for k, v in new_groups.items() if v[1].size > 0}
-        keys = sorted(groups)
-
-    # fragments: a smaller group whose points lie mostly inside / on bigger valid spheres (one
-    # or several: edges between touching fruits, flying pixels) is split among them
-    changed = True
-    while changed:
-        changed = False
-        valid = [k for k in keys if groups[k][2].ok and r_min <= groups[k][2].radius <= r_max]
-        for kb in sorted(keys, key=lambda k: groups[k][1].size):
-            ib = groups[kb][1]
-            bigger = [k for k in valid if k != kb and groups[k][1].size > ib.size]
-            if not bigger or ib.size == 0:
-                continue
-            cen = np.array([groups[k][2].center for k in bigger])
-            rad = np.array([groups[k][2].radius for k in bigger])
-            rel = np.sqrt(((p[ib][:, None, :] - cen[None, :, :]) ** 2).sum(axis=2)) / rad[None, :]
-            owner = np.argmin(rel, axis=1)
-            covered = rel[np.arange(ib.size), owner] <= 1 + inlier_tol
-            if np.mean(covered) < absorb_fraction:
-                continue
-            for o in np.unique(owner[covered]):
-                ka = bigger[int(o)]
-                take = ib[covered & (owner == o)]
-                ids = groups[ka][0] + (groups[kb][0] if o == owner[covered][0] else [])
-                idx = np.concatenate([groups[ka][1], take])
-                groups[ka] = (ids, idx, fit_sphere(p[idx], init=groups[ka][2], **fit_kw))
-            del groups[kb]
-            keys.remove(kb)
-            changed = True
-            break
-
-    # duplicates: valid spheres whose centres nearly coincide describe one fruit
-    while True:
-        valid = [k for k in keys if groups[k][2].ok and r_min <= groups[k][2].radius <= r_max]
-        if len(valid) < 2:
-            break
-        cen = np.array([groups[k][2].center for k in valid])
-        rad = np.array([groups[k][2].radius for k in valid])
-        d = np.sqrt(((cen[:, None, :] - cen[None, :, :]) ** 2).sum(axis=2))
-        lim = duplicate_distance * np.minimum(rad[:, None], rad[None, :])
-        np.fill_diagonal(d, np.inf)
-        close = np.argwhere(d <= lim)
-        if close.size == 0:
-            break
-        a, b = close[np.argmin(d[close[:, 0], close[:, 1]])]
-        ka, kb = valid[a], valid[b]
-        ids = groups[ka][0] + groups[kb][0]
-        idx = np.concatenate([groups[ka][1], groups[kb][1]])
-        groups[ka] = (ids, idx, fit_sphere(p[idx], **fit_kw))
-        del groups[kb]
-        keys.remove(kb)
-
-    out_c: list[np.ndarray] = []
-    out_pc: list[np.ndarray] = []
-    out_r: list[float] = []
-    out_pot: list[float] = []
-    out_n: list[int] = []
-    out_rms: list[float] = []
-    out_frac: list[float] = []
-    out_red: list[float] = []
-    group_of = np.full(n_c, -1, np.int64)
-    labels = np.full(m, -1, np.int64)
-    for k in keys:
-        ids, idx, fit = groups[k]
-        if idx.size < min_points or not fit.ok or not (r_min <= fit.radius <= r_max):
-            continue
-        frac = on_sphere(idx, fit)
-        if frac < accept_fraction or fit.rms > accept_rms:
-            continue
-        if flat_ratio > 0 and _plane_rms(p[idx]) < flat_ratio * fit.rms:
-            continue  # a plane explains the points better than the sphere: not a fruit
-        red = float(np.mean(redness[idx])) if redness is not None else float("nan")
-        if redness is not None and red < min_redness:
-            continue
-        det = len(out_c)
-        lead = ids[int(np.argmax(potentials[ids]))]
-        out_c.append(fit.center)
-        out_r.append(fit.radius)
-        out_pc.append(centers[lead])
-        out_pot.append(potentials[lead])
-        out_n.append(idx.size)
-        out_rms.append(fit.rms)
-        out_frac.append(frac)
-        out_red.append(red)
-        group_of[ids] = det
-        labels[idx] = det
-    if not out_c:
-        return empty()
-    # order detections by potential (strongest first), like the clustering
-    perm = np.argsort(-np.array(out_pot), kind="stable")
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(perm.size)
-    group_of = np.where(group_of >= 0, inv[np.maximum(group_of, 0)], -1)
-    labels = np.where(labels >= 0, inv[np.maximum(labels, 0)], -1)
-    return Refined(
-        centers=np.array(out_c)[perm], radii=np.array(out_r)[perm], paper_centers=np.array(out_pc)[perm],
-        potentials=np.array(out_pot)[perm], n_points=np.array(out_n, np.int64)[perm],
-        rms=np.array(out_rms)[perm], inlier_fraction=np.array(out_frac)[perm],
-        group=group_of, labels=labels,
-        redness=np.array(out_red)[perm] if redness is not None else None,
-    )
+        redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
+    counts = {"min_points": min_points, "reassign": reassign}
+    for name, v in counts.items():
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+    reals = dict(r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
+                 assign_radius=assign_radius, inlier_tol=inlier_tol, merge_fraction=merge_fraction,
+                 accept_fraction=accept_fraction, adjacency_distance=adjacency_distance,
+                 duplicate_distance=duplicate_distance, merge_rms_ratio=merge_rms_ratio,
+                 absorb_fraction=absorb_fraction, accept_rms=accept_rms, min_redness=min_redness,
+                 flat_ratio=flat_ratio, merge_max_rms=merge_max_rms)
+    for name, v in reals.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+    (cen, radii, paper, pot, n_points, rms, frac, group, labels, red) = _native.refine(
+        p, centers, potentials, redness, min_points=int(min_points), reassign=int(reassign),
+        **{k: float(v) for k, v in reals.items()})
+    return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
+                   rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red)

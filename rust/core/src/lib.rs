@@ -6,7 +6,8 @@
 //! - [`density`] and [`exact`]: the subtractive-clustering density (Eq. 5);
 //! - [`subtractive`]: the clustering loop (Eqs. 6-7);
 //! - [`voxel`]: voxel-grid down-sampling;
-//! - [`sphere`]: the robust sphere fit behind the refined fruit centres;
+//! - [`sphere`] and [`refine`]: the robust sphere fit and the fruit-level refinement (one
+//!   detection per fruit);
 //! - [`spatial`] and [`grid`]: the Morton ordering, k-d tree and cell grid they share.
 //!
 //! Every entry point takes an [`Interrupt`] check, called on the calling thread between
@@ -18,6 +19,7 @@ pub mod exact;
 pub mod grid;
 pub mod knn;
 pub mod outliers;
+pub mod refine;
 pub mod spatial;
 pub mod sphere;
 pub mod subtractive;
@@ -28,6 +30,7 @@ pub use error::{never, Error, Interrupt, Point, Result};
 pub use exact::{density_exact, Kernel, Precision};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, mean_std, remove_outliers};
+pub use refine::{refine, RefineParams, Refined};
 pub use subtractive::{subtractive_clustering, Clusters, Params};
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
 pub use voxel::{voxel_downsample, Voxels};

@@ -144,10 +144,7 @@ type VoxelArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i64>>, B
 fn voxel_downsample<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, voxel_size: f64) -> PyResult<VoxelArrays<'py>> {
     let pts = points(xyz, "xyz")?;
     let v = detached(py, |_| fc::voxel_downsample(&pts, voxel_size))?;
-    let m = v.centroids.len();
-    let flat: Vec<f64> = v.centroids.into_iter().flatten().collect();
-    let centroids = Array2::from_shape_vec((m, 3), flat).map_err(|e| PyValueError::new_err(e.to_string()))?;
-    Ok((centroids.into_pyarray(py), as_i64(v.inverse).into_pyarray(py), as_i64(v.counts).into_pyarray(py)))
+    Ok((point_array(py, v.centroids)?, as_i64(v.inverse).into_pyarray(py), as_i64(v.counts).into_pyarray(py)))
 }
 
 type SphereTuple = ([f64; 3], f64, f64, f64, usize, bool);
@@ -171,6 +168,97 @@ fn fit_sphere(
     let params = fc::SphereParams { radius_prior, prior_weight, tol, iterations, huber, init, max_points };
     let f = py.detach(|| fc::fit_sphere(&pts, &params));
     Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
+}
+
+type RefineArrays<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<i64>>,
+    Option<Bound<'py, PyArray1<f64>>>,
+);
+
+fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let m = v.len();
+    let flat: Vec<f64> = v.into_iter().flatten().collect();
+    let a = Array2::from_shape_vec((m, 3), flat).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    Ok(a.into_pyarray(py))
+}
+
+/// Fruit-level refinement: (centers (K, 3), radii, paper_centers (K, 3), potentials,
+/// n_points, rms, inlier_fraction, group (C,), labels (M,), redness or None).
+#[pyfunction]
+#[pyo3(signature = (xyz, centers, potentials, redness, *, r_min, r_max, radius_prior, prior_weight,
+    assign_radius, inlier_tol, merge_fraction, accept_fraction, min_points, reassign, adjacency_distance,
+    duplicate_distance, merge_rms_ratio, absorb_fraction, accept_rms, min_redness, flat_ratio, merge_max_rms))]
+#[allow(clippy::too_many_arguments)]
+fn refine<'py>(
+    py: Python<'py>,
+    xyz: &Bound<'py, PyAny>,
+    centers: &Bound<'py, PyAny>,
+    potentials: PyReadonlyArray1<'py, f64>,
+    redness: Option<PyReadonlyArray1<'py, f64>>,
+    r_min: f64,
+    r_max: f64,
+    radius_prior: f64,
+    prior_weight: f64,
+    assign_radius: f64,
+    inlier_tol: f64,
+    merge_fraction: f64,
+    accept_fraction: f64,
+    min_points: usize,
+    reassign: usize,
+    adjacency_distance: f64,
+    duplicate_distance: f64,
+    merge_rms_ratio: f64,
+    absorb_fraction: f64,
+    accept_rms: f64,
+    min_redness: f64,
+    flat_ratio: f64,
+    merge_max_rms: f64,
+) -> PyResult<RefineArrays<'py>> {
+    let pts = points(xyz, "xyz")?;
+    let cen = points(centers, "centers")?;
+    let pot: Vec<f64> = potentials.as_array().iter().copied().collect();
+    let red: Option<Vec<f64>> = redness.map(|r| r.as_array().iter().copied().collect());
+    let prm = fc::RefineParams {
+        r_min,
+        r_max,
+        radius_prior,
+        prior_weight,
+        assign_radius,
+        inlier_tol,
+        merge_fraction,
+        accept_fraction,
+        min_points,
+        reassign,
+        adjacency_distance,
+        duplicate_distance,
+        merge_rms_ratio,
+        absorb_fraction,
+        accept_rms,
+        min_redness,
+        flat_ratio,
+        merge_max_rms,
+    };
+    let r = detached(py, |stop| fc::refine(&pts, &cen, &pot, red.as_deref(), &prm, stop))?;
+    Ok((
+        point_array(py, r.centers)?,
+        r.radii.into_pyarray(py),
+        point_array(py, r.paper_centers)?,
+        r.potentials.into_pyarray(py),
+        as_i64(r.n_points).into_pyarray(py),
+        r.rms.into_pyarray(py),
+        r.inlier_fraction.into_pyarray(py),
+        r.group.into_pyarray(py),
+        r.labels.into_pyarray(py),
+        r.redness.map(|v| v.into_pyarray(py)),
+    ))
 }
 
 /// The exact-density kernel this CPU runs: "avx512", "avx2" or "baseline".
@@ -198,6 +286,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(subtractive_clustering, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
     m.add_function(wrap_pyfunction!(fit_sphere, m)?)?;
+    m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
