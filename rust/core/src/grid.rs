@@ -146,7 +146,8 @@ impl Grid {
 #[derive(Default)]
 struct Scratch {
     ranges: Vec<(usize, usize)>,
-    rows: Vec<Point>,
+    /// The current cell's rows, axis by axis.
+    rows: [Vec<f64>; 3],
 }
 
 /// Runs `per_cell` over every occupied cell in parallel (chunks of cells between interrupt
@@ -178,42 +179,90 @@ where
 // ---------------------------------------------------------------------------------------
 // Truncated density
 
-#[inline(always)]
-fn density_rows<const FMA: bool>(
-    cloud: &SortedCloud,
-    grid: &Grid,
-    cell: usize,
-    ra: [f64; 3],
-    cutoff: f64,
-    s: &mut Scratch,
-) -> Vec<f64> {
-    grid.block(cell, &mut s.ranges);
+/// The rows of one cell, axis by axis, padded to whole vectors with far-away rows.
+fn load_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, s: &mut Scratch) -> usize {
     let members = grid.members_of(cell);
-    s.rows.clear();
-    for &i in members {
-        s.rows.push(cloud.raw[i]);
+    let padded = members.len().div_ceil(ROW_PAD) * ROW_PAD;
+    for (a, v) in s.rows.iter_mut().enumerate() {
+        v.clear();
+        v.extend(members.iter().map(|&i| cloud.raw[i][a]));
+        v.resize(padded, PAD);
     }
-    // Whole vectors only: padding rows sit far away and are dropped at the end.
-    s.rows.resize(members.len().div_ceil(ROW_PAD) * ROW_PAD, [PAD; 3]);
-    let mut acc = vec![0.0f64; s.rows.len()];
-    // For each neighbour j, one element-wise pass over the cell's rows i: the compiler
-    // vectorises it over i; each row's sum runs over j in a fixed order.
+    members.len()
+}
+
+/// The contract's formula in the reference's operation order (divisions, square root):
+/// used for cells where the fast kernel met a pair within rounding of the cutoff.
+#[inline(always)]
+fn density_rows_exact<const FMA: bool>(grid: &Grid, ra: [f64; 3], cutoff: f64, s: &Scratch, m: usize) -> Vec<f64> {
+    let [rx, ry, rz] = &s.rows;
+    let mut acc = vec![0.0f64; rx.len()];
     for &(start, end) in &s.ranges {
         for j in start..end {
             let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
-            for (a, p) in acc.iter_mut().zip(s.rows.iter()) {
-                // The contract's formula, in the same operation order as the reference.
-                let dx = (p[0] - qx) / ra[0];
-                let dy = (p[1] - qy) / ra[1];
-                let dz = (p[2] - qz) / ra[2];
+            for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
+                let dx = (x - qx) / ra[0];
+                let dy = (y - qy) / ra[1];
+                let dz = (z - qz) / ra[2];
                 let d2 = dx * dx + dy * dy + dz * dz;
                 let term = w * exp_neg::<FMA>(-4.0 * d2);
                 *a += if d2.sqrt() <= cutoff { term } else { 0.0 };
             }
         }
     }
-    acc.truncate(members.len());
+    acc.truncate(m);
     acc
+}
+
+/// The cell's density sums, or `None` when some pair lies so close to the cutoff that
+/// rounding could decide it (then the caller runs [`density_rows_exact`]). Multiplies by
+/// 1/ra and compares d2 against the square of the cutoff instead of dividing and taking a
+/// square root per pair (those were most of the time): the terms agree with the exact
+/// formula to ~1e-15, and every pair outside a 1e-12 band around the cutoff is decided as
+/// the exact formula decides it.
+#[inline(always)]
+fn density_rows_fast<const FMA: bool>(grid: &Grid, inv: [f64; 3], band: [f64; 2], s: &Scratch, m: usize) -> Option<Vec<f64>> {
+    let [rx, ry, rz] = &s.rows;
+    let mut acc = vec![0.0f64; rx.len()];
+    // (an integer OR: a floating-point count would be a sequential reduction and keep the
+    // loop from vectorising)
+    let mut unsure = 0u64;
+    // For each neighbour j, one element-wise pass over the cell's rows i: the compiler
+    // vectorises it over i; each row's sum runs over j in a fixed order.
+    for &(start, end) in &s.ranges {
+        for j in start..end {
+            let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
+            for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
+                let dx = (x - qx) * inv[0];
+                let dy = (y - qy) * inv[1];
+                let dz = (z - qz) * inv[2];
+                let d2 = dx * dx + dy * dy + dz * dz;
+                let term = w * exp_neg::<FMA>(-4.0 * d2);
+                *a += if d2 <= band[0] { term } else { 0.0 };
+                unsure |= (d2 > band[0] && d2 <= band[1]) as u64;
+            }
+        }
+    }
+    if unsure != 0 {
+        return None;
+    }
+    acc.truncate(m);
+    Some(acc)
+}
+
+#[inline(always)]
+fn density_rows<const FMA: bool>(cloud: &SortedCloud, grid: &Grid, cell: usize, ra: [f64; 3], cutoff: f64, s: &mut Scratch) -> Vec<f64> {
+    grid.block(cell, &mut s.ranges);
+    let m = load_rows(cloud, grid, cell, s);
+    let inv = ra.map(|r| 1.0 / r);
+    let c2 = cutoff * cutoff;
+    let band = [c2 * (1.0 - 1e-12), c2 * (1.0 + 1e-12)];
+    // (the relative-error argument needs normal numbers: extreme radii take the exact path)
+    let fast_ok = c2.is_normal() && c2 < 1e300 && inv.iter().all(|v| v.is_normal() && *v < 1e100);
+    fast_ok
+        .then(|| density_rows_fast::<FMA>(grid, inv, band, s, m))
+        .flatten()
+        .unwrap_or_else(|| density_rows_exact::<FMA>(grid, ra, cutoff, s, m))
 }
 
 #[cfg(target_arch = "x86_64")]
