@@ -10,7 +10,9 @@ use crate::density::cloud_density;
 use crate::exact::Precision;
 use crate::error::{check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result};
 use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
+use crate::grid::CellHasher;
 use std::collections::HashMap;
+use std::hash::BuildHasherDefault;
 
 /// The parameters of the clustering (metres, per axis where an array).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -116,12 +118,38 @@ impl MaxTree {
             i /= 2;
         }
     }
+
+    /// Writes new values for the leaves `changed` (any order; drained), then recomputes each
+    /// of their ancestors once, level by level: a subtraction touches hundreds of nearby
+    /// (Morton-sorted) leaves that share most of their ancestors.
+    fn set_many(&mut self, changed: &mut Vec<(usize, f64)>) {
+        let mut level: Vec<usize> = Vec::with_capacity(changed.len());
+        for (p, v) in changed.drain(..) {
+            self.value[p] = v;
+            level.push((p + self.size) / 2);
+        }
+        level.sort_unstable();
+        level.dedup();
+        // (a one-leaf tree has no internal node: its leaf is the root, index 1, parent 0)
+        while let Some(&first) = level.first().filter(|&&i| i >= 1) {
+            for &i in &level {
+                self.node[i] = self.better(self.node[2 * i], self.node[2 * i + 1]);
+            }
+            if first == 1 {
+                break;
+            }
+            for i in level.iter_mut() {
+                *i /= 2;
+            }
+            level.dedup();
+        }
+    }
 }
 
 /// Accepted centres hashed on a grid of cell `r`, for the Eq. 7 distance test.
 struct CentreGrid {
     r: f64,
-    cells: HashMap<[i64; 3], Vec<Point>>,
+    cells: HashMap<[i64; 3], Vec<Point>, BuildHasherDefault<CellHasher>>,
 }
 
 impl CentreGrid {
@@ -172,10 +200,11 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
     let widest = (0..3).map(|a| rb[a] / ra[a]).fold(0.0_f64, f64::max);
     let subtract_gather = SUBTRACT_REACH * widest * (1.0 + 1e-9);
 
-    let mut grid = CentreGrid { r: params.r, cells: HashMap::new() };
+    let mut grid = CentreGrid { r: params.r, cells: HashMap::default() };
     let mut centres: Vec<usize> = Vec::new(); // sorted positions
     let mut potentials: Vec<f64> = Vec::new();
     let mut steps: usize = 0;
+    let mut changed: Vec<(usize, f64)> = Vec::new();
     loop {
         steps += 1;
         if steps % 1024 == 0 && interrupt() {
@@ -202,11 +231,11 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
         grid.insert(pc);
         centres.push(c);
         potentials.push(dc);
-        for q in cloud.within(&cloud.scaled[c], subtract_gather) {
+        changed.extend(cloud.within(&cloud.scaled[c], subtract_gather).map(|q| {
             let e = normalised_sq(&pc, &cloud.raw[q], &rb);
-            let v = heap.value[q] - dc * (-4.0 * e).exp();
-            heap.set(q, v);
-        }
+            (q, heap.value[q] - dc * (-4.0 * e).exp())
+        }));
+        heap.set_many(&mut changed);
     }
 
     // Labels: nearest centre in the rb-normalised metric, within distance 1.
