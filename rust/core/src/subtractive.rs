@@ -390,4 +390,26 @@ mod tests {
         assert!(subtractive_clustering(&pts, &Params { t_min: f64::NAN, ..Params::paper(0.1) }, &never).is_err());
         assert!(subtractive_clustering(&pts, &Params { rb: [0.0; 3], ..Params::paper(0.1) }, &never).is_err());
     }
+
+    #[test]
+    fn batched_tree_updates_equal_single_ones() {
+        for n in [1usize, 2, 3, 7, 64, 1000] {
+            let value: Vec<f64> = (0..n).map(|i| ((i * 37) % 101) as f64).collect();
+            let key: Vec<usize> = (0..n).rev().collect();
+            let mut one = MaxTree::new(value.clone(), key.clone());
+            let mut many = MaxTree::new(value, key);
+            for round in 0..20usize {
+                let mut changed: Vec<(usize, f64)> =
+                    (0..n).filter(|i| (i * 7 + round) % 5 == 0).map(|i| (i, ((i + round) % 13) as f64 - 3.0)).collect();
+                for &(p, v) in &changed {
+                    one.set(p, v);
+                }
+                changed.reverse();
+                many.set_many(&mut changed);
+                assert!(changed.is_empty());
+                assert_eq!(one.node, many.node, "n = {n}, round {round}");
+                assert_eq!(one.value, many.value);
+            }
+        }
+    }
 }
