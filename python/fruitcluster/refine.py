@@ -183,11 +183,11 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         if col.shape != (m, 3):
             raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
-    counts = {"min_points": min_points, "reassign": reassign}
-    for name, v in counts.items():
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-            raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
-    reals = dict(r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
+    counts: dict[str, Any] = {"min_points": min_points, "reassign": reassign}
+    for name, count in counts.items():
+        if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {count!r}")
+    reals: dict[str, Any] = dict(r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
                  assign_radius=assign_radius, inlier_tol=inlier_tol, merge_fraction=merge_fraction,
                  accept_fraction=accept_fraction, adjacency_distance=adjacency_distance,
                  duplicate_distance=duplicate_distance, merge_rms_ratio=merge_rms_ratio,
