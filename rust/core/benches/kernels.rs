@@ -267,6 +267,9 @@ fn kernels() {
         let (t, r) = time_it(5, budget, || density(&pts, ra, None, Precision::Double, &never).unwrap());
         let pairs = (n * n) as f64 / t;
         report("density_exact_f64", n, t, r, &format!("{pairs:.3e} pairs/s"));
+        let (t, r) = time_it(5, budget, || density(&pts, ra, None, Precision::Single, &never).unwrap());
+        let pairs = (n * n) as f64 / t;
+        report("density_exact_f32", n, t, r, &format!("{pairs:.3e} pairs/s"));
     }
     let mut n = 10_000usize;
     while n <= max_n {
