@@ -387,9 +387,19 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
         if roof:   # what a minimal hand-written AVX-512 kernel of that budget reaches here
             limit[prec + "_roofline_kernel_pairs_per_s"] = roof
             limit[prec + "_roofline_fraction"] = roof[max(roof)] / limit[prec]
-    limit["note"] = ("pairs/s counts all N^2 ordered pairs; a kernel that evaluates each "
-                     "unordered pair once can reach twice the limit in these units")
+    limit["note"] = ("pairs/s counts all N^2 ordered pairs (N^2 / time); fruitcluster's kernel "
+                     "evaluates each unordered pair once, so its limit in these units is twice "
+                     "the figure (float32_unordered / float64_unordered), and its fraction of the "
+                     "limit is taken against that; the NumPy peers' against the ordered one")
+    for prec in ("float32", "float64"):
+        limit[prec + "_unordered"] = 2 * limit[prec]
     return limit
+
+
+def limit_for(name: str, hl: dict[str, Any], prec: str) -> float:
+    """The exact-density limit (N^2 / time units) for implementation `name`: fruitcluster's
+    symmetric kernel evaluates each unordered pair once (twice the ordered-pair limit)."""
+    return (2.0 if name.startswith("fruitcluster") else 1.0) * hl.get(prec, float("nan"))
 
 
 # ================================================================== timing
@@ -812,7 +822,7 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
             continue
         pe, r = best_peer_ratio(c, name, "numpy chunked f64 clamped")
         pairs_s = 20_000 ** 2 / c["impls"][name]["median_s"]
-        frac = pairs_s / lim.get(prec, float("nan"))
+        frac = pairs_s / limit_for(name, lim, prec)
         out.append({"target": t, "value": {"speedup": 1 / r, "vs": pe, "pairs_per_s": pairs_s,
                                            "fraction_of_limit": frac},
                     "met": (1 / r >= need) and frac >= 0.30})
@@ -910,7 +920,7 @@ def relimit(res: dict[str, Any], out_dir: Path) -> None:
         for name, d in cell["impls"].items():
             for prec in ("float32", "float64"):
                 if name.endswith(prec) and "pairs_per_s" in d:
-                    d["fraction_of_limit"] = d["pairs_per_s"] / hl[prec]
+                    d["fraction_of_limit"] = d["pairs_per_s"] / limit_for(name, hl, prec)
     res["targets"] = targets(res)
 
 
@@ -934,7 +944,10 @@ def render_markdown(res: dict[str, Any]) -> str:
            "",
            f"Exact-density limit: float32 {hl['float32']:.3g} pairs/s "
            f"({hl.get('float32_basis')}), float64 {hl['float64']:.3g} pairs/s "
-           f"({hl.get('float64_basis')}); {hl.get('source')}.",
+           f"({hl.get('float64_basis')}); {hl.get('source')}. These count ordered pairs; "
+           f"fruitcluster's symmetric kernel evaluates each unordered pair once, so its limit "
+           f"in N^2 / time units is twice that ({2 * hl['float32']:.3g} / {2 * hl['float64']:.3g}) "
+           f"and its % of limit is against that.",
            "Minimal hand-written AVX-512 exact-density kernel (kernels.rs `roofline`, best of "
            "5): " + ", ".join(
                f"{p} {hl[p + '_roofline_kernel_pairs_per_s']}" for p in ("float32", "float64")
@@ -1165,7 +1178,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                     d["pairs_per_s"] = n * n / d["median_s"]
                     for prec in ("float32", "float64"):
                         if name.endswith(prec):
-                            d["fraction_of_limit"] = d["pairs_per_s"] / hl[prec]
+                            d["fraction_of_limit"] = d["pairs_per_s"] / limit_for(name, hl, prec)
             res["cells"].setdefault(case.kernel, {})[str(n)] = cell
             print_cell(case.kernel, n, cell)
             if case.kernel == "density_exact":
