@@ -23,7 +23,7 @@ const CELL_CHUNK: usize = 1 << 13;
 const MAX_CELLS_PER_AXIS: f64 = 2_000_000.0;
 
 /// The inverse of `spread_bits`: every third bit of `v`, packed.
-fn compact_bits(v: u64) -> u64 {
+pub(crate) fn compact_bits(v: u64) -> u64 {
     let mut x = v & 0x1249_2492_4924_9249;
     x = (x | (x >> 2)) & 0x10c3_0c30_c30c_30c3;
     x = (x | (x >> 4)) & 0x100f_00f0_0f00_f00f;

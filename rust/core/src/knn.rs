@@ -1,16 +1,16 @@
 //! Eq. 2: the mean Euclidean distance from each point to its k nearest other points.
 
 use crate::error::{check_finite, invalid, Interrupt, Point, Result};
+use crate::knn_grid::grid_knn;
 use crate::spatial::SortedCloud;
-use kiddo::SquaredEuclidean;
-use std::num::NonZero;
 
 /// Mean distance (caller units) from each point to its `k` nearest other points, the point
 /// itself excluded; `k` is clamped to `N - 1` (a single point gets 0). Output in input order.
 ///
-/// The k-d tree is built once over the Morton-sorted, duplicate-merged cloud and queried in
-/// that order, so the walk stays in cache whatever order the caller's points come in. (A
-/// cell-grid k-NN was tried and measured slower than the tree on plant scans at 1e6 points.)
+/// Duplicates are merged into weighted points: the k nearest others of an original are its
+/// own copies (distance 0), then the nearest distinct points, each counted up to its weight.
+/// The distinct points are answered exactly on the cells of the cloud's Morton order, the
+/// k-d tree only for dense knots finer than a cell (knn_grid.rs).
 pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
     if k < 1 {
         return Err(invalid("k", format!("must be >= 1, got {k}")));
@@ -22,33 +22,8 @@ pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Re
         return Ok(vec![0.0; n]);
     }
     let cloud = SortedCloud::new(points, [1.0; 3])?;
-    cloud.map_in_original_order(interrupt, |p| mean_knn_distance(&cloud, p, k))
-}
-
-/// Mean distance from sorted position `p` to its k nearest others. Duplicates are merged
-/// into weighted points: the k nearest others of an original are its own copies (distance
-/// 0), then the nearest distinct points, each counted up to its weight; k + 1 distinct
-/// points (itself included) always hold enough.
-fn mean_knn_distance(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
-    let mut remaining = k as f64 - (cloud.weight[p] - 1.0);
-    if remaining <= 0.0 {
-        return 0.0;
-    }
-    let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
-    let mut sum = 0.0;
-    for nn in cloud.tree().nearest_n::<SquaredEuclidean>(&cloud.scaled[p], want) {
-        let q = nn.item as usize;
-        if q == p {
-            continue;
-        }
-        let take = cloud.weight[q].min(remaining);
-        sum += take * nn.distance.sqrt();
-        remaining -= take;
-        if remaining <= 0.0 {
-            break;
-        }
-    }
-    sum / k as f64
+    let sorted = grid_knn(&cloud, k, interrupt)?;
+    Ok(cloud.to_original(&sorted))
 }
 
 #[cfg(test)]

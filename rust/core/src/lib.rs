@@ -2,7 +2,7 @@
 //!
 //! Zhao et al., "Automatic sweet pepper detection based on point cloud images using
 //! subtractive clustering", IJABE 2020, 13(3):154-160:
-//! - [`knn`] and [`outliers`]: sparse outlier removal (Eqs. 2-4);
+//! - [`knn`] and [`outliers`]: sparse outlier removal (Eqs. 2-4), the k-NN on a cell grid;
 //! - [`density`] and [`exact`]: the subtractive-clustering density (Eq. 5);
 //! - [`subtractive`]: the clustering loop (Eqs. 6-7);
 //! - [`voxel`]: voxel-grid down-sampling;
@@ -17,6 +17,7 @@ pub mod error;
 pub mod exact;
 pub mod grid;
 pub mod knn;
+mod knn_grid;
 pub mod outliers;
 pub mod spatial;
 pub mod sphere;

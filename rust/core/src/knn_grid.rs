@@ -1,0 +1,1321 @@
+//! Exact k-nearest-neighbour mean distances (Eq. 2) on the cells of the cloud's own Morton
+//! order.
+//!
+//! Why: a k-d tree query for k = 16 costs ~2.5 us at 1e6 points (a descent, a heap, a
+//! branch per candidate), while a plant scan is a surface whose k nearest neighbours sit in
+//! the few cells around each point.
+//!
+//! Cells: [`SortedCloud`] sorts its distinct points by Morton key (21 bits per axis over the
+//! bounding cube), so the points of any power-of-two cell (a key prefix) are one contiguous
+//! range of sorted positions: no second sort, and each coarser level is the finer one's
+//! runs merged. The level is chosen from the data ([`choose_level`]) so that the median
+//! point shares its cell with about k others, on surfaces, lines and volumes alike.
+//!
+//! Kernel ([`cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of cells ONCE
+//! into contiguous buffers (one per axis); each of its points streams them in a loop the
+//! compiler vectorises, marks the candidates under a threshold in bit masks, and ranks the
+//! few it keeps by counting, sixteen at a time. Neighbour cells come from the parents'
+//! blocks ([`cascade`]), so only every few cells look cells up in a hash map.
+//!
+//! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
+//! cell size, `margin` its distance to the nearest face of its cell), so the kernel takes
+//! neighbours only from within that radius. The ~5 % of points whose k nearest reach
+//! beyond it (sparse points, outliers, edges) get a best-first descent of the levels
+//! ([`best_first`]), bounded by what their block already found. A block too full to be
+//! worth streaming (a dense knot finer than the finest cell) leaves its points to the
+//! k-d tree, or, for a handful of points, to a scan of the whole cloud.
+//!
+//! Bit-identical results whatever the path and the thread count: squared distances use the
+//! tree's formula (`(dx*dx + dy*dy) + dz*dz` in tree space), and every path sums the k
+//! distances in ascending order with equal distances merged ([`mean_of_sorted`]), so neither
+//! the order in which candidates were met nor which of several equidistant points was kept
+//! can change a bit. Thresholds and guesses change only how much work a point takes.
+
+use crate::error::{Error, Interrupt, Point, Result};
+use crate::exact::{kernel, Kernel};
+use crate::grid::{compact_bits, CellHasher};
+use crate::spatial::{bounds, euclidean_sq, morton_keys, spread_bits, SortedCloud, CHUNK};
+use kiddo::SquaredEuclidean;
+use rayon::prelude::*;
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, HashMap};
+use std::hash::BuildHasherDefault;
+use std::num::NonZero;
+
+/// Bits per axis of the Morton keys (as in spatial.rs).
+const LEVELS: u32 = 21;
+/// Cells handed to one rayon task (a few hundred points: enough to amortise the task).
+const BLOCK: usize = 32;
+/// Cells processed between two interrupt checks.
+const CELL_CHUNK: usize = 1 << 13;
+/// Median number of distinct points per occupied cell aimed at, per neighbour asked for.
+const PER_CELL_PER_K: f64 = 0.75;
+/// Blocks with more candidates than this (or 64 k) leave their points to the tree:
+/// streaming them would cost more than a tree query.
+const MAX_CANDIDATES: usize = 4096;
+/// Cells of at most this many points are scanned whole by [`best_first`] rather than opened.
+const LEAF: usize = 32;
+/// Levels above the finest through which the blocks are derived ([`cascade`]).
+const CASCADE: usize = 3;
+/// Levels above the finest that [`best_first`] starts from (cells 8 times as wide); the
+/// few points whose neighbours lie farther start again from the root.
+const SEARCH_LEVELS: usize = 3;
+/// Up to this many points the grid gives up on are answered by streaming the whole cloud
+/// (about a millisecond each at 1e6 points) rather than from a tree built for them.
+const BRUTE_MAX: usize = 64;
+/// Up to this many kept candidates are ranked by counting (quadratic, vectorised); more are
+/// sorted.
+const RANK_MAX: usize = 64;
+/// The value of a point the finest level could not answer is minus an upper bound of the
+/// squared distance to its farthest needed neighbour, or this when none is known.
+const UNBOUNDED: f64 = f64::NEG_INFINITY;
+/// No cell.
+const NONE: u32 = u32::MAX;
+
+/// For a child in octant `o` of its parent, and each of its 27 block offsets: the parent's
+/// block entry holding that neighbour and the neighbour's octant within it.
+const CHILD_BLOCK: [[(u8, u8); 27]; 8] = {
+    let mut table = [[(0u8, 0u8); 27]; 8];
+    let mut o = 0;
+    while o < 8 {
+        let mut i = 0;
+        while i < 27 {
+            let d = [(i / 9) as i64 - 1, (i / 3 % 3) as i64 - 1, (i % 3) as i64 - 1];
+            let mut at = 0;
+            let mut oc = 0;
+            let mut a = 0;
+            while a < 3 {
+                let t = ((o >> a) & 1) as i64 + d[a];
+                // The parent one step down for t = -1, the same for 0 and 1, one up for 2.
+                let up = if t < 0 { 0 } else if t < 2 { 1 } else { 2 };
+                at = at * 3 + up;
+                oc |= (((t + 2) & 1) as u8) << a;
+                a += 1;
+            }
+            table[o][i] = (at as u8, oc);
+            i += 1;
+        }
+        o += 1;
+    }
+    table
+};
+/// The value of a point the grid gives up on (its block is overfull): the tree answers it.
+const TREE: f64 = f64::INFINITY;
+
+type CellMap = HashMap<u64, u32, BuildHasherDefault<CellHasher>>;
+
+/// The Morton quantisation of `spatial::morton_keys`, and the keys of the sorted points.
+struct Frame {
+    keys: Vec<u64>,
+    lo: Point,
+    /// Finest (level 21) cells per caller unit.
+    scale: f64,
+    /// An absolute slack far above the rounding of cell boxes and of the tree coordinates
+    /// against the caller's (a few ulps of the largest coordinate and of the extent).
+    slack: f64,
+}
+
+impl Frame {
+    /// `None` for a single distinct point, or if the keys are not sorted (never: the cloud
+    /// was sorted by them) or the scale is not finite.
+    fn new(cloud: &SortedCloud) -> Option<Frame> {
+        // Same points, so the same bounds and the very keys SortedCloud sorted by.
+        let keys = morton_keys(&cloud.raw);
+        if !keys.windows(2).all(|w| w[0] <= w[1]) {
+            return None;
+        }
+        let (lo, hi) = bounds(&cloud.raw);
+        let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
+        let scale = ((1u64 << LEVELS) - 1) as f64 / extent;
+        if !(extent > 0.0 && scale.is_finite()) {
+            return None;
+        }
+        let largest = (0..3).map(|a| lo[a].abs().max(hi[a].abs())).fold(0.0_f64, f64::max);
+        Some(Frame { keys, lo, scale, slack: 64.0 * f64::EPSILON * (largest + extent) })
+    }
+}
+
+/// One occupied cell: its key prefix, its range of sorted positions, its lowest corner
+/// (caller units) and, above the finest level, its range of cells one level finer.
+#[derive(Clone, Copy)]
+struct Cell {
+    prefix: u64,
+    start: usize,
+    end: usize,
+    lo: Point,
+    first: u32,
+    last: u32,
+    /// Above the finest level: which of the eight child octants are occupied.
+    octants: u8,
+    /// Below the top level built: the parent's index one level up.
+    parent: u32,
+}
+
+/// The occupied cells of one Morton level (cells of 2^-level of the bounding cube).
+struct Level {
+    level: u32,
+    /// Edge of a cell, caller units.
+    size: f64,
+    cells: Vec<Cell>,
+    /// Prefix -> index in `cells`; only occupied cells, so at most one entry per point.
+    map: CellMap,
+}
+
+impl Level {
+    /// Fills in the corners and the map.
+    fn with_cells(frame: &Frame, level: u32, mut cells: Vec<Cell>) -> Level {
+        let shift = LEVELS - level;
+        for cell in &mut cells {
+            let index = Level::index(cell.prefix);
+            cell.lo = std::array::from_fn(|a| frame.lo[a] + (index[a] << shift) as f64 / frame.scale);
+        }
+        let map = cells.iter().enumerate().map(|(c, cell)| (cell.prefix, c as u32)).collect();
+        let size = (1u64 << shift) as f64 / frame.scale;
+        Level { level, size, cells, map }
+    }
+
+    /// The cells of `level`, from the keys: runs of equal prefixes.
+    fn new(frame: &Frame, level: u32) -> Level {
+        let shift = 3 * (LEVELS - level);
+        let keys = &frame.keys;
+        let mut cells = Vec::new();
+        let mut start = 0;
+        while start < keys.len() {
+            let prefix = keys[start] >> shift;
+            let mut end = start + 1;
+            while end < keys.len() && keys[end] >> shift == prefix {
+                end += 1;
+            }
+            cells.push(Cell { prefix, start, end, lo: [0.0; 3], first: 0, last: 0, octants: 0, parent: NONE });
+            start = end;
+        }
+        Level::with_cells(frame, level, cells)
+    }
+
+    /// The next level up (cells twice as wide): runs of this level's cells merged.
+    fn coarser(&self, frame: &Frame) -> Level {
+        let mut cells: Vec<Cell> = Vec::new();
+        for (c, cell) in self.cells.iter().enumerate() {
+            let prefix = cell.prefix >> 3;
+            let octant = 1u8 << (cell.prefix & 7);
+            match cells.last_mut() {
+                Some(last) if last.prefix == prefix => {
+                    last.end = cell.end;
+                    last.last = c as u32 + 1;
+                    last.octants |= octant;
+                }
+                _ => cells.push(Cell {
+                    prefix,
+                    start: cell.start,
+                    end: cell.end,
+                    lo: [0.0; 3],
+                    first: c as u32,
+                    last: c as u32 + 1,
+                    octants: octant,
+                    parent: NONE,
+                }),
+            }
+        }
+        Level::with_cells(frame, self.level - 1, cells)
+    }
+
+    /// Cell indices per axis of a prefix.
+    fn index(prefix: u64) -> [u64; 3] {
+        std::array::from_fn(|a| compact_bits(prefix >> a))
+    }
+
+    /// The 3 x 3 x 3 block around cell `c` by hash lookups: entry `9 (dx + 1) + 3 (dy + 1) +
+    /// (dz + 1)` is the neighbour at offset (dx, dy, dz), `NONE` where unoccupied.
+    fn block27(&self, c: usize) -> [u32; 27] {
+        let index = Level::index(self.cells[c].prefix);
+        let top = 1i64 << self.level;
+        let mut out = [NONE; 27];
+        for (i, o) in out.iter_mut().enumerate() {
+            let d = [(i / 9) as i64 - 1, (i / 3 % 3) as i64 - 1, (i % 3) as i64 - 1];
+            let n: [i64; 3] = std::array::from_fn(|a| index[a] as i64 + d[a]);
+            if n.iter().all(|&v| v >= 0 && v < top) {
+                let key = spread_bits(n[0] as u64) | (spread_bits(n[1] as u64) << 1) | (spread_bits(n[2] as u64) << 2);
+                if let Some(&found) = self.map.get(&key) {
+                    *o = found;
+                }
+            }
+        }
+        out
+    }
+
+    /// The block of `child` (a cell one level finer, `fine`) from the block of its parent
+    /// here, without a lookup: each neighbour of the child is a child of one of the
+    /// parent's neighbours, found through that cell's occupied octants.
+    fn child_block27(&self, parent_block: &[u32; 27], fine: &Level, child: usize) -> [u32; 27] {
+        let table = &CHILD_BLOCK[(fine.cells[child].prefix & 7) as usize];
+        let mut out = [NONE; 27];
+        for (slot, &(at, oc)) in out.iter_mut().zip(table) {
+            let q = parent_block[at as usize];
+            if q != NONE {
+                let qc = &self.cells[q as usize];
+                if qc.octants & (1 << oc) != 0 {
+                    *slot = qc.first + (qc.octants & ((1u8 << oc) - 1)).count_ones();
+                }
+            }
+        }
+        out
+    }
+
+    /// The box of cell `c` (caller units): lowest and highest coordinate per axis.
+    fn cell_box(&self, c: usize) -> (Point, Point) {
+        let lo = self.cells[c].lo;
+        (lo, lo.map(|v| v + self.size))
+    }
+
+    /// The radius (caller units) within which the block around a cell with box `(lo, hi)`
+    /// holds every point near `p`: the cell size plus `p`'s distance to the nearest face of
+    /// its cell, less a slack far above the rounding of the keys (a few ulps of 2^21 finest
+    /// cells) and of the coordinates (`frame.slack`).
+    #[inline]
+    fn certified_radius(&self, frame: &Frame, (lo, hi): &(Point, Point), p: &Point) -> f64 {
+        let mut margin = f64::INFINITY;
+        for a in 0..3 {
+            margin = margin.min(p[a] - lo[a]).min(hi[a] - p[a]);
+        }
+        (self.size + margin.max(0.0)) - (1e-6 * self.size + frame.slack)
+    }
+}
+
+/// Squared distances from `p` to the nearest and the farthest point of the box
+/// `[lo, lo + size]` (nearest 0 inside).
+#[inline]
+fn box_distances_sq(p: &Point, lo: &Point, size: f64) -> (f64, f64) {
+    let (mut near, mut far) = (0.0, 0.0);
+    for a in 0..3 {
+        let below = lo[a] - p[a];
+        let above = p[a] - (lo[a] + size);
+        let d = below.max(above).max(0.0);
+        let f = (-below).max(-above);
+        near += d * d;
+        far += f * f;
+    }
+    (near, far)
+}
+
+/// The median, over the sorted points, of how many of them share their cell at `level`.
+fn median_occupancy(keys: &[u64], level: u32) -> usize {
+    const CAP: usize = 1 << 12;
+    let shift = 3 * (LEVELS - level);
+    let mut hist = vec![0usize; CAP + 1];
+    let mut start = 0;
+    while start < keys.len() {
+        let prefix = keys[start] >> shift;
+        let mut end = start + 1;
+        while end < keys.len() && keys[end] >> shift == prefix {
+            end += 1;
+        }
+        hist[(end - start).min(CAP)] += end - start;
+        start = end;
+    }
+    let half = keys.len().div_ceil(2);
+    let mut seen = 0;
+    for (len, &count) in hist.iter().enumerate() {
+        seen += count;
+        if seen >= half {
+            return len;
+        }
+    }
+    CAP
+}
+
+/// The level whose median occupancy is nearest (in ratio) to `PER_CELL_PER_K * k`.
+///
+/// Measured rather than assumed: plant scans are surfaces (occupancy grows as s^2), but a
+/// line of points grows as s and a noisy volume as s^3. The median ignores a minority of
+/// sparse points (outliers, the far edge of a scan), which coarser levels answer. Occupancy
+/// only grows towards coarser levels, so a binary search finds the crossing.
+fn choose_level(keys: &[u64], k: usize) -> u32 {
+    let target = (PER_CELL_PER_K * k as f64).max(2.0);
+    // Finest level whose median occupancy still reaches the target (level 0 holds all).
+    let (mut coarse, mut fine) = (0u32, LEVELS + 1);
+    while fine - coarse > 1 {
+        let mid = (coarse + fine) / 2;
+        if median_occupancy(keys, mid) as f64 >= target {
+            coarse = mid;
+        } else {
+            fine = mid;
+        }
+    }
+    if coarse == LEVELS {
+        return LEVELS;
+    }
+    let above = median_occupancy(keys, coarse) as f64 / target;
+    let below = target / median_occupancy(keys, coarse + 1) as f64;
+    if above <= below {
+        coarse
+    } else {
+        coarse + 1
+    }
+}
+
+/// The sum of the square roots of `d2`, added in order (the roots taken eight at a time).
+#[inline(always)]
+fn sum_of_roots(d2: &[f64]) -> f64 {
+    let mut sum = 0.0;
+    for chunk in d2.chunks(8) {
+        let mut roots = [0.0; 8];
+        for (r, &d) in roots.iter_mut().zip(chunk) {
+            *r = d.sqrt();
+        }
+        for &r in &roots[..chunk.len()] {
+            sum += r;
+        }
+    }
+    sum
+}
+
+/// The k-NN mean from neighbours in ascending squared distance `d2` with weights `w`,
+/// `remaining` copies wanted (k less the point's own other copies). Equal distances are
+/// merged before they are summed, so the sum does not depend on how ties were ordered or
+/// which of several equidistant points a search kept. Returns the mean and the squared
+/// distance of the farthest neighbour used, or `None` if the neighbours run out first.
+///
+/// Every neighbour holds at least one copy, so the first `ceil(remaining)` always suffice.
+#[inline(always)]
+fn mean_of_sorted(d2: &[f64], w: &[f64], mut remaining: f64, k: usize) -> Option<(f64, f64)> {
+    // The common case, single copies at distinct distances: the loop below would add
+    // 1 * sqrt(d) for each of the first `remaining`, in order; the same sum with the square
+    // roots taken together (vectorised).
+    let m = remaining as usize;
+    if m as f64 == remaining && m >= 1 && d2.len() >= m && w.len() >= m {
+        let (d2, w) = (&d2[..m], &w[..m]);
+        if w.iter().all(|&w| w == 1.0) && d2.windows(2).all(|p| p[0] != p[1]) {
+            return Some((sum_of_roots(d2) / k as f64, d2[m - 1]));
+        }
+    }
+    let mut sum = 0.0;
+    let mut i = 0;
+    while i < d2.len() && i < w.len() {
+        let d = d2[i];
+        let mut copies = w[i];
+        i += 1;
+        // Once a group covers what is left, more of it would change nothing.
+        while i < d2.len() && i < w.len() && d2[i] == d && copies < remaining {
+            copies += w[i];
+            i += 1;
+        }
+        let take = copies.min(remaining);
+        sum += take * d.sqrt();
+        remaining -= take;
+        if remaining <= 0.0 {
+            return Some((sum / k as f64, d));
+        }
+    }
+    None
+}
+
+/// Copies of other points wanted: k less the point's own other copies (at distance 0).
+#[inline]
+fn wanted(weight: f64, k: usize) -> f64 {
+    k as f64 - (weight - 1.0)
+}
+
+/// The k-NN mean of sorted position `p` from the tree (exact; for what the grid gives up).
+fn tree_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
+    let remaining = wanted(cloud.weight[p], k);
+    if remaining <= 0.0 {
+        return 0.0;
+    }
+    // k + 1 distinct points, the query included, always hold enough copies.
+    let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
+    let query = &cloud.scaled[p];
+    let mut nn: Vec<(f64, u32)> = cloud
+        .tree()
+        .nearest_n::<SquaredEuclidean>(query, want)
+        .into_iter()
+        .filter(|nn| nn.item as usize != p)
+        .map(|nn| (euclidean_sq(query, &cloud.scaled[nn.item as usize]), nn.item))
+        .collect();
+    nn.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let d2: Vec<f64> = nn.iter().map(|nn| nn.0).collect();
+    let w: Vec<f64> = nn.iter().map(|nn| cloud.weight[nn.1 as usize]).collect();
+    mean_of_sorted(&d2, &w, remaining, k).map_or(0.0, |m| m.0)
+}
+
+/// The k-NN mean of sorted position `p` by streaming the whole cloud: for the few points the
+/// grid gives up on, when that is cheaper than building the tree.
+fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
+    let need = wanted(cloud.weight[p], k);
+    if need <= 0.0 {
+        return 0.0;
+    }
+    // Every point holds at least one copy: the nearest `need` others suffice. Kept in
+    // ascending order; of equal distances the first met stays (they sum the same).
+    let m = need as usize;
+    let q = cloud.scaled[p];
+    let mut best: Vec<(f64, usize)> = Vec::with_capacity(m + 1);
+    for (j, c) in cloud.scaled.iter().enumerate() {
+        let d2 = euclidean_sq(&q, c);
+        if j != p && (best.len() < m || best.last().is_some_and(|&(worst, _)| d2 < worst)) {
+            let at = best.partition_point(|&(e, _)| e <= d2);
+            best.insert(at, (d2, j));
+            best.truncate(m);
+        }
+    }
+    let d2: Vec<f64> = best.iter().map(|b| b.0).collect();
+    let w: Vec<f64> = best.iter().map(|b| cloud.weight[b.1]).collect();
+    mean_of_sorted(&d2, &w, need, k).map_or(0.0, |m| m.0)
+}
+
+/// Work space of [`best_first`].
+#[derive(Default)]
+struct Search {
+    /// Cells to visit, nearest box first: (squared distance bits, level index, cell).
+    heap: BinaryHeap<Reverse<(u64, u32, u32)>>,
+    cells: Vec<u32>,
+    /// The top cell whose block `cells` holds.
+    top_cell: Option<usize>,
+    /// The nearest others met so far: (squared distance, sorted position), ascending.
+    best: Vec<(f64, usize)>,
+    /// Squared distances to the points of one cell.
+    leaf: Vec<f64>,
+    /// Some point in `best` stands for several.
+    heavy: bool,
+    d2: Vec<f64>,
+    w: Vec<f64>,
+}
+
+/// The k-NN mean of sorted position `p` by a best-first descent of the Morton levels
+/// (`levels[0]` the finest): cells are opened nearest box first, from the 3 x 3 x 3 block
+/// around `p`'s cell at the top level, until no unopened cell can hold a point nearer than
+/// the farthest needed one. `upper2` bounds that distance (squared) if known. `None` if
+/// the answer may lie beyond the top block.
+///
+/// For the few points whose neighbours lie beyond the finest block (sparse points,
+/// outliers): their search radius varies from point to point, which suits a descent better
+/// than fixed blocks.
+#[inline(always)]
+fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+    let need = wanted(cloud.weight[p], k);
+    if need <= 0.0 {
+        return Some(0.0);
+    }
+    let m = need as usize;
+    let li_top = levels.len() - 1;
+    let lv = &levels[li_top];
+    let top = *lv.map.get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
+    if s.top_cell != Some(top) {
+        s.cells.clear();
+        s.cells.extend(lv.block27(top).iter().copied().filter(|&o| o != NONE));
+        s.top_cell = Some(top);
+    }
+    let raw = cloud.raw[p];
+    let q = cloud.scaled[p];
+    let everything = s.cells.iter().map(|&o| lv.cells[o as usize].end - lv.cells[o as usize].start).sum::<usize>() == cloud.len();
+    let cert = if everything { f64::INFINITY } else { lv.certified_radius(frame, &lv.cell_box(top), &raw) };
+    // Squared distance within which enough copies are known (at first: as far as the
+    // block reaches), and the squared reach of a box that may hold a nearer point: widened
+    // by a slack far above the rounding of boxes against tree coordinates.
+    let slack = 2e-6 * levels[0].size + 2.0 * frame.slack;
+    let reach2_of = |kth2: f64| {
+        let r = kth2.sqrt() * (1.0 + 1e-9) + slack;
+        r * r
+    };
+    let mut kth2 = upper2.min(cert * cert);
+    let mut reach2 = reach2_of(kth2);
+    s.best.clear();
+    s.heap.clear();
+    s.heavy = false;
+    for &o in &s.cells {
+        let (near, _) = box_distances_sq(&raw, &lv.cells[o as usize].lo, lv.size);
+        if near <= reach2 {
+            s.heap.push(Reverse((near.to_bits(), li_top as u32, o)));
+        }
+    }
+    while let Some(Reverse((near, li, c))) = s.heap.pop() {
+        if f64::from_bits(near) > reach2 {
+            break;
+        }
+        let lvl = &levels[li as usize];
+        let cell = lvl.cells[c as usize];
+        if li == 0 || cell.end - cell.start <= LEAF {
+            // All the cell's distances first (vectorised), then the few under the bound.
+            let (a, b) = (cell.start, cell.end);
+            s.leaf.clear();
+            s.leaf.extend(cloud.scaled[a..b].iter().map(|c| euclidean_sq(&q, c)));
+            for (j, d2) in (a..b).zip(0..) {
+                let d2 = s.leaf[d2];
+                if j == p || d2 > kth2 {
+                    continue;
+                }
+                // Into the ascending list (the farthest dropped once it holds `m`), by hand:
+                // after an equal distance, so that the first met stays first.
+                if s.best.len() < m {
+                    s.best.push((d2, j));
+                } else if let Some(last) = s.best.last_mut() {
+                    *last = (d2, j);
+                }
+                let mut i = s.best.len() - 1;
+                while i > 0 && s.best[i - 1].0 > d2 {
+                    s.best.swap(i - 1, i);
+                    i -= 1;
+                }
+                if cloud.weight[j] > 1.0 {
+                    s.heavy = true;
+                }
+                // The farthest needed copy so far: `m` points hold `m` copies at least, fewer
+                // may do when some stand for several.
+                if s.best.len() == m || s.heavy {
+                    let mut copies = 0.0;
+                    for &(e, o) in &s.best {
+                        copies += cloud.weight[o];
+                        if copies >= need {
+                            kth2 = e;
+                            reach2 = reach2_of(kth2);
+                            break;
+                        }
+                    }
+                }
+            }
+        } else {
+            let child_level = &levels[li as usize - 1];
+            for ch in cell.first..cell.last {
+                let (near, _) = box_distances_sq(&raw, &child_level.cells[ch as usize].lo, child_level.size);
+                if near <= reach2 {
+                    s.heap.push(Reverse((near.to_bits(), li - 1, ch)));
+                }
+            }
+        }
+    }
+    s.d2.clear();
+    s.w.clear();
+    s.d2.extend(s.best.iter().map(|b| b.0));
+    s.w.extend(s.best.iter().map(|b| cloud.weight[b.1]));
+    mean_of_sorted(&s.d2, &s.w, need, k).map(|m| m.0)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+fn best_first_avx512(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+    best_first(cloud, frame, levels, p, k, upper2, s)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn best_first_avx2(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+    best_first(cloud, frame, levels, p, k, upper2, s)
+}
+
+/// [`best_first`] on the widest instruction set the CPU has.
+#[allow(clippy::too_many_arguments)]
+fn best_first_on(isa: Kernel, cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
+        Kernel::Avx512 => unsafe { best_first_avx512(cloud, frame, levels, p, k, upper2, s) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
+        Kernel::Avx2 => unsafe { best_first_avx2(cloud, frame, levels, p, k, upper2, s) },
+        _ => best_first(cloud, frame, levels, p, k, upper2, s),
+    }
+}
+
+/// Per-task work space, reused from cell to cell.
+#[derive(Default)]
+struct Scratch {
+    ranges: Vec<(usize, usize)>,
+    /// The candidates (structure of arrays); weights as integers.
+    bx: Vec<f64>,
+    by: Vec<f64>,
+    bz: Vec<f64>,
+    bw: Vec<u32>,
+    /// Every candidate holds a single copy (no duplicates): counts are popcounts.
+    unit: bool,
+    /// Squared distances from the current point to every candidate, NaN-padded to whole
+    /// masks of 64.
+    d2: Vec<f64>,
+    /// One bit per candidate under the current threshold.
+    masks: Vec<u64>,
+    /// The kept candidates: index, squared distance (INF-padded), rank, and the nearest in
+    /// order (index, then squared distance and weight).
+    sel: Vec<u32>,
+    sd: Vec<f64>,
+    sd32: Vec<f32>,
+    rank: Vec<u32>,
+    order: Vec<u32>,
+    nd: Vec<f64>,
+    nw: Vec<f64>,
+    /// Copies found under the last threshold tried.
+    copies: u64,
+    /// Per level above the finest: the cell whose block is cached, and the block.
+    chain: Vec<(u32, [u32; 27])>,
+    /// The last farthest-neighbour distance found: the next point's first threshold guess
+    /// (neighbouring points have similar ones). It changes only how much work a point
+    /// takes, never its result.
+    guess: f64,
+}
+
+/// The sorted points in tree coordinates, one array per axis, and their weights as
+/// integers: a block's candidates are then a few contiguous copies.
+struct Soa {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    w: Vec<u32>,
+}
+
+impl Soa {
+    fn new(cloud: &SortedCloud) -> Soa {
+        let axis = |a: usize| cloud.scaled.par_iter().map(|q| q[a]).collect();
+        // Weights count points, so they fit u32 (at most u32::MAX points).
+        Soa { x: axis(0), y: axis(1), z: axis(2), w: cloud.weight.par_iter().map(|&w| w as u32).collect() }
+    }
+}
+
+/// Copies the points of `ranges` into the candidate buffers.
+#[inline(always)]
+fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
+    s.bx.clear();
+    s.by.clear();
+    s.bz.clear();
+    s.bw.clear();
+    for &(a, b) in ranges {
+        s.bx.extend_from_slice(&soa.x[a..b]);
+        s.by.extend_from_slice(&soa.y[a..b]);
+        s.bz.extend_from_slice(&soa.z[a..b]);
+        s.bw.extend_from_slice(&soa.w[a..b]);
+    }
+    let total = s.bw.len();
+    s.unit = s.bw.iter().all(|&w| w == 1);
+    s.d2.clear();
+    s.d2.resize(total.div_ceil(64) * 64, f64::NAN);
+    s.sel.resize(total, 0);
+    s.sd.resize(total + 8, 0.0);
+    s.sd32.resize(total + 16, 0.0);
+    s.rank.resize(total + 16, 0);
+    s.order.resize(total + 1, 0);
+}
+
+/// The k-NN mean of sorted position `p` over the gathered candidates (`at`: its own place
+/// among them) if its nearest lie within `cert2` (squared); else minus an upper bound of
+/// the squared distance to its farthest needed neighbour (the candidates' own, if `bound`
+/// and they hold enough copies) or [`UNBOUNDED`].
+#[inline(always)]
+fn answer(cloud: &SortedCloud, s: &mut Scratch, p: usize, at: usize, cert2: f64, k: usize, bound: bool) -> f64 {
+    let need = wanted(cloud.weight[p], k);
+    if need <= 0.0 {
+        return 0.0;
+    }
+    let q = cloud.scaled[p];
+    // Same formula and operand order as `euclidean_sq(q, candidate)` and the tree's.
+    for (((d, &x), &y), &z) in s.d2.iter_mut().zip(&s.bx).zip(&s.by).zip(&s.bz) {
+        let dx = q[0] - x;
+        let dy = q[1] - y;
+        let dz = q[2] - z;
+        *d = dx * dx + dy * dy + dz * dz;
+    }
+    // The point itself: NaN passes no threshold.
+    s.d2[at] = f64::NAN;
+    match nearest(s, need as u64, k, cert2) {
+        Some((mean, last2)) => {
+            s.guess = last2.sqrt();
+            mean
+        }
+        None if bound => {
+            // The candidates are a subset of the cloud: their own farthest needed neighbour
+            // is at least as far as the true one. It bounds the next level's search.
+            let (guess, copies) = (s.guess, s.copies);
+            s.guess = 1.5 * cert2.sqrt();
+            let found = nearest(s, need as u64, k, f64::INFINITY);
+            s.guess = guess;
+            s.copies = copies;
+            found.map_or(UNBOUNDED, |(_, last2)| -last2)
+        }
+        None => UNBOUNDED,
+    }
+}
+
+/// The k-NN mean over the candidates in `s.d2` if the nearest `need` copies all lie within
+/// squared radius `cert2`, with the squared distance of the farthest neighbour used.
+///
+/// A threshold around the previous point's answer keeps only ~k candidates (a count per
+/// threshold, vectorised, tells whether it keeps enough); those are ranked by counting,
+/// then summed in ascending order.
+#[inline(always)]
+fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64)> {
+    // Thresholds to try: around the previous answer, then the certified radius itself.
+    let mut limits = [f64::NAN; 3];
+    if s.guess > 0.0 {
+        for (l, factor) in limits.iter_mut().zip([1.15, 1.6]) {
+            let g = s.guess * factor;
+            if g * g < cert2 {
+                *l = g * g;
+            }
+        }
+    }
+    limits[2] = cert2;
+    // The largest threshold known to keep too few, and the smallest known to keep enough.
+    let mut short = 0.0;
+    let mut enough = None;
+    for &limit in limits.iter().filter(|l| !l.is_nan()) {
+        let copies = threshold(s, limit);
+        if copies >= need {
+            enough = Some((limit, copies));
+            break;
+        }
+        short = limit;
+    }
+    let (mut limit, mut copies) = enough?;
+    if !limit.is_finite() {
+        // No bound (the whole cloud is in the block): the farthest candidate is one.
+        limit = s.d2.iter().filter(|d| d.is_finite()).fold(0.0, |a: f64, &d| a.max(d));
+    }
+    // Far more than needed (a poor guess): halve the threshold's excess a few times, so
+    // that ranking stays cheap. Any threshold keeping enough gives the same answer.
+    let mut tries = 0;
+    while copies > 2 * need + 16 && tries < 6 {
+        let mid = 0.5 * (short + limit);
+        let c = threshold(s, mid);
+        if c >= need {
+            (limit, copies) = (mid, c);
+        } else {
+            short = mid;
+        }
+        tries += 1;
+    }
+    if s.copies != copies {
+        threshold(s, limit);
+    }
+    // Compaction: only the kept candidates cost a scalar step.
+    let mut n = 0;
+    for (c, &mask) in s.masks.iter().enumerate() {
+        let mut mask = mask;
+        while mask != 0 {
+            let b = mask.trailing_zeros() as usize;
+            let d = s.d2[c * 64 + b];
+            s.sel[n] = (c * 64 + b) as u32;
+            s.sd[n] = d;
+            s.sd32[n] = d as f32;
+            n += 1;
+            mask &= mask - 1;
+        }
+    }
+    // Every kept candidate holds at least one copy: the nearest `need` suffice.
+    let m = n.min(need as usize);
+    if n <= RANK_MAX && ranks_f32(s, n, m) {
+        // Single copies and no ties among the nearest: their sum at once.
+        if s.unit {
+            s.nd.resize(m, 0.0);
+            for (d, &i) in s.nd.iter_mut().zip(&s.order[..m]) {
+                *d = s.sd[i as usize];
+            }
+            return Some((sum_of_roots(&s.nd) / k as f64, s.nd[m - 1]));
+        }
+    } else if n <= RANK_MAX {
+        // rank(i) = #{j: d_j < d_i}: eight ranks at a time in one register, every kept
+        // candidate broadcast against them; equal distances share a rank and take the
+        // next free places.
+        let n8 = n.div_ceil(8) * 8;
+        for d in &mut s.sd[n..n8] {
+            *d = f64::INFINITY;
+        }
+        let (sd, rank) = (&s.sd[..n8], &mut s.rank[..n8]);
+        // Eight ranks in one register, each kept candidate broadcast against them. (The
+        // exit on NaN, which never comes, keeps the compiler from vectorising along the
+        // candidates instead, into eight reductions.)
+        for (r8, d8) in rank.chunks_exact_mut(8).zip(sd.chunks_exact(8)) {
+            let mut di = [0.0; 8];
+            di.copy_from_slice(d8);
+            let mut acc = [0u32; 8];
+            for &dj in &sd[..n] {
+                if dj.is_nan() {
+                    break;
+                }
+                for l in 0..8 {
+                    acc[l] += (dj < di[l]) as u32;
+                }
+            }
+            r8.copy_from_slice(&acc);
+        }
+        // Each candidate to its rank's place (ranks from m on share a spare place), without
+        // a branch; a place left empty means two equal distances shared a rank.
+        let order = &mut s.order[..m + 1];
+        order.fill(u32::MAX);
+        for (i, &r) in rank[..n].iter().enumerate() {
+            order[(r as usize).min(m)] = i as u32;
+        }
+        if order[..m].contains(&u32::MAX) {
+            order.fill(u32::MAX);
+            for (i, &r) in rank[..n].iter().enumerate() {
+                let mut r = r as usize;
+                while r < m && order[r] != u32::MAX {
+                    r += 1;
+                }
+                if r < m {
+                    order[r] = i as u32;
+                }
+            }
+        }
+    } else {
+        let sd = &s.sd;
+        let order = &mut s.order[..n];
+        for (r, o) in order.iter_mut().enumerate() {
+            *o = r as u32;
+        }
+        order.sort_unstable_by(|&a, &b| sd[a as usize].total_cmp(&sd[b as usize]).then(a.cmp(&b)));
+    }
+    s.nd.resize(m, 0.0);
+    s.nw.resize(m, 0.0);
+    for ((d, w), &i) in s.nd.iter_mut().zip(s.nw.iter_mut()).zip(&s.order[..m]) {
+        *d = s.sd[i as usize];
+        *w = s.bw[s.sel[i as usize] as usize] as f64;
+    }
+    mean_of_sorted(&s.nd, &s.nw, need as f64, k)
+}
+
+/// The order of the nearest `m` of the `n` kept candidates (`s.order[..m]`) from their
+/// squared distances rounded to single precision, sixteen ranks to a register: exact unless
+/// rounding ties some of them, which this detects (false: left to double precision).
+///
+/// Rounding keeps order (a < b gives f32(a) <= f32(b)). If exactly `m` candidates rank
+/// below `m` and take `m` different places, no two of them tie, so their single-precision
+/// order is the true one, and no other candidate can be nearer than any of them.
+#[inline(always)]
+fn ranks_f32(s: &mut Scratch, n: usize, m: usize) -> bool {
+    let n16 = n.div_ceil(16) * 16;
+    for d in &mut s.sd32[n..n16] {
+        *d = f32::INFINITY;
+    }
+    let (sd, rank) = (&s.sd32[..n16], &mut s.rank[..n16]);
+    for (r16, d16) in rank.chunks_exact_mut(16).zip(sd.chunks_exact(16)) {
+        let mut di = [0.0f32; 16];
+        di.copy_from_slice(d16);
+        let mut acc = [0u32; 16];
+        // (The exit on NaN, which never comes, keeps the compiler from vectorising along
+        // the candidates instead, into sixteen reductions.)
+        for &dj in &sd[..n] {
+            if dj.is_nan() {
+                break;
+            }
+            for l in 0..16 {
+                acc[l] += (dj < di[l]) as u32;
+            }
+        }
+        r16.copy_from_slice(&acc);
+    }
+    let order = &mut s.order[..m + 1];
+    order.fill(u32::MAX);
+    let mut below = 0;
+    for (i, &r) in rank[..n].iter().enumerate() {
+        below += ((r as usize) < m) as usize;
+        order[(r as usize).min(m)] = i as u32;
+    }
+    below == m && !order[..m].contains(&u32::MAX)
+}
+
+/// Marks the candidates within squared distance `limit` in `s.masks` (one bit each; the
+/// compares vectorise) and returns how many copies they hold (also left in `s.copies`).
+#[inline(always)]
+fn threshold(s: &mut Scratch, limit: f64) -> u64 {
+    let total = s.bw.len();
+    s.masks.clear();
+    s.masks.extend(s.d2.chunks_exact(64).map(|chunk| {
+        let mut mask = 0u64;
+        for (b, &d) in chunk.iter().enumerate().take(64) {
+            mask |= ((d <= limit) as u64) << b;
+        }
+        mask
+    }));
+    s.copies = if s.unit {
+        s.masks.iter().map(|m| m.count_ones() as u64).sum()
+    } else {
+        s.d2[..total].iter().zip(&s.bw).map(|(&d, &w)| if d <= limit { w as u64 } else { 0 }).sum()
+    };
+    s.copies
+}
+
+/// The block (as in [`Level::block27`]) of cell `c` of `levels[li]`, derived from its
+/// ancestors' blocks, which `chain` caches (`chain[i]`: `levels[i + 1]`): consecutive cells
+/// share ancestors, so only the topmost level looks cells up, once per ancestor.
+fn cascade(levels: &[Level], chain: &mut Vec<(u32, [u32; 27])>, li: usize, c: usize) -> [u32; 27] {
+    if li + 1 == levels.len() {
+        return levels[li].block27(c);
+    }
+    chain.resize(levels.len() - 1, (NONE, [NONE; 27]));
+    let parent = levels[li].cells[c].parent;
+    if chain[li].0 != parent {
+        let block = cascade(levels, chain, li + 1, parent as usize);
+        chain[li] = (parent, block);
+    }
+    levels[li + 1].child_block27(&chain[li].1, &levels[li], c)
+}
+
+/// A point the finest level could not answer.
+#[derive(Clone, Copy)]
+struct Pending {
+    p: usize,
+    /// Enough copies lie within this squared distance (infinite if unknown).
+    upper2: f64,
+    /// The answer once found, NaN before.
+    value: f64,
+}
+
+/// The grid data the kernel reads.
+struct Grids<'a> {
+    cloud: &'a SortedCloud,
+    frame: &'a Frame,
+    soa: &'a Soa,
+    /// The finest level and a few above it.
+    levels: &'a [Level],
+}
+
+/// The k-NN means of the points of cell `c` of the finest level into `out` (one per
+/// point: a mean, minus a bound ([`answer`]) or [`TREE`]).
+#[inline(always)]
+fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+    let cloud = g.cloud;
+    let lv = &g.levels[0];
+    let cell = lv.cells[c];
+    // The block, through the ancestors' (looked up once for all their descendants).
+    let block = if g.levels.len() > 1 { cascade(g.levels, &mut s.chain, 0, c) } else { lv.block27(c) };
+    // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
+    s.ranges.clear();
+    s.ranges.extend(block.iter().filter(|&&o| o != NONE).map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)));
+    s.ranges.sort_unstable();
+    let mut merged = 0;
+    for i in 0..s.ranges.len() {
+        if merged > 0 && s.ranges[merged - 1].1 == s.ranges[i].0 {
+            s.ranges[merged - 1].1 = s.ranges[i].1;
+        } else {
+            s.ranges[merged] = s.ranges[i];
+            merged += 1;
+        }
+    }
+    s.ranges.truncate(merged);
+    // `own`: where the cell's points start among the candidates.
+    let mut total = 0;
+    let mut own = 0;
+    for &(a, b) in &s.ranges {
+        if (a..b).contains(&cell.start) {
+            own = total + (cell.start - a);
+        }
+        total += b - a;
+    }
+    if total > MAX_CANDIDATES.max(64 * k) {
+        out.fill(TREE);
+        return;
+    }
+    let ranges = std::mem::take(&mut s.ranges);
+    gather(g.soa, &ranges, s);
+    s.ranges = ranges;
+    // The whole cloud is in the block: nothing lies outside.
+    let everything = total == cloud.len();
+    let cell_box = lv.cell_box(c);
+    for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
+        let cert = if everything { f64::INFINITY } else { lv.certified_radius(g.frame, &cell_box, &cloud.raw[p]) };
+        *o = answer(cloud, s, p, own + (p - cell.start), cert * cert, k, true);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+fn cell_knn_avx512(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+    cell_knn(g, c, k, s, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn cell_knn_avx2(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+    cell_knn(g, c, k, s, out)
+}
+
+/// [`cell_knn`] on the widest instruction set the CPU has.
+fn cell_knn_on(isa: Kernel, g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
+        Kernel::Avx512 => unsafe { cell_knn_avx512(g, c, k, s, out) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
+        Kernel::Avx2 => unsafe { cell_knn_avx2(g, c, k, s, out) },
+        _ => cell_knn(g, c, k, s, out),
+    }
+}
+
+/// Mean distance to the k nearest other points (1 <= k < original point count) for every
+/// sorted position of `cloud`, exact.
+pub(crate) fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
+    let n = cloud.len();
+    let mut out = vec![TREE; n];
+    if let Some(frame) = Frame::new(cloud) {
+        on_grid(cloud, &frame, k, interrupt, &mut out)?;
+    }
+    // The rest (normally none: dense knots, a single distinct point) from the tree.
+    let rest: Vec<usize> = (0..n).filter(|&p| !(out[p] >= 0.0 && out[p].is_finite())).collect();
+    for chunk in rest.chunks(CHUNK) {
+        if interrupt() {
+            return Err(Error::Interrupted);
+        }
+        // Streaming the cloud once per point beats building the tree for a few points.
+        let brute = rest.len() <= BRUTE_MAX;
+        let values: Vec<f64> = chunk.par_iter().map(|&p| if brute { brute_knn(cloud, p, k) } else { tree_knn(cloud, p, k) }).collect();
+        for (&p, v) in chunk.iter().zip(values) {
+            out[p] = v;
+        }
+    }
+    Ok(out)
+}
+
+
+/// Adds the level above the top one (linking parents); false at the root.
+fn push_coarser(frame: &Frame, levels: &mut Vec<Level>) -> bool {
+    let Some(top) = levels.last_mut().filter(|lv| lv.level > 0) else { return false };
+    let up = top.coarser(frame);
+    for (i, cell) in up.cells.iter().enumerate() {
+        for child in &mut top.cells[cell.first as usize..cell.last as usize] {
+            child.parent = i as u32;
+        }
+    }
+    levels.push(up);
+    true
+}
+
+/// The grid: every point from its cell's block at the chosen level, then a best-first
+/// descent for the points that reach beyond it; leaves [`TREE`] where the tree must answer.
+fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, out: &mut [f64]) -> Result<()> {
+    let isa = kernel();
+    let mut levels = vec![Level::new(frame, choose_level(&frame.keys, k))];
+    // A few levels up, for the blocks: a lookup per ancestor rather than per cell.
+    while levels.len() <= CASCADE {
+        if !push_coarser(frame, &mut levels) {
+            break;
+        }
+    }
+    let fine = &levels[0];
+    let soa = Soa::new(cloud);
+    // The finest level: cells tile the sorted positions, so each task owns a slice of `out`.
+    let ncells = fine.cells.len();
+    let mut rest: &mut [f64] = out;
+    let mut c0 = 0;
+    while c0 < ncells {
+        if interrupt() {
+            return Err(Error::Interrupted);
+        }
+        let c1 = (c0 + CELL_CHUNK).min(ncells);
+        let mut tasks = Vec::with_capacity((c1 - c0).div_ceil(BLOCK));
+        for b in (c0..c1).step_by(BLOCK) {
+            let e = (b + BLOCK).min(c1);
+            let len = fine.cells[e - 1].end - fine.cells[b].start;
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+            tasks.push((b, e, head));
+            rest = tail;
+        }
+        let g = Grids { cloud, frame, soa: &soa, levels: &levels };
+        let g = &g;
+        tasks.into_par_iter().for_each_init(Scratch::default, |s, (b, e, slice)| {
+            let base = fine.cells[b].start;
+            for c in b..e {
+                let cell = fine.cells[c];
+                cell_knn_on(isa, g, c, k, s, &mut slice[cell.start - base..cell.end - base]);
+            }
+        });
+        c0 = c1;
+    }
+    // The points not answered yet (negative values: minus a bound): a best-first descent
+    // from a few levels up; from the root, whose block is everything, for the rare point
+    // whose neighbours lie farther still.
+    let mut pending: Vec<Pending> =
+        out.iter().enumerate().filter(|(_, &v)| v < 0.0).map(|(p, &v)| Pending { p, upper2: -v, value: f64::NAN }).collect();
+    for top in [SEARCH_LEVELS, LEVELS as usize] {
+        if pending.is_empty() {
+            break;
+        }
+        while levels.len() <= top && push_coarser(frame, &mut levels) {}
+        let levels = &levels;
+        for chunk in pending.chunks_mut(CHUNK) {
+            if interrupt() {
+                return Err(Error::Interrupted);
+            }
+            chunk.par_iter_mut().for_each_init(Search::default, |s, q| {
+                q.value = best_first_on(isa, cloud, frame, levels, q.p, k, q.upper2, s).unwrap_or(f64::NAN);
+            });
+        }
+        for q in &pending {
+            if !q.value.is_nan() {
+                out[q.p] = q.value;
+            }
+        }
+        pending.retain(|q| q.value.is_nan());
+    }
+    for q in &pending {
+        out[q.p] = TREE;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::never;
+    use crate::knn::knn_mean_distance;
+
+    /// The definition, on the original points (copies included): the k smallest of all
+    /// distances, summed in ascending order.
+    fn brute(points: &[Point], k: usize) -> Vec<f64> {
+        let k = k.min(points.len().saturating_sub(1));
+        points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                if k == 0 {
+                    return 0.0;
+                }
+                let mut d: Vec<f64> =
+                    points.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, q)| euclidean_sq(p, q).sqrt()).collect();
+                d.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
+                d[..k].sort_by(|a, b| a.total_cmp(b));
+                d[..k].iter().sum::<f64>() / k as f64
+            })
+            .collect()
+    }
+
+    fn assert_close(got: &[f64], want: &[f64], what: &str) {
+        assert_eq!(got.len(), want.len());
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= 1e-12 * w.abs().max(1e-300), "{what}: point {i}: {g} vs {w}");
+        }
+    }
+
+    /// xorshift64*, uniform in [0, 1).
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            (self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    /// Leaves (noisy discs) of varying density, sparse outliers around them, and a few
+    /// exact copies: every path of the kernel (blocks, bounds, descents) gets used.
+    fn scan_like(n: usize, seed: u64) -> Vec<Point> {
+        let mut rng = Rng(seed | 1);
+        let mut pts = Vec::with_capacity(n);
+        while pts.len() < n * 95 / 100 {
+            let leaf = (pts.len() / 300) as f64;
+            let (cx, cy) = ((leaf * 0.37).sin() * 0.3, (leaf * 0.71).cos() * 0.3);
+            let r = 0.05 * rng.uniform().sqrt() * (1.0 + (leaf * 0.13).sin().abs());
+            let a = std::f64::consts::TAU * rng.uniform();
+            pts.push([cx + r * a.cos(), cy + r * a.sin(), 0.3 * cx + 0.2 * cy + 0.002 * rng.uniform()]);
+        }
+        while pts.len() < n * 99 / 100 {
+            pts.push([rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5]);
+        }
+        while pts.len() < n {
+            let copy = pts[(rng.uniform() * pts.len() as f64) as usize];
+            pts.push(copy);
+        }
+        pts
+    }
+
+    #[test]
+    fn matches_the_definition_on_a_scan() {
+        let pts = scan_like(3000, 7);
+        for k in [1, 2, 5, 16, 40] {
+            assert_close(&knn_mean_distance(&pts, k, &never).unwrap(), &brute(&pts, k), &format!("k={k}"));
+        }
+    }
+
+    #[test]
+    fn matches_the_definition_on_degenerate_layouts() {
+        // A lattice (ties everywhere), a line and a plane at 1 mm, far from the origin.
+        let lattice: Vec<Point> = (0..1000).map(|i| [(i % 10) as f64, (i / 10 % 10) as f64, (i / 100) as f64]).collect();
+        let line: Vec<Point> = (0..1500).map(|i| [1e6 + i as f64 * 1e-3, -2e6, 3e6]).collect();
+        let plane: Vec<Point> = (0..1600).map(|i| [(i % 40) as f64 * 1e-3, (i / 40) as f64 * 1e-3, 0.5]).collect();
+        for (name, pts) in [("lattice", &lattice), ("line", &line), ("plane", &plane)] {
+            for k in [1, 6, 16, 30] {
+                assert_close(&knn_mean_distance(pts, k, &never).unwrap(), &brute(pts, k), &format!("{name} k={k}"));
+            }
+        }
+    }
+
+    #[test]
+    fn dense_knots_and_far_points() {
+        // A knot far finer than the finest cell, too full for a block (the tree answers),
+        // beside clusters and points 1e3 away; the knot sits at the middle of the bounding
+        // box, where tree coordinates keep all its digits.
+        let mut rng = Rng(11);
+        let knot = |rng: &mut Rng| [rng.uniform() * 1e-9, rng.uniform() * 1e-9, rng.uniform() * 1e-9];
+        let mut pts: Vec<Point> = (0..MAX_CANDIDATES + 100).map(|_| knot(&mut rng)).collect();
+        pts.extend((0..300).map(|_| [5.0 + rng.uniform(), rng.uniform() - 0.5, rng.uniform() - 0.5]));
+        pts.extend((0..300).map(|_| [-6.0 + rng.uniform(), rng.uniform() - 0.5, rng.uniform() - 0.5]));
+        pts.extend([[1e3, 1.0, 1.0], [-1e3, -1.0, -1.0]]);
+        assert_close(&knn_mean_distance(&pts, 16, &never).unwrap(), &brute(&pts, 16), "k=16");
+        // A knot small enough for one block, with far points.
+        let mut few: Vec<Point> = (0..40).map(|_| knot(&mut rng)).collect();
+        few.extend([[1e3, 1.0, 1.0], [-1e3, -1.0, -1.0]]);
+        for k in [1, 8, 41] {
+            assert_close(&knn_mean_distance(&few, k, &never).unwrap(), &brute(&few, k), &format!("few k={k}"));
+        }
+    }
+
+    #[test]
+    fn fallbacks_match_the_definition() {
+        let pts = scan_like(800, 9);
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        let want = brute(&pts, 16);
+        let tree: Vec<f64> = (0..cloud.len()).map(|p| tree_knn(&cloud, p, 16)).collect();
+        let scan: Vec<f64> = (0..cloud.len()).map(|p| brute_knn(&cloud, p, 16)).collect();
+        assert_close(&cloud.to_original(&tree), &want, "tree");
+        assert_close(&cloud.to_original(&scan), &want, "scan");
+        // The grid's own answers agree bit for bit with both.
+        let grid = grid_knn(&cloud, 16, &never).unwrap();
+        assert!(grid.iter().zip(&scan).all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
+
+    #[test]
+    fn same_bits_whatever_the_thread_count() {
+        let pts = scan_like(10_000, 3);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| knn_mean_distance(&pts, 16, &never).unwrap())
+        };
+        let one = run(1);
+        for threads in [2, 3, 8] {
+            let other = run(threads);
+            assert!(one.iter().zip(&other).all(|(a, b)| a.to_bits() == b.to_bits()), "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn ties_are_merged_before_summing() {
+        // Two orders of the same tie give the same bits.
+        let d2 = [1.0, 2.0, 2.0, 2.0];
+        let a = mean_of_sorted(&d2, &[1.0, 2.0, 1.0, 5.0], 4.0, 4);
+        let b = mean_of_sorted(&d2, &[1.0, 1.0, 5.0, 2.0], 4.0, 4);
+        assert_eq!(a, b);
+        assert_eq!(a, Some(((1.0 + 3.0 * 2f64.sqrt()) / 4.0, 2.0)));
+        assert_eq!(mean_of_sorted(&[1.0], &[1.0], 2.0, 2), None);
+    }
+
+    #[test]
+    fn occupancy_of_runs() {
+        // Level 21: every key its own cell; level 0: one cell; level 20 groups keys by 8.
+        let keys: Vec<u64> = (0..100).collect();
+        assert_eq!(median_occupancy(&keys, LEVELS), 1);
+        assert_eq!(median_occupancy(&keys, 0), 100);
+        assert_eq!(median_occupancy(&keys, LEVELS - 1), 8);
+    }
+
+    #[test]
+    fn child_blocks_match_lookups() {
+        // Deriving a block from the parent's must give what the hash lookups give.
+        let pts = scan_like(5000, 5);
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        let frame = Frame::new(&cloud).unwrap();
+        let mut levels = vec![Level::new(&frame, 7)];
+        for _ in 0..3 {
+            assert!(push_coarser(&frame, &mut levels));
+        }
+        let mut chain = Vec::new();
+        for c in 0..levels[0].cells.len() {
+            assert_eq!(cascade(&levels, &mut chain, 0, c), levels[0].block27(c), "cell {c}");
+        }
+    }
+}
