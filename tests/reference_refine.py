@@ -111,56 +111,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       absorb_fraction: float = 0.6, accept_rms: float = 0.006,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
                       flat_ratio: float = 0.8, merge_max_rms: float = 0.0045) -> Refined:
-    """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
-
-    Parameters
-    ----------
-    xyz:
-        (M, 3) the points the clustering ran on (fruit-coloured inliers), metres.
-    clusters:
-        A ``Clusters`` result (``centers`` (C, 3), ``potentials`` (C,)); or pass ``centers`` and
-        ``potentials`` directly.
-    r_min, r_max:
-        Plausible fruit radii, metres; groups whose sphere falls outside are rejected, and
-        merges are only made when the common sphere is inside.
-    radius_prior, prior_weight:
-        The soft radius prior of the sphere fit (metres, relative weight).
-    assign_radius:
-        Points farther than this from every centre (metres) belong to no segment.
-    inlier_tol:
-        A point is on a sphere when its residual is at most ``inlier_tol * radius``.
-    merge_fraction:
-        Two segments merge when at least this share of *each* lies on their common sphere.
-    accept_fraction:
-        A final group needs at least this share of its points on its sphere.
-    min_points:
-        A final group needs at least this many points.
-    reassign:
-        Rounds of handing points to their best-fitting fruit sphere and re-fitting.
-    adjacency_distance:
-        Segments are merge candidates when their points come this close (metres).
-    merge_rms_ratio:
-        ... and when the common sphere's residual RMS is at most this times the worse of the two
-        segments' own RMS (at least 1.5 mm).
-    absorb_fraction:
-        A group with at least this share of its points inside a bigger group's sphere (radius
-        times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying pixels) and joins it.
-    accept_rms:
-        A final group's sphere-fit residual RMS must be at most this (metres).
-    merge_max_rms:
-        No merge makes a group whose sphere-fit RMS exceeds this (metres).
-    flat_ratio:
-        A final group is flat (a leaf, not a fruit) when the RMS distance of its points to
-        their best plane is below ``flat_ratio`` times the sphere-fit RMS (0 disables).
-    rgb, min_redness:
-        Optional (M, 3) colours of the points on the 0..255 scale (any dtype; not rescaled);
-        a final group's mean R - G must be at
-        least ``min_redness`` (brownish leaf patches pass a low colour threshold point by point
-        but are far less red on average than a ripe fruit).
-    duplicate_distance:
-        Two fitted spheres whose centres are closer than this times the smaller radius are one
-        fruit (e.g. two visible parts of a fruit split by a leaf).
-    """
+    """The NumPy refinement; arguments and result as fruitcluster.refine.refine_detections."""
     p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64))
     if clusters is not None:
         centers = np.asarray(clusters.centers, np.float64)
