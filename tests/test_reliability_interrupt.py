@@ -15,7 +15,10 @@ import pytest
 from conftest import EXPERT_KWARGS, HERE
 
 CHILD = r"""
-import json, sys, time
+import json, signal, sys, time
+# Ctrl-C raises KeyboardInterrupt even when this test runs under a shell that started it in the
+# background (such shells hand their children SIGINT ignored, and Python keeps it ignored)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import numpy as np
 import fruitcluster as fc
 from conftest import EXPERT_KWARGS, find_kwarg
