@@ -36,7 +36,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from . import _native
+from . import _checks, _native
 
 __all__ = ["SphereFit", "Refined", "fit_sphere", "refine_detections"]
 
@@ -183,21 +183,15 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         if col.shape != (m, 3):
             raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
-    counts: dict[str, Any] = {"min_points": min_points, "reassign": reassign}
-    for name, count in counts.items():
-        if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
-            raise ValueError(f"{name} must be an integer >= 0, got {count!r}")
-    reals: dict[str, Any] = dict(r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
-                 assign_radius=assign_radius, inlier_tol=inlier_tol, merge_fraction=merge_fraction,
-                 accept_fraction=accept_fraction, adjacency_distance=adjacency_distance,
-                 duplicate_distance=duplicate_distance, merge_rms_ratio=merge_rms_ratio,
-                 absorb_fraction=absorb_fraction, accept_rms=accept_rms, min_redness=min_redness,
-                 flat_ratio=flat_ratio, merge_max_rms=merge_max_rms)
-    for name, v in reals.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
-            raise ValueError(f"{name} must be a finite number, got {v!r}")
+    reals = {name: _checks.real(v, name) for name, v in dict(
+        r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
+        assign_radius=assign_radius, inlier_tol=inlier_tol, merge_fraction=merge_fraction,
+        accept_fraction=accept_fraction, adjacency_distance=adjacency_distance,
+        duplicate_distance=duplicate_distance, merge_rms_ratio=merge_rms_ratio,
+        absorb_fraction=absorb_fraction, accept_rms=accept_rms, min_redness=min_redness,
+        flat_ratio=flat_ratio, merge_max_rms=merge_max_rms).items()}
     (cen, radii, paper, pot, n_points, rms, frac, group, labels, red) = _native.refine(
-        p, centers, potentials, redness, min_points=int(min_points), reassign=int(reassign),
-        **{k: float(v) for k, v in reals.items()})
+        p, centers, potentials, redness, min_points=_checks.integer(min_points, "min_points", minimum=0),
+        reassign=_checks.integer(reassign, "reassign", minimum=0), **reals)
     return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
                    rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red)

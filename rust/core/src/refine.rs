@@ -17,7 +17,7 @@
 //! Independent sphere fits run in parallel (rayon); the result does not depend on the
 //! thread count.
 
-use crate::error::{check_finite, invalid, Error, Interrupt, Point, Result};
+use crate::error::{check_finite, check_positive, invalid, Error, Interrupt, Point, Result};
 use crate::sphere::{fit_sphere, SphereFit, SphereParams};
 use rayon::prelude::*;
 use std::cmp::{Ordering, Reverse};
@@ -355,9 +355,7 @@ pub fn refine(
         ("adjacency_distance", prm.adjacency_distance),
         ("radius_prior", prm.radius_prior),
     ] {
-        if !(v.is_finite() && v > 0.0) {
-            return Err(invalid(name, format!("must be finite and > 0, got {v}")));
-        }
+        check_positive(v, name)?;
     }
     for (name, v) in [
         ("inlier_tol", prm.inlier_tol),
