@@ -49,7 +49,8 @@ def points(xyz: Any, name: str = "xyz", *, allow_nonfinite: bool = False) -> np.
             arr = arr.astype(np.float64)
         else:
             raise ValueError(f"{name}: expected dtype float32 or float64, got {arr.dtype} (convert with .astype(np.float64))")
-    if not allow_nonfinite and arr.size:
+    # The whole-array test first: the per-row one costs ~5x more and only names the rows.
+    if not allow_nonfinite and arr.size and not np.isfinite(arr).all():
         finite = np.isfinite(arr).all(axis=1)
         if not finite.all():
             bad = np.flatnonzero(~finite)
