@@ -2,6 +2,7 @@
 //! (the message starts with the argument's name) and `Interrupted` to the pending Python
 //! exception (normally `KeyboardInterrupt`).
 
+use rayon::prelude::*;
 use std::fmt;
 
 /// Everything a kernel can refuse.
@@ -36,7 +37,7 @@ pub type Point = [f64; 3];
 
 /// Checks that every coordinate is finite.
 pub fn check_finite(points: &[Point], name: &'static str) -> Result<()> {
-    match points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+    match points.par_iter().position_first(|p| !p.iter().all(|v| v.is_finite())) {
         None => Ok(()),
         Some(i) => Err(invalid(name, format!("coordinates must be finite; row {i} is {:?}", points[i]))),
     }

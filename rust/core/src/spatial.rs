@@ -36,23 +36,35 @@ pub(crate) fn spread_bits(v: u64) -> u64 {
 
 /// The Morton (Z-order) key of each point, 21 bits per axis over the cloud's bounding cube.
 pub fn morton_keys(points: &[Point]) -> Vec<u64> {
-    if points.is_empty() {
-        return Vec::new();
+    let frame = MortonFrame::new(points);
+    points.par_iter().map(|p| frame.key(p)).collect()
+}
+
+/// The quantisation of [`morton_keys`]: the bounding cube's lowest corner and its
+/// 2^21 - 1 steps per caller unit (0 for a single distinct position).
+#[derive(Clone, Copy)]
+struct MortonFrame {
+    lo: Point,
+    scale: f64,
+}
+
+impl MortonFrame {
+    fn new(points: &[Point]) -> MortonFrame {
+        let (lo, hi) = bounds(points);
+        let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
+        let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
+        MortonFrame { lo, scale }
     }
-    let (lo, hi) = bounds(points);
-    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
-    let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
-    points
-        .par_iter()
-        .map(|p| {
-            let mut key = 0u64;
-            for a in 0..3 {
-                let q = ((p[a] - lo[a]) * scale) as u64; // in 0 ..= 2^21 - 1
-                key |= spread_bits(q) << a;
-            }
-            key
-        })
-        .collect()
+
+    #[inline]
+    fn key(&self, p: &Point) -> u64 {
+        let mut key = 0u64;
+        for (a, (&v, &lo)) in p.iter().zip(&self.lo).enumerate() {
+            let q = ((v - lo) * self.scale) as u64; // in 0 ..= 2^21 - 1
+            key |= spread_bits(q) << a;
+        }
+        key
+    }
 }
 
 /// A cloud prepared for queries: duplicate points merged into one weighted point, the
@@ -69,6 +81,8 @@ pub struct SortedCloud {
     pub slot: Vec<usize>,
     /// How many original points each sorted position stands for.
     pub weight: Vec<f64>,
+    /// The Morton key of each sorted position (as [`morton_keys`] gives it; ascending).
+    pub keys: Vec<u64>,
     /// The distinct points in sorted order, in the caller's units.
     pub raw: Vec<Point>,
     /// The same points in the tree's space: centred on the bounding box, each axis
@@ -93,39 +107,34 @@ impl SortedCloud {
         }
         // Morton order (ties by index); equal coordinates share a key, so within each run of
         // equal keys a second sort by the coordinates' bits makes duplicates adjacent.
-        let keys = morton_keys(points);
-        let mut keyed: Vec<(u64, u32)> = keys.iter().enumerate().map(|(i, &k)| (k, i as u32)).collect();
+        let frame = MortonFrame::new(points);
+        let mut keyed: Vec<(u64, u32)> = points.par_iter().enumerate().map(|(i, p)| (frame.key(p), i as u32)).collect();
         keyed.par_sort_unstable();
         let bits = |i: u32| points[i as usize].map(|v| (v + 0.0).to_bits());
-        let mut start = 0;
-        while start < keyed.len() {
-            let mut end = start + 1;
-            while end < keyed.len() && keyed[end].0 == keyed[start].0 {
-                end += 1;
+        keyed.par_chunk_by_mut(|a, b| a.0 == b.0).for_each(|run| {
+            if run.len() > 1 {
+                run.sort_unstable_by_key(|&(_, i)| (bits(i), i));
             }
-            if end - start > 1 {
-                keyed[start..end].sort_unstable_by_key(|&(_, i)| (bits(i), i));
-            }
-            start = end;
-        }
-        let mut order = Vec::with_capacity(points.len());
-        let mut weight: Vec<f64> = Vec::with_capacity(points.len());
+        });
+        // Where each distinct point starts among the sorted originals.
+        let starts: Vec<usize> = (0..keyed.len())
+            .into_par_iter()
+            .filter(|&j| j == 0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
+            .collect();
+        let order: Vec<usize> = starts.par_iter().map(|&j| keyed[j].1 as usize).collect();
+        let weight: Vec<f64> = (0..starts.len())
+            .into_par_iter()
+            .map(|p| (starts.get(p + 1).copied().unwrap_or(keyed.len()) - starts[p]) as f64)
+            .collect();
+        let keys: Vec<u64> = starts.par_iter().map(|&j| keyed[j].0).collect();
         let mut slot = vec![0usize; points.len()];
-        let mut previous: Option<[u64; 3]> = None;
-        for &(_, i) in &keyed {
-            let b = bits(i);
-            if previous == Some(b) {
-                if let Some(w) = weight.last_mut() {
-                    *w += 1.0;
-                }
-            } else {
-                order.push(i as usize);
-                weight.push(1.0);
-                previous = Some(b);
+        for (p, (&a, &b)) in starts.iter().zip(starts.iter().skip(1).chain([&keyed.len()])).enumerate() {
+            for &(_, i) in &keyed[a..b] {
+                slot[i as usize] = p;
             }
-            slot[i as usize] = order.len() - 1;
         }
-        let raw: Vec<Point> = order.iter().map(|&i| points[i]).collect();
+        drop(keyed);
+        let raw: Vec<Point> = order.par_iter().map(|&i| points[i]).collect();
         let turn = tree_rotation();
         // Centred first, so that far-off coordinates (1e6 m) keep their digits in tree units.
         let mid = midpoint(&raw);
@@ -137,7 +146,7 @@ impl SortedCloud {
                 [v.x, v.y, v.z]
             })
             .collect();
-        Ok(SortedCloud { order, slot, weight, raw, scaled, scale, tree: OnceLock::new() })
+        Ok(SortedCloud { order, slot, weight, keys, raw, scaled, scale, tree: OnceLock::new() })
     }
 
     /// The k-d tree over `scaled`, built on first use.
@@ -165,15 +174,15 @@ impl SortedCloud {
     }
 
     /// Spreads per-sorted-position values to the original points.
-    pub fn to_original<T: Copy>(&self, sorted: &[T]) -> Vec<T> {
-        self.slot.iter().map(|&p| sorted[p]).collect()
+    pub fn to_original<T: Copy + Send + Sync>(&self, sorted: &[T]) -> Vec<T> {
+        self.slot.par_iter().map(|&p| sorted[p]).collect()
     }
 
     /// Runs `f` for every sorted position in parallel, in chunks with an interrupt check
     /// between them, and returns the values in the caller's (original) order.
     pub fn map_in_original_order<T, F>(&self, interrupt: Interrupt, f: F) -> Result<Vec<T>>
     where
-        T: Send + Copy + Default,
+        T: Send + Sync + Copy + Default,
         F: Fn(usize) -> T + Sync,
     {
         let mut sorted = vec![T::default(); self.len()];
@@ -190,15 +199,18 @@ impl SortedCloud {
 
 /// The bounding box (lowest and highest coordinate per axis) of `points`; infinite for none.
 pub fn bounds(points: &[Point]) -> (Point, Point) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
+    let none = || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    let widen = |(mut lo, mut hi): (Point, Point), p: &Point| {
         for a in 0..3 {
             lo[a] = lo[a].min(p[a]);
             hi[a] = hi[a].max(p[a]);
         }
-    }
-    (lo, hi)
+        (lo, hi)
+    };
+    // min and max are exact, so the chunking cannot change the result.
+    points.par_chunks(CHUNK).map(|c| c.iter().fold(none(), widen)).reduce(none, |x, y| {
+        (std::array::from_fn(|a| x.0[a].min(y.0[a])), std::array::from_fn(|a| x.1[a].max(y.1[a])))
+    })
 }
 
 /// The midpoint of the bounding box of `points` (the origin for none).
@@ -271,6 +283,53 @@ mod tests {
         assert_eq!(reps, vec![(0, 3.0), (1, 2.0)]);
         assert_eq!(cloud.slot[0], cloud.slot[2]);
         assert_eq!(cloud.slot[1], cloud.slot[4]);
+    }
+
+    #[test]
+    fn sorting_is_the_sequential_definition_whatever_the_threads() {
+        // Duplicates (including -0.0 against 0.0), ties of the Morton key, a far point.
+        let mut pts: Vec<Point> = (0..20_000)
+            .map(|i| {
+                let f = i as f64;
+                [(f * 0.37).sin() * 0.5, (f * 0.11).cos() * 0.2, (f * 1e-4).fract()]
+            })
+            .collect();
+        pts.extend_from_slice(&pts.clone()[..3000]);
+        pts.extend([[0.0, 0.0, 0.0], [-0.0, 0.0, -0.0], [1e-300, 0.0, 0.0], [50.0, -3.0, 2.0]]);
+        // The definition: ascending (key, coordinate bits, index); one sorted position per
+        // run of equal bits, standing for the run, named by its first (lowest) index.
+        let keys = morton_keys(&pts);
+        let bits = |i: usize| pts[i].map(|v| (v + 0.0).to_bits());
+        let mut idx: Vec<usize> = (0..pts.len()).collect();
+        idx.sort_by_key(|&i| (keys[i], bits(i), i));
+        let mut order = Vec::new();
+        let mut weight: Vec<f64> = Vec::new();
+        let mut slot = vec![0; pts.len()];
+        for (j, &i) in idx.iter().enumerate() {
+            if j == 0 || bits(i) != bits(idx[j - 1]) {
+                order.push(i);
+                weight.push(0.0);
+            }
+            *weight.last_mut().unwrap() += 1.0;
+            slot[i] = order.len() - 1;
+        }
+        for threads in [1, 2, 5] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let cloud = pool.install(|| SortedCloud::new(&pts, [2.0, 1.0, 0.5]).unwrap());
+            assert_eq!(cloud.order, order, "{threads} threads");
+            assert_eq!(cloud.weight, weight);
+            assert_eq!(cloud.slot, slot);
+            assert_eq!(cloud.keys, order.iter().map(|&i| keys[i]).collect::<Vec<_>>());
+            assert_eq!(cloud.keys, morton_keys(&cloud.raw), "the distinct points quantise alike");
+        }
+    }
+
+    #[test]
+    fn bounds_of_chunks() {
+        let pts: Vec<Point> = (0..3 * CHUNK + 5).map(|i| [i as f64, -(i as f64), (i % 7) as f64]).collect();
+        let n = pts.len() as f64 - 1.0;
+        assert_eq!(bounds(&pts), ([0.0, -n, 0.0], [n, 0.0, 6.0]));
+        assert_eq!(bounds(&[]), ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]));
     }
 
     #[test]

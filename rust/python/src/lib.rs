@@ -11,11 +11,16 @@ use numpy::ndarray::{Array2, ArrayView2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use rayon::prelude::*;
 use std::sync::Mutex;
 
-fn rows<T: Copy + Into<f64>>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
+fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
     if a.ncols() != 3 {
         return Err(PyValueError::new_err(format!("{name}: expected shape (N, 3), got {:?}", a.shape())));
+    }
+    // The usual C-ordered array on all cores; any other layout row by row.
+    if let Some(flat) = a.as_slice() {
+        return Ok(flat.par_chunks_exact(3).map(|r| [r[0].into(), r[1].into(), r[2].into()]).collect());
     }
     Ok(a.rows().into_iter().map(|r| [r[0].into(), r[1].into(), r[2].into()]).collect())
 }
