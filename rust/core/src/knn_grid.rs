@@ -20,8 +20,10 @@
 //! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
 //! cell size, `margin` its distance to the nearest face of its cell), so the kernel takes
 //! neighbours only from within that radius. The ~5 % of points whose k nearest reach
-//! beyond it (sparse points, outliers, edges) get a best-first descent of the levels
-//! ([`best_first`]), bounded by what their block already found. A block too full to be
+//! beyond it (sparse points, outliers, edges) try the block of their cell's parent (cells
+//! twice as wide, already at hand through [`cascade`]); the ~2.5 % still unanswered get a
+//! best-first descent of the levels ([`best_first`]), bounded by what their blocks already
+//! found. A block too full to be
 //! worth streaming (a dense knot finer than the finest cell) leaves its points to the
 //! k-d tree, or, for a handful of points, to a scan of the whole cloud.
 //!
@@ -34,13 +36,14 @@
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{kernel, Kernel};
 use crate::grid::{compact_bits, CellHasher};
-use crate::spatial::{bounds, euclidean_sq, morton_keys, spread_bits, SortedCloud, CHUNK};
+use crate::spatial::{bounds, euclidean_sq, spread_bits, SortedCloud, CHUNK};
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use std::cmp::Reverse;
 use std::collections::{BinaryHeap, HashMap};
 use std::hash::BuildHasherDefault;
 use std::num::NonZero;
+use std::sync::OnceLock;
 
 /// Bits per axis of the Morton keys (as in spatial.rs).
 const LEVELS: u32 = 21;
@@ -57,6 +60,9 @@ const MAX_CANDIDATES: usize = 4096;
 const LEAF: usize = 32;
 /// Levels above the finest through which the blocks are derived ([`cascade`]).
 const CASCADE: usize = 3;
+/// Levels above the finest whose blocks [`cell_knn`] tries for the points its own block
+/// cannot answer.
+const RETRY_LEVELS: usize = 1;
 /// Levels above the finest that [`best_first`] starts from (cells 8 times as wide); the
 /// few points whose neighbours lie farther start again from the root.
 const SEARCH_LEVELS: usize = 3;
@@ -105,8 +111,8 @@ const TREE: f64 = f64::INFINITY;
 type CellMap = HashMap<u64, u32, BuildHasherDefault<CellHasher>>;
 
 /// The Morton quantisation of `spatial::morton_keys`, and the keys of the sorted points.
-struct Frame {
-    keys: Vec<u64>,
+struct Frame<'a> {
+    keys: &'a [u64],
     lo: Point,
     /// Finest (level 21) cells per caller unit.
     scale: f64,
@@ -115,12 +121,14 @@ struct Frame {
     slack: f64,
 }
 
-impl Frame {
+impl Frame<'_> {
     /// `None` for a single distinct point, or if the keys are not sorted (never: the cloud
     /// was sorted by them) or the scale is not finite.
-    fn new(cloud: &SortedCloud) -> Option<Frame> {
-        // Same points, so the same bounds and the very keys SortedCloud sorted by.
-        let keys = morton_keys(&cloud.raw);
+    fn new(cloud: &SortedCloud) -> Option<Frame<'_>> {
+        // The keys SortedCloud sorted by: quantised over the bounds of all the points, which
+        // are the distinct points' bounds (up to the sign of a zero, which changes no key and
+        // no corner below).
+        let keys = &cloud.keys[..];
         if !keys.windows(2).all(|w| w[0] <= w[1]) {
             return None;
         }
@@ -158,7 +166,9 @@ struct Level {
     size: f64,
     cells: Vec<Cell>,
     /// Prefix -> index in `cells`; only occupied cells, so at most one entry per point.
-    map: CellMap,
+    /// Built on first use: only the top level built is ever looked up (the others derive
+    /// their blocks from it, [`cascade`]).
+    map: OnceLock<CellMap>,
 }
 
 impl Level {
@@ -169,9 +179,13 @@ impl Level {
             let index = Level::index(cell.prefix);
             cell.lo = std::array::from_fn(|a| frame.lo[a] + (index[a] << shift) as f64 / frame.scale);
         }
-        let map = cells.iter().enumerate().map(|(c, cell)| (cell.prefix, c as u32)).collect();
         let size = (1u64 << shift) as f64 / frame.scale;
-        Level { level, size, cells, map }
+        Level { level, size, cells, map: OnceLock::new() }
+    }
+
+    /// Prefix -> index in `cells`.
+    fn map(&self) -> &CellMap {
+        self.map.get_or_init(|| self.cells.iter().enumerate().map(|(c, cell)| (cell.prefix, c as u32)).collect())
     }
 
     /// The cells of `level`, from the keys: runs of equal prefixes.
@@ -235,7 +249,7 @@ impl Level {
             let n: [i64; 3] = std::array::from_fn(|a| index[a] as i64 + d[a]);
             if n.iter().all(|&v| v >= 0 && v < top) {
                 let key = spread_bits(n[0] as u64) | (spread_bits(n[1] as u64) << 1) | (spread_bits(n[2] as u64) << 2);
-                if let Some(&found) = self.map.get(&key) {
+                if let Some(&found) = self.map().get(&key) {
                     *o = found;
                 }
             }
@@ -300,18 +314,38 @@ fn box_distances_sq(p: &Point, lo: &Point, size: f64) -> (f64, f64) {
 /// The median, over the sorted points, of how many of them share their cell at `level`.
 fn median_occupancy(keys: &[u64], level: u32) -> usize {
     const CAP: usize = 1 << 12;
+    const PART: usize = 1 << 16;
     let shift = 3 * (LEVELS - level);
-    let mut hist = vec![0usize; CAP + 1];
-    let mut start = 0;
-    while start < keys.len() {
-        let prefix = keys[start] >> shift;
-        let mut end = start + 1;
-        while end < keys.len() && keys[end] >> shift == prefix {
-            end += 1;
-        }
-        hist[(end - start).min(CAP)] += end - start;
-        start = end;
-    }
+    // Histogram of the run lengths (weighted by length), each part of the keys counting the
+    // runs that start in it: integer sums, whatever the thread count.
+    let hist = keys
+        .par_chunks(PART)
+        .enumerate()
+        .map(|(part, chunk)| {
+            let mut hist = vec![0usize; CAP + 1];
+            let end_of_part = part * PART + chunk.len();
+            let mut start = part * PART;
+            while start > 0 && start < end_of_part && keys[start] >> shift == keys[start - 1] >> shift {
+                start += 1;
+            }
+            while start < end_of_part {
+                let prefix = keys[start] >> shift;
+                let mut end = start + 1;
+                while end < keys.len() && keys[end] >> shift == prefix {
+                    end += 1;
+                }
+                hist[(end - start).min(CAP)] += end - start;
+                start = end;
+            }
+            hist
+        })
+        .reduce(
+            || vec![0usize; CAP + 1],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        );
     let half = keys.len().div_ceil(2);
     let mut seen = 0;
     for (len, &count) in hist.iter().enumerate() {
@@ -498,7 +532,7 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
     let m = need as usize;
     let li_top = levels.len() - 1;
     let lv = &levels[li_top];
-    let top = *lv.map.get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
+    let top = *lv.map().get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
     if s.top_cell != Some(top) {
         s.cells.clear();
         s.cells.extend(lv.block27(top).iter().copied().filter(|&o| o != NONE));
@@ -958,21 +992,20 @@ struct Pending {
 /// The grid data the kernel reads.
 struct Grids<'a> {
     cloud: &'a SortedCloud,
-    frame: &'a Frame,
+    frame: &'a Frame<'a>,
     soa: &'a Soa,
     /// The finest level and a few above it.
     levels: &'a [Level],
 }
 
-/// The k-NN means of the points of cell `c` of the finest level into `out` (one per
-/// point: a mean, minus a bound ([`answer`]) or [`TREE`]).
+/// Gathers the points of the 3 x 3 x 3 block around cell `c` of `levels[li]` into the
+/// candidate buffers (`s.ranges`: their ranges of sorted positions, merged); false, with
+/// nothing gathered, if the block is too full to be worth streaming.
 #[inline(always)]
-fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
-    let cloud = g.cloud;
-    let lv = &g.levels[0];
-    let cell = lv.cells[c];
+fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scratch) -> bool {
+    let lv = &g.levels[li];
     // The block, through the ancestors' (looked up once for all their descendants).
-    let block = if g.levels.len() > 1 { cascade(g.levels, &mut s.chain, 0, c) } else { lv.block27(c) };
+    let block = if li + 1 < g.levels.len() { cascade(g.levels, &mut s.chain, li, c) } else { lv.block27(c) };
     // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
     s.ranges.clear();
     s.ranges.extend(block.iter().filter(|&&o| o != NONE).map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)));
@@ -987,28 +1020,76 @@ fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
         }
     }
     s.ranges.truncate(merged);
-    // `own`: where the cell's points start among the candidates.
-    let mut total = 0;
-    let mut own = 0;
-    for &(a, b) in &s.ranges {
-        if (a..b).contains(&cell.start) {
-            own = total + (cell.start - a);
-        }
-        total += b - a;
-    }
+    let total: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
     if total > MAX_CANDIDATES.max(64 * k) {
-        out.fill(TREE);
-        return;
+        return false;
     }
     let ranges = std::mem::take(&mut s.ranges);
     gather(g.soa, &ranges, s);
     s.ranges = ranges;
+    true
+}
+
+/// Where sorted position `p` (a point of the gathered block) sits among the candidates.
+#[inline(always)]
+fn place_in(ranges: &[(usize, usize)], p: usize) -> usize {
+    let mut before = 0;
+    for &(a, b) in ranges {
+        if (a..b).contains(&p) {
+            return before + (p - a);
+        }
+        before += b - a;
+    }
+    before
+}
+
+/// The k-NN means of the points of cell `c` of the finest level into `out` (one per
+/// point: a mean, minus a bound ([`answer`]) or [`TREE`]).
+#[inline(always)]
+fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+    let cloud = g.cloud;
+    let lv = &g.levels[0];
+    let cell = lv.cells[c];
+    if !gather_block(g, 0, c, k, s) {
+        out.fill(TREE);
+        return;
+    }
+    // `own`: where the cell's points start among the candidates.
+    let own = place_in(&s.ranges, cell.start);
     // The whole cloud is in the block: nothing lies outside.
-    let everything = total == cloud.len();
+    let everything = s.bw.len() == cloud.len();
     let cell_box = lv.cell_box(c);
+    let mut failed = false;
     for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
         let cert = if everything { f64::INFINITY } else { lv.certified_radius(g.frame, &cell_box, &cloud.raw[p]) };
         *o = answer(cloud, s, p, own + (p - cell.start), cert * cert, k, true);
+        failed |= *o < 0.0;
+    }
+    // Points whose neighbours reach beyond the block: the blocks of the ancestors (cells
+    // twice as wide each time), as long as they stay small enough to stream.
+    let mut ancestor = c;
+    for li in 1..g.levels.len().min(RETRY_LEVELS + 1) {
+        if !failed {
+            break;
+        }
+        ancestor = g.levels[li - 1].cells[ancestor].parent as usize;
+        let up = &g.levels[li];
+        if !gather_block(g, li, ancestor, k, s) {
+            break;
+        }
+        let everything = s.bw.len() == cloud.len();
+        let ancestor_box = up.cell_box(ancestor);
+        failed = false;
+        for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
+            if *o >= 0.0 {
+                continue;
+            }
+            let cert = if everything { f64::INFINITY } else { up.certified_radius(g.frame, &ancestor_box, &cloud.raw[p]) };
+            let v = answer(cloud, s, p, place_in(&s.ranges, p), cert * cert, k, true);
+            // A mean, or the tighter of two bounds (both negative).
+            *o = if v >= 0.0 { v } else { o.max(v) };
+            failed |= *o < 0.0;
+        }
     }
 }
 
@@ -1079,7 +1160,7 @@ fn push_coarser(frame: &Frame, levels: &mut Vec<Level>) -> bool {
 /// descent for the points that reach beyond it; leaves [`TREE`] where the tree must answer.
 fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, out: &mut [f64]) -> Result<()> {
     let isa = kernel();
-    let mut levels = vec![Level::new(frame, choose_level(&frame.keys, k))];
+    let mut levels = vec![Level::new(frame, choose_level(frame.keys, k))];
     // A few levels up, for the blocks: a lookup per ancestor rather than per cell.
     while levels.len() <= CASCADE {
         if !push_coarser(frame, &mut levels) {
@@ -1292,6 +1373,34 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(a, Some(((1.0 + 3.0 * 2f64.sqrt()) / 4.0, 2.0)));
         assert_eq!(mean_of_sorted(&[1.0], &[1.0], 2.0, 2), None);
+    }
+
+    #[test]
+    fn occupancy_counts_runs_across_parts() {
+        // Runs of 1..=700 equal prefixes at level 20 (keys grouped by 8), straddling the
+        // parallel parts: the histogram must be the sequential one.
+        let mut keys = Vec::new();
+        let mut run = 0u64;
+        while keys.len() < 300_000 {
+            let len = 1 + (run * 7919) % 700;
+            keys.extend((0..len).map(|i| (run << 3) | (i % 8)));
+            run += 1;
+        }
+        let sequential = |level: u32| {
+            let shift = 3 * (LEVELS - level);
+            let mut sizes: Vec<usize> = Vec::new();
+            let mut start = 0;
+            while start < keys.len() {
+                let end = start + keys[start..].iter().take_while(|&&k| k >> shift == keys[start] >> shift).count();
+                sizes.extend(std::iter::repeat_n(end - start, end - start));
+                start = end;
+            }
+            sizes.sort_unstable();
+            sizes[keys.len().div_ceil(2) - 1]
+        };
+        for level in [LEVELS, LEVELS - 1, LEVELS - 2, 10] {
+            assert_eq!(median_occupancy(&keys, level), sequential(level).min(1 << 12), "level {level}");
+        }
     }
 
     #[test]
