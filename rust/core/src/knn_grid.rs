@@ -36,7 +36,7 @@
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{kernel, Kernel};
 use crate::grid::{compact_bits, CellHasher};
-use crate::spatial::{bounds, euclidean_sq, spread_bits, SortedCloud, CHUNK};
+use crate::spatial::{euclidean_sq, spread_bits, SortedCloud, CHUNK};
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use std::cmp::Reverse;
@@ -110,7 +110,7 @@ const TREE: f64 = f64::INFINITY;
 
 type CellMap = HashMap<u64, u32, BuildHasherDefault<CellHasher>>;
 
-/// The Morton quantisation of `spatial::morton_keys`, and the keys of the sorted points.
+/// The Morton quantisation of the sorted cloud's keys, and the keys.
 struct Frame<'a> {
     keys: &'a [u64],
     lo: Point,
@@ -125,21 +125,16 @@ impl Frame<'_> {
     /// `None` for a single distinct point, or if the keys are not sorted (never: the cloud
     /// was sorted by them) or the scale is not finite.
     fn new(cloud: &SortedCloud) -> Option<Frame<'_>> {
-        // The keys SortedCloud sorted by: quantised over the bounds of all the points, which
-        // are the distinct points' bounds (up to the sign of a zero, which changes no key and
-        // no corner below).
         let keys = &cloud.keys[..];
         if !keys.windows(2).all(|w| w[0] <= w[1]) {
             return None;
         }
-        let (lo, hi) = bounds(&cloud.raw);
-        let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
-        let scale = ((1u64 << LEVELS) - 1) as f64 / extent;
-        if !(extent > 0.0 && scale.is_finite()) {
+        let m = &cloud.morton;
+        if !(m.extent > 0.0 && m.scale.is_finite() && m.scale > 0.0) {
             return None;
         }
-        let largest = (0..3).map(|a| lo[a].abs().max(hi[a].abs())).fold(0.0_f64, f64::max);
-        Some(Frame { keys, lo, scale, slack: 64.0 * f64::EPSILON * (largest + extent) })
+        let largest = (0..3).map(|a| m.lo[a].abs().max(m.hi[a].abs())).fold(0.0_f64, f64::max);
+        Some(Frame { keys, lo: m.lo, scale: m.scale, slack: 64.0 * f64::EPSILON * (largest + m.extent) })
     }
 }
 
@@ -1045,50 +1040,43 @@ fn place_in(ranges: &[(usize, usize)], p: usize) -> usize {
 
 /// The k-NN means of the points of cell `c` of the finest level into `out` (one per
 /// point: a mean, minus a bound ([`answer`]) or [`TREE`]).
+///
+/// Points whose neighbours reach beyond the block try the blocks of the cell's ancestors
+/// (cells twice as wide each time, up to [`RETRY_LEVELS`]), as long as those stay small
+/// enough to stream.
 #[inline(always)]
 fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
     let cloud = g.cloud;
-    let lv = &g.levels[0];
-    let cell = lv.cells[c];
-    if !gather_block(g, 0, c, k, s) {
-        out.fill(TREE);
-        return;
-    }
-    // `own`: where the cell's points start among the candidates.
-    let own = place_in(&s.ranges, cell.start);
-    // The whole cloud is in the block: nothing lies outside.
-    let everything = s.bw.len() == cloud.len();
-    let cell_box = lv.cell_box(c);
-    let mut failed = false;
-    for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
-        let cert = if everything { f64::INFINITY } else { lv.certified_radius(g.frame, &cell_box, &cloud.raw[p]) };
-        *o = answer(cloud, s, p, own + (p - cell.start), cert * cert, k, true);
-        failed |= *o < 0.0;
-    }
-    // Points whose neighbours reach beyond the block: the blocks of the ancestors (cells
-    // twice as wide each time), as long as they stay small enough to stream.
-    let mut ancestor = c;
-    for li in 1..g.levels.len().min(RETRY_LEVELS + 1) {
-        if !failed {
-            break;
+    let cell = g.levels[0].cells[c];
+    let mut around = c;
+    for li in 0..g.levels.len().min(RETRY_LEVELS + 1) {
+        if li > 0 {
+            if !out.iter().any(|&o| o < 0.0) {
+                return;
+            }
+            around = g.levels[li - 1].cells[around].parent as usize;
         }
-        ancestor = g.levels[li - 1].cells[ancestor].parent as usize;
-        let up = &g.levels[li];
-        if !gather_block(g, li, ancestor, k, s) {
-            break;
+        if !gather_block(g, li, around, k, s) {
+            if li == 0 {
+                out.fill(TREE);
+            }
+            return;
         }
+        let lv = &g.levels[li];
+        // `own`: where the cell's points start among the candidates (a cell lies whole in
+        // one of the block's ranges, at every level).
+        let own = place_in(&s.ranges, cell.start);
+        // The whole cloud is in the block: nothing lies outside.
         let everything = s.bw.len() == cloud.len();
-        let ancestor_box = up.cell_box(ancestor);
-        failed = false;
+        let cell_box = lv.cell_box(around);
         for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
-            if *o >= 0.0 {
+            if li > 0 && *o >= 0.0 {
                 continue;
             }
-            let cert = if everything { f64::INFINITY } else { up.certified_radius(g.frame, &ancestor_box, &cloud.raw[p]) };
-            let v = answer(cloud, s, p, place_in(&s.ranges, p), cert * cert, k, true);
+            let cert = if everything { f64::INFINITY } else { lv.certified_radius(g.frame, &cell_box, &cloud.raw[p]) };
+            let v = answer(cloud, s, p, own + (p - cell.start), cert * cert, k, true);
             // A mean, or the tighter of two bounds (both negative).
-            *o = if v >= 0.0 { v } else { o.max(v) };
-            failed |= *o < 0.0;
+            *o = if li == 0 || v >= 0.0 { v } else { o.max(v) };
         }
     }
 }

@@ -40,12 +40,15 @@ pub fn morton_keys(points: &[Point]) -> Vec<u64> {
     points.par_iter().map(|p| frame.key(p)).collect()
 }
 
-/// The quantisation of [`morton_keys`]: the bounding cube's lowest corner and its
-/// 2^21 - 1 steps per caller unit (0 for a single distinct position).
-#[derive(Clone, Copy)]
-struct MortonFrame {
-    lo: Point,
-    scale: f64,
+/// The quantisation of [`morton_keys`]: the points' bounding box, the edge of its bounding
+/// cube, and 2^21 - 1 steps per caller unit over that edge (0 for a single distinct
+/// position).
+#[derive(Clone, Copy, Debug)]
+pub struct MortonFrame {
+    pub lo: Point,
+    pub hi: Point,
+    pub extent: f64,
+    pub scale: f64,
 }
 
 impl MortonFrame {
@@ -53,7 +56,7 @@ impl MortonFrame {
         let (lo, hi) = bounds(points);
         let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
         let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
-        MortonFrame { lo, scale }
+        MortonFrame { lo, hi, extent, scale }
     }
 
     #[inline]
@@ -81,8 +84,10 @@ pub struct SortedCloud {
     pub slot: Vec<usize>,
     /// How many original points each sorted position stands for.
     pub weight: Vec<f64>,
-    /// The Morton key of each sorted position (as [`morton_keys`] gives it; ascending).
+    /// The Morton key of each sorted position (as [`morton_keys`] gives it; ascending),
+    /// and the quantisation that gave them.
     pub keys: Vec<u64>,
+    pub morton: MortonFrame,
     /// The distinct points in sorted order, in the caller's units.
     pub raw: Vec<Point>,
     /// The same points in the tree's space: centred on the bounding box, each axis
@@ -146,7 +151,7 @@ impl SortedCloud {
                 [v.x, v.y, v.z]
             })
             .collect();
-        Ok(SortedCloud { order, slot, weight, keys, raw, scaled, scale, tree: OnceLock::new() })
+        Ok(SortedCloud { order, slot, weight, keys, morton: frame, raw, scaled, scale, tree: OnceLock::new() })
     }
 
     /// The k-d tree over `scaled`, built on first use.
