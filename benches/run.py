@@ -60,6 +60,10 @@ OPENBLAS_VARS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
 #: issue's 18-22; every one is assumed to issue at the measured FMA rate (2 ports).
 INSTR_PER_VECTOR = {"float32": 18, "float64": 22}
 LANES = {"float32": 16, "float64": 8}
+#: Lanes of a 256-bit vector, for machines without AVX-512 (the limit then comes from the
+#: AVX2 probe, with the same instruction budget per vector: AVX2 has no roundscale or
+#: scalef, but their replacements are single instructions too).
+LANES_256 = {"float32": 8, "float64": 4}
 
 #: The issue's figures for this machine, used only when the FMA probe cannot run.
 STATED_PAIRS_PER_S = {"float32": 1.1e10, "float64": 4.5e9}
@@ -319,7 +323,8 @@ def numeric_backends() -> dict[str, Any]:
 # ================================================================== hardware limit
 def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
     """Run the Rust FMA probe (rust/core/benches/kernels.rs) and derive the exact-density
-    limit: pairs/s = (512-bit FMA instr/s on all threads) x lanes / INSTR_PER_VECTOR.
+    limit: pairs/s = (512-bit FMA instr/s on all threads) x lanes / INSTR_PER_VECTOR, from the
+    256-bit (AVX2) probe and its lanes on a CPU without AVX-512.
     The same call times the minimal AVX-512 kernel of that budget (`roofline`), which shows
     how much of the limit such a kernel reaches on this machine."""
     cache = out_dir / "fma_probe.json"
@@ -371,15 +376,20 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
             source = f"probe failed: {e}"
     limit: dict[str, Any] = {"source": source, "fma_instr_per_s": rates,
                              "instr_per_vector": INSTR_PER_VECTOR, "lanes": LANES}
-    for prec, kind in (("float32", "avx512_f32"), ("float64", "avx512_f64")):
+    for prec in ("float32", "float64"):
+        # The widest vectors the CPU has: 512-bit, else 256-bit (AVX2).
+        bits = prec.removeprefix("float")
+        kind, lanes = f"avx512_f{bits}", LANES[prec]
+        if not rates.get(kind):
+            kind, lanes = f"avx2_f{bits}", LANES_256[prec]
         per_threads = rates.get(kind)
         if per_threads:
             t_all = max(per_threads)
-            limit[prec] = per_threads[t_all] * LANES[prec] / INSTR_PER_VECTOR[prec]
-            limit[prec + "_one_thread"] = (per_threads.get(1, float("nan")) * LANES[prec]
+            limit[prec] = per_threads[t_all] * lanes / INSTR_PER_VECTOR[prec]
+            limit[prec + "_one_thread"] = (per_threads.get(1, float("nan")) * lanes
                                            / INSTR_PER_VECTOR[prec])
-            limit[prec + "_basis"] = (f"{per_threads[t_all]:.3e} FMA/s on {t_all} threads x "
-                                      f"{LANES[prec]} lanes / {INSTR_PER_VECTOR[prec]} instr")
+            limit[prec + "_basis"] = (f"{per_threads[t_all]:.3e} {kind} FMA/s on {t_all} "
+                                      f"threads x {lanes} lanes / {INSTR_PER_VECTOR[prec]} instr")
         else:
             limit[prec] = STATED_PAIRS_PER_S[prec]
             limit[prec + "_basis"] = "issue 5's stated figure (probe unavailable)"

@@ -17,10 +17,13 @@ use std::time::Instant;
 // ------------------------------------------------------------------------------ FMA probe
 /// Independent FMA chains per thread: FMA latency (4 cycles) x 2 ports needs >= 8 in flight.
 const CHAINS: usize = 16;
+/// The same for 256-bit vectors: AVX2 has 16 registers, so 16 chains plus the two operands
+/// would spill to memory and measure the spills; 12 still cover latency x ports.
+const CHAINS_256: usize = 12;
 
 #[cfg(target_arch = "x86_64")]
 mod probe {
-    use super::CHAINS;
+    use super::{CHAINS, CHAINS_256};
     use std::arch::x86_64::*;
 
     /// `iters` rounds of CHAINS independent 512-bit float32 FMAs. Returns a value that
@@ -63,7 +66,7 @@ mod probe {
     pub unsafe fn fma256_f32(iters: u64) -> f32 {
         let a = _mm256_set1_ps(0.999_999);
         let b = _mm256_set1_ps(1e-7);
-        let mut acc = [_mm256_set1_ps(1.0); CHAINS];
+        let mut acc = [_mm256_set1_ps(1.0); CHAINS_256];
         for _ in 0..iters {
             for v in acc.iter_mut() {
                 *v = _mm256_fmadd_ps(*v, a, b);
@@ -77,6 +80,25 @@ mod probe {
         _mm256_storeu_ps(out.as_mut_ptr(), s);
         out.iter().sum()
     }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn fma256_f64(iters: u64) -> f64 {
+        let a = _mm256_set1_pd(0.999_999);
+        let b = _mm256_set1_pd(1e-7);
+        let mut acc = [_mm256_set1_pd(1.0); CHAINS_256];
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm256_fmadd_pd(*v, a, b);
+            }
+        }
+        let mut s = _mm256_setzero_pd();
+        for v in acc {
+            s = _mm256_add_pd(s, v);
+        }
+        let mut out = [0f64; 4];
+        _mm256_storeu_pd(out.as_mut_ptr(), s);
+        out.iter().sum()
+    }
 }
 
 /// FMA instructions per second summed over `threads` threads, each running `iters` rounds.
@@ -85,7 +107,7 @@ fn fma_rate(kind: &str, threads: usize, iters: u64) -> Option<f64> {
     {
         let ok = match kind {
             "avx512_f32" | "avx512_f64" => is_x86_feature_detected!("avx512f"),
-            "avx2_f32" => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            "avx2_f32" | "avx2_f64" => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
             _ => false,
         };
         if !ok {
@@ -97,10 +119,12 @@ fn fma_rate(kind: &str, threads: usize, iters: u64) -> Option<f64> {
                 match kind {
                     "avx512_f32" => probe::fma512_f32(black_box(iters)) as f64,
                     "avx512_f64" => probe::fma512_f64(black_box(iters)),
-                    _ => probe::fma256_f32(black_box(iters)) as f64,
+                    "avx2_f32" => probe::fma256_f32(black_box(iters)) as f64,
+                    _ => probe::fma256_f64(black_box(iters)),
                 }
             }
         };
+        let chains = if kind.starts_with("avx2") { CHAINS_256 } else { CHAINS };
         run(); // warm up: wake the vector units, settle the clock
         let t0 = Instant::now();
         std::thread::scope(|s| {
@@ -110,7 +134,7 @@ fn fma_rate(kind: &str, threads: usize, iters: u64) -> Option<f64> {
             }
         });
         let dt = t0.elapsed().as_secs_f64();
-        Some((threads as u64 * iters * CHAINS as u64) as f64 / dt)
+        Some((threads as u64 * iters * chains as u64) as f64 / dt)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -131,7 +155,7 @@ fn best_of(n: usize, mut f: impl FnMut() -> Option<f64>) -> Option<f64> {
 fn fma_probe() {
     let all = std::thread::available_parallelism().map_or(1, |n| n.get());
     let iters = 20_000_000u64; // ~0.1 s per run at ~3 GHz, 2 FMA/cycle
-    for kind in ["avx512_f32", "avx512_f64", "avx2_f32"] {
+    for kind in ["avx512_f32", "avx512_f64", "avx2_f32", "avx2_f64"] {
         for threads in [1, all] {
             match best_of(7, || fma_rate(kind, threads, iters)) {
                 Some(r) => {
