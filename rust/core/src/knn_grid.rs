@@ -14,7 +14,7 @@
 //! Kernel ([`cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of cells ONCE
 //! into contiguous buffers (one per axis); each of its points streams them in a loop the
 //! compiler vectorises, marks the candidates under a threshold in bit masks, and ranks the
-//! few it keeps by counting, sixteen at a time. Neighbour cells come from the parents'
+//! few it keeps by counting, 16 or 32 at a time. Neighbour cells come from the parents'
 //! blocks ([`cascade`]), so only every few cells look cells up in a hash map.
 //!
 //! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
@@ -28,10 +28,12 @@
 //! k-d tree, or, for a handful of points, to a scan of the whole cloud.
 //!
 //! Bit-identical results whatever the path and the thread count: squared distances use the
-//! tree's formula (`(dx*dx + dy*dy) + dz*dz` in tree space), and every path sums the k
-//! distances in ascending order with equal distances merged ([`mean_of_sorted`]), so neither
-//! the order in which candidates were met nor which of several equidistant points was kept
-//! can change a bit. Thresholds and guesses change only how much work a point takes.
+//! tree's formula (`(dx*dx + dy*dy) + dz*dz` in tree space), and every path applies one rule
+//! ([`canonical_mean`]): ties at the k-th distance go to the lowest sorted positions, and the
+//! k distances are summed in ascending sorted position (the order of the block's candidates,
+//! so the kernel sums without sorting them), so neither the order in which candidates were
+//! met nor how many equidistant points a search kept can change a bit. Thresholds and
+//! guesses change only how much work a point takes.
 
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{kernel, Kernel};
@@ -69,9 +71,6 @@ const SEARCH_LEVELS: usize = 3;
 /// Up to this many points the grid gives up on are answered by streaming the whole cloud
 /// (about a millisecond each at 1e6 points) rather than from a tree built for them.
 const BRUTE_MAX: usize = 64;
-/// Up to this many kept candidates are ranked by counting (quadratic, vectorised); more are
-/// sorted.
-const RANK_MAX: usize = 64;
 /// The value of a point the finest level could not answer is minus an upper bound of the
 /// squared distance to its farthest needed neighbour, or this when none is known.
 const UNBOUNDED: f64 = f64::NEG_INFINITY;
@@ -382,57 +381,52 @@ fn choose_level(keys: &[u64], k: usize) -> u32 {
     }
 }
 
-/// The sum of the square roots of `d2`, added in order (the roots taken eight at a time).
-#[inline(always)]
-fn sum_of_roots(d2: &[f64]) -> f64 {
-    let mut sum = 0.0;
-    for chunk in d2.chunks(8) {
-        let mut roots = [0.0; 8];
-        for (r, &d) in roots.iter_mut().zip(chunk) {
-            *r = d.sqrt();
+/// A candidate neighbour: its sorted position, squared distance and copies (weight).
+type Cand = (usize, f64, f64);
+
+/// The k-NN mean of a point from `cands`, `need` copies wanted (k less the point's own other
+/// copies), with the squared distance of the farthest neighbour used; `None` if the
+/// candidates hold fewer copies. `cands` (reordered here) must hold every other point
+/// within that distance.
+///
+/// The canonical rule every path follows, so that results are bit-identical whatever
+/// answered a point: the neighbours are the points nearer than the `need`-th copy's
+/// distance t, then copies at exactly t by ascending sorted position; their square roots
+/// (times the copies taken) are summed in ascending sorted position. Neither the order in
+/// which candidates were met nor how many equidistant ones a search kept can change a bit.
+#[inline(never)]
+fn canonical_mean(cands: &mut [Cand], need: f64, k: usize) -> Option<(f64, f64)> {
+    cands.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    let mut remaining = need;
+    let mut taken = 0;
+    let mut farthest = 0.0;
+    for c in cands.iter_mut() {
+        if remaining <= 0.0 {
+            break;
         }
-        for &r in &roots[..chunk.len()] {
-            sum += r;
-        }
+        c.2 = c.2.min(remaining);
+        remaining -= c.2;
+        farthest = c.1;
+        taken += 1;
     }
-    sum
+    if remaining > 0.0 {
+        return None;
+    }
+    let chosen = &mut cands[..taken];
+    chosen.sort_unstable_by_key(|c| c.0);
+    let sum = chosen.iter().fold(0.0, |sum, c| sum + c.2 * c.1.sqrt());
+    Some((sum / k as f64, farthest))
 }
 
-/// The k-NN mean from neighbours in ascending squared distance `d2` with weights `w`,
-/// `remaining` copies wanted (k less the point's own other copies). Equal distances are
-/// merged before they are summed, so the sum does not depend on how ties were ordered or
-/// which of several equidistant points a search kept. Returns the mean and the squared
-/// distance of the farthest neighbour used, or `None` if the neighbours run out first.
-///
-/// Every neighbour holds at least one copy, so the first `ceil(remaining)` always suffice.
-#[inline(always)]
-fn mean_of_sorted(d2: &[f64], w: &[f64], mut remaining: f64, k: usize) -> Option<(f64, f64)> {
-    // The common case, single copies at distinct distances: the loop below would add
-    // 1 * sqrt(d) for each of the first `remaining`, in order; the same sum with the square
-    // roots taken together (vectorised).
-    let m = remaining as usize;
-    if m as f64 == remaining && m >= 1 && d2.len() >= m && w.len() >= m {
-        let (d2, w) = (&d2[..m], &w[..m]);
-        if w.iter().all(|&w| w == 1.0) && d2.windows(2).all(|p| p[0] != p[1]) {
-            return Some((sum_of_roots(d2) / k as f64, d2[m - 1]));
-        }
-    }
-    let mut sum = 0.0;
-    let mut i = 0;
-    while i < d2.len() && i < w.len() {
-        let d = d2[i];
-        let mut copies = w[i];
-        i += 1;
-        // Once a group covers what is left, more of it would change nothing.
-        while i < d2.len() && i < w.len() && d2[i] == d && copies < remaining {
-            copies += w[i];
-            i += 1;
-        }
-        let take = copies.min(remaining);
-        sum += take * d.sqrt();
-        remaining -= take;
-        if remaining <= 0.0 {
-            return Some((sum / k as f64, d));
+/// The squared distance within which the first of `best` (ascending squared distance, with
+/// their copies) hold `need` copies, and how many of them lie within it (ties included).
+fn enough_within(best: &[(f64, usize)], weight: &[f64], need: f64) -> Option<(f64, usize)> {
+    let mut copies = 0.0;
+    for (i, &(d2, j)) in best.iter().enumerate() {
+        copies += weight[j];
+        if copies >= need {
+            let end = i + 1 + best[i + 1..].iter().take_while(|b| b.0 == d2).count();
+            return Some((d2, end));
         }
     }
     None
@@ -453,17 +447,25 @@ fn tree_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     // k + 1 distinct points, the query included, always hold enough copies.
     let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
     let query = &cloud.scaled[p];
-    let mut nn: Vec<(f64, u32)> = cloud
+    let mut nn: Vec<(f64, usize)> = cloud
         .tree()
         .nearest_n::<SquaredEuclidean>(query, want)
         .into_iter()
         .filter(|nn| nn.item as usize != p)
-        .map(|nn| (euclidean_sq(query, &cloud.scaled[nn.item as usize]), nn.item))
+        .map(|nn| (euclidean_sq(query, &cloud.scaled[nn.item as usize]), nn.item as usize))
         .collect();
     nn.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let d2: Vec<f64> = nn.iter().map(|nn| nn.0).collect();
-    let w: Vec<f64> = nn.iter().map(|nn| cloud.weight[nn.1 as usize]).collect();
-    mean_of_sorted(&d2, &w, remaining, k).map_or(0.0, |m| m.0)
+    let Some((kth2, _)) = enough_within(&nn, &cloud.weight, remaining) else { return 0.0 };
+    // Every point as near as the farthest needed one (the tree's k + 1 may have left out
+    // some at exactly that distance); the radius widened far above the rounding of the
+    // tree's own distance formula, then cut by this one's.
+    let mut cands: Vec<Cand> = cloud
+        .within(query, (kth2 * (1.0 + 1e-9)).sqrt())
+        .filter(|&j| j != p)
+        .map(|j| (j, euclidean_sq(query, &cloud.scaled[j]), cloud.weight[j]))
+        .filter(|c| c.1 <= kth2)
+        .collect();
+    canonical_mean(&mut cands, remaining, k).map_or(0.0, |m| m.0)
 }
 
 /// The k-NN mean of sorted position `p` by streaming the whole cloud: for the few points the
@@ -486,9 +488,14 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
             best.truncate(m);
         }
     }
-    let d2: Vec<f64> = best.iter().map(|b| b.0).collect();
-    let w: Vec<f64> = best.iter().map(|b| cloud.weight[b.1]).collect();
-    mean_of_sorted(&d2, &w, need, k).map_or(0.0, |m| m.0)
+    let Some((kth2, _)) = enough_within(&best, &cloud.weight, need) else { return 0.0 };
+    // Every point as near as the farthest needed one (ties the list above left out).
+    let mut cands: Vec<Cand> = (0..cloud.len())
+        .filter(|&j| j != p)
+        .map(|j| (j, euclidean_sq(&q, &cloud.scaled[j]), cloud.weight[j]))
+        .filter(|c| c.1 <= kth2)
+        .collect();
+    canonical_mean(&mut cands, need, k).map_or(0.0, |m| m.0)
 }
 
 /// Work space of [`best_first`].
@@ -499,14 +506,12 @@ struct Search {
     cells: Vec<u32>,
     /// The top cell whose block `cells` holds.
     top_cell: Option<usize>,
-    /// The nearest others met so far: (squared distance, sorted position), ascending.
+    /// The nearest others met so far: (squared distance, sorted position), ascending; at
+    /// most those within the farthest needed copy's distance, ties included.
     best: Vec<(f64, usize)>,
     /// Squared distances to the points of one cell.
     leaf: Vec<f64>,
-    /// Some point in `best` stands for several.
-    heavy: bool,
-    d2: Vec<f64>,
-    w: Vec<f64>,
+    cands: Vec<Cand>,
 }
 
 /// The k-NN mean of sorted position `p` by a best-first descent of the Morton levels
@@ -549,7 +554,6 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
     let mut reach2 = reach2_of(kth2);
     s.best.clear();
     s.heap.clear();
-    s.heavy = false;
     for &o in &s.cells {
         let (near, _) = box_distances_sq(&raw, &lv.cells[o as usize].lo, lv.size);
         if near <= reach2 {
@@ -572,32 +576,20 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
                 if j == p || d2 > kth2 {
                     continue;
                 }
-                // Into the ascending list (the farthest dropped once it holds `m`), by hand:
-                // after an equal distance, so that the first met stays first.
-                if s.best.len() < m {
-                    s.best.push((d2, j));
-                } else if let Some(last) = s.best.last_mut() {
-                    *last = (d2, j);
-                }
+                // Into the ascending list, by hand (after equal distances).
+                s.best.push((d2, j));
                 let mut i = s.best.len() - 1;
                 while i > 0 && s.best[i - 1].0 > d2 {
                     s.best.swap(i - 1, i);
                     i -= 1;
                 }
-                if cloud.weight[j] > 1.0 {
-                    s.heavy = true;
-                }
-                // The farthest needed copy so far: `m` points hold `m` copies at least, fewer
-                // may do when some stand for several.
-                if s.best.len() == m || s.heavy {
-                    let mut copies = 0.0;
-                    for &(e, o) in &s.best {
-                        copies += cloud.weight[o];
-                        if copies >= need {
-                            kth2 = e;
-                            reach2 = reach2_of(kth2);
-                            break;
-                        }
+                // The farthest needed copy so far, and only what lies within it kept: `m`
+                // points hold `m` copies at least, fewer may do when some stand for several.
+                if s.best.len() >= m || cloud.weight[j] > 1.0 {
+                    if let Some((e, end)) = enough_within(&s.best, &cloud.weight, need) {
+                        kth2 = e;
+                        reach2 = reach2_of(kth2);
+                        s.best.truncate(end);
                     }
                 }
             }
@@ -611,11 +603,9 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
             }
         }
     }
-    s.d2.clear();
-    s.w.clear();
-    s.d2.extend(s.best.iter().map(|b| b.0));
-    s.w.extend(s.best.iter().map(|b| cloud.weight[b.1]));
-    mean_of_sorted(&s.d2, &s.w, need, k).map(|m| m.0)
+    s.cands.clear();
+    s.cands.extend(s.best.iter().map(|&(d2, j)| (j, d2, cloud.weight[j])));
+    canonical_mean(&mut s.cands, need, k).map(|m| m.0)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -660,15 +650,16 @@ struct Scratch {
     d2: Vec<f64>,
     /// One bit per candidate under the current threshold.
     masks: Vec<u64>,
-    /// The kept candidates: index, squared distance (INF-padded), rank, and the nearest in
-    /// order (index, then squared distance and weight).
+    /// The kept candidates, in candidate order: index, squared distance, the same rounded
+    /// to single precision, rank and distance; and the same with their copies for
+    /// [`canonical_mean`].
     sel: Vec<u32>,
     sd: Vec<f64>,
     sd32: Vec<f32>,
     rank: Vec<u32>,
-    order: Vec<u32>,
-    nd: Vec<f64>,
-    nw: Vec<f64>,
+    roots: Vec<f64>,
+    kept: Vec<f64>,
+    cands: Vec<Cand>,
     /// Copies found under the last threshold tried.
     copies: u64,
     /// Per level above the finest: the cell whose block is cached, and the block.
@@ -686,13 +677,18 @@ struct Soa {
     y: Vec<f64>,
     z: Vec<f64>,
     w: Vec<u32>,
+    /// No point stands for several (no duplicates): every block's candidates are single
+    /// copies, without a look.
+    unit: bool,
 }
 
 impl Soa {
     fn new(cloud: &SortedCloud) -> Soa {
         let axis = |a: usize| cloud.scaled.par_iter().map(|q| q[a]).collect();
         // Weights count points, so they fit u32 (at most u32::MAX points).
-        Soa { x: axis(0), y: axis(1), z: axis(2), w: cloud.weight.par_iter().map(|&w| w as u32).collect() }
+        let w: Vec<u32> = cloud.weight.par_iter().map(|&w| w as u32).collect();
+        let unit = w.par_iter().all(|&w| w == 1);
+        Soa { x: axis(0), y: axis(1), z: axis(2), w, unit }
     }
 }
 
@@ -710,14 +706,12 @@ fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
         s.bw.extend_from_slice(&soa.w[a..b]);
     }
     let total = s.bw.len();
-    s.unit = s.bw.iter().all(|&w| w == 1);
+    // (A fold rather than `all`, which stops early and so is not vectorised.)
+    s.unit = soa.unit || s.bw.iter().fold(true, |all, &w| all & (w == 1));
     s.d2.clear();
     s.d2.resize(total.div_ceil(64) * 64, f64::NAN);
     s.sel.resize(total, 0);
-    s.sd.resize(total + 8, 0.0);
-    s.sd32.resize(total + 16, 0.0);
-    s.rank.resize(total + 16, 0);
-    s.order.resize(total + 1, 0);
+    s.sd.resize(total, 0.0);
 }
 
 /// The k-NN mean of sorted position `p` over the gathered candidates (`at`: its own place
@@ -810,131 +804,98 @@ fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64
     if s.copies != copies {
         threshold(s, limit);
     }
-    // Compaction: only the kept candidates cost a scalar step.
+    // Compaction, in candidate order (ascending sorted position): only the kept
+    // candidates cost a scalar step. (Through local slices: the stores could otherwise
+    // alias the vectors' own fields, which would then be reloaded at every step.)
     let mut n = 0;
-    for (c, &mask) in s.masks.iter().enumerate() {
-        let mut mask = mask;
-        while mask != 0 {
-            let b = mask.trailing_zeros() as usize;
-            let d = s.d2[c * 64 + b];
-            s.sel[n] = (c * 64 + b) as u32;
-            s.sd[n] = d;
-            s.sd32[n] = d as f32;
-            n += 1;
-            mask &= mask - 1;
-        }
-    }
-    // Every kept candidate holds at least one copy: the nearest `need` suffice.
-    let m = n.min(need as usize);
-    if n <= RANK_MAX && ranks_f32(s, n, m) {
-        // Single copies and no ties among the nearest: their sum at once.
-        if s.unit {
-            s.nd.resize(m, 0.0);
-            for (d, &i) in s.nd.iter_mut().zip(&s.order[..m]) {
-                *d = s.sd[i as usize];
-            }
-            return Some((sum_of_roots(&s.nd) / k as f64, s.nd[m - 1]));
-        }
-    } else if n <= RANK_MAX {
-        // rank(i) = #{j: d_j < d_i}: eight ranks at a time in one register, every kept
-        // candidate broadcast against them; equal distances share a rank and take the
-        // next free places.
-        let n8 = n.div_ceil(8) * 8;
-        for d in &mut s.sd[n..n8] {
-            *d = f64::INFINITY;
-        }
-        let (sd, rank) = (&s.sd[..n8], &mut s.rank[..n8]);
-        // Eight ranks in one register, each kept candidate broadcast against them. (The
-        // exit on NaN, which never comes, keeps the compiler from vectorising along the
-        // candidates instead, into eight reductions.)
-        for (r8, d8) in rank.chunks_exact_mut(8).zip(sd.chunks_exact(8)) {
-            let mut di = [0.0; 8];
-            di.copy_from_slice(d8);
-            let mut acc = [0u32; 8];
-            for &dj in &sd[..n] {
-                if dj.is_nan() {
-                    break;
-                }
-                for l in 0..8 {
-                    acc[l] += (dj < di[l]) as u32;
-                }
-            }
-            r8.copy_from_slice(&acc);
-        }
-        // Each candidate to its rank's place (ranks from m on share a spare place), without
-        // a branch; a place left empty means two equal distances shared a rank.
-        let order = &mut s.order[..m + 1];
-        order.fill(u32::MAX);
-        for (i, &r) in rank[..n].iter().enumerate() {
-            order[(r as usize).min(m)] = i as u32;
-        }
-        if order[..m].contains(&u32::MAX) {
-            order.fill(u32::MAX);
-            for (i, &r) in rank[..n].iter().enumerate() {
-                let mut r = r as usize;
-                while r < m && order[r] != u32::MAX {
-                    r += 1;
-                }
-                if r < m {
-                    order[r] = i as u32;
-                }
+    {
+        let (d2, sel, sd) = (&s.d2[..], &mut s.sel[..], &mut s.sd[..]);
+        for (c, &mask) in s.masks.iter().enumerate() {
+            let mut mask = mask;
+            while mask != 0 {
+                let j = c * 64 + mask.trailing_zeros() as usize;
+                sel[n] = j as u32;
+                sd[n] = d2[j];
+                n += 1;
+                mask &= mask - 1;
             }
         }
-    } else {
-        let sd = &s.sd;
-        let order = &mut s.order[..n];
-        for (r, o) in order.iter_mut().enumerate() {
-            *o = r as u32;
+    }
+    if s.unit {
+        if let Some(found) = nearest_single_copies(s, n, need as usize, k) {
+            return Some(found);
         }
-        order.sort_unstable_by(|&a, &b| sd[a as usize].total_cmp(&sd[b as usize]).then(a.cmp(&b)));
     }
-    s.nd.resize(m, 0.0);
-    s.nw.resize(m, 0.0);
-    for ((d, w), &i) in s.nd.iter_mut().zip(s.nw.iter_mut()).zip(&s.order[..m]) {
-        *d = s.sd[i as usize];
-        *w = s.bw[s.sel[i as usize] as usize] as f64;
-    }
-    mean_of_sorted(&s.nd, &s.nw, need as f64, k)
+    // Copies, or ties at the farthest needed distance: the general rule over the kept.
+    s.cands.clear();
+    s.cands.extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], s.bw[s.sel[i] as usize] as f64)));
+    canonical_mean(&mut s.cands, need as f64, k)
 }
 
-/// The order of the nearest `m` of the `n` kept candidates (`s.order[..m]`) from their
-/// squared distances rounded to single precision, sixteen ranks to a register: exact unless
-/// rounding ties some of them, which this detects (false: left to double precision).
+/// The k-NN mean over the `n` kept candidates (`s.sd`, candidate order), all single copies,
+/// when their `m` nearest are set apart from the rest: ranked by counting in single
+/// precision, sixteen or thirty-two to a register, then summed in candidate order as the
+/// canonical rule does. `None` (left to [`canonical_mean`]) if a tie, true or made by the
+/// rounding, straddles the `m`-th place.
 ///
-/// Rounding keeps order (a < b gives f32(a) <= f32(b)). If exactly `m` candidates rank
-/// below `m` and take `m` different places, no two of them tie, so their single-precision
-/// order is the true one, and no other candidate can be nearer than any of them.
+/// Exactness: with `rank(i) = #{j: f32(d_j) < f32(d_i)}`, if exactly `m` candidates rank
+/// below `m`, every candidate left out has a rounded value above every one kept (an equal
+/// or lower one would rank as low), so its distance is larger too: the kept are the `m`
+/// nearest.
 #[inline(always)]
-fn ranks_f32(s: &mut Scratch, n: usize, m: usize) -> bool {
+fn nearest_single_copies(s: &mut Scratch, n: usize, m: usize, k: usize) -> Option<(f64, f64)> {
     let n16 = n.div_ceil(16) * 16;
-    for d in &mut s.sd32[n..n16] {
-        *d = f32::INFINITY;
-    }
-    let (sd, rank) = (&s.sd32[..n16], &mut s.rank[..n16]);
-    for (r16, d16) in rank.chunks_exact_mut(16).zip(sd.chunks_exact(16)) {
-        let mut di = [0.0f32; 16];
-        di.copy_from_slice(d16);
-        let mut acc = [0u32; 16];
-        // (The exit on NaN, which never comes, keeps the compiler from vectorising along
-        // the candidates instead, into sixteen reductions.)
-        for &dj in &sd[..n] {
-            if dj.is_nan() {
-                break;
-            }
-            for l in 0..16 {
-                acc[l] += (dj < di[l]) as u32;
-            }
+    s.sd32.clear();
+    s.sd32.extend(s.sd[..n].iter().map(|&d| d as f32));
+    s.sd32.resize(n16, f32::INFINITY);
+    s.rank.resize(n16, 0);
+    let (sd32, rank) = (&s.sd32[..], &mut s.rank[..]);
+    if n16 == 32 {
+        // The common case (a little over k kept): all ranks in one pass.
+        rank_lanes::<32>(sd32, &sd32[..n], rank);
+    } else {
+        for (r16, d16) in rank.chunks_exact_mut(16).zip(sd32.chunks_exact(16)) {
+            rank_lanes::<16>(d16, &sd32[..n], r16);
         }
-        r16.copy_from_slice(&acc);
     }
-    let order = &mut s.order[..m + 1];
-    order.fill(u32::MAX);
-    let mut below = 0;
-    for (i, &r) in rank[..n].iter().enumerate() {
-        below += ((r as usize) < m) as usize;
-        order[(r as usize).min(m)] = i as u32;
+    let below = rank[..n].iter().fold(0, |c, &r| c + ((r as usize) < m) as usize);
+    if below != m {
+        return None;
     }
-    below == m && !order[..m].contains(&u32::MAX)
+    // The kept roots and distances, the others zeroed, in one vectorised pass (a branch per
+    // candidate would be mispredicted half the time); then the roots added in order:
+    // adding 0.0 leaves a sum of non-negative terms unchanged.
+    s.roots.resize(n, 0.0);
+    s.kept.resize(n, 0.0);
+    for (((root, kept), &d), &r) in s.roots.iter_mut().zip(s.kept.iter_mut()).zip(&s.sd[..n]).zip(&rank[..n]) {
+        // All ones or all zeros; applied to the bits, not chosen by a branch.
+        let mask = 0u64.wrapping_sub(((r as usize) < m) as u64);
+        *root = f64::from_bits(d.sqrt().to_bits() & mask);
+        *kept = f64::from_bits(d.to_bits() & mask);
+    }
+    let sum = s.roots.iter().fold(0.0, |sum, &root| sum + root);
+    let farthest = s.kept.iter().fold(0.0, |far: f64, &d| far.max(d));
+    Some((sum / k as f64, farthest))
+}
+
+/// `rank[l] = #{j: all[j] < of[l]}` for the `L` values `of`, in registers (`L` a multiple of
+/// the vector width).
+#[inline(always)]
+fn rank_lanes<const L: usize>(of: &[f32], all: &[f32], rank: &mut [u32]) {
+    let mut di = [0.0f32; L];
+    di.copy_from_slice(&of[..L]);
+    let mut acc = [0u32; L];
+    // (The exit on NaN, which never comes, keeps the compiler from vectorising along the
+    // candidates instead, into L reductions.)
+    for &dj in all {
+        if dj.is_nan() {
+            break;
+        }
+        for l in 0..L {
+            acc[l] += (dj < di[l]) as u32;
+        }
+    }
+    rank[..L].copy_from_slice(&acc);
 }
 
 /// Marks the candidates within squared distance `limit` in `s.masks` (one bit each; the
@@ -1353,14 +1314,18 @@ mod tests {
     }
 
     #[test]
-    fn ties_are_merged_before_summing() {
-        // Two orders of the same tie give the same bits.
-        let d2 = [1.0, 2.0, 2.0, 2.0];
-        let a = mean_of_sorted(&d2, &[1.0, 2.0, 1.0, 5.0], 4.0, 4);
-        let b = mean_of_sorted(&d2, &[1.0, 1.0, 5.0, 2.0], 4.0, 4);
-        assert_eq!(a, b);
-        assert_eq!(a, Some(((1.0 + 3.0 * 2f64.sqrt()) / 4.0, 2.0)));
-        assert_eq!(mean_of_sorted(&[1.0], &[1.0], 2.0, 2), None);
+    fn canonical_mean_ignores_the_order_met() {
+        // Sorted positions 0..5; positions 2, 3 and 4 tie at the farthest needed distance.
+        let cands: Vec<Cand> = vec![(4, 2.0, 5.0), (0, 1.0, 1.0), (3, 2.0, 1.0), (2, 2.0, 2.0), (1, 3.0, 1.0)];
+        let mut a = cands.clone();
+        let mut b: Vec<Cand> = cands.iter().rev().copied().collect();
+        let (ma, mb) = (canonical_mean(&mut a, 4.0, 4), canonical_mean(&mut b, 4.0, 4));
+        assert_eq!(ma, mb);
+        // 1 copy at 1, then 3 at 2 by ascending position: 2 from position 2, 1 from 3;
+        // summed in position order.
+        let want = ((1.0 + 2.0 * 2f64.sqrt()) + 2f64.sqrt()) / 4.0;
+        assert_eq!(ma, Some((want, 2.0)));
+        assert_eq!(canonical_mean(&mut [(0, 1.0, 1.0)], 2.0, 2), None);
     }
 
     #[test]
