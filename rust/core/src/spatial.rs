@@ -9,6 +9,7 @@ use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
 use nalgebra::{Rotation3, Vector3};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::OnceLock;
 
 /// Bucket size of the trees (kiddo's default).
@@ -121,10 +122,11 @@ impl SortedCloud {
                 run.sort_unstable_by_key(|&(_, i)| (bits(i), i));
             }
         });
-        // Where each distinct point starts among the sorted originals.
+        // Where each distinct point starts among the sorted originals (a new key starts one
+        // without a look at the coordinates).
         let starts: Vec<usize> = (0..keyed.len())
             .into_par_iter()
-            .filter(|&j| j == 0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
+            .filter(|&j| j == 0 || keyed[j].0 != keyed[j - 1].0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
             .collect();
         let order: Vec<usize> = starts.par_iter().map(|&j| keyed[j].1 as usize).collect();
         let weight: Vec<f64> = (0..starts.len())
@@ -132,12 +134,16 @@ impl SortedCloud {
             .map(|p| (starts.get(p + 1).copied().unwrap_or(keyed.len()) - starts[p]) as f64)
             .collect();
         let keys: Vec<u64> = starts.par_iter().map(|&j| keyed[j].0).collect();
-        let mut slot = vec![0usize; points.len()];
-        for (p, (&a, &b)) in starts.iter().zip(starts.iter().skip(1).chain([&keyed.len()])).enumerate() {
+        // The inverse map, scattered from all threads (relaxed stores of distinct slots:
+        // plain writes, the order of no consequence).
+        let slot: Vec<AtomicUsize> = (0..points.len()).into_par_iter().map(|_| AtomicUsize::new(0)).collect();
+        starts.par_iter().enumerate().for_each(|(p, &a)| {
+            let b = starts.get(p + 1).copied().unwrap_or(keyed.len());
             for &(_, i) in &keyed[a..b] {
-                slot[i as usize] = p;
+                slot[i as usize].store(p, Ordering::Relaxed);
             }
-        }
+        });
+        let slot: Vec<usize> = slot.into_iter().map(AtomicUsize::into_inner).collect();
         drop(keyed);
         let raw: Vec<Point> = order.par_iter().map(|&i| points[i]).collect();
         let turn = tree_rotation();
