@@ -643,8 +643,11 @@ struct Scratch {
     by: Vec<f64>,
     bz: Vec<f64>,
     bw: Vec<u32>,
-    /// Every candidate holds a single copy (no duplicates): counts are popcounts.
+    /// Every candidate holds a single copy (no duplicates): counts are popcounts, and `bw`
+    /// is left empty when the whole cloud has no duplicates.
     unit: bool,
+    /// How many candidates were gathered.
+    total: usize,
     /// Squared distances from the current point to every candidate, NaN-padded to whole
     /// masks of 64.
     d2: Vec<f64>,
@@ -703,13 +706,19 @@ fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
         s.bx.extend_from_slice(&soa.x[a..b]);
         s.by.extend_from_slice(&soa.y[a..b]);
         s.bz.extend_from_slice(&soa.z[a..b]);
-        s.bw.extend_from_slice(&soa.w[a..b]);
+        // Weights only where some point stands for several.
+        if !soa.unit {
+            s.bw.extend_from_slice(&soa.w[a..b]);
+        }
     }
-    let total = s.bw.len();
+    let total = s.bx.len();
+    s.total = total;
     // (A fold rather than `all`, which stops early and so is not vectorised.)
     s.unit = soa.unit || s.bw.iter().fold(true, |all, &w| all & (w == 1));
-    s.d2.clear();
+    // Every distance is written before it is read; only the padding to whole masks of 64
+    // needs its NaN.
     s.d2.resize(total.div_ceil(64) * 64, f64::NAN);
+    s.d2[total..].fill(f64::NAN);
     s.sel.resize(total, 0);
     s.sd.resize(total, 0.0);
 }
@@ -828,7 +837,8 @@ fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64
     }
     // Copies, or ties at the farthest needed distance: the general rule over the kept.
     s.cands.clear();
-    s.cands.extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], s.bw[s.sel[i] as usize] as f64)));
+    let copies_of = |j: usize| s.bw.get(j).map_or(1.0, |&w| w as f64);
+    s.cands.extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], copies_of(s.sel[i] as usize))));
     canonical_mean(&mut s.cands, need as f64, k)
 }
 
@@ -902,7 +912,7 @@ fn rank_lanes<const L: usize>(of: &[f32], all: &[f32], rank: &mut [u32]) {
 /// compares vectorise) and returns how many copies they hold (also left in `s.copies`).
 #[inline(always)]
 fn threshold(s: &mut Scratch, limit: f64) -> u64 {
-    let total = s.bw.len();
+    let total = s.total;
     s.masks.clear();
     s.masks.extend(s.d2.chunks_exact(64).map(|chunk| {
         let mut mask = 0u64;
@@ -1028,7 +1038,7 @@ fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
         // one of the block's ranges, at every level).
         let own = place_in(&s.ranges, cell.start);
         // The whole cloud is in the block: nothing lies outside.
-        let everything = s.bw.len() == cloud.len();
+        let everything = s.total == cloud.len();
         let cell_box = lv.cell_box(around);
         for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
             if li > 0 && *o >= 0.0 {
