@@ -502,7 +502,11 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
 #[derive(Default)]
 struct Search {
     /// Cells to visit, nearest box first: (squared distance bits, level index, cell).
-    heap: BinaryHeap<Reverse<(u64, u32, u32)>>,
+    /// (single-precision squared box distance, rounded down, in the high bits; the cell's
+    /// place in `open` in the low ones): one integer compare per step of the heap.
+    heap: BinaryHeap<Reverse<u64>>,
+    /// The cells pushed so far: (level index, cell).
+    open: Vec<(u32, u32)>,
     cells: Vec<u32>,
     /// The top cell whose block `cells` holds.
     top_cell: Option<usize>,
@@ -554,16 +558,20 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
     let mut reach2 = reach2_of(kth2);
     s.best.clear();
     s.heap.clear();
-    for &o in &s.cells {
+    s.open.clear();
+    for i in 0..s.cells.len() {
+        let o = s.cells[i];
         let (near, _) = box_distances_sq(&raw, &lv.cells[o as usize].lo, lv.size);
         if near <= reach2 {
-            s.heap.push(Reverse((near.to_bits(), li_top as u32, o)));
+            push_cell(s, near, li_top as u32, o);
         }
     }
-    while let Some(Reverse((near, li, c))) = s.heap.pop() {
-        if f64::from_bits(near) > reach2 {
+    while let Some(Reverse(key)) = s.heap.pop() {
+        // (A lower bound of the box's distance: at worst a cell at the edge is opened.)
+        if f32::from_bits((key >> 32) as u32) as f64 > reach2 {
             break;
         }
+        let (li, c) = s.open[(key & u32::MAX as u64) as usize];
         let lvl = &levels[li as usize];
         let cell = lvl.cells[c as usize];
         if li == 0 || cell.end - cell.start <= LEAF {
@@ -598,7 +606,7 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
             for ch in cell.first..cell.last {
                 let (near, _) = box_distances_sq(&raw, &child_level.cells[ch as usize].lo, child_level.size);
                 if near <= reach2 {
-                    s.heap.push(Reverse((near.to_bits(), li - 1, ch)));
+                    push_cell(s, near, li - 1, ch);
                 }
             }
         }
@@ -606,6 +614,19 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
     s.cands.clear();
     s.cands.extend(s.best.iter().map(|&(d2, j)| (j, d2, cloud.weight[j])));
     canonical_mean(&mut s.cands, need, k).map(|m| m.0)
+}
+
+/// Onto the heap of [`best_first`]: cell `c` of `levels[li]`, at squared box distance `near`.
+#[inline(always)]
+fn push_cell(s: &mut Search, near: f64, li: u32, c: u32) {
+    let mut low = near as f32;
+    if low as f64 > near {
+        low = low.next_down();
+    }
+    // Non-negative floats order as their bits; the place in `open` fits the low 32 bits
+    // (a search opens far fewer than 2^32 cells).
+    s.heap.push(Reverse(((low.to_bits() as u64) << 32) | s.open.len() as u64));
+    s.open.push((li, c));
 }
 
 #[cfg(target_arch = "x86_64")]
