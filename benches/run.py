@@ -957,11 +957,12 @@ def render_markdown(res: dict[str, Any]) -> str:
            f"({hl.get('float64_basis')}); {hl.get('source')}. These count ordered pairs; "
            f"fruitcluster's symmetric kernel evaluates each unordered pair once, so its limit "
            f"in N^2 / time units is twice that ({2 * hl['float32']:.3g} / {2 * hl['float64']:.3g}) "
-           f"and its % of limit is against that.",
-           "Minimal hand-written AVX-512 exact-density kernel (kernels.rs `roofline`, best of "
-           "5): " + ", ".join(
-               f"{p} {hl[p + '_roofline_kernel_pairs_per_s']}" for p in ("float32", "float64")
-               if p + "_roofline_kernel_pairs_per_s" in hl) + " pairs/s by thread count.", ""]
+           f"and its % of limit is against that.", ""]
+    roofs = [f"{p} {hl[p + '_roofline_kernel_pairs_per_s']}" for p in ("float32", "float64")
+             if p + "_roofline_kernel_pairs_per_s" in hl]
+    if roofs:   # (AVX-512 only)
+        out[-1:] = ["Minimal hand-written AVX-512 exact-density kernel (kernels.rs `roofline`, "
+                    "best of 5): " + ", ".join(roofs) + " pairs/s by thread count.", ""]
     for kernel, cells in res["cells"].items():
         out += [f"### {kernel}", ""]
         for note in res["notes"].get(kernel, []):
