@@ -475,8 +475,8 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     if need <= 0.0 {
         return 0.0;
     }
-    // Every point holds at least one copy: the nearest `need` others suffice. Kept in
-    // ascending order; of equal distances the first met stays (they sum the same).
+    // Every point holds at least one copy: the nearest `need` others suffice to find the
+    // farthest needed distance (kept in ascending order; ties at it are collected below).
     let m = need as usize;
     let q = cloud.scaled[p];
     let mut best: Vec<(f64, usize)> = Vec::with_capacity(m + 1);
@@ -788,7 +788,7 @@ fn answer(cloud: &SortedCloud, s: &mut Scratch, p: usize, at: usize, cert2: f64,
 ///
 /// A threshold around the previous point's answer keeps only ~k candidates (a count per
 /// threshold, vectorised, tells whether it keeps enough); those are ranked by counting,
-/// then summed in ascending order.
+/// then summed in candidate order (the canonical rule, [`canonical_mean`]).
 #[inline(always)]
 fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64)> {
     // Thresholds to try: around the previous answer, then the certified radius itself.
