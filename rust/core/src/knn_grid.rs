@@ -1317,6 +1317,33 @@ mod tests {
     }
 
     #[test]
+    fn near_ties_in_single_precision_take_the_exact_rule() {
+        // Shells of points whose distances from the middle differ by ~1e-13 relative: equal
+        // once rounded to single precision, so the kernel's ranking cannot part them and
+        // must leave them to the canonical rule; exact ties (the two shells' mirror points)
+        // too. Every point's answer must equal the whole-cloud scan bit for bit.
+        let mut pts: Vec<Point> = vec![[0.0; 3]];
+        for i in 0..60 {
+            let f = i as f64;
+            let r = 1.0 + f * 1e-13;
+            let (a, b) = (f * 0.713, f * 1.117);
+            let dir = [a.cos() * b.sin(), a.sin() * b.sin(), b.cos()];
+            pts.push(dir.map(|v| v * r));
+            pts.push(dir.map(|v| -v * r));
+        }
+        pts.extend((0..400).map(|i| {
+            let f = i as f64;
+            [3.0 + (f * 0.37).sin(), (f * 0.53).cos(), (f * 0.91).sin()]
+        }));
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        for k in [5, 16, 40] {
+            let grid = grid_knn(&cloud, k, &never).unwrap();
+            let scan: Vec<f64> = (0..cloud.len()).map(|p| brute_knn(&cloud, p, k)).collect();
+            assert!(grid.iter().zip(&scan).all(|(a, b)| a.to_bits() == b.to_bits()), "k={k}");
+        }
+    }
+
+    #[test]
     fn fallbacks_match_the_definition() {
         let pts = scan_like(800, 9);
         let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
