@@ -394,6 +394,8 @@ type Cand = (usize, f64, f64);
 /// distance t, then copies at exactly t by ascending sorted position; their square roots
 /// (times the copies taken) are summed in ascending sorted position. Neither the order in
 /// which candidates were met nor how many equidistant ones a search kept can change a bit.
+// (Out of line: the grid kernel takes it only for copies and ties, and its two sorts would
+// otherwise be inlined into the kernel's hot loop.)
 #[inline(never)]
 fn canonical_mean(cands: &mut [Cand], need: f64, k: usize) -> Option<(f64, f64)> {
     cands.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -501,9 +503,9 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
 /// Work space of [`best_first`].
 #[derive(Default)]
 struct Search {
-    /// Cells to visit, nearest box first: (squared distance bits, level index, cell).
-    /// (single-precision squared box distance, rounded down, in the high bits; the cell's
-    /// place in `open` in the low ones): one integer compare per step of the heap.
+    /// Cells to visit, nearest box first: the squared box distance in single precision,
+    /// rounded down, in the high bits, the cell's place in `open` in the low ones (one
+    /// integer compare per step of the heap).
     heap: BinaryHeap<Reverse<u64>>,
     /// The cells pushed so far: (level index, cell).
     open: Vec<(u32, u32)>,
@@ -621,7 +623,9 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
 fn push_cell(s: &mut Search, near: f64, li: u32, c: u32) {
     let mut low = near as f32;
     if low as f64 > near {
-        low = low.next_down();
+        // One step down (`low` > near >= 0, so its bits are above 0; `next_down` would need
+        // Rust 1.86, above the crate's minimum).
+        low = f32::from_bits(low.to_bits() - 1);
     }
     // Non-negative floats order as their bits; the place in `open` fits the low 32 bits
     // (a search opens far fewer than 2^32 cells).
@@ -665,18 +669,17 @@ struct Scratch {
     bz: Vec<f64>,
     bw: Vec<u32>,
     /// Every candidate holds a single copy (no duplicates): counts are popcounts, and `bw`
-    /// is left empty when the whole cloud has no duplicates.
+    /// is left empty when the whole cloud has no duplicates (`bx.len()` counts them).
     unit: bool,
-    /// How many candidates were gathered.
-    total: usize,
     /// Squared distances from the current point to every candidate, NaN-padded to whole
     /// masks of 64.
     d2: Vec<f64>,
     /// One bit per candidate under the current threshold.
     masks: Vec<u64>,
-    /// The kept candidates, in candidate order: index, squared distance, the same rounded
-    /// to single precision, rank and distance; and the same with their copies for
-    /// [`canonical_mean`].
+    /// The kept candidates, in candidate order: index and squared distance; for
+    /// [`nearest_single_copies`] the distance rounded to single precision, its rank, and
+    /// the root and distance of those among the nearest (0.0 for the others); for
+    /// [`canonical_mean`] the kept with their copies.
     sel: Vec<u32>,
     sd: Vec<f64>,
     sd32: Vec<f32>,
@@ -733,7 +736,6 @@ fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
         }
     }
     let total = s.bx.len();
-    s.total = total;
     // (A fold rather than `all`, which stops early and so is not vectorised.)
     s.unit = soa.unit || s.bw.iter().fold(true, |all, &w| all & (w == 1));
     // Every distance is written before it is read; only the padding to whole masks of 64
@@ -933,7 +935,7 @@ fn rank_lanes<const L: usize>(of: &[f32], all: &[f32], rank: &mut [u32]) {
 /// compares vectorise) and returns how many copies they hold (also left in `s.copies`).
 #[inline(always)]
 fn threshold(s: &mut Scratch, limit: f64) -> u64 {
-    let total = s.total;
+    let total = s.bx.len();
     s.masks.clear();
     s.masks.extend(s.d2.chunks_exact(64).map(|chunk| {
         let mut mask = 0u64;
@@ -1059,7 +1061,7 @@ fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
         // one of the block's ranges, at every level).
         let own = place_in(&s.ranges, cell.start);
         // The whole cloud is in the block: nothing lies outside.
-        let everything = s.total == cloud.len();
+        let everything = s.bx.len() == cloud.len();
         let cell_box = lv.cell_box(around);
         for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
             if li > 0 && *o >= 0.0 {
