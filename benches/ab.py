@@ -1,4 +1,4 @@
-"""A/B two builds of the extension in one process: alternating calls, median of per-round ratios.
+"""A/B two builds of the extension's k-NN in one process: alternating calls, median of per-round ratios.
 
 The machine's speed drifts by +-20 % over minutes, more than most kernel changes are worth; two
 builds timed alternately in the same process see the same drift, so their ratio is what can be
@@ -6,7 +6,7 @@ trusted. Build each commit (`maturin develop --release`), copy its
 `python/fruitcluster/_native.*.so` aside, then:
 
     python benches/ab.py A.so B.so [--rounds 30] [--scene benches/out/scene-scenes-0-1000000.npz]
-                                   [--k 16] [--kernel knn_mean_distance]
+                                   [--k 16]
 
 Prints both medians and the median of B/A over rounds (< 1: B is faster). The scene is one the
 harness cached (`python benches/run.py --make-scenes --sizes 1e6`).
@@ -40,11 +40,10 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=30)
     ap.add_argument("--scene", default="benches/out/scene-scenes-0-1000000.npz")
     ap.add_argument("--k", type=int, default=16)
-    ap.add_argument("--kernel", default="knn_mean_distance", choices=["knn_mean_distance"])
     args = ap.parse_args()
     mods = [load(args.a), load(args.b)]
     xyz = np.ascontiguousarray(np.load(args.scene)["xyz"], dtype=np.float64)
-    calls = [getattr(m, args.kernel) for m in mods]
+    calls = [m.knn_mean_distance for m in mods]
     first = [np.asarray(c(xyz, args.k)) for c in calls]   # warm-up, and a check
     if not np.allclose(first[0], first[1], rtol=1e-12, atol=0.0):
         print("note: the two builds' results differ beyond 1e-12 relative")

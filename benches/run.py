@@ -61,8 +61,8 @@ OPENBLAS_VARS = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
 INSTR_PER_VECTOR = {"float32": 18, "float64": 22}
 LANES = {"float32": 16, "float64": 8}
 #: Lanes of a 256-bit vector, for machines without AVX-512 (the limit then comes from the
-#: AVX2 probe, with the same instruction budget per vector: AVX2 has no roundscale or
-#: scalef, but their replacements are single instructions too).
+#: AVX2 probe, with the same instruction budget per vector: an approximation, since AVX2
+#: replaces scalef by an integer shift and add, one instruction more).
 LANES_256 = {"float32": 8, "float64": 4}
 
 #: The issue's figures for this machine, used only when the FMA probe cannot run.
@@ -375,7 +375,7 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
         except (OSError, subprocess.TimeoutExpired) as e:
             source = f"probe failed: {e}"
     limit: dict[str, Any] = {"source": source, "fma_instr_per_s": rates,
-                             "instr_per_vector": INSTR_PER_VECTOR, "lanes": LANES}
+                             "instr_per_vector": INSTR_PER_VECTOR, "lanes": dict(LANES)}
     for prec in ("float32", "float64"):
         # The widest vectors the CPU has: 512-bit, else 256-bit (AVX2).
         bits = prec.removeprefix("float")
@@ -384,6 +384,7 @@ def fma_probe(out_dir: Path, use_cache: bool) -> dict[str, Any]:
             kind, lanes = f"avx2_f{bits}", LANES_256[prec]
         per_threads = rates.get(kind)
         if per_threads:
+            limit["lanes"][prec] = lanes
             t_all = max(per_threads)
             limit[prec] = per_threads[t_all] * lanes / INSTR_PER_VECTOR[prec]
             limit[prec + "_one_thread"] = (per_threads.get(1, float("nan")) * lanes
@@ -957,12 +958,13 @@ def render_markdown(res: dict[str, Any]) -> str:
            f"({hl.get('float64_basis')}); {hl.get('source')}. These count ordered pairs; "
            f"fruitcluster's symmetric kernel evaluates each unordered pair once, so its limit "
            f"in N^2 / time units is twice that ({2 * hl['float32']:.3g} / {2 * hl['float64']:.3g}) "
-           f"and its % of limit is against that.", ""]
+           f"and its % of limit is against that."]
     roofs = [f"{p} {hl[p + '_roofline_kernel_pairs_per_s']}" for p in ("float32", "float64")
              if p + "_roofline_kernel_pairs_per_s" in hl]
-    if roofs:   # (AVX-512 only)
-        out[-1:] = ["Minimal hand-written AVX-512 exact-density kernel (kernels.rs `roofline`, "
-                    "best of 5): " + ", ".join(roofs) + " pairs/s by thread count.", ""]
+    if roofs:   # (the reference kernel is AVX-512 only)
+        out.append("Minimal hand-written AVX-512 exact-density kernel (kernels.rs `roofline`, "
+                   "best of 5): " + ", ".join(roofs) + " pairs/s by thread count.")
+    out.append("")
     for kernel, cells in res["cells"].items():
         out += [f"### {kernel}", ""]
         for note in res["notes"].get(kernel, []):
