@@ -128,18 +128,16 @@ impl SortedCloud {
             .into_par_iter()
             .filter(|&j| j == 0 || keyed[j].0 != keyed[j - 1].0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
             .collect();
+        // ... and where it ends.
+        let end = |p: usize| starts.get(p + 1).copied().unwrap_or(keyed.len());
         let order: Vec<usize> = starts.par_iter().map(|&j| keyed[j].1 as usize).collect();
-        let weight: Vec<f64> = (0..starts.len())
-            .into_par_iter()
-            .map(|p| (starts.get(p + 1).copied().unwrap_or(keyed.len()) - starts[p]) as f64)
-            .collect();
+        let weight: Vec<f64> = (0..starts.len()).into_par_iter().map(|p| (end(p) - starts[p]) as f64).collect();
         let keys: Vec<u64> = starts.par_iter().map(|&j| keyed[j].0).collect();
         // The inverse map, scattered from all threads (relaxed stores of distinct slots:
         // plain writes, the order of no consequence).
         let slot: Vec<AtomicUsize> = (0..points.len()).into_par_iter().map(|_| AtomicUsize::new(0)).collect();
         starts.par_iter().enumerate().for_each(|(p, &a)| {
-            let b = starts.get(p + 1).copied().unwrap_or(keyed.len());
-            for &(_, i) in &keyed[a..b] {
+            for &(_, i) in &keyed[a..end(p)] {
                 slot[i as usize].store(p, Ordering::Relaxed);
             }
         });
