@@ -59,7 +59,7 @@ pub fn truncated_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interru
     cloud.map_in_original_order(interrupt, |p| {
         let centre = &cloud.raw[p];
         let mut sum = 0.0;
-        for q in cloud.within(&cloud.scaled[p], gather) {
+        for q in cloud.within(&cloud.scaled()[p], gather) {
             let d2 = normalised_sq(centre, &cloud.raw[q], &ra);
             if d2.sqrt() <= cutoff {
                 sum += cloud.weight[q] * (-4.0 * d2).exp();

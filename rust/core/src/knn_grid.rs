@@ -27,8 +27,9 @@
 //! worth streaming (a dense knot finer than the finest cell) leaves its points to the
 //! k-d tree, or, for a handful of points, to a scan of the whole cloud.
 //!
-//! Bit-identical results whatever the path and the thread count: squared distances use the
-//! tree's formula (`(dx*dx + dy*dy) + dz*dz` in tree space), and every path applies one rule
+//! Bit-identical results whatever the path and the thread count: squared distances use one
+//! formula (`(dx*dx + dy*dy) + dz*dz` on the caller's coordinates, even where the tree found
+//! the candidates), and every path applies one rule
 //! ([`canonical_mean`]): ties at the k-th distance go to the lowest sorted positions, and the
 //! k distances are summed in ascending sorted position (the order of the block's candidates,
 //! so the kernel sums without sorting them), so neither the order in which candidates were
@@ -38,7 +39,7 @@
 use crate::error::{Error, Interrupt, Point, Result};
 use crate::exact::{kernel, Kernel};
 use crate::grid::{compact_bits, CellHasher};
-use crate::spatial::{euclidean_sq, spread_bits, SortedCloud, CHUNK};
+use crate::spatial::{euclidean_sq, spread_bits, MortonFrame, SortedCloud, CHUNK};
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use std::cmp::Reverse;
@@ -132,9 +133,15 @@ impl Frame<'_> {
         if !(m.extent > 0.0 && m.scale.is_finite() && m.scale > 0.0) {
             return None;
         }
-        let largest = (0..3).map(|a| m.lo[a].abs().max(m.hi[a].abs())).fold(0.0_f64, f64::max);
-        Some(Frame { keys, lo: m.lo, scale: m.scale, slack: 64.0 * f64::EPSILON * (largest + m.extent) })
+        Some(Frame { keys, lo: m.lo, scale: m.scale, slack: slack(m) })
     }
+}
+
+/// An absolute slack (caller units) far above the rounding of cell boxes and of the tree
+/// coordinates against the caller's: a few ulps of the largest coordinate and of the extent.
+fn slack(m: &MortonFrame) -> f64 {
+    let largest = (0..3).map(|a| m.lo[a].abs().max(m.hi[a].abs())).fold(0.0_f64, f64::max);
+    64.0 * f64::EPSILON * (largest + m.extent)
 }
 
 /// One occupied cell: its key prefix, its range of sorted positions, its lowest corner
@@ -448,23 +455,25 @@ fn tree_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     }
     // k + 1 distinct points, the query included, always hold enough copies.
     let want = NonZero::new((k + 1).min(cloud.len())).unwrap_or(NonZero::<usize>::MIN);
-    let query = &cloud.scaled[p];
+    let (query, q) = (&cloud.scaled()[p], &cloud.raw[p]);
     let mut nn: Vec<(f64, usize)> = cloud
         .tree()
         .nearest_n::<SquaredEuclidean>(query, want)
         .into_iter()
         .filter(|nn| nn.item as usize != p)
-        .map(|nn| (euclidean_sq(query, &cloud.scaled[nn.item as usize]), nn.item as usize))
+        .map(|nn| (euclidean_sq(q, &cloud.raw[nn.item as usize]), nn.item as usize))
         .collect();
     nn.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let Some((kth2, _)) = enough_within(&nn, &cloud.weight, remaining) else { return 0.0 };
     // Every point as near as the farthest needed one (the tree's k + 1 may have left out
-    // some at exactly that distance); the radius widened far above the rounding of the
-    // tree's own distance formula, then cut by this one's.
+    // some at exactly that distance); the radius widened far above the rounding of tree
+    // coordinates against the caller's and of the tree's distance formula, then cut by
+    // the kernel's.
+    let radius = kth2.sqrt() * (1.0 + 1e-9) + 2.0 * slack(&cloud.morton);
     let mut cands: Vec<Cand> = cloud
-        .within(query, (kth2 * (1.0 + 1e-9)).sqrt())
+        .within(query, radius)
         .filter(|&j| j != p)
-        .map(|j| (j, euclidean_sq(query, &cloud.scaled[j]), cloud.weight[j]))
+        .map(|j| (j, euclidean_sq(q, &cloud.raw[j]), cloud.weight[j]))
         .filter(|c| c.1 <= kth2)
         .collect();
     canonical_mean(&mut cands, remaining, k).map_or(0.0, |m| m.0)
@@ -480,9 +489,9 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     // Every point holds at least one copy: the nearest `need` others suffice to find the
     // farthest needed distance (kept in ascending order; ties at it are collected below).
     let m = need as usize;
-    let q = cloud.scaled[p];
+    let q = cloud.raw[p];
     let mut best: Vec<(f64, usize)> = Vec::with_capacity(m + 1);
-    for (j, c) in cloud.scaled.iter().enumerate() {
+    for (j, c) in cloud.raw.iter().enumerate() {
         let d2 = euclidean_sq(&q, c);
         if j != p && (best.len() < m || best.last().is_some_and(|&(worst, _)| d2 < worst)) {
             let at = best.partition_point(|&(e, _)| e <= d2);
@@ -494,7 +503,7 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
     // Every point as near as the farthest needed one (ties the list above left out).
     let mut cands: Vec<Cand> = (0..cloud.len())
         .filter(|&j| j != p)
-        .map(|j| (j, euclidean_sq(&q, &cloud.scaled[j]), cloud.weight[j]))
+        .map(|j| (j, euclidean_sq(&q, &cloud.raw[j]), cloud.weight[j]))
         .filter(|c| c.1 <= kth2)
         .collect();
     canonical_mean(&mut cands, need, k).map_or(0.0, |m| m.0)
@@ -545,7 +554,6 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
         s.top_cell = Some(top);
     }
     let raw = cloud.raw[p];
-    let q = cloud.scaled[p];
     let everything = s.cells.iter().map(|&o| lv.cells[o as usize].end - lv.cells[o as usize].start).sum::<usize>() == cloud.len();
     let cert = if everything { f64::INFINITY } else { lv.certified_radius(frame, &lv.cell_box(top), &raw) };
     // Squared distance within which enough copies are known (at first: as far as the
@@ -580,7 +588,7 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
             // All the cell's distances first (vectorised), then the few under the bound.
             let (a, b) = (cell.start, cell.end);
             s.leaf.clear();
-            s.leaf.extend(cloud.scaled[a..b].iter().map(|c| euclidean_sq(&q, c)));
+            s.leaf.extend(cloud.raw[a..b].iter().map(|c| euclidean_sq(&raw, c)));
             for (j, d2) in (a..b).zip(0..) {
                 let d2 = s.leaf[d2];
                 if j == p || d2 > kth2 {
@@ -711,7 +719,7 @@ struct Soa {
 
 impl Soa {
     fn new(cloud: &SortedCloud) -> Soa {
-        let axis = |a: usize| cloud.scaled.par_iter().map(|q| q[a]).collect();
+        let axis = |a: usize| cloud.raw.par_iter().map(|q| q[a]).collect();
         // Weights count points, so they fit u32 (at most u32::MAX points).
         let w: Vec<u32> = cloud.weight.par_iter().map(|&w| w as u32).collect();
         let unit = w.par_iter().all(|&w| w == 1);
@@ -756,8 +764,8 @@ fn answer(cloud: &SortedCloud, s: &mut Scratch, p: usize, at: usize, cert2: f64,
     if need <= 0.0 {
         return 0.0;
     }
-    let q = cloud.scaled[p];
-    // Same formula and operand order as `euclidean_sq(q, candidate)` and the tree's.
+    let q = cloud.raw[p];
+    // Same formula and operand order as `euclidean_sq(q, candidate)`.
     for (((d, &x), &y), &z) in s.d2.iter_mut().zip(&s.bx).zip(&s.by).zip(&s.bz) {
         let dx = q[0] - x;
         let dy = q[1] - y;

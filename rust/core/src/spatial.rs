@@ -94,7 +94,8 @@ pub struct SortedCloud {
     /// The same points in the tree's space: centred on the bounding box, each axis
     /// multiplied by `scale[a]`, then
     /// turned by the fixed rotation [`tree_rotation`] (distances are unchanged by it).
-    pub scaled: Vec<Point>,
+    /// Built on first use (only the tree and the kernels that query it need them).
+    scaled: OnceLock<Vec<Point>>,
     /// The per-axis factor from caller units to tree units.
     pub scale: [f64; 3],
     /// The k-d tree over `scaled` (items are sorted positions), built on first use: the
@@ -116,51 +117,69 @@ impl SortedCloud {
         let frame = MortonFrame::new(points);
         let mut keyed: Vec<(u64, u32)> = points.par_iter().enumerate().map(|(i, p)| (frame.key(p), i as u32)).collect();
         keyed.par_sort_unstable();
-        let bits = |i: u32| points[i as usize].map(|v| (v + 0.0).to_bits());
-        keyed.par_chunk_by_mut(|a, b| a.0 == b.0).for_each(|run| {
-            if run.len() > 1 {
-                run.sort_unstable_by_key(|&(_, i)| (bits(i), i));
-            }
-        });
-        // Where each distinct point starts among the sorted originals (a new key starts one
-        // without a look at the coordinates).
-        let starts: Vec<usize> = (0..keyed.len())
-            .into_par_iter()
-            .filter(|&j| j == 0 || keyed[j].0 != keyed[j - 1].0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
-            .collect();
-        // ... and where it ends.
-        let end = |p: usize| starts.get(p + 1).copied().unwrap_or(keyed.len());
-        let order: Vec<usize> = starts.par_iter().map(|&j| keyed[j].1 as usize).collect();
-        let weight: Vec<f64> = (0..starts.len()).into_par_iter().map(|p| (end(p) - starts[p]) as f64).collect();
-        let keys: Vec<u64> = starts.par_iter().map(|&j| keyed[j].0).collect();
         // The inverse map, scattered from all threads (relaxed stores of distinct slots:
         // plain writes, the order of no consequence).
         let slot: Vec<AtomicUsize> = (0..points.len()).into_par_iter().map(|_| AtomicUsize::new(0)).collect();
-        starts.par_iter().enumerate().for_each(|(p, &a)| {
-            for &(_, i) in &keyed[a..end(p)] {
-                slot[i as usize].store(p, Ordering::Relaxed);
-            }
-        });
+        // Distinct keys (the usual case: points closer than 2^-21 of the extent on every axis
+        // are rare) make every point its own sorted position.
+        let distinct = keyed.par_windows(2).all(|w| w[0].0 != w[1].0);
+        let (order, weight, keys) = if distinct {
+            keyed.par_iter().enumerate().for_each(|(p, &(_, i))| slot[i as usize].store(p, Ordering::Relaxed));
+            let order: Vec<usize> = keyed.par_iter().map(|&(_, i)| i as usize).collect();
+            let keys: Vec<u64> = keyed.par_iter().map(|&(key, _)| key).collect();
+            (order, vec![1.0; keyed.len()], keys)
+        } else {
+            let bits = |i: u32| points[i as usize].map(|v| (v + 0.0).to_bits());
+            keyed.par_chunk_by_mut(|a, b| a.0 == b.0).for_each(|run| {
+                if run.len() > 1 {
+                    run.sort_unstable_by_key(|&(_, i)| (bits(i), i));
+                }
+            });
+            // Where each distinct point starts among the sorted originals (a new key starts
+            // one without a look at the coordinates).
+            let starts: Vec<usize> = (0..keyed.len())
+                .into_par_iter()
+                .filter(|&j| j == 0 || keyed[j].0 != keyed[j - 1].0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
+                .collect();
+            // ... and where it ends.
+            let end = |p: usize| starts.get(p + 1).copied().unwrap_or(keyed.len());
+            starts.par_iter().enumerate().for_each(|(p, &a)| {
+                for &(_, i) in &keyed[a..end(p)] {
+                    slot[i as usize].store(p, Ordering::Relaxed);
+                }
+            });
+            let order: Vec<usize> = starts.par_iter().map(|&j| keyed[j].1 as usize).collect();
+            let weight: Vec<f64> = (0..starts.len()).into_par_iter().map(|p| (end(p) - starts[p]) as f64).collect();
+            let keys: Vec<u64> = starts.par_iter().map(|&j| keyed[j].0).collect();
+            (order, weight, keys)
+        };
         let slot: Vec<usize> = slot.into_iter().map(AtomicUsize::into_inner).collect();
         drop(keyed);
         let raw: Vec<Point> = order.par_iter().map(|&i| points[i]).collect();
-        let turn = tree_rotation();
-        // Centred first, so that far-off coordinates (1e6 m) keep their digits in tree units.
-        let mid = midpoint(&raw);
-        let scaled: Vec<Point> = raw
-            .par_iter()
-            .map(|p| {
-                let v = turn
-                    * Vector3::new((p[0] - mid[0]) * scale[0], (p[1] - mid[1]) * scale[1], (p[2] - mid[2]) * scale[2]);
-                [v.x, v.y, v.z]
-            })
-            .collect();
-        Ok(SortedCloud { order, slot, weight, keys, morton: frame, raw, scaled, scale, tree: OnceLock::new() })
+        Ok(SortedCloud { order, slot, weight, keys, morton: frame, raw, scaled: OnceLock::new(), scale, tree: OnceLock::new() })
+    }
+
+    /// The points in the tree's space (see the field), built on first use.
+    pub fn scaled(&self) -> &[Point] {
+        self.scaled.get_or_init(|| {
+            let turn = tree_rotation();
+            // Centred first, so that far-off coordinates (1e6 m) keep their digits in tree units.
+            let mid = midpoint(&self.raw);
+            let scale = self.scale;
+            self.raw
+                .par_iter()
+                .map(|p| {
+                    let v = turn
+                        * Vector3::new((p[0] - mid[0]) * scale[0], (p[1] - mid[1]) * scale[1], (p[2] - mid[2]) * scale[2]);
+                    [v.x, v.y, v.z]
+                })
+                .collect()
+        })
     }
 
     /// The k-d tree over `scaled`, built on first use.
     pub fn tree(&self) -> &Tree {
-        self.tree.get_or_init(|| Tree::new_from_slice(&self.scaled))
+        self.tree.get_or_init(|| Tree::new_from_slice(self.scaled()))
     }
 
     /// Number of distinct points.
@@ -346,7 +365,7 @@ mod tests {
         let pts: Vec<Point> = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.5, 0.5, 0.0]];
         let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
         let mut found: Vec<usize> =
-            cloud.within(&cloud.scaled[cloud.slot[0]], 1.0).map(|p| cloud.order[p]).collect();
+            cloud.within(&cloud.scaled()[cloud.slot[0]], 1.0).map(|p| cloud.order[p]).collect();
         found.sort_unstable();
         assert_eq!(found, vec![0, 1, 3]);
     }

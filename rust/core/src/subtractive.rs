@@ -231,7 +231,7 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
         grid.insert(pc);
         centres.push(c);
         potentials.push(dc);
-        changed.extend(cloud.within(&cloud.scaled[c], subtract_gather).map(|q| {
+        changed.extend(cloud.within(&cloud.scaled()[c], subtract_gather).map(|q| {
             let e = normalised_sq(&pc, &cloud.raw[q], &rb);
             (q, heap.value[q] - dc * (-4.0 * e).exp())
         }));
@@ -244,7 +244,7 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
     let mut sorted_labels = vec![-1i64; cloud.len()];
     for (k, &c) in centres.iter().enumerate() {
         let pc = cloud.raw[c];
-        for q in cloud.within(&cloud.scaled[c], label_gather) {
+        for q in cloud.within(&cloud.scaled()[c], label_gather) {
             let e = normalised_sq(&pc, &cloud.raw[q], &rb);
             if e.sqrt() <= 1.0 && e < best[q] {
                 best[q] = e;
