@@ -532,14 +532,16 @@ struct Search {
 /// The k-NN mean of sorted position `p` by a best-first descent of the Morton levels
 /// (`levels[0]` the finest): cells are opened nearest box first, from the 3 x 3 x 3 block
 /// around `p`'s cell at the top level, until no unopened cell can hold a point nearer than
-/// the farthest needed one. `upper2` bounds that distance (squared) if known. `None` if
+/// the farthest needed one. `upper2` bounds that distance (squared) if known; `unit`: no point
+/// stands for several (the farthest needed is then the `m`-th nearest). `None` if
 /// the answer may lie beyond the top block.
 ///
 /// For the few points whose neighbours lie beyond the finest block (sparse points,
 /// outliers): their search radius varies from point to point, which suits a descent better
 /// than fixed blocks.
 #[inline(always)]
-fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+#[allow(clippy::too_many_arguments)]
+fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
     let need = wanted(cloud.weight[p], k);
     if need <= 0.0 {
         return Some(0.0);
@@ -603,7 +605,15 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k:
                 }
                 // The farthest needed copy so far, and only what lies within it kept: `m`
                 // points hold `m` copies at least, fewer may do when some stand for several.
-                if s.best.len() >= m || cloud.weight[j] > 1.0 {
+                if unit {
+                    // Single copies: the `m`-th is the farthest needed, ties after it kept.
+                    if s.best.len() >= m {
+                        kth2 = s.best[m - 1].0;
+                        reach2 = reach2_of(kth2);
+                        let ties = s.best[m..].iter().take_while(|b| b.0 == kth2).count();
+                        s.best.truncate(m + ties);
+                    }
+                } else if s.best.len() >= m || cloud.weight[j] > 1.0 {
                     if let Some((e, end)) = enough_within(&s.best, &cloud.weight, need) {
                         kth2 = e;
                         reach2 = reach2_of(kth2);
@@ -643,27 +653,29 @@ fn push_cell(s: &mut Search, near: f64, li: u32, c: u32) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-fn best_first_avx512(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
-    best_first(cloud, frame, levels, p, k, upper2, s)
+#[allow(clippy::too_many_arguments)]
+fn best_first_avx512(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+    best_first(cloud, frame, levels, unit, p, k, upper2, s)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn best_first_avx2(cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
-    best_first(cloud, frame, levels, p, k, upper2, s)
+#[allow(clippy::too_many_arguments)]
+fn best_first_avx2(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+    best_first(cloud, frame, levels, unit, p, k, upper2, s)
 }
 
 /// [`best_first`] on the widest instruction set the CPU has.
 #[allow(clippy::too_many_arguments)]
-fn best_first_on(isa: Kernel, cloud: &SortedCloud, frame: &Frame, levels: &[Level], p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+fn best_first_on(isa: Kernel, cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
     match isa {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
-        Kernel::Avx512 => unsafe { best_first_avx512(cloud, frame, levels, p, k, upper2, s) },
+        Kernel::Avx512 => unsafe { best_first_avx512(cloud, frame, levels, unit, p, k, upper2, s) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
-        Kernel::Avx2 => unsafe { best_first_avx2(cloud, frame, levels, p, k, upper2, s) },
-        _ => best_first(cloud, frame, levels, p, k, upper2, s),
+        Kernel::Avx2 => unsafe { best_first_avx2(cloud, frame, levels, unit, p, k, upper2, s) },
+        _ => best_first(cloud, frame, levels, unit, p, k, upper2, s),
     }
 }
 
@@ -1203,7 +1215,7 @@ fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, o
                 return Err(Error::Interrupted);
             }
             chunk.par_iter_mut().for_each_init(Search::default, |s, q| {
-                q.value = best_first_on(isa, cloud, frame, levels, q.p, k, q.upper2, s).unwrap_or(f64::NAN);
+                q.value = best_first_on(isa, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s).unwrap_or(f64::NAN);
             });
         }
         for q in &pending {

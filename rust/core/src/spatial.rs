@@ -64,8 +64,10 @@ impl MortonFrame {
     fn key(&self, p: &Point) -> u64 {
         let mut key = 0u64;
         for (a, (&v, &lo)) in p.iter().zip(&self.lo).enumerate() {
-            let q = ((v - lo) * self.scale) as u64; // in 0 ..= 2^21 - 1
-            key |= spread_bits(q) << a;
+            // In 0 ..= 2^21 - 1: a 32-bit conversion (one instruction; 64-bit unsigned
+            // ones are a sequence without AVX-512).
+            let q = ((v - lo) * self.scale) as u32;
+            key |= spread_bits(q as u64) << a;
         }
         key
     }
