@@ -176,10 +176,10 @@ impl Level {
     /// Fills in the corners and the map.
     fn with_cells(frame: &Frame, level: u32, mut cells: Vec<Cell>) -> Level {
         let shift = LEVELS - level;
-        for cell in &mut cells {
+        cells.par_iter_mut().for_each(|cell| {
             let index = Level::index(cell.prefix);
             cell.lo = std::array::from_fn(|a| frame.lo[a] + (index[a] << shift) as f64 / frame.scale);
-        }
+        });
         let size = (1u64 << shift) as f64 / frame.scale;
         Level { level, size, cells, map: OnceLock::new() }
     }
@@ -191,19 +191,32 @@ impl Level {
 
     /// The cells of `level`, from the keys: runs of equal prefixes.
     fn new(frame: &Frame, level: u32) -> Level {
+        const PART: usize = 1 << 16;
         let shift = 3 * (LEVELS - level);
-        let keys = &frame.keys;
-        let mut cells = Vec::new();
-        let mut start = 0;
-        while start < keys.len() {
-            let prefix = keys[start] >> shift;
-            let mut end = start + 1;
-            while end < keys.len() && keys[end] >> shift == prefix {
-                end += 1;
-            }
-            cells.push(Cell { prefix, start, end, lo: [0.0; 3], first: 0, last: 0, octants: 0, parent: NONE });
-            start = end;
-        }
+        let keys = frame.keys;
+        // Each part of the keys lists the runs that start in it (in order, so the parts'
+        // lists concatenate into the sequential one).
+        let cells: Vec<Cell> = (0..keys.len().div_ceil(PART))
+            .into_par_iter()
+            .flat_map_iter(|part| {
+                let end_of_part = ((part + 1) * PART).min(keys.len());
+                let mut start = part * PART;
+                while start > 0 && start < end_of_part && keys[start] >> shift == keys[start - 1] >> shift {
+                    start += 1;
+                }
+                let mut cells = Vec::new();
+                while start < end_of_part {
+                    let prefix = keys[start] >> shift;
+                    let mut end = start + 1;
+                    while end < keys.len() && keys[end] >> shift == prefix {
+                        end += 1;
+                    }
+                    cells.push(Cell { prefix, start, end, lo: [0.0; 3], first: 0, last: 0, octants: 0, parent: NONE });
+                    start = end;
+                }
+                cells
+            })
+            .collect();
         Level::with_cells(frame, level, cells)
     }
 
@@ -366,11 +379,14 @@ fn median_occupancy(keys: &[u64], level: u32) -> usize {
 /// only grows towards coarser levels, so a binary search finds the crossing.
 fn choose_level(keys: &[u64], k: usize) -> u32 {
     let target = (PER_CELL_PER_K * k as f64).max(2.0);
+    // Each level's median counted once (a pass over the keys each).
+    let mut known = [None; LEVELS as usize + 1];
+    let mut occupancy = |level: u32| *known[level as usize].get_or_insert_with(|| median_occupancy(keys, level)) as f64;
     // Finest level whose median occupancy still reaches the target (level 0 holds all).
     let (mut coarse, mut fine) = (0u32, LEVELS + 1);
     while fine - coarse > 1 {
         let mid = (coarse + fine) / 2;
-        if median_occupancy(keys, mid) as f64 >= target {
+        if occupancy(mid) >= target {
             coarse = mid;
         } else {
             fine = mid;
@@ -379,8 +395,8 @@ fn choose_level(keys: &[u64], k: usize) -> u32 {
     if coarse == LEVELS {
         return LEVELS;
     }
-    let above = median_occupancy(keys, coarse) as f64 / target;
-    let below = target / median_occupancy(keys, coarse + 1) as f64;
+    let above = occupancy(coarse) / target;
+    let below = target / occupancy(coarse + 1);
     if above <= below {
         coarse
     } else {
@@ -725,17 +741,19 @@ struct Soa {
     z: Vec<f64>,
     w: Vec<u32>,
     /// No point stands for several (no duplicates): every block's candidates are single
-    /// copies, without a look.
+    /// copies, without a look, and `w` is left empty.
     unit: bool,
 }
 
 impl Soa {
     fn new(cloud: &SortedCloud) -> Soa {
-        let axis = |a: usize| cloud.raw.par_iter().map(|q| q[a]).collect();
-        // Weights count points, so they fit u32 (at most u32::MAX points).
-        let w: Vec<u32> = cloud.weight.par_iter().map(|&w| w as u32).collect();
-        let unit = w.par_iter().all(|&w| w == 1);
-        Soa { x: axis(0), y: axis(1), z: axis(2), w, unit }
+        // One pass over the points for the three axes.
+        let (x, (y, z)): (Vec<f64>, (Vec<f64>, Vec<f64>)) = cloud.raw.par_iter().map(|q| (q[0], (q[1], q[2]))).unzip();
+        let unit = cloud.weight.par_iter().all(|&w| w == 1.0);
+        // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
+        // when every point is a single copy.
+        let w: Vec<u32> = if unit { Vec::new() } else { cloud.weight.par_iter().map(|&w| w as u32).collect() };
+        Soa { x, y, z, w, unit }
     }
 }
 
@@ -1443,6 +1461,28 @@ mod tests {
         assert_eq!(median_occupancy(&keys, LEVELS), 1);
         assert_eq!(median_occupancy(&keys, 0), 100);
         assert_eq!(median_occupancy(&keys, LEVELS - 1), 8);
+    }
+
+    #[test]
+    fn level_cells_are_the_runs_of_prefixes_across_parts() {
+        // Runs straddling the parallel parts of `Level::new` (64 k keys each) must come out
+        // whole, once each, in order.
+        let pts = scan_like(300_000, 9);
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        let frame = Frame::new(&cloud).unwrap();
+        for level in [4, 9, 14] {
+            let lv = Level::new(&frame, level);
+            let shift = 3 * (LEVELS - level);
+            let mut at = 0;
+            for cell in &lv.cells {
+                assert_eq!(cell.start, at);
+                assert!(cell.end > cell.start);
+                assert!(frame.keys[cell.start..cell.end].iter().all(|&key| key >> shift == cell.prefix));
+                at = cell.end;
+            }
+            assert_eq!(at, frame.keys.len());
+            assert!(lv.cells.windows(2).all(|w| w[0].prefix < w[1].prefix), "level {level}");
+        }
     }
 
     #[test]
