@@ -1218,8 +1218,8 @@ fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, o
         c0 = c1;
     }
     // The points not answered yet (negative values: minus a bound): a best-first descent
-    // from a few levels up; from the root, whose block is everything, for the rare point
-    // whose neighbours lie farther still.
+    // from a few levels up; from the root, whose block is everything, for the isolated
+    // points (no bound) and the rare point whose neighbours lie farther still.
     let mut pending: Vec<Pending> =
         out.iter().enumerate().filter(|(_, &v)| v < 0.0).map(|(p, &v)| Pending { p, upper2: -v, value: f64::NAN }).collect();
     for top in [SEARCH_LEVELS, LEVELS as usize] {
@@ -1233,6 +1233,12 @@ fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, o
                 return Err(Error::Interrupted);
             }
             chunk.par_iter_mut().for_each_init(Search::default, |s, q| {
+                // Points whose blocks held too few points for a bound are isolated: a search
+                // from a few levels up often fails for them and is repeated from the root;
+                // starting there costs less in all.
+                if top == SEARCH_LEVELS && q.upper2 == f64::INFINITY {
+                    return;
+                }
                 q.value = best_first_on(isa, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s).unwrap_or(f64::NAN);
             });
         }
