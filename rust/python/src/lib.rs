@@ -14,6 +14,13 @@ use pyo3::prelude::*;
 use rayon::prelude::*;
 use std::sync::Mutex;
 
+/// The extension's Rust allocations (not Python's or numpy's) go through mimalloc, which keeps
+/// freed memory for reuse: a 1e6-point call allocates ~150 MB of buffers, and faulting them in
+/// afresh on every call (as glibc's unmapped large blocks are) cost ~10 % of a k-NN call on the
+/// benchmark machine.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
     if a.ncols() != 3 {
         return Err(PyValueError::new_err(format!("{name}: expected shape (N, 3), got {:?}", a.shape())));
