@@ -727,10 +727,10 @@ struct Scratch {
     copies: u64,
     /// Per level above the finest: the cell whose block is cached, and the block.
     chain: Vec<(u32, [u32; 27])>,
-    /// The last farthest-neighbour distance found: the next point's first threshold guess
-    /// (neighbouring points have similar ones). It changes only how much work a point
-    /// takes, never its result.
-    guess: f64,
+    /// The last farthest-neighbour distance found, squared: the next point's first
+    /// threshold guess (neighbouring points have similar ones). It changes only how much
+    /// work a point takes, never its result.
+    guess2: f64,
 }
 
 /// The sorted points in tree coordinates, one array per axis, and their weights as
@@ -806,16 +806,16 @@ fn answer(cloud: &SortedCloud, s: &mut Scratch, p: usize, at: usize, cert2: f64,
     s.d2[at] = f64::NAN;
     match nearest(s, need as u64, k, cert2) {
         Some((mean, last2)) => {
-            s.guess = last2.sqrt();
+            s.guess2 = last2;
             mean
         }
         None if bound => {
             // The candidates are a subset of the cloud: their own farthest needed neighbour
             // is at least as far as the true one. It bounds the next level's search.
-            let (guess, copies) = (s.guess, s.copies);
-            s.guess = 1.5 * cert2.sqrt();
+            let (guess2, copies) = (s.guess2, s.copies);
+            s.guess2 = 2.25 * cert2;
             let found = nearest(s, need as u64, k, f64::INFINITY);
-            s.guess = guess;
+            s.guess2 = guess2;
             s.copies = copies;
             found.map_or(UNBOUNDED, |(_, last2)| -last2)
         }
@@ -833,11 +833,12 @@ fn answer(cloud: &SortedCloud, s: &mut Scratch, p: usize, at: usize, cert2: f64,
 fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64)> {
     // Thresholds to try: around the previous answer, then the certified radius itself.
     let mut limits = [f64::NAN; 3];
-    if s.guess > 0.0 {
-        for (l, factor) in limits.iter_mut().zip([1.15, 1.6]) {
-            let g = s.guess * factor;
-            if g * g < cert2 {
-                *l = g * g;
+    if s.guess2 > 0.0 {
+        // (Distance factors 1.15 and 1.6, squared.)
+        for (l, factor2) in limits.iter_mut().zip([1.3225, 2.56]) {
+            let g2 = s.guess2 * factor2;
+            if g2 < cert2 {
+                *l = g2;
             }
         }
     }
