@@ -576,7 +576,7 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, 
     let cert = if everything { f64::INFINITY } else { lv.certified_radius(frame, &lv.cell_box(top), &raw) };
     // Squared distance within which enough copies are known (at first: as far as the
     // block reaches), and the squared reach of a box that may hold a nearer point: widened
-    // by a slack far above the rounding of boxes against tree coordinates.
+    // by a slack far above the rounding of the cell boxes' corners.
     let slack = 2e-6 * levels[0].size + 2.0 * frame.slack;
     let reach2_of = |kth2: f64| {
         let r = kth2.sqrt() * (1.0 + 1e-9) + slack;
@@ -733,7 +733,7 @@ struct Scratch {
     guess2: f64,
 }
 
-/// The sorted points in tree coordinates, one array per axis, and their weights as
+/// The sorted points (the caller's coordinates), one array per axis, and their weights as
 /// integers: a block's candidates are then a few contiguous copies.
 struct Soa {
     x: Vec<f64>,
