@@ -191,7 +191,6 @@ impl Level {
 
     /// The cells of `level`, from the keys: runs of equal prefixes.
     fn new(frame: &Frame, level: u32) -> Level {
-        const PART: usize = 1 << 16;
         let shift = 3 * (LEVELS - level);
         let keys = frame.keys;
         // Each part of the keys lists the runs that start in it (in order, so the parts'
@@ -199,22 +198,16 @@ impl Level {
         let cells: Vec<Cell> = (0..keys.len().div_ceil(PART))
             .into_par_iter()
             .flat_map_iter(|part| {
-                let end_of_part = ((part + 1) * PART).min(keys.len());
-                let mut start = part * PART;
-                while start > 0 && start < end_of_part && keys[start] >> shift == keys[start - 1] >> shift {
-                    start += 1;
-                }
-                let mut cells = Vec::new();
-                while start < end_of_part {
-                    let prefix = keys[start] >> shift;
-                    let mut end = start + 1;
-                    while end < keys.len() && keys[end] >> shift == prefix {
-                        end += 1;
-                    }
-                    cells.push(Cell { prefix, start, end, lo: [0.0; 3], first: 0, last: 0, octants: 0, parent: NONE });
-                    start = end;
-                }
-                cells
+                runs_in_part(keys, shift, part).map(|(start, end)| Cell {
+                    prefix: keys[start] >> shift,
+                    start,
+                    end,
+                    lo: [0.0; 3],
+                    first: 0,
+                    last: 0,
+                    octants: 0,
+                    parent: NONE,
+                })
             })
             .collect();
         Level::with_cells(frame, level, cells)
@@ -325,31 +318,47 @@ fn box_distances_sq(p: &Point, lo: &Point, size: f64) -> (f64, f64) {
     (near, far)
 }
 
+/// Keys per part when runs of equal prefixes are found in parallel ([`runs_in_part`]).
+const PART: usize = 1 << 16;
+
+/// The runs of equal prefixes (`key >> shift`) of the sorted `keys` that start in `part`
+/// (positions `part * PART ..`), as ranges of positions, in order; the last may reach past
+/// the part. Every run starts in exactly one part, so the parts' runs together are the
+/// sequential list, whatever the thread count.
+fn runs_in_part(keys: &[u64], shift: u32, part: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+    let end_of_part = ((part + 1) * PART).min(keys.len());
+    let mut start = part * PART;
+    // A run continued from the part before belongs to that part.
+    while start > 0 && start < end_of_part && keys[start] >> shift == keys[start - 1] >> shift {
+        start += 1;
+    }
+    std::iter::from_fn(move || {
+        if start >= end_of_part {
+            return None;
+        }
+        let prefix = keys[start] >> shift;
+        let mut end = start + 1;
+        while end < keys.len() && keys[end] >> shift == prefix {
+            end += 1;
+        }
+        let run = (start, end);
+        start = end;
+        Some(run)
+    })
+}
+
 /// The median, over the sorted points, of how many of them share their cell at `level`.
 fn median_occupancy(keys: &[u64], level: u32) -> usize {
     const CAP: usize = 1 << 12;
-    const PART: usize = 1 << 16;
     let shift = 3 * (LEVELS - level);
     // Histogram of the run lengths (weighted by length), each part of the keys counting the
     // runs that start in it: integer sums, whatever the thread count.
-    let hist = keys
-        .par_chunks(PART)
-        .enumerate()
-        .map(|(part, chunk)| {
+    let hist = (0..keys.len().div_ceil(PART))
+        .into_par_iter()
+        .map(|part| {
             let mut hist = vec![0usize; CAP + 1];
-            let end_of_part = part * PART + chunk.len();
-            let mut start = part * PART;
-            while start > 0 && start < end_of_part && keys[start] >> shift == keys[start - 1] >> shift {
-                start += 1;
-            }
-            while start < end_of_part {
-                let prefix = keys[start] >> shift;
-                let mut end = start + 1;
-                while end < keys.len() && keys[end] >> shift == prefix {
-                    end += 1;
-                }
+            for (start, end) in runs_in_part(keys, shift, part) {
                 hist[(end - start).min(CAP)] += end - start;
-                start = end;
             }
             hist
         })
