@@ -107,7 +107,9 @@ fn fma_rate(kind: &str, threads: usize, iters: u64) -> Option<f64> {
     {
         let ok = match kind {
             "avx512_f32" | "avx512_f64" => is_x86_feature_detected!("avx512f"),
-            "avx2_f32" | "avx2_f64" => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            "avx2_f32" | "avx2_f64" => {
+                is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+            }
             _ => false,
         };
         if !ok {
@@ -124,7 +126,11 @@ fn fma_rate(kind: &str, threads: usize, iters: u64) -> Option<f64> {
                 }
             }
         };
-        let chains = if kind.starts_with("avx2") { CHAINS_256 } else { CHAINS };
+        let chains = if kind.starts_with("avx2") {
+            CHAINS_256
+        } else {
+            CHAINS
+        };
         run(); // warm up: wake the vector units, settle the clock
         let t0 = Instant::now();
         std::thread::scope(|s| {
@@ -159,7 +165,11 @@ fn fma_probe() {
         for threads in [1, all] {
             match best_of(7, || fma_rate(kind, threads, iters)) {
                 Some(r) => {
-                    println!("fma probe {kind:>10} threads={threads}: {:.3e} FMA instr/s ({:.2} per ns)", r, r / 1e9);
+                    println!(
+                        "fma probe {kind:>10} threads={threads}: {:.3e} FMA instr/s ({:.2} per ns)",
+                        r,
+                        r / 1e9
+                    );
                     println!(
                         "BENCH {{\"bench\":\"fma_probe\",\"kind\":\"{kind}\",\"threads\":{threads},\"fma_instr_per_s\":{r:.6e}}}"
                     );
@@ -171,7 +181,10 @@ fn fma_probe() {
 }
 
 // ------------------------------------------------------------------------------ kernels
-use fruitcluster_core::{density, knn_mean_distance, never, remove_outliers, subtractive_clustering, voxel_downsample, Params, Point, Precision};
+use fruitcluster_core::{
+    density, knn_mean_distance, never, remove_outliers, subtractive_clustering, voxel_downsample,
+    Params, Point, Precision,
+};
 
 /// xorshift64*: a small deterministic generator so the bench needs no dependency.
 struct Rng(u64);
@@ -213,20 +226,39 @@ fn plant_row(n: usize, seed: u64) -> Vec<Point> {
         let x0 = 0.45 * p as f64;
         for i in 0..34 {
             let fruit = i < 4;
-            let c = [x0 + (rng.uniform() - 0.5) * 0.3, 0.2 + rng.uniform() * 0.9, 0.9 + rng.uniform() * 0.3];
-            let r = if fruit { 0.035 + rng.uniform() * 0.015 } else { 0.03 + rng.uniform() * 0.05 };
+            let c = [
+                x0 + (rng.uniform() - 0.5) * 0.3,
+                0.2 + rng.uniform() * 0.9,
+                0.9 + rng.uniform() * 0.3,
+            ];
+            let r = if fruit {
+                0.035 + rng.uniform() * 0.015
+            } else {
+                0.03 + rng.uniform() * 0.05
+            };
             // an orthonormal pair spanning the leaf plane
             let a = [rng.normal(), rng.normal(), rng.normal()];
             let na = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
             let u = a.map(|v| v / na);
-            let t = if u[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
-            let w = [u[1] * t[2] - u[2] * t[1], u[2] * t[0] - u[0] * t[2], u[0] * t[1] - u[1] * t[0]];
+            let t = if u[0].abs() < 0.9 {
+                [1.0, 0.0, 0.0]
+            } else {
+                [0.0, 1.0, 0.0]
+            };
+            let w = [
+                u[1] * t[2] - u[2] * t[1],
+                u[2] * t[0] - u[0] * t[2],
+                u[0] * t[1] - u[1] * t[0],
+            ];
             let nw = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
             let v = w.map(|x| x / nw);
             parts.push(Part { c, r, fruit, u, v });
         }
     }
-    let area: Vec<f64> = parts.iter().map(|p| if p.fruit { 2.0 } else { 1.0 } * std::f64::consts::PI * p.r * p.r).collect();
+    let area: Vec<f64> = parts
+        .iter()
+        .map(|p| if p.fruit { 2.0 } else { 1.0 } * std::f64::consts::PI * p.r * p.r)
+        .collect();
     let total: f64 = area.iter().sum();
     let n_out = n / 100;
     let mut pts: Vec<Point> = Vec::with_capacity(n);
@@ -240,19 +272,33 @@ fn plant_row(n: usize, seed: u64) -> Vec<Point> {
                 let d = [rng.normal(), rng.normal(), -rng.normal().abs()];
                 let nd = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-12);
                 let s = (part.r + noise) / nd;
-                pts.push([part.c[0] + d[0] * s, part.c[1] + d[1] * s, part.c[2] + d[2] * s]);
+                pts.push([
+                    part.c[0] + d[0] * s,
+                    part.c[1] + d[1] * s,
+                    part.c[2] + d[2] * s,
+                ]);
             } else {
                 let rad = part.r * rng.uniform().sqrt();
                 let ang = std::f64::consts::TAU * rng.uniform();
                 let (a, b) = (rad * ang.cos(), rad * ang.sin());
-                let nrm = [part.u[1] * part.v[2] - part.u[2] * part.v[1], part.u[2] * part.v[0] - part.u[0] * part.v[2], part.u[0] * part.v[1] - part.u[1] * part.v[0]];
-                pts.push(std::array::from_fn(|k| part.c[k] + a * part.u[k] + b * part.v[k] + noise * nrm[k]));
+                let nrm = [
+                    part.u[1] * part.v[2] - part.u[2] * part.v[1],
+                    part.u[2] * part.v[0] - part.u[0] * part.v[2],
+                    part.u[0] * part.v[1] - part.u[1] * part.v[0],
+                ];
+                pts.push(std::array::from_fn(|k| {
+                    part.c[k] + a * part.u[k] + b * part.v[k] + noise * nrm[k]
+                }));
             }
         }
     }
     let xmax = 0.45 * plants as f64;
     while pts.len() < n {
-        pts.push([-0.2 + rng.uniform() * (xmax + 0.2), rng.uniform() * 1.3, 0.8 + rng.uniform() * 0.5]);
+        pts.push([
+            -0.2 + rng.uniform() * (xmax + 0.2),
+            rng.uniform() * 1.3,
+            0.8 + rng.uniform() * 0.5,
+        ]);
     }
     let key = |p: &Point| ((p[0] / 0.5).floor() as i64, (p[1] / 0.002).floor() as i64);
     pts.sort_by(|a, b| key(a).cmp(&key(b)).then(a[0].total_cmp(&b[0])));
@@ -277,35 +323,74 @@ fn time_it<T>(rounds: usize, budget: f64, mut f: impl FnMut() -> T) -> (f64, usi
 }
 
 fn report(bench: &str, n: usize, secs: f64, rounds: usize, extra: &str) {
-    println!("{bench:>24} N={n:>9}: {:>10.3} ms (median of {rounds}){}", secs * 1e3, if extra.is_empty() { String::new() } else { format!("  {extra}") });
-    println!("BENCH {{\"bench\":\"{bench}\",\"n\":{n},\"median_s\":{secs:.6e},\"rounds\":{rounds}}}");
+    println!(
+        "{bench:>24} N={n:>9}: {:>10.3} ms (median of {rounds}){}",
+        secs * 1e3,
+        if extra.is_empty() {
+            String::new()
+        } else {
+            format!("  {extra}")
+        }
+    );
+    println!(
+        "BENCH {{\"bench\":\"{bench}\",\"n\":{n},\"median_s\":{secs:.6e},\"rounds\":{rounds}}}"
+    );
 }
 
 fn kernels() {
-    let max_n: usize = std::env::var("FC_BENCH_MAX_N").ok().and_then(|v| v.parse::<f64>().ok()).map_or(1_000_000, |v| v as usize);
+    let max_n: usize = std::env::var("FC_BENCH_MAX_N")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(1_000_000, |v| v as usize);
     let budget = 5.0;
     let ra = [0.02; 3];
-    println!("threads: {}, exact kernel: {:?}", rayon::current_num_threads(), fruitcluster_core::exact::kernel());
+    println!(
+        "threads: {}, exact kernel: {:?}",
+        rayon::current_num_threads(),
+        fruitcluster_core::exact::kernel()
+    );
     for n in [2_000usize, 5_000, 20_000] {
         let pts = plant_row(n, 1);
-        let (t, r) = time_it(5, budget, || density(&pts, ra, None, Precision::Double, &never).unwrap());
+        let (t, r) = time_it(5, budget, || {
+            density(&pts, ra, None, Precision::Double, &never).unwrap()
+        });
         let pairs = (n * n) as f64 / t;
-        report("density_exact_f64", n, t, r, &format!("{pairs:.3e} pairs/s"));
-        let (t, r) = time_it(5, budget, || density(&pts, ra, None, Precision::Single, &never).unwrap());
+        report(
+            "density_exact_f64",
+            n,
+            t,
+            r,
+            &format!("{pairs:.3e} pairs/s"),
+        );
+        let (t, r) = time_it(5, budget, || {
+            density(&pts, ra, None, Precision::Single, &never).unwrap()
+        });
         let pairs = (n * n) as f64 / t;
-        report("density_exact_f32", n, t, r, &format!("{pairs:.3e} pairs/s"));
+        report(
+            "density_exact_f32",
+            n,
+            t,
+            r,
+            &format!("{pairs:.3e} pairs/s"),
+        );
     }
     let mut n = 10_000usize;
     while n <= max_n {
         let pts = plant_row(n, 1);
         let (t, r) = time_it(5, budget, || knn_mean_distance(&pts, 16, &never).unwrap());
         report("knn_mean_distance_k16", n, t, r, "");
-        let (t, r) = time_it(5, budget, || remove_outliers(&pts, 16, 0.6, true, &never).unwrap());
+        let (t, r) = time_it(5, budget, || {
+            remove_outliers(&pts, 16, 0.6, true, &never).unwrap()
+        });
         report("remove_outliers_k16", n, t, r, "");
-        let (t, r) = time_it(5, budget, || density(&pts, ra, Some(1.0), Precision::Double, &never).unwrap());
+        let (t, r) = time_it(5, budget, || {
+            density(&pts, ra, Some(1.0), Precision::Double, &never).unwrap()
+        });
         report("density_truncated", n, t, r, "");
         let params = Params::paper(0.15);
-        let (t, r) = time_it(5, budget, || subtractive_clustering(&pts, &params, &never).unwrap());
+        let (t, r) = time_it(5, budget, || {
+            subtractive_clustering(&pts, &params, &never).unwrap()
+        });
         report("subtractive_clustering", n, t, r, "");
         let (t, r) = time_it(5, budget, || voxel_downsample(&pts, 0.004).unwrap());
         report("voxel_downsample", n, t, r, "");
@@ -342,12 +427,23 @@ mod roofline {
     #[target_feature(enable = "avx512f")]
     pub unsafe fn rows_f32(x: &[f32], y: &[f32], z: &[f32], lo: usize, hi: usize, out: &mut [f64]) {
         let c: Vec<f32> = taylor(5).iter().map(|&v| v as f32).collect();
-        let (c0, c1, c2, c3, c4, c5) = (_mm512_set1_ps(c[0]), _mm512_set1_ps(c[1]), _mm512_set1_ps(c[2]), _mm512_set1_ps(c[3]), _mm512_set1_ps(c[4]), _mm512_set1_ps(c[5]));
+        let (c0, c1, c2, c3, c4, c5) = (
+            _mm512_set1_ps(c[0]),
+            _mm512_set1_ps(c[1]),
+            _mm512_set1_ps(c[2]),
+            _mm512_set1_ps(c[3]),
+            _mm512_set1_ps(c[4]),
+            _mm512_set1_ps(c[5]),
+        );
         let nl2e = _mm512_set1_ps(-LOG2E as f32);
         let floor = _mm512_set1_ps(-125.0); // 2^-125.5 and up: never a denormal
         let n = x.len();
         for i in lo..hi {
-            let (xi, yi, zi) = (_mm512_set1_ps(x[i]), _mm512_set1_ps(y[i]), _mm512_set1_ps(z[i]));
+            let (xi, yi, zi) = (
+                _mm512_set1_ps(x[i]),
+                _mm512_set1_ps(y[i]),
+                _mm512_set1_ps(z[i]),
+            );
             let mut total = 0.0f64;
             let mut j = 0;
             while j < n {
@@ -386,7 +482,11 @@ mod roofline {
         let floor = _mm512_set1_pd(-1021.0);
         let n = x.len();
         for i in lo..hi {
-            let (xi, yi, zi) = (_mm512_set1_pd(x[i]), _mm512_set1_pd(y[i]), _mm512_set1_pd(z[i]));
+            let (xi, yi, zi) = (
+                _mm512_set1_pd(x[i]),
+                _mm512_set1_pd(y[i]),
+                _mm512_set1_pd(z[i]),
+            );
             let mut acc = _mm512_setzero_pd();
             let mut j = 0;
             while j < n {
@@ -415,7 +515,17 @@ mod roofline {
 fn soa(points: &[Point], lanes: usize) -> [Vec<f64>; 3] {
     let scale = 2.0 / 0.02;
     let m = points.len().div_ceil(lanes) * lanes;
-    std::array::from_fn(|ax| (0..m).map(|i| if i < points.len() { points[i][ax] * scale } else { 1e6 + i as f64 }).collect())
+    std::array::from_fn(|ax| {
+        (0..m)
+            .map(|i| {
+                if i < points.len() {
+                    points[i][ax] * scale
+                } else {
+                    1e6 + i as f64
+                }
+            })
+            .collect()
+    })
 }
 
 fn roofline() {
@@ -433,7 +543,11 @@ fn roofline() {
         let s = soa(&pts, 16);
         let reference: Vec<f64> = check_rows
             .iter()
-            .map(|&i| (0..n).map(|j| (-((0..3).map(|a| (s[a][i] - s[a][j]).powi(2)).sum::<f64>())).exp()).sum())
+            .map(|&i| {
+                (0..n)
+                    .map(|j| (-((0..3).map(|a| (s[a][i] - s[a][j]).powi(2)).sum::<f64>())).exp())
+                    .sum()
+            })
             .collect();
         for prec in ["float32", "float64"] {
             for threads in [1, all] {
@@ -449,7 +563,9 @@ fn roofline() {
                                 // SAFETY: AVX-512F was detected above.
                                 unsafe {
                                     if prec == "float32" {
-                                        let f: [Vec<f32>; 3] = std::array::from_fn(|a| s[a].iter().map(|&v| v as f32).collect());
+                                        let f: [Vec<f32>; 3] = std::array::from_fn(|a| {
+                                            s[a].iter().map(|&v| v as f32).collect()
+                                        });
                                         roofline::rows_f32(&f[0], &f[1], &f[2], lo, hi, o)
                                     } else {
                                         let p = soa_pad8(s);
@@ -462,7 +578,11 @@ fn roofline() {
                     out
                 };
                 let got = run();
-                let err = check_rows.iter().zip(&reference).map(|(&i, r)| ((got[i] - r) / r).abs()).fold(0.0, f64::max);
+                let err = check_rows
+                    .iter()
+                    .zip(&reference)
+                    .map(|(&i, r)| ((got[i] - r) / r).abs())
+                    .fold(0.0, f64::max);
                 // best of 5, not the median: a capability, which load from others only lowers
                 let mut t = f64::INFINITY;
                 for _ in 0..5 {
@@ -485,7 +605,10 @@ fn soa_pad8(s: &[Vec<f64>; 3]) -> [Vec<f64>; 3] {
 
 fn main() {
     // `cargo bench` passes `--bench`; any other argument selects a group.
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
     let want = |g: &str| args.is_empty() || args.iter().any(|a| a == g);
     if want("fma") {
         fma_probe();

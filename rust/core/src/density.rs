@@ -54,7 +54,12 @@ pub fn cloud_density(
 /// (`cloud.scale == 1 / ra`). The tree gathers candidates with a radius inflated by 1e-9
 /// relative; each candidate is then tested with the exact formula on the caller's
 /// coordinates, so the inclusion rule is the contract's, not the tree's rounding.
-pub fn truncated_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interrupt: Interrupt) -> Result<Vec<f64>> {
+pub fn truncated_density(
+    cloud: &SortedCloud,
+    ra: [f64; 3],
+    cutoff: f64,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
     let gather = cutoff * (1.0 + 1e-9);
     cloud.map_in_original_order(interrupt, |p| {
         let centre = &cloud.raw[p];
@@ -97,7 +102,11 @@ mod tests {
             .map(|i| {
                 let f = i as f64;
                 let c = (i % 5) as f64 * 0.08;
-                [c + (f * 0.731).sin() * 0.03, (f * 1.37).cos() * 0.03, (f * 0.291).sin() * 0.02]
+                [
+                    c + (f * 0.731).sin() * 0.03,
+                    (f * 1.37).cos() * 0.03,
+                    (f * 0.291).sin() * 0.02,
+                ]
             })
             .collect()
     }
@@ -112,8 +121,16 @@ mod tests {
     #[test]
     fn truncated_matches_brute_force() {
         let pts = blobs(700);
-        for (ra, c) in [([0.02; 3], 1.0), ([0.02, 0.03, 0.015], 2.5), ([0.05; 3], 0.5)] {
-            close(&density(&pts, ra, Some(c), Precision::Double, &never).unwrap(), &brute(&pts, ra, Some(c)), 1e-12);
+        for (ra, c) in [
+            ([0.02; 3], 1.0),
+            ([0.02, 0.03, 0.015], 2.5),
+            ([0.05; 3], 0.5),
+        ] {
+            close(
+                &density(&pts, ra, Some(c), Precision::Double, &never).unwrap(),
+                &brute(&pts, ra, Some(c)),
+                1e-12,
+            );
         }
     }
 
@@ -121,7 +138,11 @@ mod tests {
     fn exact_matches_brute_force() {
         let pts = blobs(333);
         for ra in [[0.02; 3], [0.02, 0.03, 0.015], [0.5; 3]] {
-            close(&density(&pts, ra, None, Precision::Double, &never).unwrap(), &brute(&pts, ra, None), 1e-12);
+            close(
+                &density(&pts, ra, None, Precision::Double, &never).unwrap(),
+                &brute(&pts, ra, None),
+                1e-12,
+            );
         }
     }
 
@@ -145,8 +166,28 @@ mod tests {
 
     #[test]
     fn self_counts_once() {
-        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], Some(1.0), Precision::Double, &never).unwrap(), vec![1.0]);
-        assert_eq!(density(&[[1.0, 1.0, 1.0]], [0.02; 3], None, Precision::Double, &never).unwrap(), vec![1.0]);
+        assert_eq!(
+            density(
+                &[[1.0, 1.0, 1.0]],
+                [0.02; 3],
+                Some(1.0),
+                Precision::Double,
+                &never
+            )
+            .unwrap(),
+            vec![1.0]
+        );
+        assert_eq!(
+            density(
+                &[[1.0, 1.0, 1.0]],
+                [0.02; 3],
+                None,
+                Precision::Double,
+                &never
+            )
+            .unwrap(),
+            vec![1.0]
+        );
     }
 
     #[test]

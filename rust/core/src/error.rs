@@ -29,7 +29,10 @@ impl std::error::Error for Error {}
 pub type Result<T> = std::result::Result<T, Error>;
 
 pub(crate) fn invalid(name: &'static str, message: impl Into<String>) -> Error {
-    Error::InvalidArgument { name, message: message.into() }
+    Error::InvalidArgument {
+        name,
+        message: message.into(),
+    }
 }
 
 /// A point in metres.
@@ -37,9 +40,15 @@ pub type Point = [f64; 3];
 
 /// Checks that every coordinate is finite.
 pub fn check_finite(points: &[Point], name: &'static str) -> Result<()> {
-    match points.par_iter().position_first(|p| !p.iter().all(|v| v.is_finite())) {
+    match points
+        .par_iter()
+        .position_first(|p| !p.iter().all(|v| v.is_finite()))
+    {
         None => Ok(()),
-        Some(i) => Err(invalid(name, format!("coordinates must be finite; row {i} is {:?}", points[i]))),
+        Some(i) => Err(invalid(
+            name,
+            format!("coordinates must be finite; row {i} is {:?}", points[i]),
+        )),
     }
 }
 
@@ -48,7 +57,10 @@ pub fn check_radii(radii: [f64; 3], name: &'static str) -> Result<()> {
     if radii.iter().all(|r| r.is_finite() && *r > 0.0) {
         Ok(())
     } else {
-        Err(invalid(name, format!("radii must be finite and > 0, got {radii:?}")))
+        Err(invalid(
+            name,
+            format!("radii must be finite and > 0, got {radii:?}"),
+        ))
     }
 }
 
@@ -57,7 +69,10 @@ pub fn check_positive(value: f64, name: &'static str) -> Result<()> {
     if value.is_finite() && value > 0.0 {
         Ok(())
     } else {
-        Err(invalid(name, format!("must be finite and > 0, got {value}")))
+        Err(invalid(
+            name,
+            format!("must be finite and > 0, got {value}"),
+        ))
     }
 }
 

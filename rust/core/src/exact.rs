@@ -49,7 +49,10 @@ impl Tiles {
         let ntiles = points.len().div_ceil(TILE);
         let padded = ntiles * TILE;
         let axis = |a: usize| -> Vec<f64> {
-            let mut v: Vec<f64> = points.iter().map(|p| (p[a] - mid[a]) / (0.5 * ra[a])).collect();
+            let mut v: Vec<f64> = points
+                .iter()
+                .map(|p| (p[a] - mid[a]) / (0.5 * ra[a]))
+                .collect();
             v.resize(padded, PAD);
             v
         };
@@ -72,7 +75,14 @@ impl Tiles {
             tlo.push(l);
             thi.push(h);
         }
-        Tiles { x, y, z, w, lo: tlo, hi: thi }
+        Tiles {
+            x,
+            y,
+            z,
+            w,
+            lo: tlo,
+            hi: thi,
+        }
     }
 
     fn ntiles(&self) -> usize {
@@ -83,7 +93,9 @@ impl Tiles {
     fn gap_sq(&self, a: usize, b: usize) -> f64 {
         (0..3)
             .map(|k| {
-                let g = (self.lo[b][k] - self.hi[a][k]).max(self.lo[a][k] - self.hi[b][k]).max(0.0);
+                let g = (self.lo[b][k] - self.hi[a][k])
+                    .max(self.lo[a][k] - self.hi[b][k])
+                    .max(0.0);
                 g * g
             })
             .sum()
@@ -96,7 +108,11 @@ impl Tiles {
 
     fn tile(&self, t: usize) -> (&[f64; TILE], &[f64; TILE], &[f64; TILE]) {
         let r = t * TILE..(t + 1) * TILE;
-        (as_tile(&self.x[r.clone()]), as_tile(&self.y[r.clone()]), as_tile(&self.z[r]))
+        (
+            as_tile(&self.x[r.clone()]),
+            as_tile(&self.y[r.clone()]),
+            as_tile(&self.z[r]),
+        )
     }
 
     fn weights(&self, t: usize) -> &[f64; TILE] {
@@ -106,7 +122,8 @@ impl Tiles {
 
 fn as_tile(v: &[f64]) -> &[f64; TILE] {
     // The vectors are padded to whole tiles, so every tile slice has TILE entries.
-    v.try_into().unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
+    v.try_into()
+        .unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
 }
 
 #[inline(always)]
@@ -173,8 +190,8 @@ fn exp_minus<const FMA: bool>(e: f64) -> f64 {
     let t = madd::<FMA>(e, -LOG2E, SHIFT);
     let n = t - SHIFT; // round(-e log2 e), in -1022 ..= 0
     let r = -madd::<FMA>(n, LN2_LO, madd::<FMA>(n, LN2_HI, e)); // -e - n ln2
-    // n + 1023 is in 1 ..= 1023: shifted left by 52 it is the exponent field of 2^n, and
-    // every higher bit of t falls off the end.
+                                                                // n + 1023 is in 1 ..= 1023: shifted left by 52 it is the exponent field of 2^n, and
+                                                                // every higher bit of t falls off the end.
     let scale = f64::from_bits(t.to_bits() << 52);
     exp_taylor::<FMA>(r) * scale
 }
@@ -251,7 +268,13 @@ fn block<T: Copy + Default, const K: usize>(v: &[T; TILE], at: usize) -> [T; K] 
 /// per-lane sums are folded once per group rather than once per tile pair. `buf` holds the
 /// band's sums from tile `base` on. Returns the tile pairs done.
 #[inline(always)]
-fn column_sums<const FMA: bool>(tiles: &Tiles, rows: Range<usize>, jt: usize, base: usize, buf: &mut [f64]) -> u64 {
+fn column_sums<const FMA: bool>(
+    tiles: &Tiles,
+    rows: Range<usize>,
+    jt: usize,
+    base: usize,
+    buf: &mut [f64],
+) -> u64 {
     let rows = rows.start..rows.end.min(jt + 1);
     if !rows.clone().any(|it| tiles.near(it, jt)) {
         return 0;
@@ -286,13 +309,25 @@ fn add_tile(buf: &mut [f64], t: usize, sums: &[f64; TILE]) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-fn column_sums_avx512(tiles: &Tiles, rows: Range<usize>, jt: usize, base: usize, buf: &mut [f64]) -> u64 {
+fn column_sums_avx512(
+    tiles: &Tiles,
+    rows: Range<usize>,
+    jt: usize,
+    base: usize,
+    buf: &mut [f64],
+) -> u64 {
     column_sums::<true>(tiles, rows, jt, base, buf)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn column_sums_avx2(tiles: &Tiles, rows: Range<usize>, jt: usize, base: usize, buf: &mut [f64]) -> u64 {
+fn column_sums_avx2(
+    tiles: &Tiles,
+    rows: Range<usize>,
+    jt: usize,
+    base: usize,
+    buf: &mut [f64],
+) -> u64 {
     column_sums::<true>(tiles, rows, jt, base, buf)
 }
 
@@ -329,7 +364,7 @@ fn exp_minus32<const FMA: bool>(e: f32) -> f32 {
     let t = madd32::<FMA>(e, -LOG2E, SHIFT);
     let n = t - SHIFT; // round(-e log2 e), in -126 ..= 0
     let r = -madd32::<FMA>(n, LN2_LO, madd32::<FMA>(n, LN2_HI, e)); // -e - n ln2
-    // Taylor series to degree 7 on |r| <= ln2 / 2: truncation below 6e-9 relative.
+                                                                    // Taylor series to degree 7 on |r| <= ln2 / 2: truncation below 6e-9 relative.
     let mut p = 1.0 / 5040.0;
     p = madd32::<FMA>(p, r, 1.0 / 720.0);
     p = madd32::<FMA>(p, r, 1.0 / 120.0);
@@ -359,11 +394,18 @@ struct Tiles32 {
 impl Tiles32 {
     fn new(t: &Tiles) -> Tiles32 {
         let n = t.x.len();
-        let centre: Vec<[f64; 3]> =
-            (0..t.ntiles()).map(|k| std::array::from_fn(|a| 0.5 * (t.lo[k][a] + t.hi[k][a]))).collect();
+        let centre: Vec<[f64; 3]> = (0..t.ntiles())
+            .map(|k| std::array::from_fn(|a| 0.5 * (t.lo[k][a] + t.hi[k][a])))
+            .collect();
         let local = |v: &[f64], a: usize| -> Vec<f32> {
             (0..n)
-                .map(|i| if t.w[i] > 0.0 { (v[i] - centre[i / TILE][a]) as f32 } else { PAD32 })
+                .map(|i| {
+                    if t.w[i] > 0.0 {
+                        (v[i] - centre[i / TILE][a]) as f32
+                    } else {
+                        PAD32
+                    }
+                })
                 .collect()
         };
         Tiles32 {
@@ -376,7 +418,9 @@ impl Tiles32 {
     }
 
     fn tile(v: &[f32], t: usize) -> &[f32; TILE] {
-        v[t * TILE..(t + 1) * TILE].try_into().unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
+        v[t * TILE..(t + 1) * TILE]
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
     }
 }
 
@@ -390,11 +434,19 @@ fn pair_sums32<const FMA: bool, const COLS: bool>(
     row: &mut [f64; TILE],
     lanes: &mut [[f32; ROWS32]; TILE],
 ) {
-    let (xi, yi, zi) = (Tiles32::tile(&t32.x, it), Tiles32::tile(&t32.y, it), Tiles32::tile(&t32.z, it));
+    let (xi, yi, zi) = (
+        Tiles32::tile(&t32.x, it),
+        Tiles32::tile(&t32.y, it),
+        Tiles32::tile(&t32.z, it),
+    );
     let wi = Tiles32::tile(&t32.w, it);
     // Tile jt's points relative to tile it's centre (one rounding each).
     let o: [f64; 3] = std::array::from_fn(|a| t32.centre[jt][a] - t32.centre[it][a]);
-    let (xj, yj, zj) = (Tiles32::tile(&t32.x, jt), Tiles32::tile(&t32.y, jt), Tiles32::tile(&t32.z, jt));
+    let (xj, yj, zj) = (
+        Tiles32::tile(&t32.x, jt),
+        Tiles32::tile(&t32.y, jt),
+        Tiles32::tile(&t32.z, jt),
+    );
     let mut xs = [0.0f32; TILE];
     let mut ys = [0.0f32; TILE];
     let mut zs = [0.0f32; TILE];
@@ -467,13 +519,27 @@ fn column_sums32<const FMA: bool>(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-fn column_sums32_avx512(tiles: &Tiles, t32: &Tiles32, rows: Range<usize>, jt: usize, base: usize, buf: &mut [f64]) -> u64 {
+fn column_sums32_avx512(
+    tiles: &Tiles,
+    t32: &Tiles32,
+    rows: Range<usize>,
+    jt: usize,
+    base: usize,
+    buf: &mut [f64],
+) -> u64 {
     column_sums32::<true>(tiles, t32, rows, jt, base, buf)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn column_sums32_avx2(tiles: &Tiles, t32: &Tiles32, rows: Range<usize>, jt: usize, base: usize, buf: &mut [f64]) -> u64 {
+fn column_sums32_avx2(
+    tiles: &Tiles,
+    t32: &Tiles32,
+    rows: Range<usize>,
+    jt: usize,
+    base: usize,
+    buf: &mut [f64],
+) -> u64 {
     column_sums32::<true>(tiles, t32, rows, jt, base, buf)
 }
 
@@ -492,7 +558,10 @@ pub enum Kernel {
 pub fn kernel() -> Kernel {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq") && is_x86_feature_detected!("fma") {
+        if is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512dq")
+            && is_x86_feature_detected!("fma")
+        {
             return Kernel::Avx512;
         }
         if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
@@ -576,14 +645,33 @@ impl Band {
     fn enter(&mut self, group: usize, costs: &[(u64, usize)]) {
         self.group = group;
         self.jt = group;
-        self.last = costs[self.group_rows()].iter().map(|&(_, l)| l).max().unwrap_or(group);
+        self.last = costs[self.group_rows()]
+            .iter()
+            .map(|&(_, l)| l)
+            .max()
+            .unwrap_or(group);
     }
 
     /// Does the steps of this band until it has done `target` tile pairs (or all).
-    fn run_to(&mut self, target: u64, level: Kernel, tiles: &Tiles, t32: Option<&Tiles32>, costs: &[(u64, usize)]) {
+    fn run_to(
+        &mut self,
+        target: u64,
+        level: Kernel,
+        tiles: &Tiles,
+        t32: Option<&Tiles32>,
+        costs: &[(u64, usize)],
+    ) {
         while self.group < self.rows.end && self.done < target {
             let rows = self.group_rows();
-            self.done += run_column(level, tiles, t32, rows.clone(), self.jt, self.rows.start, &mut self.buf);
+            self.done += run_column(
+                level,
+                tiles,
+                t32,
+                rows.clone(),
+                self.jt,
+                self.rows.start,
+                &mut self.buf,
+            );
             if self.jt < self.last {
                 self.jt += 1;
             } else {
@@ -629,11 +717,27 @@ fn bands(costs: &[(u64, usize)]) -> Vec<Band> {
     };
     (0..CHUNKS)
         .map(|k| {
-            let rows = start(k)..if k + 1 == CHUNKS { costs.len() } else { start(k + 1) };
+            let rows = start(k)..if k + 1 == CHUNKS {
+                costs.len()
+            } else {
+                start(k + 1)
+            };
             let total = prefix[rows.end] - prefix[rows.start];
-            let end = costs[rows.clone()].iter().map(|&(_, l)| l + 1).max().unwrap_or(rows.start);
+            let end = costs[rows.clone()]
+                .iter()
+                .map(|&(_, l)| l + 1)
+                .max()
+                .unwrap_or(rows.start);
             let buf = vec![0.0f64; (end - rows.start) * TILE];
-            let mut band = Band { group: rows.start, jt: rows.start, last: rows.start, rows, done: 0, total, buf };
+            let mut band = Band {
+                group: rows.start,
+                jt: rows.start,
+                last: rows.start,
+                rows,
+                done: 0,
+                total,
+                buf,
+            };
             if !band.rows.is_empty() {
                 band.enter(band.rows.start, costs);
             }
@@ -644,7 +748,12 @@ fn bands(costs: &[(u64, usize)]) -> Vec<Band> {
 
 /// Eq. 5 over all pairs of a prepared cloud, with the kernel chosen for this CPU; the
 /// result is in the caller's order.
-pub fn density_exact(cloud: &SortedCloud, ra: [f64; 3], precision: Precision, interrupt: Interrupt) -> Result<Vec<f64>> {
+pub fn density_exact(
+    cloud: &SortedCloud,
+    ra: [f64; 3],
+    precision: Precision,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
     density_exact_with(cloud, ra, kernel(), precision, interrupt)
 }
 
@@ -660,7 +769,11 @@ pub fn density_exact_with(
     if cloud.is_empty() {
         return Ok(Vec::new());
     }
-    let level = if level == Kernel::Baseline || kernel_supported(level) { level } else { Kernel::Baseline };
+    let level = if level == Kernel::Baseline || kernel_supported(level) {
+        level
+    } else {
+        Kernel::Baseline
+    };
     let sorted = sorted_sums(cloud, ra, level, precision, ROUND_PAIRS, interrupt)?;
     Ok(cloud.to_original(&sorted))
 }
@@ -694,15 +807,21 @@ fn sorted_sums(
         });
     }
     let mut sorted = vec![0.0f64; cloud.len()];
-    sorted.par_chunks_mut(TILE).enumerate().for_each(|(t, out)| {
-        for b in &bands {
-            if let Some(from) = t.checked_sub(b.rows.start).and_then(|k| b.buf.get(k * TILE..(k + 1) * TILE)) {
-                for (o, v) in out.iter_mut().zip(from) {
-                    *o += v;
+    sorted
+        .par_chunks_mut(TILE)
+        .enumerate()
+        .for_each(|(t, out)| {
+            for b in &bands {
+                if let Some(from) = t
+                    .checked_sub(b.rows.start)
+                    .and_then(|k| b.buf.get(k * TILE..(k + 1) * TILE))
+                {
+                    for (o, v) in out.iter_mut().zip(from) {
+                        *o += v;
+                    }
                 }
             }
-        }
-    });
+        });
     Ok(sorted)
 }
 
@@ -725,8 +844,16 @@ mod tests {
         let mut x: f64 = 0.0;
         while x > -707.0 {
             let want = x.exp();
-            for got in [exp_neg::<false>(x), exp_neg::<true>(x), exp_minus::<false>(-x), exp_minus::<true>(-x)] {
-                assert!((got - want).abs() <= 4e-16 * want, "exp({x}) = {got}, want {want}");
+            for got in [
+                exp_neg::<false>(x),
+                exp_neg::<true>(x),
+                exp_minus::<false>(-x),
+                exp_minus::<true>(-x),
+            ] {
+                assert!(
+                    (got - want).abs() <= 4e-16 * want,
+                    "exp({x}) = {got}, want {want}"
+                );
             }
             x -= 0.0137;
         }
@@ -736,7 +863,10 @@ mod tests {
         while y > -86.0 {
             let want = (y as f64).exp();
             for got in [exp_minus32::<false>(-y), exp_minus32::<true>(-y)] {
-                assert!((got as f64 - want).abs() <= 4e-7 * want, "exp32({y}) = {got}, want {want}");
+                assert!(
+                    (got as f64 - want).abs() <= 4e-7 * want,
+                    "exp32({y}) = {got}, want {want}"
+                );
             }
             y -= 0.0137;
         }
@@ -751,12 +881,17 @@ mod tests {
         let pts: Vec<Point> = (0..517)
             .map(|i| {
                 let f = i as f64;
-                [(f * 0.731).sin() * 0.1, (f * 1.37).cos() * 0.1, (f * 0.291).sin() * 0.03]
+                [
+                    (f * 0.731).sin() * 0.1,
+                    (f * 1.37).cos() * 0.1,
+                    (f * 0.291).sin() * 0.03,
+                ]
             })
             .collect();
         let ra = [0.02, 0.03, 0.025];
         let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
-        let base = density_exact_with(&cloud, ra, Kernel::Baseline, Precision::Double, &never).unwrap();
+        let base =
+            density_exact_with(&cloud, ra, Kernel::Baseline, Precision::Double, &never).unwrap();
         for level in [Kernel::Baseline, Kernel::Avx2, Kernel::Avx512] {
             let got = density_exact_with(&cloud, ra, level, Precision::Double, &never).unwrap();
             for (g, b) in got.iter().zip(&base) {
@@ -774,7 +909,12 @@ mod tests {
         pts.iter()
             .map(|p| {
                 pts.iter()
-                    .map(|q| (-(0..3).map(|a| ((p[a] - q[a]) / (0.5 * ra[a])).powi(2)).sum::<f64>()).exp())
+                    .map(|q| {
+                        (-(0..3)
+                            .map(|a| ((p[a] - q[a]) / (0.5 * ra[a])).powi(2))
+                            .sum::<f64>())
+                        .exp()
+                    })
                     .sum()
             })
             .collect()
@@ -808,7 +948,14 @@ mod tests {
     fn symmetric_sums_match_brute_force() {
         let ra = [0.02, 0.03, 0.025];
         // one point, less than / exactly / just over one tile, many near tiles, skipped tiles
-        for (n, length) in [(1, 0.0), (50, 0.0), (64, 0.0), (65, 0.0), (700, 0.1), (1500, 2.0)] {
+        for (n, length) in [
+            (1, 0.0),
+            (50, 0.0),
+            (64, 0.0),
+            (65, 0.0),
+            (700, 0.1),
+            (1500, 2.0),
+        ] {
             let pts = cloud(n, length);
             let want = brute(&pts, ra);
             let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
@@ -817,7 +964,8 @@ mod tests {
                 for (g, w) in got.iter().zip(&want) {
                     assert!((g - w).abs() <= 1e-13 * w, "n={n} {level:?}: {g} vs {w}");
                 }
-                let single = density_exact_with(&cloud, ra, level, Precision::Single, &never).unwrap();
+                let single =
+                    density_exact_with(&cloud, ra, level, Precision::Single, &never).unwrap();
                 for (g, w) in single.iter().zip(&want) {
                     assert!((g - w).abs() <= 2e-5 * w, "n={n} {level:?} f32: {g} vs {w}");
                 }
@@ -832,20 +980,31 @@ mod tests {
         let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
         for precision in [Precision::Double, Precision::Single] {
             let bits = |threads: usize, round_pairs: u64| -> Vec<u64> {
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-                let d = pool.install(|| sorted_sums(&cloud, ra, kernel(), precision, round_pairs, &never)).unwrap();
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let d = pool
+                    .install(|| sorted_sums(&cloud, ra, kernel(), precision, round_pairs, &never))
+                    .unwrap();
                 d.iter().map(|v| v.to_bits()).collect()
             };
             let reference = bits(1, ROUND_PAIRS);
             for (threads, round_pairs) in [(2, ROUND_PAIRS), (3, 1), (8, 7), (2, 100)] {
-                assert!(bits(threads, round_pairs) == reference, "{precision:?}, {threads} threads, rounds of {round_pairs}");
+                assert!(
+                    bits(threads, round_pairs) == reference,
+                    "{precision:?}, {threads} threads, rounds of {round_pairs}"
+                );
             }
         }
     }
 
     #[test]
     fn bands_cover_the_rows_in_order() {
-        for costs in [vec![(1, 0)], (0..300).map(|t| (300 - t as u64, 299)).collect::<Vec<_>>()] {
+        for costs in [
+            vec![(1, 0)],
+            (0..300).map(|t| (300 - t as u64, 299)).collect::<Vec<_>>(),
+        ] {
             let b = bands(&costs);
             assert_eq!(b.len(), CHUNKS);
             assert_eq!(b[0].rows.start, 0);
@@ -853,7 +1012,10 @@ mod tests {
             for k in 1..CHUNKS {
                 assert_eq!(b[k].rows.start, b[k - 1].rows.end);
             }
-            assert_eq!(b.iter().map(|b| b.total).sum::<u64>(), costs.iter().map(|c| c.0).sum::<u64>());
+            assert_eq!(
+                b.iter().map(|b| b.total).sum::<u64>(),
+                costs.iter().map(|c| c.0).sum::<u64>()
+            );
         }
     }
 
@@ -875,6 +1037,9 @@ mod tests {
     fn interrupt_stops() {
         let pts: Vec<Point> = (0..10_000).map(|i| [i as f64 * 1e-4, 0.0, 0.0]).collect();
         let cloud = SortedCloud::new(&pts, [50.0; 3]).unwrap();
-        assert_eq!(density_exact(&cloud, [0.02; 3], Precision::Double, &|| true), Err(Error::Interrupted));
+        assert_eq!(
+            density_exact(&cloud, [0.02; 3], Precision::Double, &|| true),
+            Err(Error::Interrupted)
+        );
     }
 }

@@ -97,7 +97,11 @@ impl Grid {
             let c: [u64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as u64);
             spread_bits(c[0]) | (spread_bits(c[1]) << 1) | (spread_bits(c[2]) << 2)
         };
-        let mut keyed: Vec<(u64, u32)> = raw.par_iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
+        let mut keyed: Vec<(u64, u32)> = raw
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| (key(p), i as u32))
+            .collect();
         keyed.par_sort_unstable();
         let unpack = |k: u64| -> [i64; 3] { std::array::from_fn(|a| compact_bits(k >> a) as i64) };
         let mut cells = Vec::new();
@@ -111,13 +115,25 @@ impl Grid {
             cells.push((unpack(k), start, end));
             start = end;
         }
-        let map: CellMap = cells.iter().enumerate().map(|(c, &(k, _, _))| (k, c)).collect();
+        let map: CellMap = cells
+            .iter()
+            .enumerate()
+            .map(|(c, &(k, _, _))| (k, c))
+            .collect();
         let members: Vec<usize> = keyed.into_iter().map(|(_, i)| i as usize).collect();
         let xs = members.iter().map(|&i| raw[i][0]).collect();
         let ys = members.iter().map(|&i| raw[i][1]).collect();
         let zs = members.iter().map(|&i| raw[i][2]).collect();
         let ws = members.iter().map(|&i| weight[i]).collect();
-        Some(Grid { members, xs, ys, zs, ws, cells, map })
+        Some(Grid {
+            members,
+            xs,
+            ys,
+            zs,
+            ws,
+            cells,
+            map,
+        })
     }
 
     fn members_of(&self, cell: usize) -> &[usize] {
@@ -164,8 +180,10 @@ where
             return Err(Error::Interrupted);
         }
         let end = (start + CELL_CHUNK).min(ncells);
-        let values: Vec<Vec<f64>> =
-            (start..end).into_par_iter().map_init(Scratch::default, |s, c| per_cell(c, s)).collect();
+        let values: Vec<Vec<f64>> = (start..end)
+            .into_par_iter()
+            .map_init(Scratch::default, |s, c| per_cell(c, s))
+            .collect();
         for (c, vals) in (start..end).zip(values) {
             for (&q, v) in grid.members_of(c).iter().zip(vals) {
                 out[q] = v;
@@ -194,7 +212,13 @@ fn load_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, s: &mut Scratch) -> 
 /// The contract's formula in the reference's operation order (divisions, square root):
 /// used for cells where the fast kernel met a pair within rounding of the cutoff.
 #[inline(always)]
-fn density_rows_exact<const FMA: bool>(grid: &Grid, ra: [f64; 3], cutoff: f64, s: &Scratch, m: usize) -> Vec<f64> {
+fn density_rows_exact<const FMA: bool>(
+    grid: &Grid,
+    ra: [f64; 3],
+    cutoff: f64,
+    s: &Scratch,
+    m: usize,
+) -> Vec<f64> {
     let [rx, ry, rz] = &s.rows;
     let mut acc = vec![0.0f64; rx.len()];
     for &(start, end) in &s.ranges {
@@ -221,7 +245,13 @@ fn density_rows_exact<const FMA: bool>(grid: &Grid, ra: [f64; 3], cutoff: f64, s
 /// formula to ~1e-15, and every pair outside a 1e-12 band around the cutoff is decided as
 /// the exact formula decides it.
 #[inline(always)]
-fn density_rows_fast<const FMA: bool>(grid: &Grid, inv: [f64; 3], band: [f64; 2], s: &Scratch, m: usize) -> Option<Vec<f64>> {
+fn density_rows_fast<const FMA: bool>(
+    grid: &Grid,
+    inv: [f64; 3],
+    band: [f64; 2],
+    s: &Scratch,
+    m: usize,
+) -> Option<Vec<f64>> {
     let [rx, ry, rz] = &s.rows;
     let mut acc = vec![0.0f64; rx.len()];
     // (an integer OR: a floating-point count would be a sequential reduction and keep the
@@ -251,7 +281,14 @@ fn density_rows_fast<const FMA: bool>(grid: &Grid, inv: [f64; 3], band: [f64; 2]
 }
 
 #[inline(always)]
-fn density_rows<const FMA: bool>(cloud: &SortedCloud, grid: &Grid, cell: usize, ra: [f64; 3], cutoff: f64, s: &mut Scratch) -> Vec<f64> {
+fn density_rows<const FMA: bool>(
+    cloud: &SortedCloud,
+    grid: &Grid,
+    cell: usize,
+    ra: [f64; 3],
+    cutoff: f64,
+    s: &mut Scratch,
+) -> Vec<f64> {
     grid.block(cell, &mut s.ranges);
     let m = load_rows(cloud, grid, cell, s);
     let inv = ra.map(|r| 1.0 / r);
@@ -267,28 +304,52 @@ fn density_rows<const FMA: bool>(cloud: &SortedCloud, grid: &Grid, cell: usize, 
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-fn density_rows_avx512(cloud: &SortedCloud, grid: &Grid, cell: usize, ra: [f64; 3], cutoff: f64, s: &mut Scratch) -> Vec<f64> {
+fn density_rows_avx512(
+    cloud: &SortedCloud,
+    grid: &Grid,
+    cell: usize,
+    ra: [f64; 3],
+    cutoff: f64,
+    s: &mut Scratch,
+) -> Vec<f64> {
     density_rows::<true>(cloud, grid, cell, ra, cutoff, s)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn density_rows_avx2(cloud: &SortedCloud, grid: &Grid, cell: usize, ra: [f64; 3], cutoff: f64, s: &mut Scratch) -> Vec<f64> {
+fn density_rows_avx2(
+    cloud: &SortedCloud,
+    grid: &Grid,
+    cell: usize,
+    ra: [f64; 3],
+    cutoff: f64,
+    s: &mut Scratch,
+) -> Vec<f64> {
     density_rows::<true>(cloud, grid, cell, ra, cutoff, s)
 }
 
 /// Eq. 5 truncated at `cutoff` (ra-normalised), on cells of `cutoff * ra`; the result is
 /// per sorted position of `cloud`. `None` when the grid would be degenerate.
-pub fn grid_density(cloud: &SortedCloud, ra: [f64; 3], cutoff: f64, interrupt: Interrupt) -> Option<Result<Vec<f64>>> {
+pub fn grid_density(
+    cloud: &SortedCloud,
+    ra: [f64; 3],
+    cutoff: f64,
+    interrupt: Interrupt,
+) -> Option<Result<Vec<f64>>> {
     let grid = Grid::new(&cloud.raw, &cloud.weight, ra.map(|r| r * cutoff))?;
     let level = kernel();
-    Some(over_cells(&grid, cloud.len(), interrupt, |c, s| match level {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
-        Kernel::Avx512 => unsafe { density_rows_avx512(cloud, &grid, c, ra, cutoff, s) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
-        Kernel::Avx2 => unsafe { density_rows_avx2(cloud, &grid, c, ra, cutoff, s) },
-        _ => density_rows::<false>(cloud, &grid, c, ra, cutoff, s),
-    }))
+    Some(over_cells(
+        &grid,
+        cloud.len(),
+        interrupt,
+        |c, s| match level {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
+            Kernel::Avx512 => unsafe { density_rows_avx512(cloud, &grid, c, ra, cutoff, s) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
+            Kernel::Avx2 => unsafe { density_rows_avx2(cloud, &grid, c, ra, cutoff, s) },
+            _ => density_rows::<false>(cloud, &grid, c, ra, cutoff, s),
+        },
+    ))
 }

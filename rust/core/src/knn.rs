@@ -56,7 +56,11 @@ mod tests {
         (0..n)
             .map(|i| {
                 let f = i as f64;
-                [(f * 0.731).sin() * 0.2, (f * 1.37).cos() * 0.1, (f * 0.291).sin() * 0.05]
+                [
+                    (f * 0.731).sin() * 0.2,
+                    (f * 1.37).cos() * 0.1,
+                    (f * 0.291).sin() * 0.05,
+                ]
             })
             .collect()
     }
@@ -76,7 +80,10 @@ mod tests {
     #[test]
     fn clamps_k_and_handles_tiny_inputs() {
         assert!(knn_mean_distance(&[], 16, &never).unwrap().is_empty());
-        assert_eq!(knn_mean_distance(&[[1.0, 2.0, 3.0]], 16, &never).unwrap(), vec![0.0]);
+        assert_eq!(
+            knn_mean_distance(&[[1.0, 2.0, 3.0]], 16, &never).unwrap(),
+            vec![0.0]
+        );
         let two = [[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]];
         assert_eq!(knn_mean_distance(&two, 16, &never).unwrap(), vec![5.0, 5.0]);
     }
@@ -90,7 +97,10 @@ mod tests {
             let got = knn_mean_distance(&pts, k, &never).unwrap();
             let want = brute(&pts, k);
             for (g, w) in got.iter().zip(&want) {
-                assert!((g - w).abs() <= 1e-12 * w.abs().max(1e-300), "k={k}: {g} vs {w}");
+                assert!(
+                    (g - w).abs() <= 1e-12 * w.abs().max(1e-300),
+                    "k={k}: {g} vs {w}"
+                );
             }
         }
     }
@@ -98,7 +108,10 @@ mod tests {
     #[test]
     fn duplicates_give_zero() {
         let pts = vec![[0.5, 0.5, 0.5]; 100];
-        assert!(knn_mean_distance(&pts, 16, &never).unwrap().iter().all(|&d| d == 0.0));
+        assert!(knn_mean_distance(&pts, 16, &never)
+            .unwrap()
+            .iter()
+            .all(|&d| d == 0.0));
     }
 
     #[test]

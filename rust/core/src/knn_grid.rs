@@ -86,14 +86,24 @@ const CHILD_BLOCK: [[(u8, u8); 27]; 8] = {
     while o < 8 {
         let mut i = 0;
         while i < 27 {
-            let d = [(i / 9) as i64 - 1, (i / 3 % 3) as i64 - 1, (i % 3) as i64 - 1];
+            let d = [
+                (i / 9) as i64 - 1,
+                (i / 3 % 3) as i64 - 1,
+                (i % 3) as i64 - 1,
+            ];
             let mut at = 0;
             let mut oc = 0;
             let mut a = 0;
             while a < 3 {
                 let t = ((o >> a) & 1) as i64 + d[a];
                 // The parent one step down for t = -1, the same for 0 and 1, one up for 2.
-                let up = if t < 0 { 0 } else if t < 2 { 1 } else { 2 };
+                let up = if t < 0 {
+                    0
+                } else if t < 2 {
+                    1
+                } else {
+                    2
+                };
                 at = at * 3 + up;
                 oc |= (((t + 2) & 1) as u8) << a;
                 a += 1;
@@ -133,14 +143,21 @@ impl Frame<'_> {
         if !(m.extent > 0.0 && m.scale.is_finite() && m.scale > 0.0) {
             return None;
         }
-        Some(Frame { keys, lo: m.lo, scale: m.scale, slack: slack(m) })
+        Some(Frame {
+            keys,
+            lo: m.lo,
+            scale: m.scale,
+            slack: slack(m),
+        })
     }
 }
 
 /// An absolute slack (caller units) far above the rounding of cell boxes and of the tree
 /// coordinates against the caller's: a few ulps of the largest coordinate and of the extent.
 fn slack(m: &MortonFrame) -> f64 {
-    let largest = (0..3).map(|a| m.lo[a].abs().max(m.hi[a].abs())).fold(0.0_f64, f64::max);
+    let largest = (0..3)
+        .map(|a| m.lo[a].abs().max(m.hi[a].abs()))
+        .fold(0.0_f64, f64::max);
     64.0 * f64::EPSILON * (largest + m.extent)
 }
 
@@ -178,15 +195,27 @@ impl Level {
         let shift = LEVELS - level;
         cells.par_iter_mut().for_each(|cell| {
             let index = Level::index(cell.prefix);
-            cell.lo = std::array::from_fn(|a| frame.lo[a] + (index[a] << shift) as f64 / frame.scale);
+            cell.lo =
+                std::array::from_fn(|a| frame.lo[a] + (index[a] << shift) as f64 / frame.scale);
         });
         let size = (1u64 << shift) as f64 / frame.scale;
-        Level { level, size, cells, map: OnceLock::new() }
+        Level {
+            level,
+            size,
+            cells,
+            map: OnceLock::new(),
+        }
     }
 
     /// Prefix -> index in `cells`.
     fn map(&self) -> &CellMap {
-        self.map.get_or_init(|| self.cells.iter().enumerate().map(|(c, cell)| (cell.prefix, c as u32)).collect())
+        self.map.get_or_init(|| {
+            self.cells
+                .iter()
+                .enumerate()
+                .map(|(c, cell)| (cell.prefix, c as u32))
+                .collect()
+        })
     }
 
     /// The cells of `level`, from the keys: runs of equal prefixes.
@@ -252,10 +281,16 @@ impl Level {
         let top = 1i64 << self.level;
         let mut out = [NONE; 27];
         for (i, o) in out.iter_mut().enumerate() {
-            let d = [(i / 9) as i64 - 1, (i / 3 % 3) as i64 - 1, (i % 3) as i64 - 1];
+            let d = [
+                (i / 9) as i64 - 1,
+                (i / 3 % 3) as i64 - 1,
+                (i % 3) as i64 - 1,
+            ];
             let n: [i64; 3] = std::array::from_fn(|a| index[a] as i64 + d[a]);
             if n.iter().all(|&v| v >= 0 && v < top) {
-                let key = spread_bits(n[0] as u64) | (spread_bits(n[1] as u64) << 1) | (spread_bits(n[2] as u64) << 2);
+                let key = spread_bits(n[0] as u64)
+                    | (spread_bits(n[1] as u64) << 1)
+                    | (spread_bits(n[2] as u64) << 2);
                 if let Some(&found) = self.map().get(&key) {
                     *o = found;
                 }
@@ -325,7 +360,11 @@ const PART: usize = 1 << 16;
 /// (positions `part * PART ..`), as ranges of positions, in order; the last may reach past
 /// the part. Every run starts in exactly one part, so the parts' runs together are the
 /// sequential list, whatever the thread count.
-fn runs_in_part(keys: &[u64], shift: u32, part: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+fn runs_in_part(
+    keys: &[u64],
+    shift: u32,
+    part: usize,
+) -> impl Iterator<Item = (usize, usize)> + '_ {
     let end_of_part = ((part + 1) * PART).min(keys.len());
     let mut start = part * PART;
     // A run continued from the part before belongs to that part.
@@ -390,7 +429,9 @@ fn choose_level(keys: &[u64], k: usize) -> u32 {
     let target = (PER_CELL_PER_K * k as f64).max(2.0);
     // Each level's median counted once (a pass over the keys each).
     let mut known = [None; LEVELS as usize + 1];
-    let mut occupancy = |level: u32| *known[level as usize].get_or_insert_with(|| median_occupancy(keys, level)) as f64;
+    let mut occupancy = |level: u32| {
+        *known[level as usize].get_or_insert_with(|| median_occupancy(keys, level)) as f64
+    };
     // Finest level whose median occupancy still reaches the target (level 0 holds all).
     let (mut coarse, mut fine) = (0u32, LEVELS + 1);
     while fine - coarse > 1 {
@@ -486,10 +527,17 @@ fn tree_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
         .nearest_n::<SquaredEuclidean>(query, want)
         .into_iter()
         .filter(|nn| nn.item as usize != p)
-        .map(|nn| (euclidean_sq(q, &cloud.raw[nn.item as usize]), nn.item as usize))
+        .map(|nn| {
+            (
+                euclidean_sq(q, &cloud.raw[nn.item as usize]),
+                nn.item as usize,
+            )
+        })
         .collect();
     nn.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let Some((kth2, _)) = enough_within(&nn, &cloud.weight, remaining) else { return 0.0 };
+    let Some((kth2, _)) = enough_within(&nn, &cloud.weight, remaining) else {
+        return 0.0;
+    };
     // Every point as near as the farthest needed one (the tree's k + 1 may have left out
     // some at exactly that distance); the radius widened far above the rounding of tree
     // coordinates against the caller's and of the tree's distance formula, then cut by
@@ -524,7 +572,9 @@ fn brute_knn(cloud: &SortedCloud, p: usize, k: usize) -> f64 {
             best.truncate(m);
         }
     }
-    let Some((kth2, _)) = enough_within(&best, &cloud.weight, need) else { return 0.0 };
+    let Some((kth2, _)) = enough_within(&best, &cloud.weight, need) else {
+        return 0.0;
+    };
     // Every point as near as the farthest needed one (ties the list above left out).
     let mut cands: Vec<Cand> = (0..cloud.len())
         .filter(|&j| j != p)
@@ -566,7 +616,16 @@ struct Search {
 /// than fixed blocks.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+fn best_first(
+    cloud: &SortedCloud,
+    frame: &Frame,
+    levels: &[Level],
+    unit: bool,
+    p: usize,
+    k: usize,
+    upper2: f64,
+    s: &mut Search,
+) -> Option<f64> {
     let need = wanted(cloud.weight[p], k);
     if need <= 0.0 {
         return Some(0.0);
@@ -574,15 +633,27 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, 
     let m = need as usize;
     let li_top = levels.len() - 1;
     let lv = &levels[li_top];
-    let top = *lv.map().get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
+    let top = *lv
+        .map()
+        .get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
     if s.top_cell != Some(top) {
         s.cells.clear();
-        s.cells.extend(lv.block27(top).iter().copied().filter(|&o| o != NONE));
+        s.cells
+            .extend(lv.block27(top).iter().copied().filter(|&o| o != NONE));
         s.top_cell = Some(top);
     }
     let raw = cloud.raw[p];
-    let everything = s.cells.iter().map(|&o| lv.cells[o as usize].end - lv.cells[o as usize].start).sum::<usize>() == cloud.len();
-    let cert = if everything { f64::INFINITY } else { lv.certified_radius(frame, &lv.cell_box(top), &raw) };
+    let everything = s
+        .cells
+        .iter()
+        .map(|&o| lv.cells[o as usize].end - lv.cells[o as usize].start)
+        .sum::<usize>()
+        == cloud.len();
+    let cert = if everything {
+        f64::INFINITY
+    } else {
+        lv.certified_radius(frame, &lv.cell_box(top), &raw)
+    };
     // Squared distance within which enough copies are known (at first: as far as the
     // block reaches), and the squared reach of a box that may hold a nearer point: widened
     // by a slack far above the rounding of the cell boxes' corners.
@@ -615,7 +686,8 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, 
             // All the cell's distances first (vectorised), then the few under the bound.
             let (a, b) = (cell.start, cell.end);
             s.leaf.clear();
-            s.leaf.extend(cloud.raw[a..b].iter().map(|c| euclidean_sq(&raw, c)));
+            s.leaf
+                .extend(cloud.raw[a..b].iter().map(|c| euclidean_sq(&raw, c)));
             for (j, d2) in (a..b).zip(0..) {
                 let d2 = s.leaf[d2];
                 if j == p || d2 > kth2 {
@@ -649,7 +721,8 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, 
         } else {
             let child_level = &levels[li as usize - 1];
             for ch in cell.first..cell.last {
-                let (near, _) = box_distances_sq(&raw, &child_level.cells[ch as usize].lo, child_level.size);
+                let (near, _) =
+                    box_distances_sq(&raw, &child_level.cells[ch as usize].lo, child_level.size);
                 if near <= reach2 {
                     push_cell(s, near, li - 1, ch);
                 }
@@ -657,7 +730,8 @@ fn best_first(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, 
         }
     }
     s.cands.clear();
-    s.cands.extend(s.best.iter().map(|&(d2, j)| (j, d2, cloud.weight[j])));
+    s.cands
+        .extend(s.best.iter().map(|&(d2, j)| (j, d2, cloud.weight[j])));
     canonical_mean(&mut s.cands, need, k).map(|m| m.0)
 }
 
@@ -672,27 +746,57 @@ fn push_cell(s: &mut Search, near: f64, li: u32, c: u32) {
     }
     // Non-negative floats order as their bits; the place in `open` fits the low 32 bits
     // (a search opens far fewer than 2^32 cells).
-    s.heap.push(Reverse(((low.to_bits() as u64) << 32) | s.open.len() as u64));
+    s.heap.push(Reverse(
+        ((low.to_bits() as u64) << 32) | s.open.len() as u64,
+    ));
     s.open.push((li, c));
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-fn best_first_avx512(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+fn best_first_avx512(
+    cloud: &SortedCloud,
+    frame: &Frame,
+    levels: &[Level],
+    unit: bool,
+    p: usize,
+    k: usize,
+    upper2: f64,
+    s: &mut Search,
+) -> Option<f64> {
     best_first(cloud, frame, levels, unit, p, k, upper2, s)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-fn best_first_avx2(cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+fn best_first_avx2(
+    cloud: &SortedCloud,
+    frame: &Frame,
+    levels: &[Level],
+    unit: bool,
+    p: usize,
+    k: usize,
+    upper2: f64,
+    s: &mut Search,
+) -> Option<f64> {
     best_first(cloud, frame, levels, unit, p, k, upper2, s)
 }
 
 /// [`best_first`] on the widest instruction set the CPU has.
 #[allow(clippy::too_many_arguments)]
-fn best_first_on(isa: Kernel, cloud: &SortedCloud, frame: &Frame, levels: &[Level], unit: bool, p: usize, k: usize, upper2: f64, s: &mut Search) -> Option<f64> {
+fn best_first_on(
+    isa: Kernel,
+    cloud: &SortedCloud,
+    frame: &Frame,
+    levels: &[Level],
+    unit: bool,
+    p: usize,
+    k: usize,
+    upper2: f64,
+    s: &mut Search,
+) -> Option<f64> {
     match isa {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
@@ -757,11 +861,16 @@ struct Soa {
 impl Soa {
     fn new(cloud: &SortedCloud) -> Soa {
         // One pass over the points for the three axes.
-        let (x, (y, z)): (Vec<f64>, (Vec<f64>, Vec<f64>)) = cloud.raw.par_iter().map(|q| (q[0], (q[1], q[2]))).unzip();
+        let (x, (y, z)): (Vec<f64>, (Vec<f64>, Vec<f64>)) =
+            cloud.raw.par_iter().map(|q| (q[0], (q[1], q[2]))).unzip();
         let unit = cloud.weight.par_iter().all(|&w| w == 1.0);
         // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
         // when every point is a single copy.
-        let w: Vec<u32> = if unit { Vec::new() } else { cloud.weight.par_iter().map(|&w| w as u32).collect() };
+        let w: Vec<u32> = if unit {
+            Vec::new()
+        } else {
+            cloud.weight.par_iter().map(|&w| w as u32).collect()
+        };
         Soa { x, y, z, w, unit }
     }
 }
@@ -798,7 +907,15 @@ fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
 /// the squared distance to its farthest needed neighbour (the candidates' own, if `bound`
 /// and they hold enough copies) or [`UNBOUNDED`].
 #[inline(always)]
-fn answer(cloud: &SortedCloud, s: &mut Scratch, p: usize, at: usize, cert2: f64, k: usize, bound: bool) -> f64 {
+fn answer(
+    cloud: &SortedCloud,
+    s: &mut Scratch,
+    p: usize,
+    at: usize,
+    cert2: f64,
+    k: usize,
+    bound: bool,
+) -> f64 {
     let need = wanted(cloud.weight[p], k);
     if need <= 0.0 {
         return 0.0;
@@ -866,7 +983,10 @@ fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64
     let (mut limit, mut copies) = enough?;
     if !limit.is_finite() {
         // No bound (the whole cloud is in the block): the farthest candidate is one.
-        limit = s.d2.iter().filter(|d| d.is_finite()).fold(0.0, |a: f64, &d| a.max(d));
+        limit =
+            s.d2.iter()
+                .filter(|d| d.is_finite())
+                .fold(0.0, |a: f64, &d| a.max(d));
     }
     // Far more than needed (a poor guess): halve the threshold's excess a few times, so
     // that ranking stays cheap. Any threshold keeping enough gives the same answer.
@@ -909,7 +1029,8 @@ fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64
     // Copies, or ties at the farthest needed distance: the general rule over the kept.
     s.cands.clear();
     let copies_of = |j: usize| s.bw.get(j).map_or(1.0, |&w| w as f64);
-    s.cands.extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], copies_of(s.sel[i] as usize))));
+    s.cands
+        .extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], copies_of(s.sel[i] as usize))));
     canonical_mean(&mut s.cands, need as f64, k)
 }
 
@@ -939,7 +1060,9 @@ fn nearest_single_copies(s: &mut Scratch, n: usize, m: usize, k: usize) -> Optio
             rank_lanes::<16>(d16, &sd32[..n], r16);
         }
     }
-    let below = rank[..n].iter().fold(0, |c, &r| c + ((r as usize) < m) as usize);
+    let below = rank[..n]
+        .iter()
+        .fold(0, |c, &r| c + ((r as usize) < m) as usize);
     if below != m {
         return None;
     }
@@ -948,7 +1071,13 @@ fn nearest_single_copies(s: &mut Scratch, n: usize, m: usize, k: usize) -> Optio
     // adding 0.0 leaves a sum of non-negative terms unchanged.
     s.roots.resize(n, 0.0);
     s.kept.resize(n, 0.0);
-    for (((root, kept), &d), &r) in s.roots.iter_mut().zip(s.kept.iter_mut()).zip(&s.sd[..n]).zip(&rank[..n]) {
+    for (((root, kept), &d), &r) in s
+        .roots
+        .iter_mut()
+        .zip(s.kept.iter_mut())
+        .zip(&s.sd[..n])
+        .zip(&rank[..n])
+    {
         // All ones or all zeros; applied to the bits, not chosen by a branch.
         let mask = 0u64.wrapping_sub(((r as usize) < m) as u64);
         *root = f64::from_bits(d.sqrt().to_bits() & mask);
@@ -995,7 +1124,11 @@ fn threshold(s: &mut Scratch, limit: f64) -> u64 {
     s.copies = if s.unit {
         s.masks.iter().map(|m| m.count_ones() as u64).sum()
     } else {
-        s.d2[..total].iter().zip(&s.bw).map(|(&d, &w)| if d <= limit { w as u64 } else { 0 }).sum()
+        s.d2[..total]
+            .iter()
+            .zip(&s.bw)
+            .map(|(&d, &w)| if d <= limit { w as u64 } else { 0 })
+            .sum()
     };
     s.copies
 }
@@ -1042,10 +1175,19 @@ struct Grids<'a> {
 fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scratch) -> bool {
     let lv = &g.levels[li];
     // The block, through the ancestors' (looked up once for all their descendants).
-    let block = if li + 1 < g.levels.len() { cascade(g.levels, &mut s.chain, li, c) } else { lv.block27(c) };
+    let block = if li + 1 < g.levels.len() {
+        cascade(g.levels, &mut s.chain, li, c)
+    } else {
+        lv.block27(c)
+    };
     // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
     s.ranges.clear();
-    s.ranges.extend(block.iter().filter(|&&o| o != NONE).map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)));
+    s.ranges.extend(
+        block
+            .iter()
+            .filter(|&&o| o != NONE)
+            .map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)),
+    );
     s.ranges.sort_unstable();
     let mut merged = 0;
     for i in 0..s.ranges.len() {
@@ -1115,7 +1257,11 @@ fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
             if li > 0 && *o >= 0.0 {
                 continue;
             }
-            let cert = if everything { f64::INFINITY } else { lv.certified_radius(g.frame, &cell_box, &cloud.raw[p]) };
+            let cert = if everything {
+                f64::INFINITY
+            } else {
+                lv.certified_radius(g.frame, &cell_box, &cloud.raw[p])
+            };
             let v = answer(cloud, s, p, own + (p - cell.start), cert * cert, k, true);
             // A mean, or the tighter of two bounds (both negative).
             *o = if li == 0 || v >= 0.0 { v } else { o.max(v) };
@@ -1157,14 +1303,25 @@ pub(crate) fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> R
         on_grid(cloud, &frame, k, interrupt, &mut out)?;
     }
     // The rest (normally none: dense knots, a single distinct point) from the tree.
-    let rest: Vec<usize> = (0..n).filter(|&p| !(out[p] >= 0.0 && out[p].is_finite())).collect();
+    let rest: Vec<usize> = (0..n)
+        .filter(|&p| !(out[p] >= 0.0 && out[p].is_finite()))
+        .collect();
     for chunk in rest.chunks(CHUNK) {
         if interrupt() {
             return Err(Error::Interrupted);
         }
         // Streaming the cloud once per point beats building the tree for a few points.
         let brute = rest.len() <= BRUTE_MAX;
-        let values: Vec<f64> = chunk.par_iter().map(|&p| if brute { brute_knn(cloud, p, k) } else { tree_knn(cloud, p, k) }).collect();
+        let values: Vec<f64> = chunk
+            .par_iter()
+            .map(|&p| {
+                if brute {
+                    brute_knn(cloud, p, k)
+                } else {
+                    tree_knn(cloud, p, k)
+                }
+            })
+            .collect();
         for (&p, v) in chunk.iter().zip(values) {
             out[p] = v;
         }
@@ -1172,10 +1329,11 @@ pub(crate) fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> R
     Ok(out)
 }
 
-
 /// Adds the level above the top one (linking parents); false at the root.
 fn push_coarser(frame: &Frame, levels: &mut Vec<Level>) -> bool {
-    let Some(top) = levels.last_mut().filter(|lv| lv.level > 0) else { return false };
+    let Some(top) = levels.last_mut().filter(|lv| lv.level > 0) else {
+        return false;
+    };
     let up = top.coarser(frame);
     for (i, cell) in up.cells.iter().enumerate() {
         for child in &mut top.cells[cell.first as usize..cell.last as usize] {
@@ -1188,7 +1346,13 @@ fn push_coarser(frame: &Frame, levels: &mut Vec<Level>) -> bool {
 
 /// The grid: every point from its cell's block at the chosen level, then a best-first
 /// descent for the points that reach beyond it; leaves [`TREE`] where the tree must answer.
-fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, out: &mut [f64]) -> Result<()> {
+fn on_grid(
+    cloud: &SortedCloud,
+    frame: &Frame,
+    k: usize,
+    interrupt: Interrupt,
+    out: &mut [f64],
+) -> Result<()> {
     let isa = kernel();
     let mut levels = vec![Level::new(frame, choose_level(frame.keys, k))];
     // A few levels up, for the blocks: a lookup per ancestor rather than per cell.
@@ -1216,22 +1380,44 @@ fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, o
             tasks.push((b, e, head));
             rest = tail;
         }
-        let g = Grids { cloud, frame, soa: &soa, levels: &levels };
+        let g = Grids {
+            cloud,
+            frame,
+            soa: &soa,
+            levels: &levels,
+        };
         let g = &g;
-        tasks.into_par_iter().for_each_init(Scratch::default, |s, (b, e, slice)| {
-            let base = fine.cells[b].start;
-            for c in b..e {
-                let cell = fine.cells[c];
-                cell_knn_on(isa, g, c, k, s, &mut slice[cell.start - base..cell.end - base]);
-            }
-        });
+        tasks
+            .into_par_iter()
+            .for_each_init(Scratch::default, |s, (b, e, slice)| {
+                let base = fine.cells[b].start;
+                for c in b..e {
+                    let cell = fine.cells[c];
+                    cell_knn_on(
+                        isa,
+                        g,
+                        c,
+                        k,
+                        s,
+                        &mut slice[cell.start - base..cell.end - base],
+                    );
+                }
+            });
         c0 = c1;
     }
     // The points not answered yet (negative values: minus a bound): a best-first descent
     // from a few levels up; from the root, whose block is everything, for the isolated
     // points (no bound) and the rare point whose neighbours lie farther still.
-    let mut pending: Vec<Pending> =
-        out.iter().enumerate().filter(|(_, &v)| v < 0.0).map(|(p, &v)| Pending { p, upper2: -v, value: f64::NAN }).collect();
+    let mut pending: Vec<Pending> = out
+        .iter()
+        .enumerate()
+        .filter(|(_, &v)| v < 0.0)
+        .map(|(p, &v)| Pending {
+            p,
+            upper2: -v,
+            value: f64::NAN,
+        })
+        .collect();
     for top in [SEARCH_LEVELS, LEVELS as usize] {
         if pending.is_empty() {
             break;
@@ -1249,7 +1435,8 @@ fn on_grid(cloud: &SortedCloud, frame: &Frame, k: usize, interrupt: Interrupt, o
                 if top == SEARCH_LEVELS && q.upper2 == f64::INFINITY {
                     return;
                 }
-                q.value = best_first_on(isa, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s).unwrap_or(f64::NAN);
+                q.value = best_first_on(isa, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s)
+                    .unwrap_or(f64::NAN);
             });
         }
         for q in &pending {
@@ -1282,8 +1469,12 @@ mod tests {
                 if k == 0 {
                     return 0.0;
                 }
-                let mut d: Vec<f64> =
-                    points.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, q)| euclidean_sq(p, q).sqrt()).collect();
+                let mut d: Vec<f64> = points
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, q)| euclidean_sq(p, q).sqrt())
+                    .collect();
                 d.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
                 d[..k].sort_by(|a, b| a.total_cmp(b));
                 d[..k].iter().sum::<f64>() / k as f64
@@ -1294,7 +1485,10 @@ mod tests {
     fn assert_close(got: &[f64], want: &[f64], what: &str) {
         assert_eq!(got.len(), want.len());
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!((g - w).abs() <= 1e-12 * w.abs().max(1e-300), "{what}: point {i}: {g} vs {w}");
+            assert!(
+                (g - w).abs() <= 1e-12 * w.abs().max(1e-300),
+                "{what}: point {i}: {g} vs {w}"
+            );
         }
     }
 
@@ -1319,10 +1513,18 @@ mod tests {
             let (cx, cy) = ((leaf * 0.37).sin() * 0.3, (leaf * 0.71).cos() * 0.3);
             let r = 0.05 * rng.uniform().sqrt() * (1.0 + (leaf * 0.13).sin().abs());
             let a = std::f64::consts::TAU * rng.uniform();
-            pts.push([cx + r * a.cos(), cy + r * a.sin(), 0.3 * cx + 0.2 * cy + 0.002 * rng.uniform()]);
+            pts.push([
+                cx + r * a.cos(),
+                cy + r * a.sin(),
+                0.3 * cx + 0.2 * cy + 0.002 * rng.uniform(),
+            ]);
         }
         while pts.len() < n * 99 / 100 {
-            pts.push([rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5]);
+            pts.push([
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+            ]);
         }
         while pts.len() < n {
             let copy = pts[(rng.uniform() * pts.len() as f64) as usize];
@@ -1335,19 +1537,33 @@ mod tests {
     fn matches_the_definition_on_a_scan() {
         let pts = scan_like(3000, 7);
         for k in [1, 2, 5, 16, 40] {
-            assert_close(&knn_mean_distance(&pts, k, &never).unwrap(), &brute(&pts, k), &format!("k={k}"));
+            assert_close(
+                &knn_mean_distance(&pts, k, &never).unwrap(),
+                &brute(&pts, k),
+                &format!("k={k}"),
+            );
         }
     }
 
     #[test]
     fn matches_the_definition_on_degenerate_layouts() {
         // A lattice (ties everywhere), a line and a plane at 1 mm, far from the origin.
-        let lattice: Vec<Point> = (0..1000).map(|i| [(i % 10) as f64, (i / 10 % 10) as f64, (i / 100) as f64]).collect();
-        let line: Vec<Point> = (0..1500).map(|i| [1e6 + i as f64 * 1e-3, -2e6, 3e6]).collect();
-        let plane: Vec<Point> = (0..1600).map(|i| [(i % 40) as f64 * 1e-3, (i / 40) as f64 * 1e-3, 0.5]).collect();
+        let lattice: Vec<Point> = (0..1000)
+            .map(|i| [(i % 10) as f64, (i / 10 % 10) as f64, (i / 100) as f64])
+            .collect();
+        let line: Vec<Point> = (0..1500)
+            .map(|i| [1e6 + i as f64 * 1e-3, -2e6, 3e6])
+            .collect();
+        let plane: Vec<Point> = (0..1600)
+            .map(|i| [(i % 40) as f64 * 1e-3, (i / 40) as f64 * 1e-3, 0.5])
+            .collect();
         for (name, pts) in [("lattice", &lattice), ("line", &line), ("plane", &plane)] {
             for k in [1, 6, 16, 30] {
-                assert_close(&knn_mean_distance(pts, k, &never).unwrap(), &brute(pts, k), &format!("{name} k={k}"));
+                assert_close(
+                    &knn_mean_distance(pts, k, &never).unwrap(),
+                    &brute(pts, k),
+                    &format!("{name} k={k}"),
+                );
             }
         }
     }
@@ -1358,17 +1574,43 @@ mod tests {
         // beside clusters and points 1e3 away; the knot sits at the middle of the bounding
         // box, where tree coordinates keep all its digits.
         let mut rng = Rng(11);
-        let knot = |rng: &mut Rng| [rng.uniform() * 1e-9, rng.uniform() * 1e-9, rng.uniform() * 1e-9];
+        let knot = |rng: &mut Rng| {
+            [
+                rng.uniform() * 1e-9,
+                rng.uniform() * 1e-9,
+                rng.uniform() * 1e-9,
+            ]
+        };
         let mut pts: Vec<Point> = (0..MAX_CANDIDATES + 100).map(|_| knot(&mut rng)).collect();
-        pts.extend((0..300).map(|_| [5.0 + rng.uniform(), rng.uniform() - 0.5, rng.uniform() - 0.5]));
-        pts.extend((0..300).map(|_| [-6.0 + rng.uniform(), rng.uniform() - 0.5, rng.uniform() - 0.5]));
+        pts.extend((0..300).map(|_| {
+            [
+                5.0 + rng.uniform(),
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+            ]
+        }));
+        pts.extend((0..300).map(|_| {
+            [
+                -6.0 + rng.uniform(),
+                rng.uniform() - 0.5,
+                rng.uniform() - 0.5,
+            ]
+        }));
         pts.extend([[1e3, 1.0, 1.0], [-1e3, -1.0, -1.0]]);
-        assert_close(&knn_mean_distance(&pts, 16, &never).unwrap(), &brute(&pts, 16), "k=16");
+        assert_close(
+            &knn_mean_distance(&pts, 16, &never).unwrap(),
+            &brute(&pts, 16),
+            "k=16",
+        );
         // A knot small enough for one block, with far points.
         let mut few: Vec<Point> = (0..40).map(|_| knot(&mut rng)).collect();
         few.extend([[1e3, 1.0, 1.0], [-1e3, -1.0, -1.0]]);
         for k in [1, 8, 41] {
-            assert_close(&knn_mean_distance(&few, k, &never).unwrap(), &brute(&few, k), &format!("few k={k}"));
+            assert_close(
+                &knn_mean_distance(&few, k, &never).unwrap(),
+                &brute(&few, k),
+                &format!("few k={k}"),
+            );
         }
     }
 
@@ -1395,7 +1637,12 @@ mod tests {
         for k in [5, 16, 40] {
             let grid = grid_knn(&cloud, k, &never).unwrap();
             let scan: Vec<f64> = (0..cloud.len()).map(|p| brute_knn(&cloud, p, k)).collect();
-            assert!(grid.iter().zip(&scan).all(|(a, b)| a.to_bits() == b.to_bits()), "k={k}");
+            assert!(
+                grid.iter()
+                    .zip(&scan)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "k={k}"
+            );
         }
     }
 
@@ -1410,30 +1657,50 @@ mod tests {
         assert_close(&cloud.to_original(&scan), &want, "scan");
         // The grid's own answers agree bit for bit with both.
         let grid = grid_knn(&cloud, 16, &never).unwrap();
-        assert!(grid.iter().zip(&scan).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert!(grid
+            .iter()
+            .zip(&scan)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     #[test]
     fn same_bits_whatever_the_thread_count() {
         let pts = scan_like(10_000, 3);
         let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
             pool.install(|| knn_mean_distance(&pts, 16, &never).unwrap())
         };
         let one = run(1);
         for threads in [2, 3, 8] {
             let other = run(threads);
-            assert!(one.iter().zip(&other).all(|(a, b)| a.to_bits() == b.to_bits()), "{threads} threads");
+            assert!(
+                one.iter()
+                    .zip(&other)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{threads} threads"
+            );
         }
     }
 
     #[test]
     fn canonical_mean_ignores_the_order_met() {
         // Sorted positions 0..5; positions 2, 3 and 4 tie at the farthest needed distance.
-        let cands: Vec<Cand> = vec![(4, 2.0, 5.0), (0, 1.0, 1.0), (3, 2.0, 1.0), (2, 2.0, 2.0), (1, 3.0, 1.0)];
+        let cands: Vec<Cand> = vec![
+            (4, 2.0, 5.0),
+            (0, 1.0, 1.0),
+            (3, 2.0, 1.0),
+            (2, 2.0, 2.0),
+            (1, 3.0, 1.0),
+        ];
         let mut a = cands.clone();
         let mut b: Vec<Cand> = cands.iter().rev().copied().collect();
-        let (ma, mb) = (canonical_mean(&mut a, 4.0, 4), canonical_mean(&mut b, 4.0, 4));
+        let (ma, mb) = (
+            canonical_mean(&mut a, 4.0, 4),
+            canonical_mean(&mut b, 4.0, 4),
+        );
         assert_eq!(ma, mb);
         // 1 copy at 1, then 3 at 2 by ascending position: 2 from position 2, 1 from 3;
         // summed in position order.
@@ -1458,7 +1725,11 @@ mod tests {
             let mut sizes: Vec<usize> = Vec::new();
             let mut start = 0;
             while start < keys.len() {
-                let end = start + keys[start..].iter().take_while(|&&k| k >> shift == keys[start] >> shift).count();
+                let end = start
+                    + keys[start..]
+                        .iter()
+                        .take_while(|&&k| k >> shift == keys[start] >> shift)
+                        .count();
                 sizes.extend(std::iter::repeat_n(end - start, end - start));
                 start = end;
             }
@@ -1466,7 +1737,11 @@ mod tests {
             sizes[keys.len().div_ceil(2) - 1]
         };
         for level in [LEVELS, LEVELS - 1, LEVELS - 2, 10] {
-            assert_eq!(median_occupancy(&keys, level), sequential(level).min(1 << 12), "level {level}");
+            assert_eq!(
+                median_occupancy(&keys, level),
+                sequential(level).min(1 << 12),
+                "level {level}"
+            );
         }
     }
 
@@ -1493,11 +1768,16 @@ mod tests {
             for cell in &lv.cells {
                 assert_eq!(cell.start, at);
                 assert!(cell.end > cell.start);
-                assert!(frame.keys[cell.start..cell.end].iter().all(|&key| key >> shift == cell.prefix));
+                assert!(frame.keys[cell.start..cell.end]
+                    .iter()
+                    .all(|&key| key >> shift == cell.prefix));
                 at = cell.end;
             }
             assert_eq!(at, frame.keys.len());
-            assert!(lv.cells.windows(2).all(|w| w[0].prefix < w[1].prefix), "level {level}");
+            assert!(
+                lv.cells.windows(2).all(|w| w[0].prefix < w[1].prefix),
+                "level {level}"
+            );
         }
     }
 
@@ -1513,7 +1793,11 @@ mod tests {
         }
         let mut chain = Vec::new();
         for c in 0..levels[0].cells.len() {
-            assert_eq!(cascade(&levels, &mut chain, 0, c), levels[0].block27(c), "cell {c}");
+            assert_eq!(
+                cascade(&levels, &mut chain, 0, c),
+                levels[0].block27(c),
+                "cell {c}"
+            );
         }
     }
 }

@@ -32,6 +32,6 @@ pub use exact::{density_exact, Kernel, Precision};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, mean_std, remove_outliers};
 pub use refine::{refine, RefineParams, Refined};
-pub use subtractive::{subtractive_clustering, Clusters, Params};
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
+pub use subtractive::{subtractive_clustering, Clusters, Params};
 pub use voxel::{voxel_downsample, Voxels};

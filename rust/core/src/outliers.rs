@@ -23,12 +23,17 @@ pub fn mean_std(d: &[f64]) -> (f64, f64) {
 /// or `d < mu + alpha sigma` when `two_sided` is false (the PCL / Open3D rule).
 pub fn inlier_mask(d: &[f64], alpha: f64, two_sided: bool) -> Result<Vec<bool>> {
     if !(alpha.is_finite() && alpha >= 0.0) {
-        return Err(invalid("alpha", format!("must be finite and >= 0, got {alpha}")));
+        return Err(invalid(
+            "alpha",
+            format!("must be finite and >= 0, got {alpha}"),
+        ));
     }
     let (mu, sigma) = mean_std(d);
     let lo = mu - alpha * sigma;
     let hi = mu + alpha * sigma;
-    Ok(d.iter().map(|&v| v < hi && (!two_sided || v > lo)).collect())
+    Ok(d.iter()
+        .map(|&v| v < hi && (!two_sided || v > lo))
+        .collect())
 }
 
 /// Eq. 2 distances with `k` neighbours, then the Eq. 4 mask.
@@ -40,7 +45,10 @@ pub fn remove_outliers(
     interrupt: Interrupt,
 ) -> Result<Vec<bool>> {
     if !(alpha.is_finite() && alpha >= 0.0) {
-        return Err(invalid("alpha", format!("must be finite and >= 0, got {alpha}")));
+        return Err(invalid(
+            "alpha",
+            format!("must be finite and >= 0, got {alpha}"),
+        ));
     }
     let d = knn_mean_distance(points, k, interrupt)?;
     inlier_mask(&d, alpha, two_sided)
@@ -61,8 +69,14 @@ mod tests {
     fn open_interval_two_and_one_sided() {
         let d = [1.0, 2.0, 3.0, 4.0, 10.0];
         // mu = 4, sigma = sqrt(10); alpha = 0.5 -> (2.419, 5.581)
-        assert_eq!(inlier_mask(&d, 0.5, true).unwrap(), vec![false, false, true, true, false]);
-        assert_eq!(inlier_mask(&d, 0.5, false).unwrap(), vec![true, true, true, true, false]);
+        assert_eq!(
+            inlier_mask(&d, 0.5, true).unwrap(),
+            vec![false, false, true, true, false]
+        );
+        assert_eq!(
+            inlier_mask(&d, 0.5, false).unwrap(),
+            vec![true, true, true, true, false]
+        );
     }
 
     #[test]

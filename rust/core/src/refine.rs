@@ -101,8 +101,14 @@ pub struct Refined {
     pub redness: Option<Vec<f64>>,
 }
 
-const FAILED: SphereFit =
-    SphereFit { center: [f64::NAN; 3], radius: f64::NAN, rms: f64::INFINITY, inlier_fraction: 0.0, n: 0, ok: false };
+const FAILED: SphereFit = SphereFit {
+    center: [f64::NAN; 3],
+    radius: f64::NAN,
+    rms: f64::INFINITY,
+    inlier_fraction: 0.0,
+    n: 0,
+    ok: false,
+};
 
 /// A group of merged clusters: the cluster ids, its points and its sphere.
 #[derive(Debug, Clone)]
@@ -146,7 +152,10 @@ impl Ctx<'_> {
     /// Share of the points `idx` within inlier_tol * radius of the sphere.
     fn on_sphere(&self, idx: &[usize], f: &SphereFit) -> f64 {
         let tol = self.prm.inlier_tol * f.radius;
-        let on = idx.iter().filter(|&&i| (dist(&self.p[i], &f.center) - f.radius).abs() <= tol).count();
+        let on = idx
+            .iter()
+            .filter(|&&i| (dist(&self.p[i], &f.center) - f.radius).abs() <= tol)
+            .count();
         on as f64 / idx.len() as f64
     }
 
@@ -157,12 +166,18 @@ impl Ctx<'_> {
         if !self.plausible(&fit) {
             return None;
         }
-        if self.on_sphere(&a.idx, &fit).min(self.on_sphere(&b.idx, &fit)) < self.prm.merge_fraction {
+        if self
+            .on_sphere(&a.idx, &fit)
+            .min(self.on_sphere(&b.idx, &fit))
+            < self.prm.merge_fraction
+        {
             return None;
         }
-        let own = [a.fit, b.fit].iter().filter(|f| f.ok).map(|f| f.rms).fold(None, |m: Option<f64>, r| {
-            Some(m.map_or(r, |m| m.max(r)))
-        });
+        let own = [a.fit, b.fit]
+            .iter()
+            .filter(|f| f.ok)
+            .map(|f| f.rms)
+            .fold(None, |m: Option<f64>, r| Some(m.map_or(r, |m| m.max(r))));
         if let Some(own) = own {
             if fit.rms > self.prm.merge_rms_ratio * own.max(0.0015) {
                 return None;
@@ -183,7 +198,11 @@ fn dist(a: &Point, b: &Point) -> f64 {
 }
 
 fn cell_of(p: &Point, h: f64) -> [i64; 3] {
-    [(p[0] / h).floor() as i64, (p[1] / h).floor() as i64, (p[2] / h).floor() as i64]
+    [
+        (p[0] / h).floor() as i64,
+        (p[1] / h).floor() as i64,
+        (p[2] / h).floor() as i64,
+    ]
 }
 
 /// For each point, the site with the smallest `metric(point, site)` among the sites within
@@ -207,10 +226,14 @@ fn nearest_site(
             for dx in -1..=1 {
                 for dy in -1..=1 {
                     for dz in -1..=1 {
-                        let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else { continue };
+                        let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
+                            continue;
+                        };
                         for &s in list {
                             let d = metric(q, s);
-                            if d <= max_dist && best.map_or(true, |(bd, bs)| d < bd || (d == bd && s < bs)) {
+                            if d <= max_dist
+                                && best.map_or(true, |(bd, bs)| d < bd || (d == bd && s < bs))
+                            {
                                 best = Some((d, s));
                             }
                         }
@@ -239,7 +262,9 @@ fn adjacent_pairs(points: &[Point], labels: &[i64], h: f64) -> BTreeSet<(usize, 
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let Some(lb) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else { continue };
+                    let Some(lb) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
+                        continue;
+                    };
                     for &a in la {
                         for &b in lb {
                             if a < b {
@@ -341,11 +366,25 @@ pub fn refine(
     check_finite(xyz, "xyz")?;
     check_finite(centers, "centers")?;
     if potentials.len() != centers.len() {
-        return Err(invalid("potentials", format!("must have one value per centre ({}), got {}", centers.len(), potentials.len())));
+        return Err(invalid(
+            "potentials",
+            format!(
+                "must have one value per centre ({}), got {}",
+                centers.len(),
+                potentials.len()
+            ),
+        ));
     }
     if let Some(r) = redness {
         if r.len() != xyz.len() {
-            return Err(invalid("rgb", format!("must have one row per point ({}), got {}", xyz.len(), r.len())));
+            return Err(invalid(
+                "rgb",
+                format!(
+                    "must have one row per point ({}), got {}",
+                    xyz.len(),
+                    r.len()
+                ),
+            ));
         }
     }
     for (name, v) in [
@@ -393,11 +432,27 @@ pub fn refine(
             members[s as usize].push(i);
         }
     }
-    let fits: Vec<SphereFit> = members.par_iter().map(|idx| if idx.is_empty() { FAILED } else { ctx.fit(idx, None, 0) }).collect();
+    let fits: Vec<SphereFit> = members
+        .par_iter()
+        .map(|idx| {
+            if idx.is_empty() {
+                FAILED
+            } else {
+                ctx.fit(idx, None, 0)
+            }
+        })
+        .collect();
     let mut groups: BTreeMap<usize, Group> = BTreeMap::new();
     for (cid, (idx, fit)) in members.into_iter().zip(fits).enumerate() {
         if !idx.is_empty() {
-            groups.insert(cid, Group { ids: vec![cid], idx, fit });
+            groups.insert(
+                cid,
+                Group {
+                    ids: vec![cid],
+                    idx,
+                    fit,
+                },
+            );
         }
     }
 
@@ -429,12 +484,26 @@ pub fn refine(
             if let Some(f) = f {
                 let pushed = merge_fits.len();
                 merge_fits.push(f);
-                heap.push(Reverse(Candidate { rms: f.rms, a, b, va: version[a], vb: version[b], pushed }));
+                heap.push(Reverse(Candidate {
+                    rms: f.rms,
+                    a,
+                    b,
+                    va: version[a],
+                    vb: version[b],
+                    pushed,
+                }));
             }
         }
     };
-    let initial: Vec<(usize, usize)> =
-        groups.keys().flat_map(|&i| adjacency[i].iter().filter(move |&&j| i < j).map(move |&j| (i, j))).collect();
+    let initial: Vec<(usize, usize)> = groups
+        .keys()
+        .flat_map(|&i| {
+            adjacency[i]
+                .iter()
+                .filter(move |&&j| i < j)
+                .map(move |&j| (i, j))
+        })
+        .collect();
     push_all(initial, &groups, &version, &mut heap, &mut merge_fits);
     let stop = |step: &mut usize| -> Result<()> {
         *step += 1;
@@ -447,11 +516,19 @@ pub fn refine(
     while let Some(Reverse(c)) = heap.pop() {
         stop(&mut step)?;
         let (i, j) = (c.a, c.b);
-        if !groups.contains_key(&i) || !groups.contains_key(&j) || version[i] != c.va || version[j] != c.vb {
+        if !groups.contains_key(&i)
+            || !groups.contains_key(&j)
+            || version[i] != c.va
+            || version[j] != c.vb
+        {
             continue; // stale: a group changed since the test
         }
-        let Some(gj) = groups.remove(&j) else { continue };
-        let Some(gi) = groups.get_mut(&i) else { continue };
+        let Some(gj) = groups.remove(&j) else {
+            continue;
+        };
+        let Some(gi) = groups.get_mut(&i) else {
+            continue;
+        };
         gi.ids.extend(gj.ids);
         gi.idx.extend(gj.idx);
         gi.fit = merge_fits[c.pushed];
@@ -477,15 +554,21 @@ pub fn refine(
             return Err(Error::Interrupted);
         }
         let keys: Vec<usize> = groups.keys().copied().collect();
-        let good: Vec<usize> = (0..keys.len()).filter(|&g| ctx.plausible(&groups[&keys[g]].fit)).collect();
+        let good: Vec<usize> = (0..keys.len())
+            .filter(|&g| ctx.plausible(&groups[&keys[g]].fit))
+            .collect();
         if good.is_empty() {
             break;
         }
         let cen: Vec<Point> = good.iter().map(|&g| groups[&keys[g]].fit.center).collect();
         let rad: Vec<f64> = good.iter().map(|&g| groups[&keys[g]].fit.radius).collect();
-        let near = nearest_site(xyz, &cen, (1.0 + tol) * prm.r_max, tol * prm.r_max, |q, s| {
-            (dist(q, &cen[s]) - rad[s]).abs()
-        });
+        let near = nearest_site(
+            xyz,
+            &cen,
+            (1.0 + tol) * prm.r_max,
+            tol * prm.r_max,
+            |q, s| (dist(q, &cen[s]) - rad[s]).abs(),
+        );
         let mut own: Vec<Vec<usize>> = vec![Vec::new(); good.len()];
         for (i, &s) in near.iter().enumerate() {
             if s >= 0 {
@@ -504,15 +587,36 @@ pub fn refine(
                 let s = slot_of[gi];
                 if s != usize::MAX && own[s].len() >= 4 {
                     let fit = ctx.fit(&own[s], None, 0);
-                    return (k, Group { ids: g.ids, idx: own[s].clone(), fit });
+                    return (
+                        k,
+                        Group {
+                            ids: g.ids,
+                            idx: own[s].clone(),
+                            fit,
+                        },
+                    );
                 }
                 // not a valid sphere: keep its points that no sphere claimed
                 let rest: Vec<usize> = g.idx.iter().copied().filter(|&i| near[i] < 0).collect();
-                let fit = if rest.len() >= 4 { ctx.fit(&rest, None, 0) } else { FAILED };
-                (k, Group { ids: g.ids, idx: rest, fit })
+                let fit = if rest.len() >= 4 {
+                    ctx.fit(&rest, None, 0)
+                } else {
+                    FAILED
+                };
+                (
+                    k,
+                    Group {
+                        ids: g.ids,
+                        idx: rest,
+                        fit,
+                    },
+                )
             })
             .collect();
-        groups = updated.into_iter().filter(|(_, g)| !g.idx.is_empty()).collect();
+        groups = updated
+            .into_iter()
+            .filter(|(_, g)| !g.idx.is_empty())
+            .collect();
     }
 
     // 4. fragments: a smaller group lying mostly inside / on bigger plausible spheres joins
@@ -522,7 +626,11 @@ pub fn refine(
     // 5. duplicates: plausible spheres whose centres nearly coincide are one fruit
     loop {
         stop(&mut step)?;
-        let valid: Vec<usize> = groups.iter().filter(|(_, g)| ctx.plausible(&g.fit)).map(|(&k, _)| k).collect();
+        let valid: Vec<usize> = groups
+            .iter()
+            .filter(|(_, g)| ctx.plausible(&g.fit))
+            .map(|(&k, _)| k)
+            .collect();
         if valid.len() < 2 {
             break;
         }
@@ -541,7 +649,9 @@ pub fn refine(
                 let (lo, hi) = (a.min(b), a.max(b));
                 let d = dist(&cen[lo], &cen[hi]);
                 if d <= prm.duplicate_distance * rad[lo].min(rad[hi])
-                    && best.map_or(true, |(bd, ba, bb)| (d, lo, hi).partial_cmp(&(bd, ba, bb)) == Some(Ordering::Less))
+                    && best.map_or(true, |(bd, ba, bb)| {
+                        (d, lo, hi).partial_cmp(&(bd, ba, bb)) == Some(Ordering::Less)
+                    })
                 {
                     best = Some((d, lo, hi));
                 }
@@ -643,13 +753,20 @@ pub fn refine(
 /// spheres is split among the nearest of them (relative to their radii); repeat until none
 /// is left. A group's verdict depends only on the spheres that can reach its points, so it
 /// is cached and re-tested only when a sphere near it changes.
-fn absorb_fragments(ctx: &Ctx, groups: &mut BTreeMap<usize, Group>, stop: &mut dyn FnMut() -> Result<()>) -> Result<()> {
+fn absorb_fragments(
+    ctx: &Ctx,
+    groups: &mut BTreeMap<usize, Group>,
+    stop: &mut dyn FnMut() -> Result<()>,
+) -> Result<()> {
     let prm = &ctx.prm;
     let reach_factor = 1.0 + prm.inlier_tol;
-    let mut boxes: HashMap<usize, ([f64; 3], [f64; 3])> =
-        groups.iter().map(|(&k, g)| (k, bbox(ctx.p, &g.idx))).collect();
+    let mut boxes: HashMap<usize, ([f64; 3], [f64; 3])> = groups
+        .iter()
+        .map(|(&k, g)| (k, bbox(ctx.p, &g.idx)))
+        .collect();
     // Groups whose verdict is unknown; all others are known not to be fragments.
-    let mut pending: BTreeSet<(usize, usize)> = groups.iter().map(|(&k, g)| (g.idx.len(), k)).collect();
+    let mut pending: BTreeSet<(usize, usize)> =
+        groups.iter().map(|(&k, g)| (g.idx.len(), k)).collect();
     while let Some((size_b, kb)) = pending.pop_first() {
         stop()?;
         let Some(gb) = groups.get(&kb) else { continue };
@@ -671,7 +788,10 @@ fn absorb_fragments(ctx: &Ctx, groups: &mut BTreeMap<usize, Group>, stop: &mut d
         if bigger.is_empty() {
             continue;
         }
-        let spheres: Vec<(Point, f64)> = bigger.iter().map(|k| (groups[k].fit.center, groups[k].fit.radius)).collect();
+        let spheres: Vec<(Point, f64)> = bigger
+            .iter()
+            .map(|k| (groups[k].fit.center, groups[k].fit.radius))
+            .collect();
         let mut owner = vec![usize::MAX; gb.idx.len()];
         let mut covered = 0usize;
         for (o, &i) in owner.iter_mut().zip(&gb.idx) {
@@ -691,17 +811,29 @@ fn absorb_fragments(ctx: &Ctx, groups: &mut BTreeMap<usize, Group>, stop: &mut d
             continue;
         }
         // absorb: each covered point to its sphere; the cluster ids go with the first one
-        let Some(gb) = groups.remove(&kb) else { continue };
+        let Some(gb) = groups.remove(&kb) else {
+            continue;
+        };
         let first = owner.iter().copied().find(|&o| o != usize::MAX);
-        let mut changed: Vec<(Point, f64, bool)> = vec![(gb.fit.center, gb.fit.radius, ctx.plausible(&gb.fit))];
-        let mut absorbers: Vec<usize> = owner.iter().copied().filter(|&o| o != usize::MAX).collect();
+        let mut changed: Vec<(Point, f64, bool)> =
+            vec![(gb.fit.center, gb.fit.radius, ctx.plausible(&gb.fit))];
+        let mut absorbers: Vec<usize> =
+            owner.iter().copied().filter(|&o| o != usize::MAX).collect();
         absorbers.sort_unstable();
         absorbers.dedup();
         let mut ids_b = Some(gb.ids);
         for o in absorbers {
             let ka = bigger[o];
-            let take: Vec<usize> = gb.idx.iter().zip(&owner).filter(|(_, &w)| w == o).map(|(&i, _)| i).collect();
-            let Some(ga) = groups.get_mut(&ka) else { continue };
+            let take: Vec<usize> = gb
+                .idx
+                .iter()
+                .zip(&owner)
+                .filter(|(_, &w)| w == o)
+                .map(|(&i, _)| i)
+                .collect();
+            let Some(ga) = groups.get_mut(&ka) else {
+                continue;
+            };
             pending.remove(&(ga.idx.len(), ka));
             changed.push((ga.fit.center, ga.fit.radius, ctx.plausible(&ga.fit)));
             if Some(o) == first {
@@ -719,7 +851,10 @@ fn absorb_fragments(ctx: &Ctx, groups: &mut BTreeMap<usize, Group>, stop: &mut d
         // re-test the groups a changed sphere (before or after) can reach
         for (&k, g) in groups.iter() {
             let b = &boxes[&k];
-            if changed.iter().any(|(c, r, ok)| *ok && reaches(c, reach_factor * r, b)) {
+            if changed
+                .iter()
+                .any(|(c, r, ok)| *ok && reaches(c, reach_factor * r, b))
+            {
                 pending.insert((g.idx.len(), k));
             }
         }
@@ -755,7 +890,11 @@ mod tests {
         let r = refine(&pts, &centres, &pot, None, &RefineParams::default(), &never).unwrap();
         assert_eq!(r.centers.len(), 2);
         // strongest first: the second fruit holds potential 6
-        assert!((r.radii[0] - 0.03).abs() < 1e-3 && (r.radii[1] - 0.04).abs() < 1e-3, "{:?}", r.radii);
+        assert!(
+            (r.radii[0] - 0.03).abs() < 1e-3 && (r.radii[1] - 0.04).abs() < 1e-3,
+            "{:?}",
+            r.radii
+        );
         assert_eq!(r.group, vec![1, 1, 1, 0, 0]);
         assert_eq!(r.paper_centers[1], pts[10]);
         assert!(r.labels.iter().all(|&l| l >= 0));
@@ -763,13 +902,29 @@ mod tests {
 
     #[test]
     fn flat_patches_and_pale_fruit_are_rejected() {
-        let flat: Vec<Point> = (0..900).map(|i| [(i % 30) as f64 * 0.002, (i / 30) as f64 * 0.002, 0.0]).collect();
-        let r = refine(&flat, &[flat[450]], &[1.0], None, &RefineParams::default(), &never).unwrap();
+        let flat: Vec<Point> = (0..900)
+            .map(|i| [(i % 30) as f64 * 0.002, (i / 30) as f64 * 0.002, 0.0])
+            .collect();
+        let r = refine(
+            &flat,
+            &[flat[450]],
+            &[1.0],
+            None,
+            &RefineParams::default(),
+            &never,
+        )
+        .unwrap();
         assert!(r.centers.is_empty() && r.group == vec![-1]);
         let pts = spheres(&[([0.0, 0.0, 0.0], 0.04)], 500);
         let pale = vec![10.0; pts.len()];
-        let prm = RefineParams { min_redness: 60.0, ..RefineParams::default() };
-        assert!(refine(&pts, &[pts[3]], &[1.0], Some(&pale), &prm, &never).unwrap().centers.is_empty());
+        let prm = RefineParams {
+            min_redness: 60.0,
+            ..RefineParams::default()
+        };
+        assert!(refine(&pts, &[pts[3]], &[1.0], Some(&pale), &prm, &never)
+            .unwrap()
+            .centers
+            .is_empty());
         let red = vec![90.0; pts.len()];
         let r = refine(&pts, &[pts[3]], &[1.0], Some(&red), &prm, &never).unwrap();
         assert_eq!(r.redness, Some(vec![90.0]));
@@ -779,16 +934,41 @@ mod tests {
     fn empty_and_bad_inputs() {
         let r = refine(&[], &[], &[], None, &RefineParams::default(), &never).unwrap();
         assert!(r.centers.is_empty());
-        assert!(refine(&[[0.0; 3]], &[[0.0; 3]], &[], None, &RefineParams::default(), &never).is_err());
-        assert!(refine(&[[f64::NAN; 3]], &[[0.0; 3]], &[1.0], None, &RefineParams::default(), &never).is_err());
-        let bad = RefineParams { r_max: -1.0, ..RefineParams::default() };
+        assert!(refine(
+            &[[0.0; 3]],
+            &[[0.0; 3]],
+            &[],
+            None,
+            &RefineParams::default(),
+            &never
+        )
+        .is_err());
+        assert!(refine(
+            &[[f64::NAN; 3]],
+            &[[0.0; 3]],
+            &[1.0],
+            None,
+            &RefineParams::default(),
+            &never
+        )
+        .is_err());
+        let bad = RefineParams {
+            r_max: -1.0,
+            ..RefineParams::default()
+        };
         assert!(refine(&[[0.0; 3]], &[[0.0; 3]], &[1.0], None, &bad, &never).is_err());
     }
 
     #[test]
     fn nearest_site_breaks_ties_by_index() {
         let sites = [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 5.0, 0.0]];
-        let got = nearest_site(&[[0.0; 3], [0.0, 4.5, 0.0], [9.0, 9.0, 9.0]], &sites, 2.0, 2.0, |q, s| dist(q, &sites[s]));
+        let got = nearest_site(
+            &[[0.0; 3], [0.0, 4.5, 0.0], [9.0, 9.0, 9.0]],
+            &sites,
+            2.0,
+            2.0,
+            |q, s| dist(q, &sites[s]),
+        );
         assert_eq!(got, vec![0, 2, -1]);
     }
 }

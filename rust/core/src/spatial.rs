@@ -4,7 +4,7 @@
 //! consecutive queries touch the same tree leaves and cache lines; results are always
 //! returned in the caller's order.
 
-use crate::error::{Interrupt, Point, Result, Error};
+use crate::error::{Error, Interrupt, Point, Result};
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
 use nalgebra::{Rotation3, Vector3};
@@ -56,8 +56,17 @@ impl MortonFrame {
     fn new(points: &[Point]) -> MortonFrame {
         let (lo, hi) = bounds(points);
         let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0_f64, f64::max);
-        let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
-        MortonFrame { lo, hi, extent, scale }
+        let scale = if extent > 0.0 {
+            ((1u64 << 21) - 1) as f64 / extent
+        } else {
+            0.0
+        };
+        MortonFrame {
+            lo,
+            hi,
+            extent,
+            scale,
+        }
     }
 
     #[inline]
@@ -111,22 +120,35 @@ impl SortedCloud {
         if points.len() > MAX_POINTS {
             return Err(Error::InvalidArgument {
                 name: "xyz",
-                message: format!("at most {MAX_POINTS} points are supported, got {}", points.len()),
+                message: format!(
+                    "at most {MAX_POINTS} points are supported, got {}",
+                    points.len()
+                ),
             });
         }
         // Morton order (ties by index); equal coordinates share a key, so within each run of
         // equal keys a second sort by the coordinates' bits makes duplicates adjacent.
         let frame = MortonFrame::new(points);
-        let mut keyed: Vec<(u64, u32)> = points.par_iter().enumerate().map(|(i, p)| (frame.key(p), i as u32)).collect();
+        let mut keyed: Vec<(u64, u32)> = points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| (frame.key(p), i as u32))
+            .collect();
         keyed.par_sort_unstable();
         // The inverse map, scattered from all threads (relaxed stores of distinct slots:
         // plain writes, the order of no consequence).
-        let slot: Vec<AtomicUsize> = (0..points.len()).into_par_iter().map(|_| AtomicUsize::new(0)).collect();
+        let slot: Vec<AtomicUsize> = (0..points.len())
+            .into_par_iter()
+            .map(|_| AtomicUsize::new(0))
+            .collect();
         // Distinct keys (the usual case: points closer than 2^-21 of the extent on every axis
         // are rare) make every point its own sorted position.
         let distinct = keyed.par_windows(2).all(|w| w[0].0 != w[1].0);
         let (order, weight, keys) = if distinct {
-            keyed.par_iter().enumerate().for_each(|(p, &(_, i))| slot[i as usize].store(p, Ordering::Relaxed));
+            keyed
+                .par_iter()
+                .enumerate()
+                .for_each(|(p, &(_, i))| slot[i as usize].store(p, Ordering::Relaxed));
             let order: Vec<usize> = keyed.par_iter().map(|&(_, i)| i as usize).collect();
             let keys: Vec<u64> = keyed.par_iter().map(|&(key, _)| key).collect();
             (order, vec![1.0; keyed.len()], keys)
@@ -141,7 +163,11 @@ impl SortedCloud {
             // one without a look at the coordinates).
             let starts: Vec<usize> = (0..keyed.len())
                 .into_par_iter()
-                .filter(|&j| j == 0 || keyed[j].0 != keyed[j - 1].0 || bits(keyed[j].1) != bits(keyed[j - 1].1))
+                .filter(|&j| {
+                    j == 0
+                        || keyed[j].0 != keyed[j - 1].0
+                        || bits(keyed[j].1) != bits(keyed[j - 1].1)
+                })
                 .collect();
             // ... and where it ends.
             let end = |p: usize| starts.get(p + 1).copied().unwrap_or(keyed.len());
@@ -151,14 +177,27 @@ impl SortedCloud {
                 }
             });
             let order: Vec<usize> = starts.par_iter().map(|&j| keyed[j].1 as usize).collect();
-            let weight: Vec<f64> = (0..starts.len()).into_par_iter().map(|p| (end(p) - starts[p]) as f64).collect();
+            let weight: Vec<f64> = (0..starts.len())
+                .into_par_iter()
+                .map(|p| (end(p) - starts[p]) as f64)
+                .collect();
             let keys: Vec<u64> = starts.par_iter().map(|&j| keyed[j].0).collect();
             (order, weight, keys)
         };
         let slot: Vec<usize> = slot.into_iter().map(AtomicUsize::into_inner).collect();
         drop(keyed);
         let raw: Vec<Point> = order.par_iter().map(|&i| points[i]).collect();
-        Ok(SortedCloud { order, slot, weight, keys, morton: frame, raw, scaled: OnceLock::new(), scale, tree: OnceLock::new() })
+        Ok(SortedCloud {
+            order,
+            slot,
+            weight,
+            keys,
+            morton: frame,
+            raw,
+            scaled: OnceLock::new(),
+            scale,
+            tree: OnceLock::new(),
+        })
     }
 
     /// The points in the tree's space (see the field), built on first use.
@@ -172,7 +211,11 @@ impl SortedCloud {
                 .par_iter()
                 .map(|p| {
                     let v = turn
-                        * Vector3::new((p[0] - mid[0]) * scale[0], (p[1] - mid[1]) * scale[1], (p[2] - mid[2]) * scale[2]);
+                        * Vector3::new(
+                            (p[0] - mid[0]) * scale[0],
+                            (p[1] - mid[1]) * scale[1],
+                            (p[2] - mid[2]) * scale[2],
+                        );
                     [v.x, v.y, v.z]
                 })
                 .collect()
@@ -181,7 +224,8 @@ impl SortedCloud {
 
     /// The k-d tree over `scaled`, built on first use.
     pub fn tree(&self) -> &Tree {
-        self.tree.get_or_init(|| Tree::new_from_slice(self.scaled()))
+        self.tree
+            .get_or_init(|| Tree::new_from_slice(self.scaled()))
     }
 
     /// Number of distinct points.
@@ -221,7 +265,10 @@ impl SortedCloud {
                 return Err(Error::Interrupted);
             }
             let start = c * CHUNK;
-            chunk.par_iter_mut().enumerate().for_each(|(i, out)| *out = f(start + i));
+            chunk
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(i, out)| *out = f(start + i));
         }
         Ok(self.to_original(&sorted))
     }
@@ -238,9 +285,15 @@ pub fn bounds(points: &[Point]) -> (Point, Point) {
         (lo, hi)
     };
     // min and max are exact, so the chunking cannot change the result.
-    points.par_chunks(CHUNK).map(|c| c.iter().fold(none(), widen)).reduce(none, |x, y| {
-        (std::array::from_fn(|a| x.0[a].min(y.0[a])), std::array::from_fn(|a| x.1[a].max(y.1[a])))
-    })
+    points
+        .par_chunks(CHUNK)
+        .map(|c| c.iter().fold(none(), widen))
+        .reduce(none, |x, y| {
+            (
+                std::array::from_fn(|a| x.0[a].min(y.0[a])),
+                std::array::from_fn(|a| x.1[a].max(y.1[a])),
+            )
+        })
 }
 
 /// The midpoint of the bounding box of `points` (the origin for none).
@@ -292,23 +345,40 @@ mod tests {
 
     #[test]
     fn sorted_cloud_is_a_permutation() {
-        let pts: Vec<Point> = (0..1000).map(|i| {
-            let f = i as f64;
-            [(f * 0.37).sin(), (f * 0.11).cos(), f * 1e-3]
-        }).collect();
+        let pts: Vec<Point> = (0..1000)
+            .map(|i| {
+                let f = i as f64;
+                [(f * 0.37).sin(), (f * 0.11).cos(), f * 1e-3]
+            })
+            .collect();
         let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
         let mut order = cloud.order.clone();
         order.sort_unstable();
         assert_eq!(order, (0..1000).collect::<Vec<_>>());
-        assert!(cloud.order.iter().enumerate().all(|(p, &i)| cloud.slot[i] == p));
+        assert!(cloud
+            .order
+            .iter()
+            .enumerate()
+            .all(|(p, &i)| cloud.slot[i] == p));
     }
 
     #[test]
     fn duplicates_merge_into_weighted_points() {
-        let pts = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let pts = vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0],
+            [-0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+        ];
         let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
         assert_eq!(cloud.len(), 2);
-        let mut reps: Vec<(usize, f64)> = cloud.order.iter().copied().zip(cloud.weight.iter().copied()).collect();
+        let mut reps: Vec<(usize, f64)> = cloud
+            .order
+            .iter()
+            .copied()
+            .zip(cloud.weight.iter().copied())
+            .collect();
         reps.sort_by_key(|r| r.0);
         assert_eq!(reps, vec![(0, 3.0), (1, 2.0)]);
         assert_eq!(cloud.slot[0], cloud.slot[2]);
@@ -321,11 +391,20 @@ mod tests {
         let mut pts: Vec<Point> = (0..20_000)
             .map(|i| {
                 let f = i as f64;
-                [(f * 0.37).sin() * 0.5, (f * 0.11).cos() * 0.2, (f * 1e-4).fract()]
+                [
+                    (f * 0.37).sin() * 0.5,
+                    (f * 0.11).cos() * 0.2,
+                    (f * 1e-4).fract(),
+                ]
             })
             .collect();
         pts.extend_from_slice(&pts.clone()[..3000]);
-        pts.extend([[0.0, 0.0, 0.0], [-0.0, 0.0, -0.0], [1e-300, 0.0, 0.0], [50.0, -3.0, 2.0]]);
+        pts.extend([
+            [0.0, 0.0, 0.0],
+            [-0.0, 0.0, -0.0],
+            [1e-300, 0.0, 0.0],
+            [50.0, -3.0, 2.0],
+        ]);
         // The definition: ascending (key, coordinate bits, index); one sorted position per
         // run of equal bits, standing for the run, named by its first (lowest) index.
         let keys = morton_keys(&pts);
@@ -344,19 +423,31 @@ mod tests {
             slot[i] = order.len() - 1;
         }
         for threads in [1, 2, 5] {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
             let cloud = pool.install(|| SortedCloud::new(&pts, [2.0, 1.0, 0.5]).unwrap());
             assert_eq!(cloud.order, order, "{threads} threads");
             assert_eq!(cloud.weight, weight);
             assert_eq!(cloud.slot, slot);
-            assert_eq!(cloud.keys, order.iter().map(|&i| keys[i]).collect::<Vec<_>>());
-            assert_eq!(cloud.keys, morton_keys(&cloud.raw), "the distinct points quantise alike");
+            assert_eq!(
+                cloud.keys,
+                order.iter().map(|&i| keys[i]).collect::<Vec<_>>()
+            );
+            assert_eq!(
+                cloud.keys,
+                morton_keys(&cloud.raw),
+                "the distinct points quantise alike"
+            );
         }
     }
 
     #[test]
     fn bounds_of_chunks() {
-        let pts: Vec<Point> = (0..3 * CHUNK + 5).map(|i| [i as f64, -(i as f64), (i % 7) as f64]).collect();
+        let pts: Vec<Point> = (0..3 * CHUNK + 5)
+            .map(|i| [i as f64, -(i as f64), (i % 7) as f64])
+            .collect();
         let n = pts.len() as f64 - 1.0;
         assert_eq!(bounds(&pts), ([0.0, -n, 0.0], [n, 0.0, 6.0]));
         assert_eq!(bounds(&[]), ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]));
@@ -364,10 +455,17 @@ mod tests {
 
     #[test]
     fn within_is_inclusive_and_maps_back() {
-        let pts: Vec<Point> = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.5, 0.5, 0.0]];
+        let pts: Vec<Point> = vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [2.0, 0.0, 0.0],
+            [0.5, 0.5, 0.0],
+        ];
         let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
-        let mut found: Vec<usize> =
-            cloud.within(&cloud.scaled()[cloud.slot[0]], 1.0).map(|p| cloud.order[p]).collect();
+        let mut found: Vec<usize> = cloud
+            .within(&cloud.scaled()[cloud.slot[0]], 1.0)
+            .map(|p| cloud.order[p])
+            .collect();
         found.sort_unstable();
         assert_eq!(found, vec![0, 1, 3]);
     }

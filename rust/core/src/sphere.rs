@@ -44,8 +44,14 @@ pub struct SphereFit {
     pub ok: bool,
 }
 
-const BAD: SphereFit =
-    SphereFit { center: [f64::NAN; 3], radius: f64::NAN, rms: f64::INFINITY, inlier_fraction: 0.0, n: 0, ok: false };
+const BAD: SphereFit = SphereFit {
+    center: [f64::NAN; 3],
+    radius: f64::NAN,
+    rms: f64::INFINITY,
+    inlier_fraction: 0.0,
+    n: 0,
+    ok: false,
+};
 
 /// Fits a sphere to `points` (metres).
 pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
@@ -54,7 +60,11 @@ pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
     } else {
         1
     };
-    let p: Vec<Vector3<f64>> = points.iter().step_by(stride).map(|v| Vector3::new(v[0], v[1], v[2])).collect();
+    let p: Vec<Vector3<f64>> = points
+        .iter()
+        .step_by(stride)
+        .map(|v| Vector3::new(v[0], v[1], v[2]))
+        .collect();
     let n = p.len();
     if n < 4 {
         return BAD;
@@ -146,7 +156,15 @@ mod tests {
     use super::*;
 
     fn params() -> SphereParams {
-        SphereParams { radius_prior: 0.04, prior_weight: 0.02, tol: None, iterations: 12, huber: 0.003, init: None, max_points: 0 }
+        SphereParams {
+            radius_prior: 0.04,
+            prior_weight: 0.02,
+            tol: None,
+            iterations: 12,
+            huber: 0.003,
+            init: None,
+            max_points: 0,
+        }
     }
 
     #[test]
@@ -161,7 +179,11 @@ mod tests {
                 let ph = j as f64 / 40.0 * std::f64::consts::TAU;
                 let noise = 1e-4 * ((i * 7 + j * 13) % 5) as f64;
                 let rr = r + noise;
-                pts.push([c[0] + rr * th.sin() * ph.cos(), c[1] + rr * th.sin() * ph.sin(), c[2] + rr * th.cos()]);
+                pts.push([
+                    c[0] + rr * th.sin() * ph.cos(),
+                    c[1] + rr * th.sin() * ph.sin(),
+                    c[2] + rr * th.cos(),
+                ]);
             }
         }
         let fit = fit_sphere(&pts, &params());

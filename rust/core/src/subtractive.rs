@@ -7,10 +7,12 @@
 //! contract allows).
 
 use crate::density::cloud_density;
+use crate::error::{
+    check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result,
+};
 use crate::exact::Precision;
-use crate::error::{check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result};
-use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
 use crate::grid::CellHasher;
+use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 
@@ -34,7 +36,14 @@ pub struct Params {
 impl Params {
     /// The paper's parameters with rb = 1.5 ra.
     pub fn paper(t_min: f64) -> Params {
-        Params { ra: [0.02; 3], rb: [0.03; 3], t_min, r: 0.04, cutoff: Some(1.0), precision: Precision::Double }
+        Params {
+            ra: [0.02; 3],
+            rb: [0.03; 3],
+            t_min,
+            r: 0.04,
+            cutoff: Some(1.0),
+            precision: Precision::Double,
+        }
     }
 
     fn validate(&self) -> Result<()> {
@@ -42,7 +51,10 @@ impl Params {
         check_radii(self.rb, "rb")?;
         check_positive(self.r, "r")?;
         if !(self.t_min.is_finite() && self.t_min >= 0.0) {
-            return Err(invalid("t_min", format!("must be finite and >= 0, got {}", self.t_min)));
+            return Err(invalid(
+                "t_min",
+                format!("must be finite and >= 0, got {}", self.t_min),
+            ));
         }
         if let Some(c) = self.cutoff {
             check_positive(c, "cutoff")?;
@@ -84,7 +96,12 @@ impl MaxTree {
         for p in 0..value.len() {
             node[size + p] = p;
         }
-        let mut t = MaxTree { size, node, value, key };
+        let mut t = MaxTree {
+            size,
+            node,
+            value,
+            key,
+        };
         for i in (1..size).rev() {
             t.node[i] = t.better(t.node[2 * i], t.node[2 * i + 1]);
         }
@@ -181,12 +198,20 @@ impl CentreGrid {
 }
 
 /// Runs subtractive clustering on `points` (metres).
-pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Interrupt) -> Result<Clusters> {
+pub fn subtractive_clustering(
+    points: &[Point],
+    params: &Params,
+    interrupt: Interrupt,
+) -> Result<Clusters> {
     params.validate()?;
     check_finite(points, "xyz")?;
     let n = points.len();
     if n == 0 {
-        return Ok(Clusters { center_indices: vec![], potentials: vec![], labels: vec![] });
+        return Ok(Clusters {
+            center_indices: vec![],
+            potentials: vec![],
+            labels: vec![],
+        });
     }
     let ra = params.ra;
     let rb = params.rb;
@@ -200,7 +225,10 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
     let widest = (0..3).map(|a| rb[a] / ra[a]).fold(0.0_f64, f64::max);
     let subtract_gather = SUBTRACT_REACH * widest * (1.0 + 1e-9);
 
-    let mut grid = CentreGrid { r: params.r, cells: HashMap::default() };
+    let mut grid = CentreGrid {
+        r: params.r,
+        cells: HashMap::default(),
+    };
     let mut centres: Vec<usize> = Vec::new(); // sorted positions
     let mut potentials: Vec<f64> = Vec::new();
     let mut steps: usize = 0;
@@ -253,7 +281,11 @@ pub fn subtractive_clustering(points: &[Point], params: &Params, interrupt: Inte
         }
     }
     let labels = cloud.to_original(&sorted_labels);
-    Ok(Clusters { center_indices: centres.iter().map(|&c| cloud.order[c]).collect(), potentials, labels })
+    Ok(Clusters {
+        center_indices: centres.iter().map(|&c| cloud.order[c]).collect(),
+        potentials,
+        labels,
+    })
 }
 
 #[cfg(test)]
@@ -297,7 +329,10 @@ mod tests {
                     break;
                 }
             }
-            if centres.iter().any(|&k| euclidean_sq(&points[k], &points[c]).sqrt() <= p.r) {
+            if centres
+                .iter()
+                .any(|&k| euclidean_sq(&points[k], &points[c]).sqrt() <= p.r)
+            {
                 d[c] = 0.0;
                 continue;
             }
@@ -320,19 +355,31 @@ mod tests {
                 best.1
             })
             .collect();
-        Clusters { center_indices: centres, potentials: pots, labels }
+        Clusters {
+            center_indices: centres,
+            potentials: pots,
+            labels,
+        }
     }
 
     fn blobs(n: usize, seed: u64) -> Vec<Point> {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let mut rnd = move || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64) / ((1u64 << 53) as f64) - 0.5
         };
         (0..n)
             .map(|i| {
                 let c = (i % 6) as f64;
-                [c * 0.07 + rnd() * 0.06, (c * 1.3).sin() * 0.1 + rnd() * 0.06, rnd() * 0.05]
+                [
+                    c * 0.07 + rnd() * 0.06,
+                    (c * 1.3).sin() * 0.1 + rnd() * 0.06,
+                    rnd() * 0.05,
+                ]
             })
             .collect()
     }
@@ -343,12 +390,25 @@ mod tests {
             let pts = blobs(600, seed);
             for params in [
                 Params::paper(0.15),
-                Params { cutoff: None, ..Params::paper(0.3) },
-                Params { ra: [0.02, 0.03, 0.015], rb: [0.035, 0.04, 0.02], t_min: 0.1, r: 0.03, cutoff: Some(2.5), precision: Precision::Double },
+                Params {
+                    cutoff: None,
+                    ..Params::paper(0.3)
+                },
+                Params {
+                    ra: [0.02, 0.03, 0.015],
+                    rb: [0.035, 0.04, 0.02],
+                    t_min: 0.1,
+                    r: 0.03,
+                    cutoff: Some(2.5),
+                    precision: Precision::Double,
+                },
             ] {
                 let got = subtractive_clustering(&pts, &params, &never).unwrap();
                 let want = brute(&pts, &params);
-                assert_eq!(got.center_indices, want.center_indices, "seed {seed} {params:?}");
+                assert_eq!(
+                    got.center_indices, want.center_indices,
+                    "seed {seed} {params:?}"
+                );
                 assert_eq!(got.labels, want.labels);
                 for (g, w) in got.potentials.iter().zip(&want.potentials) {
                     assert!((g - w).abs() <= 1e-9 * w);
@@ -361,7 +421,13 @@ mod tests {
     fn duplicates_behave_like_the_literal_loop() {
         let mut pts = blobs(300, 7);
         pts.extend_from_slice(&pts.clone()[..120]);
-        for params in [Params::paper(0.15), Params { cutoff: None, ..Params::paper(0.1) }] {
+        for params in [
+            Params::paper(0.15),
+            Params {
+                cutoff: None,
+                ..Params::paper(0.1)
+            },
+        ] {
             let got = subtractive_clustering(&pts, &params, &never).unwrap();
             let want = brute(&pts, &params);
             assert_eq!(got.center_indices, want.center_indices);
@@ -386,9 +452,33 @@ mod tests {
     #[test]
     fn rejects_bad_parameters() {
         let pts = blobs(10, 1);
-        assert!(subtractive_clustering(&pts, &Params { r: 0.0, ..Params::paper(0.1) }, &never).is_err());
-        assert!(subtractive_clustering(&pts, &Params { t_min: f64::NAN, ..Params::paper(0.1) }, &never).is_err());
-        assert!(subtractive_clustering(&pts, &Params { rb: [0.0; 3], ..Params::paper(0.1) }, &never).is_err());
+        assert!(subtractive_clustering(
+            &pts,
+            &Params {
+                r: 0.0,
+                ..Params::paper(0.1)
+            },
+            &never
+        )
+        .is_err());
+        assert!(subtractive_clustering(
+            &pts,
+            &Params {
+                t_min: f64::NAN,
+                ..Params::paper(0.1)
+            },
+            &never
+        )
+        .is_err());
+        assert!(subtractive_clustering(
+            &pts,
+            &Params {
+                rb: [0.0; 3],
+                ..Params::paper(0.1)
+            },
+            &never
+        )
+        .is_err());
     }
 
     #[test]
@@ -399,8 +489,10 @@ mod tests {
             let mut one = MaxTree::new(value.clone(), key.clone());
             let mut many = MaxTree::new(value, key);
             for round in 0..20usize {
-                let mut changed: Vec<(usize, f64)> =
-                    (0..n).filter(|i| (i * 7 + round) % 5 == 0).map(|i| (i, ((i + round) % 13) as f64 - 3.0)).collect();
+                let mut changed: Vec<(usize, f64)> = (0..n)
+                    .filter(|i| (i * 7 + round) % 5 == 0)
+                    .map(|i| (i, ((i + round) % 13) as f64 - 3.0))
+                    .collect();
                 for &(p, v) in &changed {
                     one.set(p, v);
                 }

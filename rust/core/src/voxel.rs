@@ -27,7 +27,10 @@ pub fn voxel_downsample(points: &[Point], size: f64) -> Result<Voxels> {
     for (i, p) in points.iter().enumerate() {
         let q = p.map(|v| (v / size).floor());
         if q.iter().any(|v| v.abs() > MAX_KEY) {
-            return Err(invalid("voxel_size", format!("{size} m is too small for coordinates of {p:?}")));
+            return Err(invalid(
+                "voxel_size",
+                format!("{size} m is too small for coordinates of {p:?}"),
+            ));
         }
         keyed.push((q.map(|v| v as i64), i));
     }
@@ -56,7 +59,11 @@ pub fn voxel_downsample(points: &[Point], size: f64) -> Result<Voxels> {
         counts.push(end - start);
         start = end;
     }
-    Ok(Voxels { centroids, inverse, counts })
+    Ok(Voxels {
+        centroids,
+        inverse,
+        counts,
+    })
 }
 
 #[cfg(test)]
@@ -65,7 +72,12 @@ mod tests {
 
     #[test]
     fn averages_per_voxel() {
-        let pts = [[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.1, 0.1], [-0.1, 0.0, 0.0]];
+        let pts = [
+            [0.1, 0.1, 0.1],
+            [0.3, 0.3, 0.3],
+            [1.5, 0.1, 0.1],
+            [-0.1, 0.0, 0.0],
+        ];
         let v = voxel_downsample(&pts, 1.0).unwrap();
         assert_eq!(v.counts, vec![1, 2, 1]);
         assert_eq!(v.inverse, vec![1, 1, 2, 0]);

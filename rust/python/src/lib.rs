@@ -23,13 +23,22 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
     if a.ncols() != 3 {
-        return Err(PyValueError::new_err(format!("{name}: expected shape (N, 3), got {:?}", a.shape())));
+        return Err(PyValueError::new_err(format!(
+            "{name}: expected shape (N, 3), got {:?}",
+            a.shape()
+        )));
     }
     // The usual C-ordered array on all cores; any other layout row by row.
     if let Some(flat) = a.as_slice() {
-        return Ok(flat.par_chunks_exact(3).map(|r| [r[0].into(), r[1].into(), r[2].into()]).collect());
+        return Ok(flat
+            .par_chunks_exact(3)
+            .map(|r| [r[0].into(), r[1].into(), r[2].into()])
+            .collect());
     }
-    Ok(a.rows().into_iter().map(|r| [r[0].into(), r[1].into(), r[2].into()]).collect())
+    Ok(a.rows()
+        .into_iter()
+        .map(|r| [r[0].into(), r[1].into(), r[2].into()])
+        .collect())
 }
 
 /// Reads an (N, 3) float32 or float64 array without a Python-side copy.
@@ -40,13 +49,22 @@ fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<fc::Point>> {
     if let Ok(a) = obj.extract::<PyReadonlyArray2<'_, f32>>() {
         return rows(a.as_array(), name);
     }
-    Err(PyTypeError::new_err(format!("{name}: expected a float32 or float64 numpy array of shape (N, 3)")))
+    Err(PyTypeError::new_err(format!(
+        "{name}: expected a float32 or float64 numpy array of shape (N, 3)"
+    )))
 }
 
 /// The points, and the arithmetic the exact density may use for them: float32 input may be
 /// computed in float32 (the contract's 1e-4), float64 input is computed in float64.
-fn points_and_precision(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Vec<fc::Point>, fc::Precision)> {
-    let precision = if obj.extract::<PyReadonlyArray2<'_, f32>>().is_ok() { fc::Precision::Single } else { fc::Precision::Double };
+fn points_and_precision(
+    obj: &Bound<'_, PyAny>,
+    name: &str,
+) -> PyResult<(Vec<fc::Point>, fc::Precision)> {
+    let precision = if obj.extract::<PyReadonlyArray2<'_, f32>>().is_ok() {
+        fc::Precision::Single
+    } else {
+        fc::Precision::Double
+    };
     Ok((points(obj, name)?, precision))
 }
 
@@ -92,7 +110,11 @@ fn as_i64(v: Vec<usize>) -> Vec<i64> {
 
 /// Mean distance to the k nearest other points (Eq. 2).
 #[pyfunction]
-fn knn_mean_distance<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, k: usize) -> PyResult<Bound<'py, PyArray1<f64>>> {
+fn knn_mean_distance<'py>(
+    py: Python<'py>,
+    xyz: &Bound<'py, PyAny>,
+    k: usize,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let pts = points(xyz, "xyz")?;
     let d = detached(py, |stop| fc::knn_mean_distance(&pts, k, stop))?;
     Ok(d.into_pyarray(py))
@@ -108,28 +130,45 @@ fn remove_outliers<'py>(
     two_sided: bool,
 ) -> PyResult<Bound<'py, PyArray1<bool>>> {
     let pts = points(xyz, "xyz")?;
-    let mask = detached(py, |stop| fc::remove_outliers(&pts, k, alpha, two_sided, stop))?;
+    let mask = detached(py, |stop| {
+        fc::remove_outliers(&pts, k, alpha, two_sided, stop)
+    })?;
     Ok(mask.into_pyarray(py))
 }
 
 /// Inlier mask (Eq. 4) of given distances.
 #[pyfunction]
-fn inlier_mask<'py>(py: Python<'py>, d: PyReadonlyArray1<'py, f64>, alpha: f64, two_sided: bool) -> PyResult<Bound<'py, PyArray1<bool>>> {
+fn inlier_mask<'py>(
+    py: Python<'py>,
+    d: PyReadonlyArray1<'py, f64>,
+    alpha: f64,
+    two_sided: bool,
+) -> PyResult<Bound<'py, PyArray1<bool>>> {
     let d: Vec<f64> = d.as_array().iter().copied().collect();
-    let mask = fc::inlier_mask(&d, alpha, two_sided).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    let mask =
+        fc::inlier_mask(&d, alpha, two_sided).map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(mask.into_pyarray(py))
 }
 
 /// The Eq. 5 density; `cutoff=None` is the exact all-pairs sum.
 #[pyfunction]
 #[pyo3(signature = (xyz, ra, cutoff))]
-fn density<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, ra: [f64; 3], cutoff: Option<f64>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+fn density<'py>(
+    py: Python<'py>,
+    xyz: &Bound<'py, PyAny>,
+    ra: [f64; 3],
+    cutoff: Option<f64>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let (pts, precision) = points_and_precision(xyz, "xyz")?;
     let d = detached(py, |stop| fc::density(&pts, ra, cutoff, precision, stop))?;
     Ok(d.into_pyarray(py))
 }
 
-type ClusterArrays<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>);
+type ClusterArrays<'py> = (
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<i64>>,
+);
 
 /// Subtractive clustering (Eqs. 5-7): (center_indices, potentials, labels).
 #[pyfunction]
@@ -144,19 +183,42 @@ fn subtractive_clustering<'py>(
     cutoff: Option<f64>,
 ) -> PyResult<ClusterArrays<'py>> {
     let (pts, precision) = points_and_precision(xyz, "xyz")?;
-    let params = fc::Params { ra, rb, t_min, r, cutoff, precision };
+    let params = fc::Params {
+        ra,
+        rb,
+        t_min,
+        r,
+        cutoff,
+        precision,
+    };
     let c = detached(py, |stop| fc::subtractive_clustering(&pts, &params, stop))?;
-    Ok((as_i64(c.center_indices).into_pyarray(py), c.potentials.into_pyarray(py), c.labels.into_pyarray(py)))
+    Ok((
+        as_i64(c.center_indices).into_pyarray(py),
+        c.potentials.into_pyarray(py),
+        c.labels.into_pyarray(py),
+    ))
 }
 
-type VoxelArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
+type VoxelArrays<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<i64>>,
+);
 
 /// Voxel-grid down-sampling: (centroids (M, 3), inverse (N,), counts (M,)).
 #[pyfunction]
-fn voxel_downsample<'py>(py: Python<'py>, xyz: &Bound<'py, PyAny>, voxel_size: f64) -> PyResult<VoxelArrays<'py>> {
+fn voxel_downsample<'py>(
+    py: Python<'py>,
+    xyz: &Bound<'py, PyAny>,
+    voxel_size: f64,
+) -> PyResult<VoxelArrays<'py>> {
     let pts = points(xyz, "xyz")?;
     let v = detached(py, |_| fc::voxel_downsample(&pts, voxel_size))?;
-    Ok((point_array(py, v.centroids)?, as_i64(v.inverse).into_pyarray(py), as_i64(v.counts).into_pyarray(py)))
+    Ok((
+        point_array(py, v.centroids)?,
+        as_i64(v.inverse).into_pyarray(py),
+        as_i64(v.counts).into_pyarray(py),
+    ))
 }
 
 type SphereTuple = ([f64; 3], f64, f64, f64, usize, bool);
@@ -177,7 +239,15 @@ fn fit_sphere(
     max_points: usize,
 ) -> PyResult<SphereTuple> {
     let pts = points(xyz, "xyz")?;
-    let params = fc::SphereParams { radius_prior, prior_weight, tol, iterations, huber, init, max_points };
+    let params = fc::SphereParams {
+        radius_prior,
+        prior_weight,
+        tol,
+        iterations,
+        huber,
+        init,
+        max_points,
+    };
     let f = py.detach(|| fc::fit_sphere(&pts, &params));
     Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
 }
@@ -198,7 +268,8 @@ type RefineArrays<'py> = (
 fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let m = v.len();
     let flat: Vec<f64> = v.into_iter().flatten().collect();
-    let a = Array2::from_shape_vec((m, 3), flat).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    let a =
+        Array2::from_shape_vec((m, 3), flat).map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(a.into_pyarray(py))
 }
 
@@ -258,7 +329,9 @@ fn refine<'py>(
         flat_ratio,
         merge_max_rms,
     };
-    let r = detached(py, |stop| fc::refine(&pts, &cen, &pot, red.as_deref(), &prm, stop))?;
+    let r = detached(py, |stop| {
+        fc::refine(&pts, &cen, &pot, red.as_deref(), &prm, stop)
+    })?;
     Ok((
         point_array(py, r.centers)?,
         r.radii.into_pyarray(py),
