@@ -69,14 +69,10 @@ def _centers_csv(centers: np.ndarray) -> str:
 
 def _write_atomic(path: str, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file: never a partial file."""
-    from .io import _atomic_write
-
-    def write(tmp: str) -> None:
-        with open(tmp, "x", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
+    from .io.atomic import atomic_write_text
 
     try:
-        _atomic_write(path, write)
+        atomic_write_text(path, text)
     except OSError as exc:
         raise CliError(f"cannot write {path}: {exc.strerror or exc}") from None
 
@@ -367,7 +363,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         score = evaluate(det.centers, gt[0], gt[1])
         title += (f" / {len(gt[1])} fruits (TP {score.tp}, FP {score.fp}, FN {score.fn})")
     out = args.out
-    from .io import _atomic_write
+    from .io.atomic import atomic_write
 
     def draw(tmp: str) -> None:
         plot_detections(cloud.xyz, rgb, det.centers, radii=getattr(det, "radii", None),
@@ -376,7 +372,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
                         title=title, out=tmp, dpi=args.dpi, max_points=args.max_points)
 
     try:
-        _atomic_write(out, draw)
+        atomic_write(out, draw)
     except OSError as exc:
         raise CliError(f"cannot write {out}: {exc.strerror or exc}") from None
     except ValueError as exc:  # e.g. an image format matplotlib does not know
