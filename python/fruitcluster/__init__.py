@@ -9,8 +9,6 @@ from __future__ import annotations
 
 from ._native import __version__
 from .clustering import (
-    Clusters,
-    VoxelGrid,
     color_filter,
     density,
     knn_mean_distance,
@@ -18,9 +16,9 @@ from .clustering import (
     subtractive_clustering,
     voxel_downsample,
 )
-from .evaluate import Score, evaluate
-from .pipeline import Detection, detect
-
+from .evaluate import evaluate
+from .pipeline import detect
+from .results import Clusters, Detection, FruitModels, Score, VoxelGrid
 
 
 def __getattr__(name: str) -> object:
@@ -40,6 +38,7 @@ def __getattr__(name: str) -> object:
 __all__ = [
     "Clusters",
     "Detection",
+    "FruitModels",
     "Score",
     "SubtractiveClustering",
     "VoxelGrid",

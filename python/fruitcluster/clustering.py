@@ -7,13 +7,13 @@ GIL released. Results are always float64 / int64 / bool arrays.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
 
 from . import _checks, _native
 from ._checks import Radius
+from .results import Clusters, VoxelGrid
 
 #: Default T_min of Eq. 7 (see :func:`fruitcluster.detect` for how it was chosen).
 DEFAULT_T_MIN = 0.15
@@ -25,45 +25,6 @@ EXACT_POINT_LIMIT = 250_000
 #: Pair evaluations per second the exact kernel sustains on a 2-core AVX-512 machine when
 #: no tile can be skipped; used to state the expected time in the refusal message.
 _EXACT_PAIRS_PER_SECOND = 2e9
-
-
-@dataclass(frozen=True)
-class Clusters:
-    """Result of :func:`subtractive_clustering`.
-
-    Attributes:
-        centers: (K, 3) float64, the accepted centres (each one of the input points), metres.
-        center_indices: (K,) int64 indices of the centres into the input.
-        potentials: (K,) float64, the density each centre had when it was chosen.
-        labels: (N,) int64, per input point the index of the nearest centre in the
-            rb-normalised metric sqrt(sum_axis (dx / rb_axis)^2), or -1 where that exceeds 1.
-    """
-
-    centers: np.ndarray
-    center_indices: np.ndarray
-    potentials: np.ndarray
-    labels: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.centers.shape[0])
-
-
-@dataclass(frozen=True)
-class VoxelGrid:
-    """Result of :func:`voxel_downsample`.
-
-    Attributes:
-        xyz: (M, 3) float64 centroid of the input points of each occupied voxel, metres.
-        inverse: (N,) int64, the voxel of each input point (``xyz[inverse]`` is per point).
-        counts: (M,) int64, the number of input points in each voxel.
-    """
-
-    xyz: np.ndarray
-    inverse: np.ndarray
-    counts: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.xyz.shape[0])
 
 
 def color_filter(rgb: Any, delta: float = 30.0) -> np.ndarray:

@@ -9,50 +9,11 @@ Rates are over the number of ground-truth fruits, as in the paper's tables.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
+from .results import Score
+
 __all__ = ["Score", "evaluate", "match_detections"]
-
-
-@dataclass(frozen=True)
-class Score:
-    """Counts and rates of one evaluation.
-
-    ``tpr``, ``fpr`` and ``fnr`` are ``tp``, ``fp`` and ``fn`` divided by the number of
-    ground-truth fruits F (so ``fpr`` can exceed 1 when there are many false detections);
-    ``precision = tp / (tp + fp)``, ``recall = tp / (tp + fn)``, ``f1`` their harmonic mean.
-    Every rate whose denominator is zero is reported as 0.0, never NaN (F = 0 gives
-    tpr = fpr = fnr = recall = 0.0; no detections gives precision = 0.0).
-
-    ``detection_fruit`` (K,) int64 is the fruit each detection was counted on (-1 for a
-    detection on no fruit); ``fruit_detection`` (F,) int64 is the detection counted as the
-    fruit's true positive (the first in the given order), -1 for a missed fruit.
-    """
-
-    tp: int
-    fp: int
-    fn: int
-    tpr: float
-    fpr: float
-    fnr: float
-    precision: float
-    recall: float
-    f1: float
-    n_fruits: int = 0
-    n_detections: int = 0
-    detection_fruit: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
-    fruit_detection: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
-
-    def as_dict(self) -> dict[str, float]:
-        """The counts and rates as a plain dict (no arrays), e.g. for JSON."""
-        return {
-            "tp": self.tp, "fp": self.fp, "fn": self.fn,
-            "tpr": self.tpr, "fpr": self.fpr, "fnr": self.fnr,
-            "precision": self.precision, "recall": self.recall, "f1": self.f1,
-            "n_fruits": self.n_fruits, "n_detections": self.n_detections,
-        }
 
 
 def _real_dtype(value: object, name: str) -> None:

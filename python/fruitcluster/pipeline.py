@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import numpy as np
@@ -17,44 +16,7 @@ from .clustering import (
     subtractive_clustering,
     voxel_downsample,
 )
-
-
-@dataclass(frozen=True)
-class Detection:
-    """Result of :func:`detect`. Per-point arrays are over the caller's input points.
-
-    Attributes:
-        centers: (K, 3) float64, one point per detected fruit (metres, input frame).
-        potentials: (K,) float64 density of each centre when it was chosen.
-        fruit_mask: (N,) bool, points that passed the colour filter (Eq. 1).
-        inlier_mask: (N,) bool, fruit points that survived outlier removal (Eqs. 2-4).
-        labels: (N,) int64, the detection each point belongs to, -1 for none.
-        n_dropped: number of input points removed as NaN/inf (``drop_invalid=True``).
-        counts: points left after each stage (input, valid, fruit, voxels, inliers).
-        timings: seconds spent in each stage.
-        params: the parameters used.
-    """
-
-    centers: np.ndarray
-    potentials: np.ndarray
-    fruit_mask: np.ndarray
-    inlier_mask: np.ndarray
-    labels: np.ndarray
-    n_dropped: int = 0
-    counts: dict[str, int] = field(default_factory=dict)
-    timings: dict[str, float] = field(default_factory=dict)
-    params: dict[str, Any] = field(default_factory=dict)
-    #: With ``refine=True`` (see :mod:`fruitcluster.refine`); None otherwise.
-    #: refined_centers (K, 3) sphere-fit fruit centres (= ``centers``), radii (K,) fitted fruit
-    #: radii, n_points (K,) inlier voxels per fruit, paper_centers (K, 3) the subtractive
-    #: cluster centre (a surface point, as the paper reports) of each fruit; metres.
-    refined_centers: Optional[np.ndarray] = None
-    radii: Optional[np.ndarray] = None
-    n_points: Optional[np.ndarray] = None
-    paper_centers: Optional[np.ndarray] = None
-
-    def __len__(self) -> int:
-        return int(self.centers.shape[0])
+from .results import Detection, FruitModels
 
 
 def detect(
@@ -157,7 +119,7 @@ def detect(
     timings["clustering"] = time.perf_counter() - t0
 
     centers, potentials, point_labels = clusters.centers, clusters.potentials, clusters.labels
-    extra: dict[str, Any] = {}
+    fruits: Optional[FruitModels] = None
     if _checks.flag(refine, "refine"):
         from .refine import refine_detections
 
@@ -176,8 +138,8 @@ def detect(
             r_min=_checks.real(r_min, "r_min", positive=True), r_max=_checks.real(r_max, "r_max", positive=True),
         )
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
-        extra = dict(refined_centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
-                     paper_centers=ref.paper_centers)
+        fruits = FruitModels(centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
+                             paper_centers=ref.paper_centers)
         timings["refine"] = time.perf_counter() - t0
 
     inlier_mask = np.zeros(n, dtype=bool)
@@ -211,5 +173,5 @@ def detect(
         counts=counts,
         timings=timings,
         params=params,
-        **extra,
+        fruits=fruits,
     )

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import _checks
 from .clustering import red_minus_green_above, remove_outliers, voxel_downsample
-from .pipeline import Detection
+from .results import Detection, FruitModels
 from .refine import fit_sphere
 
 __all__ = ["detect_ransac", "spheres_through"]
@@ -190,6 +190,8 @@ def detect_ransac(
     return Detection(
         centers=c_arr, potentials=np.array(support, dtype=np.float64), fruit_mask=fruit_mask,
         inlier_mask=inlier_mask, labels=labels, n_dropped=int(n - valid.sum()), counts=counts,
-        timings=timings, params=params, refined_centers=c_arr, radii=np.array(radii, dtype=np.float64),
-        n_points=np.bincount(point_label[point_label >= 0], minlength=kc).astype(np.int64), paper_centers=None,
+        timings=timings, params=params,
+        fruits=FruitModels(centers=c_arr, radii=np.array(radii, dtype=np.float64),
+                           n_points=np.bincount(point_label[point_label >= 0], minlength=kc).astype(np.int64),
+                           paper_centers=None),
     )
