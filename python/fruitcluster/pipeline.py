@@ -5,18 +5,14 @@ from __future__ import annotations
 import time
 from typing import Any, Optional
 
-import numpy as np
-
-from . import _checks
+from . import ransac, refine
 from ._checks import Radius
-from .clustering import (
-    DEFAULT_T_MIN,
-    red_minus_green_above,
-    remove_outliers,
-    subtractive_clustering,
-    voxel_downsample,
-)
+from .clustering import DEFAULT_T_MIN, subtractive_clustering
+from .frontend import run_front_end
+from .params import DetectParams
 from .results import Detection, FruitModels
+
+__all__ = ["detect", "run_detect"]
 
 
 def detect(
@@ -76,102 +72,46 @@ def detect(
     Returns:
         :class:`Detection` with the centres and the per-stage masks over the input points.
     """
-    if method not in ("subtractive", "ransac"):
-        raise ValueError(f"method must be 'subtractive' or 'ransac', got {method!r}")
-    if method == "ransac":
-        from .ransac import detect_ransac
+    params = DetectParams.from_kwargs(
+        delta=delta, voxel_size=voxel_size, k=k, alpha=alpha, two_sided=two_sided, ra=ra, rb=rb,
+        t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=refine,
+        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method, seed=seed)
+    return run_detect(xyz, rgb, params)
 
-        return detect_ransac(xyz, rgb, delta=delta, voxel_size=voxel_size, k=k, alpha=alpha,
-                             two_sided=two_sided, r_min=r_min, r_max=r_max, seed=seed,
-                             drop_invalid=drop_invalid)
+
+def run_detect(xyz: Any, rgb: Any, params: DetectParams) -> Detection:
+    """:func:`detect` with its parameters already grouped (:class:`fruitcluster.params.DetectParams`)."""
+    if params.method == "ransac":
+        return ransac.run_ransac(xyz, rgb, params.front_end, params.ransac())
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    pts = _checks.points(xyz, allow_nonfinite=_checks.flag(drop_invalid, "drop_invalid"))
-    n = pts.shape[0]
-    col = _checks.colors(rgb, n=n)
-    valid = np.isfinite(pts).all(axis=1) if drop_invalid else np.ones(n, dtype=bool)
-    n_dropped = int(n - np.count_nonzero(valid))
-    vs = None if voxel_size is None else _checks.real(voxel_size, "voxel_size", positive=True)
-    kk = _checks.integer(k, "k")
-    al = None if alpha is None else _checks.real(alpha, "alpha", minimum=0.0)
-    timings["validate"] = time.perf_counter() - t0
+    fe = run_front_end(xyz, rgb, params.front_end, timings)
 
     t0 = time.perf_counter()
-    fruit_mask = red_minus_green_above(col, _checks.real(delta, "delta")) & valid
-    fruit_idx = np.flatnonzero(fruit_mask)
-    fruit_pts = np.asarray(pts[fruit_idx], dtype=np.float64)
-    timings["color_filter"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if vs is not None:
-        grid = voxel_downsample(fruit_pts, vs)
-        cloud, inverse = grid.xyz, grid.inverse
-    else:
-        cloud, inverse = fruit_pts, np.arange(fruit_idx.size, dtype=np.int64)
-    timings["voxel"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    keep = remove_outliers(cloud, kk, al, two_sided) if al is not None else np.ones(cloud.shape[0], dtype=bool)
-    timings["outliers"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    clusters = subtractive_clustering(cloud[keep], ra=ra, rb=rb, t_min=t_min, r=r, cutoff=cutoff)
+    cp = params.clustering
+    clusters = subtractive_clustering(fe.points, ra=cp.ra, rb=cp.rb, t_min=cp.t_min, r=cp.r, cutoff=cp.cutoff)
     timings["clustering"] = time.perf_counter() - t0
 
     centers, potentials, point_labels = clusters.centers, clusters.potentials, clusters.labels
     fruits: Optional[FruitModels] = None
-    if _checks.flag(refine, "refine"):
-        from .refine import refine_detections
-
+    if params.refine:
         t0 = time.perf_counter()
-        fruit_col = col[fruit_idx]
-        if vs is not None:
-            cnt = np.maximum(np.bincount(inverse, minlength=cloud.shape[0]), 1)
-            cloud_col = np.column_stack(
-                [np.bincount(inverse, weights=fruit_col[:, j], minlength=cloud.shape[0]) for j in range(3)]
-            ) / cnt[:, None]
-        else:
-            cloud_col = fruit_col
-        ref = refine_detections(
-            cloud[keep], clusters, rgb=cloud_col[keep],
-            min_redness=_checks.real(min_redness, "min_redness"),
-            r_min=_checks.real(r_min, "r_min", positive=True), r_max=_checks.real(r_max, "r_max", positive=True),
-        )
+        # looked up at call time (not imported by name), so that a wrapped refine_detections is used
+        ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), **params.refinement.kwargs())
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
         fruits = FruitModels(centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
                              paper_centers=ref.paper_centers)
         timings["refine"] = time.perf_counter() - t0
 
-    inlier_mask = np.zeros(n, dtype=bool)
-    inlier_mask[fruit_idx] = keep[inverse]
-    cloud_labels = np.full(cloud.shape[0], -1, dtype=np.int64)
-    cloud_labels[keep] = point_labels
-    labels = np.full(n, -1, dtype=np.int64)
-    labels[fruit_idx] = cloud_labels[inverse]
-
-    counts = {
-        "input": n,
-        "valid": n - n_dropped,
-        "fruit": int(fruit_idx.size),
-        "voxels": int(cloud.shape[0]),
-        "inliers": int(np.count_nonzero(keep)),
-        "clusters": len(clusters),
-        "detections": int(centers.shape[0]),
-    }
-    params: dict[str, Any] = dict(
-        delta=delta, voxel_size=vs, k=kk, alpha=al, two_sided=two_sided, ra=ra, rb=rb,
-        t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=bool(refine),
-        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method,
-    )
+    counts = {**fe.counts(), "clusters": len(clusters), "detections": int(centers.shape[0])}
     return Detection(
         centers=centers,
         potentials=potentials,
-        fruit_mask=fruit_mask,
-        inlier_mask=inlier_mask,
-        labels=labels,
-        n_dropped=n_dropped,
+        fruit_mask=fe.fruit_mask,
+        inlier_mask=fe.inlier_mask(),
+        labels=fe.scatter_labels(point_labels),
+        n_dropped=fe.n_dropped,
         counts=counts,
         timings=timings,
-        params=params,
+        params=params.as_dict(),
         fruits=fruits,
     )

@@ -16,17 +16,18 @@ Seeded (``seed``, a NumPy Generator), so results are reproducible. Metres, any f
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any, Optional
 
 import numpy as np
 
-from . import _checks
-from .clustering import red_minus_green_above, remove_outliers, voxel_downsample
-from .results import Detection, FruitModels
+from .frontend import run_front_end
+from .params import FrontEndParams, RansacParams
 from .refine import fit_sphere
+from .results import Detection, FruitModels
 
-__all__ = ["detect_ransac", "spheres_through"]
+__all__ = ["detect_ransac", "run_ransac", "spheres_through"]
 
 
 def spheres_through(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -84,39 +85,24 @@ def detect_ransac(
         :class:`fruitcluster.Detection` with ``centers`` the sphere centres, ``potentials`` the
         inlier counts, ``radii`` and ``n_points`` filled, ``labels`` the sphere of each point.
     """
+    return run_ransac(
+        xyz, rgb,
+        FrontEndParams(delta=delta, voxel_size=voxel_size, k=k, alpha=alpha, two_sided=two_sided,
+                       drop_invalid=drop_invalid),
+        RansacParams(r_min=r_min, r_max=r_max, threshold=threshold, min_inliers=min_inliers,
+                     iterations=iterations, max_failures=max_failures, max_models=max_models, seed=seed))
+
+
+def run_ransac(xyz: Any, rgb: Any, front: FrontEndParams, params: RansacParams) -> Detection:
+    """:func:`detect_ransac` with its parameters already grouped."""
+    lo, hi, thr = params.r_min, params.r_max, params.threshold
+    min_in, iters, max_failures, max_models = params.min_inliers, params.iterations, params.max_failures, params.max_models
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    pts = _checks.points(xyz, allow_nonfinite=_checks.flag(drop_invalid, "drop_invalid"))
-    n = pts.shape[0]
-    col = _checks.colors(rgb, n=n)
-    valid = np.isfinite(pts).all(axis=1) if drop_invalid else np.ones(n, dtype=bool)
-    vs = None if voxel_size is None else _checks.real(voxel_size, "voxel_size", positive=True)
-    kk = _checks.integer(k, "k")
-    al = None if alpha is None else _checks.real(alpha, "alpha", minimum=0.0)
-    lo = _checks.real(r_min, "r_min", positive=True)
-    hi = _checks.real(r_max, "r_max", positive=True)
-    if hi <= lo:
-        raise ValueError(f"r_max must be greater than r_min, got r_min={r_min}, r_max={r_max}")
-    thr = _checks.real(threshold, "threshold", positive=True)
-    min_in = _checks.integer(min_inliers, "min_inliers", minimum=4)
-    iters = _checks.integer(iterations, "iterations")
-    rng = np.random.default_rng(_checks.integer(seed, "seed", minimum=0))
-    timings["validate"] = time.perf_counter() - t0
+    fe = run_front_end(xyz, rgb, front, timings)
+    rng = np.random.default_rng(params.seed)
 
     t0 = time.perf_counter()
-    fruit_mask = red_minus_green_above(col, _checks.real(delta, "delta")) & valid
-    fruit_idx = np.flatnonzero(fruit_mask)
-    fruit_pts = np.asarray(pts[fruit_idx], dtype=np.float64)
-    if vs is not None:
-        grid = voxel_downsample(fruit_pts, vs)
-        cloud, inverse = grid.xyz, grid.inverse
-    else:
-        cloud, inverse = fruit_pts, np.arange(fruit_idx.size, dtype=np.int64)
-    keep = remove_outliers(cloud, kk, al, two_sided) if al is not None else np.ones(cloud.shape[0], dtype=bool)
-    timings["front_end"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    p = cloud[keep]
+    p = fe.points
     m = p.shape[0]
     point_label = np.full(m, -1, dtype=np.int64)
     remaining = np.ones(m, dtype=bool)
@@ -176,21 +162,12 @@ def detect_ransac(
 
     kc = len(centers)
     c_arr = np.array(centers).reshape(kc, 3)
-    inlier_mask = np.zeros(n, dtype=bool)
-    inlier_mask[fruit_idx] = keep[inverse]
-    cloud_labels = np.full(cloud.shape[0], -1, dtype=np.int64)
-    cloud_labels[keep] = point_label
-    labels = np.full(n, -1, dtype=np.int64)
-    labels[fruit_idx] = cloud_labels[inverse]
-    counts = {"input": n, "valid": int(valid.sum()), "fruit": int(fruit_idx.size), "voxels": int(cloud.shape[0]),
-              "inliers": int(m), "detections": kc}
-    params: dict[str, Any] = dict(method="ransac", delta=delta, voxel_size=vs, k=kk, alpha=al, two_sided=two_sided,
-                                  r_min=lo, r_max=hi, threshold=thr, min_inliers=min_in, iterations=iters,
-                                  max_failures=max_failures, seed=seed, drop_invalid=drop_invalid)
+    counts = {**fe.counts(), "inliers": int(m), "detections": kc}
+    all_params: dict[str, Any] = {"method": "ransac", **dataclasses.asdict(front), **dataclasses.asdict(params)}
     return Detection(
-        centers=c_arr, potentials=np.array(support, dtype=np.float64), fruit_mask=fruit_mask,
-        inlier_mask=inlier_mask, labels=labels, n_dropped=int(n - valid.sum()), counts=counts,
-        timings=timings, params=params,
+        centers=c_arr, potentials=np.array(support, dtype=np.float64), fruit_mask=fe.fruit_mask,
+        inlier_mask=fe.inlier_mask(), labels=fe.scatter_labels(point_label), n_dropped=fe.n_dropped,
+        counts=counts, timings=timings, params=all_params,
         fruits=FruitModels(centers=c_arr, radii=np.array(radii, dtype=np.float64),
                            n_points=np.bincount(point_label[point_label >= 0], minlength=kc).astype(np.int64),
                            paper_centers=None),

@@ -1,0 +1,229 @@
+"""``fruitcluster detect``: one row per detected fruit, for one scan, many, or folders of them."""
+
+from __future__ import annotations
+
+import argparse
+import io as _stdio
+import math
+import os
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, CliError, _add_detect_options,
+                      _centers_csv, _detect_params, _dump_json, _emit, _exit_text, _jsonable, _para, formats_text)
+
+
+@dataclass
+class ScanResult:
+    """What ``detect`` found in one input file."""
+
+    source: str
+    centers: np.ndarray                      # (K, 3) metres
+    potentials: np.ndarray                   # (K,)
+    refined_centers: Optional[np.ndarray]    # (K, 3) metres or None
+    radii: Optional[np.ndarray]              # (K,) metres or None
+    paper_centers: Optional[np.ndarray] = None  # (K, 3) the paper's cluster centres, or None
+    counts: Dict[str, int] = field(default_factory=dict)
+    timings: Dict[str, float] = field(default_factory=dict)
+    params: Dict[str, Any] = field(default_factory=dict)
+    error: str = ""
+
+    def as_json(self) -> Dict[str, Any]:
+        """The scan as plain JSON data (lengths in metres; NaN/inf become null)."""
+        def num(v: Any) -> Optional[float]:
+            f = float(v)
+            return f if math.isfinite(f) else None
+
+        dets = []
+        for i in range(self.centers.shape[0]):
+            d: Dict[str, Any] = {"center": [num(v) for v in self.centers[i]],
+                                 "potential": num(self.potentials[i])}
+            if self.refined_centers is not None:
+                d["refined_center"] = [num(v) for v in self.refined_centers[i]]
+            if self.radii is not None:
+                d["radius"] = num(self.radii[i])
+            if self.paper_centers is not None:
+                d["paper_center"] = [num(v) for v in self.paper_centers[i]]
+            dets.append(d)
+        out: Dict[str, Any] = {"source": self.source, "n_detections": len(dets),
+                               "detections": dets, "counts": self.counts,
+                               "timings": {k: round(v, 6) for k, v in self.timings.items()}}
+        if self.error:
+            out["error"] = self.error
+        return out
+
+
+def _detect_file(path: str, params: Dict[str, Any]) -> ScanResult:
+    """Read one file and run detect on it; raise CliError (one line) on any input problem."""
+    from ..pipeline import detect
+    from ..io import CloudReadError, read_cloud
+
+    t0 = time.perf_counter()
+    try:
+        cloud = read_cloud(path)
+        rgb = cloud.require_rgb()
+    except CloudReadError as exc:
+        raise CliError(str(exc)) from None
+    except ImportError as exc:
+        raise CliError(f"cannot read {path}: {exc}", EXIT_MISSING_DEPENDENCY) from None
+    t_read = time.perf_counter() - t0
+    try:
+        det = detect(cloud.xyz, rgb, **params)
+    except (ValueError, TypeError) as exc:
+        hint = " (on the command line: --drop-invalid)" if "drop_invalid" in str(exc) else ""
+        raise CliError(f"{path}: {exc}{hint}") from None
+    except MemoryError:
+        raise CliError(f"{path}: not enough memory to detect in {len(cloud)} points") from None
+    refined = getattr(det, "refined_centers", None)
+    radii = getattr(det, "radii", None)
+    paper = getattr(det, "paper_centers", None)
+    timings = {"read": t_read, **{k: float(v) for k, v in det.timings.items()}}
+    counts = {k: int(v) for k, v in getattr(det, "counts", {}).items()}
+    return ScanResult(source=path, centers=np.asarray(det.centers, dtype=np.float64),
+                      potentials=np.asarray(det.potentials, dtype=np.float64),
+                      refined_centers=None if refined is None else np.asarray(refined, np.float64),
+                      radii=None if radii is None else np.asarray(radii, np.float64),
+                      paper_centers=None if paper is None else np.asarray(paper, np.float64),
+                      counts=counts, timings=timings, params=dict(det.params))
+
+
+#: Extensions picked up from folders. ``.csv`` and ``.txt`` are readable when named
+#: explicitly, but a folder of scans often holds result tables with those extensions.
+FOLDER_EXTENSIONS = (".las", ".laz", ".npz", ".pcd", ".ply", ".xyz", ".xyzrgb")
+
+
+def _expand_inputs(inputs: Sequence[str], recursive: bool) -> List[str]:
+    """Files as given, folders replaced by the point-cloud files inside them (sorted)."""
+    files: List[str] = []
+    for item in inputs:
+        if os.path.isdir(item):
+            pattern = "**/*" if recursive else "*"
+            found = sorted(str(p) for p in Path(item).glob(pattern)
+                           if p.is_file() and p.suffix.lower() in FOLDER_EXTENSIONS
+                           and not p.name.startswith("."))
+            if not found:
+                raise CliError(f"{item}: no point-cloud files in this folder "
+                               f"(looked for {', '.join(FOLDER_EXTENSIONS)})")
+            files.extend(found)
+        else:
+            files.append(item)
+    return files
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="scan", desc="detect", file=sys.stderr, dynamic_ncols=True)
+
+
+def _run_many(files: Sequence[str], params: Dict[str, Any], jobs: int, keep_going: bool,
+              show_progress: bool) -> Tuple[List[ScanResult], List[str]]:
+    """Detect in every file (in parallel threads: the Rust kernels release the GIL).
+
+    Returns (results in input order, one error line per failed file). Without keep_going the
+    first failure (in input order) raises CliError.
+    """
+    results: List[Optional[ScanResult]] = [None] * len(files)
+    errors: Dict[int, CliError] = {}
+    bar = _progress(len(files), show_progress)
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    try:
+        futures = {pool.submit(_detect_file, f, params): i for i, f in enumerate(files)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            if fut.cancelled():
+                continue
+            try:
+                results[i] = fut.result()
+            except CliError as exc:
+                errors[i] = exc
+                if not keep_going:
+                    for other in futures:
+                        other.cancel()
+            if bar is not None:
+                bar.update(1)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    pool.shutdown(wait=True)
+    if errors and not keep_going:
+        raise errors[min(errors)]
+    return [r for r in results if r is not None], [str(errors[i]) for i in sorted(errors)]
+
+
+def _cmd_detect(args: argparse.Namespace) -> int:
+    params = _detect_params(args)
+    files = _expand_inputs(args.inputs, args.recursive)
+    single = len(args.inputs) == 1 and len(files) == 1 and not os.path.isdir(args.inputs[0])
+    jobs = args.jobs if args.jobs is not None else min(4, os.cpu_count() or 1, len(files))
+    show = args.progress if args.progress is not None else (len(files) > 1 and sys.stderr.isatty())
+    results, errors = _run_many(files, params, jobs, args.keep_going, show)
+    for line in errors:
+        print(f"fruitcluster: {line}", file=sys.stderr)
+    if not results:
+        return EXIT_INPUT  # everything failed: nothing is written
+    if args.json:
+        used = results[0].params if results else params
+        doc: Dict[str, Any] = {"format": "fruitcluster-detections/1", "units": "m",
+                               "params": _jsonable(used), "scans": [r.as_json() for r in results]}
+        if errors:
+            doc["errors"] = errors
+        text = _dump_json(doc)
+    elif single:
+        text = _centers_csv(results[0].centers)
+    else:
+        buf = _stdio.StringIO()
+        buf.write("file,x,y,z\n")
+        for res in results:
+            name = res.source.replace('"', '""')
+            name = f'"{name}"' if any(c in name for c in ',"\n') else name
+            for x, y, z in res.centers:
+                buf.write(f"{name},{x:.6f},{y:.6f},{z:.6f}\n")
+        text = buf.getvalue()
+    _emit(text, args.out)
+    return EXIT_PARTIAL if errors else EXIT_OK
+
+
+
+def add_parser(sub: Any) -> None:
+    """Register the ``detect`` verb on an argparse subparsers object."""
+    formats = formats_text()
+    p = sub.add_parser(
+        "detect", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="detect fruit in one or more scans and print the centres",
+        description=_para("Detect fruit in point-cloud files and print one row per fruit centre. "
+                    "With one file: CSV with header x,y,z. With several files or a folder: CSV "
+                    "with header file,x,y,z, the files detected in parallel. --json gives, per "
+                    "scan, the centres (plus refined centres and radii when the pipeline "
+                    f"estimates them), per-stage point counts and timings. Formats: {formats} "
+                    "(LAS/LAZ need the 'las' extra). Every file needs colour (red/green/blue)."),
+        epilog=_exit_text())
+    p.add_argument("inputs", nargs="+", metavar="SCAN",
+                   help="point-cloud file(s) or folder(s) of them (from folders: "
+                        f"{' '.join(FOLDER_EXTENSIONS)})")
+    p.add_argument("--out", metavar="PATH", help="write here instead of stdout (atomically)")
+    p.add_argument("--json", action="store_true", help="JSON output instead of CSV")
+    p.add_argument("--recursive", action="store_true", help="look into sub-folders too")
+    p.add_argument("--jobs", "-j", type=int, default=None, metavar="N",
+                   help="files detected at once (default: min(4, CPUs))")
+    p.add_argument("--keep-going", action="store_true",
+                   help="skip files that fail (reported on stderr, exit status 3)")
+    prog = p.add_mutually_exclusive_group()
+    prog.add_argument("--progress", dest="progress", action="store_true", default=None,
+                      help="show a progress bar on stderr (default: for several files on a "
+                           "terminal)")
+    prog.add_argument("--no-progress", dest="progress", action="store_false",
+                      help="never show a progress bar")
+    _add_detect_options(p)
+    p.set_defaults(handler=_cmd_detect)
