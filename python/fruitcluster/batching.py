@@ -28,6 +28,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from .params import DetectParams
+from .scan import ScanError, scan_arrays, scan_file
+
 __all__ = ["BatchResult", "run_batch", "DETECTION_COLUMNS", "SCAN_COLUMNS"]
 
 Input = Union[str, "os.PathLike[str]", Tuple[Any, Any]]
@@ -71,46 +74,33 @@ class BatchResult:
         return pd.DataFrame(self.detections), pd.DataFrame(self.scans)
 
 
-def _detect_one(index: int, item: Input, params: Mapping[str, Any], errors: str
-                ) -> Dict[str, Any]:
-    """Run detect on one input (a path or an (xyz, rgb) pair); return plain arrays."""
-    from . import detect
-    from .io import read_cloud
-
-    if isinstance(item, tuple):
-        source = f"array[{index}]"
-    else:
-        source = os.fspath(item)
+def _detect_one(index: int, item: Input, params: DetectParams, errors: str) -> Dict[str, Any]:
+    """Scan one input (a path or an (xyz, rgb) pair) with :mod:`fruitcluster.scan`; return
+    plain arrays."""
+    source = f"array[{index}]" if isinstance(item, tuple) else os.fspath(item)
     row: Dict[str, Any] = {"scan": index, "source": source, "n_points": 0, "n_fruit_points": 0,
                            "n_inliers": 0, "n_detections": 0, "seconds": 0.0, "error": "",
                            "centers": np.zeros((0, 3)), "potentials": np.zeros(0),
                            "refined": np.full((0, 3), np.nan), "radii": np.zeros(0)}
     try:
         if isinstance(item, tuple):
-            xyz, rgb = item
+            res = scan_arrays(item[0], item[1], params, source)
         else:
-            cloud = read_cloud(item)
-            xyz, rgb = cloud.xyz, cloud.require_rgb()
-        t0 = time.perf_counter()
-        det = detect(xyz, rgb, **params)
-        row["seconds"] = time.perf_counter() - t0
-    except (ValueError, TypeError, OSError) as exc:
+            res = scan_file(item, params)
+    except ScanError as exc:
+        if exc.missing_dependency:
+            raise ImportError(str(exc)) from exc
         if errors == "raise":
-            msg = " ".join(str(exc).split())
-            raise ValueError(msg if source in msg else f"{source}: {msg}") from exc
-        row["error"] = " ".join(str(exc).split()) or type(exc).__name__
+            raise ValueError(str(exc)) from exc
+        row["error"] = str(exc)
         return row
-    k = int(det.centers.shape[0])
-    row.update(n_points=int(np.asarray(xyz).shape[0]), n_fruit_points=int(det.fruit_mask.sum()),
-               n_inliers=int(det.inlier_mask.sum()), n_detections=k,
-               centers=np.asarray(det.centers, dtype=np.float64),
-               potentials=np.asarray(det.potentials, dtype=np.float64))
-    refined = getattr(det, "refined_centers", None)
-    radii = getattr(det, "radii", None)
-    row["refined"] = (np.asarray(refined, dtype=np.float64) if refined is not None
-                      else np.full((k, 3), np.nan))
-    row["radii"] = (np.asarray(radii, dtype=np.float64) if radii is not None
-                    else np.full(k, np.nan))
+    k = len(res)
+    refined, radii = res.refined_centers, res.radii
+    row.update(n_points=res.n_points, n_fruit_points=res.n_fruit_points, n_inliers=res.n_inliers,
+               n_detections=k, seconds=res.seconds, centers=res.centers, potentials=res.potentials,
+               refined=(np.asarray(refined, dtype=np.float64) if refined is not None
+                        else np.full((k, 3), np.nan)),
+               radii=(np.asarray(radii, dtype=np.float64) if radii is not None else np.full(k, np.nan)))
     return row
 
 
@@ -162,7 +152,8 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
             ``"record"`` (the failure goes into the scans table's ``error`` column and the run
             goes on).
         progress: show a tqdm progress bar while tasks finish.
-        **detect_params: passed to :func:`fruitcluster.detect` (``delta``, ``ra``, ``t_min``...).
+        **detect_params: passed to :func:`fruitcluster.detect` (``delta``, ``ra``, ``t_min``...);
+            checked before any task starts (:class:`fruitcluster.params.DetectParams`).
 
     Returns:
         A :class:`BatchResult` with rows in input order.
@@ -186,6 +177,7 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
             raise TypeError(f"inputs[{i}] must be a path or an (xyz, rgb) pair, "
                             f"got {type(item).__name__}")
     params = dict(detect_params)
+    resolved = DetectParams.from_kwargs(**params)  # bad parameters fail here, before any task
     t0 = time.perf_counter()
     cluster = None
     own_client = False
@@ -204,7 +196,7 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
     else:
         raise TypeError("scheduler must be None, an address string or a distributed.Client")
     try:
-        futures = [client.submit(_detect_one, i, item, params, errors, pure=False)
+        futures = [client.submit(_detect_one, i, item, resolved, errors, pure=False)
                    for i, item in enumerate(items)]
         rows: List[Dict[str, Any]] = [{} for _ in items]
         bar = None

@@ -29,6 +29,8 @@ except ImportError as exc:  # pragma: no cover - exercised only without scikit-l
     raise ImportError("fruitcluster.SubtractiveClustering needs scikit-learn >= 1.6: "
                       "pip install 'fruitcluster[sklearn]'") from exc
 
+from .clustering import DEFAULT_T_MIN, subtractive_clustering
+
 __all__ = ["SubtractiveClustering"]
 
 Radius = Union[float, Sequence[float]]
@@ -150,8 +152,6 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
                                         or not np.isfinite(self.cutoff) or self.cutoff <= 0):
             raise ValueError(f"cutoff must be a positive number or None, got {self.cutoff!r}")
         if d <= 3:
-            from . import subtractive_clustering
-
             pad = 3 - d
             x3 = np.hstack([x, np.zeros((n, pad), dtype=x.dtype)]) if pad else x
             ra3 = np.concatenate([ra, np.ones(pad)])
@@ -165,13 +165,7 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
             pot = np.asarray(res.potentials, dtype=np.float64)
             labels = np.asarray(res.labels, dtype=np.int64)
         else:
-            t_min = self.t_min
-            if t_min is None:
-                import inspect
-
-                from . import subtractive_clustering
-
-                t_min = inspect.signature(subtractive_clustering).parameters["t_min"].default
+            t_min = DEFAULT_T_MIN if self.t_min is None else self.t_min
             idx, pot = _subtractive_numpy(np.asarray(x, dtype=np.float64), ra, rb,
                                           float(t_min), r, self.cutoff)
             labels = _assign(np.asarray(x, dtype=np.float64), x[idx].astype(np.float64), rb)

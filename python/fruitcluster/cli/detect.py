@@ -4,93 +4,39 @@ from __future__ import annotations
 
 import argparse
 import io as _stdio
-import math
 import os
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, CliError, _add_detect_options,
-                      _centers_csv, _detect_params, _dump_json, _emit, _exit_text, _jsonable, _para, formats_text)
+from ..params import DetectParams
+from ..scan import ScanError, ScanResult, scan_file
+from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, CliError,
+                      _add_detect_options, _centers_csv, _detect_params, _dump_json, _emit, _exit_text, _jsonable,
+                      _para, formats_text)
 
 
-@dataclass
-class ScanResult:
-    """What ``detect`` found in one input file."""
-
-    source: str
-    centers: np.ndarray                      # (K, 3) metres
-    potentials: np.ndarray                   # (K,)
-    refined_centers: Optional[np.ndarray]    # (K, 3) metres or None
-    radii: Optional[np.ndarray]              # (K,) metres or None
-    paper_centers: Optional[np.ndarray] = None  # (K, 3) the paper's cluster centres, or None
-    counts: Dict[str, int] = field(default_factory=dict)
-    timings: Dict[str, float] = field(default_factory=dict)
-    params: Dict[str, Any] = field(default_factory=dict)
-    error: str = ""
-
-    def as_json(self) -> Dict[str, Any]:
-        """The scan as plain JSON data (lengths in metres; NaN/inf become null)."""
-        def num(v: Any) -> Optional[float]:
-            f = float(v)
-            return f if math.isfinite(f) else None
-
-        dets = []
-        for i in range(self.centers.shape[0]):
-            d: Dict[str, Any] = {"center": [num(v) for v in self.centers[i]],
-                                 "potential": num(self.potentials[i])}
-            if self.refined_centers is not None:
-                d["refined_center"] = [num(v) for v in self.refined_centers[i]]
-            if self.radii is not None:
-                d["radius"] = num(self.radii[i])
-            if self.paper_centers is not None:
-                d["paper_center"] = [num(v) for v in self.paper_centers[i]]
-            dets.append(d)
-        out: Dict[str, Any] = {"source": self.source, "n_detections": len(dets),
-                               "detections": dets, "counts": self.counts,
-                               "timings": {k: round(v, 6) for k, v in self.timings.items()}}
-        if self.error:
-            out["error"] = self.error
-        return out
-
-
-def _detect_file(path: str, params: Dict[str, Any]) -> ScanResult:
-    """Read one file and run detect on it; raise CliError (one line) on any input problem."""
-    from ..pipeline import detect
-    from ..io import CloudReadError, read_cloud
-
-    t0 = time.perf_counter()
+def _detect_file(path: str, params: DetectParams) -> ScanResult:
+    """Read one file and run detect on it (:func:`fruitcluster.scan.scan_file`); raise CliError
+    (one line) on any input problem."""
     try:
-        cloud = read_cloud(path)
-        rgb = cloud.require_rgb()
-    except CloudReadError as exc:
-        raise CliError(str(exc)) from None
-    except ImportError as exc:
-        raise CliError(f"cannot read {path}: {exc}", EXIT_MISSING_DEPENDENCY) from None
-    t_read = time.perf_counter() - t0
-    try:
-        det = detect(cloud.xyz, rgb, **params)
-    except (ValueError, TypeError) as exc:
+        return scan_file(path, params)
+    except ScanError as exc:
+        if exc.missing_dependency:
+            raise CliError(str(exc), EXIT_MISSING_DEPENDENCY) from None
         hint = " (on the command line: --drop-invalid)" if "drop_invalid" in str(exc) else ""
-        raise CliError(f"{path}: {exc}{hint}") from None
-    except MemoryError:
-        raise CliError(f"{path}: not enough memory to detect in {len(cloud)} points") from None
-    refined = getattr(det, "refined_centers", None)
-    radii = getattr(det, "radii", None)
-    paper = getattr(det, "paper_centers", None)
-    timings = {"read": t_read, **{k: float(v) for k, v in det.timings.items()}}
-    counts = {k: int(v) for k, v in getattr(det, "counts", {}).items()}
-    return ScanResult(source=path, centers=np.asarray(det.centers, dtype=np.float64),
-                      potentials=np.asarray(det.potentials, dtype=np.float64),
-                      refined_centers=None if refined is None else np.asarray(refined, np.float64),
-                      radii=None if radii is None else np.asarray(radii, np.float64),
-                      paper_centers=None if paper is None else np.asarray(paper, np.float64),
-                      counts=counts, timings=timings, params=dict(det.params))
+        raise CliError(f"{exc}{hint}") from None
+
+
+def detect_params(args: argparse.Namespace) -> DetectParams:
+    """The detection parameters of the command line, checked; a bad value is a usage error."""
+    try:
+        return DetectParams.from_kwargs(**_detect_params(args))
+    except (ValueError, TypeError) as exc:
+        raise CliError(f"bad detection option: {exc}", EXIT_USAGE) from None
 
 
 #: Extensions picked up from folders. ``.csv`` and ``.txt`` are readable when named
@@ -124,7 +70,7 @@ def _progress(total: int, enabled: bool) -> Any:
     return tqdm(total=total, unit="scan", desc="detect", file=sys.stderr, dynamic_ncols=True)
 
 
-def _run_many(files: Sequence[str], params: Dict[str, Any], jobs: int, keep_going: bool,
+def _run_many(files: Sequence[str], params: DetectParams, jobs: int, keep_going: bool,
               show_progress: bool) -> Tuple[List[ScanResult], List[str]]:
     """Detect in every file (in parallel threads: the Rust kernels release the GIL).
 
@@ -163,7 +109,7 @@ def _run_many(files: Sequence[str], params: Dict[str, Any], jobs: int, keep_goin
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
-    params = _detect_params(args)
+    params = detect_params(args)
     files = _expand_inputs(args.inputs, args.recursive)
     single = len(args.inputs) == 1 and len(files) == 1 and not os.path.isdir(args.inputs[0])
     jobs = args.jobs if args.jobs is not None else min(4, os.cpu_count() or 1, len(files))
@@ -174,7 +120,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     if not results:
         return EXIT_INPUT  # everything failed: nothing is written
     if args.json:
-        used = results[0].params if results else params
+        used = results[0].params if results else params.as_dict()
         doc: Dict[str, Any] = {"format": "fruitcluster-detections/1", "units": "m",
                                "params": _jsonable(used), "scans": [r.as_json() for r in results]}
         if errors:
