@@ -14,6 +14,8 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
+from ..params import DetectParams
+
 
 EXIT_OK = 0
 EXIT_INPUT = 1
@@ -94,6 +96,14 @@ def _parse_optional_float(text: str) -> Optional[float]:
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+
+
+def detect_params(args: argparse.Namespace) -> DetectParams:
+    """The detection parameters of the command line, checked; a bad value is a usage error."""
+    try:
+        return DetectParams.from_kwargs(**_detect_params(args))
+    except (ValueError, TypeError) as exc:
+        raise CliError(f"bad detection option: {exc}", EXIT_USAGE) from None
 
 
 def _detect_params(args: argparse.Namespace) -> Dict[str, Any]:

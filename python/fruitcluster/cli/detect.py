@@ -14,9 +14,8 @@ import numpy as np
 
 from ..params import DetectParams
 from ..scan import ScanError, ScanResult, scan_file
-from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, CliError,
-                      _add_detect_options, _centers_csv, _detect_params, _dump_json, _emit, _exit_text, _jsonable,
-                      _para, formats_text)
+from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, CliError, _add_detect_options,
+                      _centers_csv, _dump_json, _emit, _exit_text, _jsonable, _para, detect_params, formats_text)
 
 
 def _detect_file(path: str, params: DetectParams) -> ScanResult:
@@ -29,14 +28,6 @@ def _detect_file(path: str, params: DetectParams) -> ScanResult:
             raise CliError(str(exc), EXIT_MISSING_DEPENDENCY) from None
         hint = " (on the command line: --drop-invalid)" if "drop_invalid" in str(exc) else ""
         raise CliError(f"{exc}{hint}") from None
-
-
-def detect_params(args: argparse.Namespace) -> DetectParams:
-    """The detection parameters of the command line, checked; a bad value is a usage error."""
-    try:
-        return DetectParams.from_kwargs(**_detect_params(args))
-    except (ValueError, TypeError) as exc:
-        raise CliError(f"bad detection option: {exc}", EXIT_USAGE) from None
 
 
 #: Extensions picked up from folders. ``.csv`` and ``.txt`` are readable when named

@@ -10,7 +10,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from ._common import (EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _add_detect_options, _detect_params,
+from ._common import (EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _add_detect_options, detect_params,
                       _exit_text, _para)
 
 
@@ -20,17 +20,18 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     except ImportError:
         raise CliError("plot needs matplotlib: pip install 'fruitcluster[plot]'",
                        EXIT_MISSING_DEPENDENCY) from None
-    from ..pipeline import detect
     from ..io import CloudReadError, read_cloud
+    from ..pipeline import run_detect
     from ..plotting import plot_detections
 
+    params = detect_params(args)
     try:
         cloud = read_cloud(args.scene)
         rgb = cloud.require_rgb()
     except CloudReadError as exc:
         raise CliError(str(exc)) from None
     try:
-        det = detect(cloud.xyz, rgb, **_detect_params(args))
+        det = run_detect(cloud.xyz, rgb, params)
     except (ValueError, TypeError) as exc:
         raise CliError(f"{args.scene}: {exc}") from None
     gt, up, forward = _ground_truth(args.scene, args.gt)
@@ -51,8 +52,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     from ..io.atomic import atomic_write
 
     def draw(tmp: str) -> None:
-        plot_detections(cloud.xyz, rgb, det.centers, radii=getattr(det, "radii", None),
-                        refined_centers=getattr(det, "refined_centers", None),
+        plot_detections(cloud.xyz, rgb, det.centers, radii=det.radii,
+                        refined_centers=det.refined_centers,
                         gt_centers=None if gt is None else gt[0], up=up, forward=forward,
                         title=title, out=tmp, dpi=args.dpi, max_points=args.max_points)
 
