@@ -1,8 +1,24 @@
-"""Validation of user input, shared by every public function.
+"""Validation of user input, the one layer every public function uses (clustering, pipeline,
+params, refine, evaluate, estimator, io).
 
 Each check raises ``TypeError`` for a value of the wrong kind (``None``, a string, a dict)
 and ``ValueError`` for a value of the right kind that is out of range (wrong shape or dtype,
-NaN/inf, negative radius). Every message starts with the argument's name.
+NaN/inf, negative radius). Every message is one line in one style:
+``"<argument>: expected <what was expected>, got <what was got>"`` (sometimes with a hint).
+
+The colour rule
+---------------
+*Arrays passed in* (``detect``, ``color_filter``, the writers of :mod:`fruitcluster.io`):
+uint8 is 0..255; float32/float64 must lie in [0, 1] and is scaled by 255. Nothing else is
+accepted and nothing is guessed from the values (:func:`colors`, :func:`colors_uint8`).
+
+*Colour fields read from a file* are converted by the type the file declares for them
+(:func:`file_colors`): 8-bit unsigned is kept; 16-bit unsigned is scaled by 255/65535; other
+integer types must hold 0..255; float types must hold [0, 1] (scaled by 255); booleans give 0
+or 255. A text file declares its colours by how they are written: integers (``255``) are
+0..255, numbers with a decimal point or exponent (``1.0``) are floats in [0, 1]. LAS stores
+16-bit colour, but many writers store 8-bit values unscaled: a LAS file whose colours are all at
+most 255 is read as 8-bit (the one exception, documented in :func:`fruitcluster.io.read_las`).
 """
 
 from __future__ import annotations
@@ -55,7 +71,7 @@ def points(xyz: Any, name: str = "xyz", *, allow_nonfinite: bool = False) -> np.
         if not finite.all():
             bad = np.flatnonzero(~finite)
             raise ValueError(
-                f"{name}: coordinates must be finite; {bad.size} of {arr.shape[0]} rows contain NaN or inf "
+                f"{name}: expected finite coordinates, got NaN or inf in {bad.size} of {arr.shape[0]} rows "
                 f"(first: row {bad[0]} = {arr[bad[0]].tolist()}); pass drop_invalid=True to detect() to drop them"
             )
     return arr
@@ -70,7 +86,7 @@ def colors(rgb: Any, name: str = "rgb", *, n: Optional[int] = None) -> np.ndarra
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name}: expected shape (N, 3), got {arr.shape}")
     if n is not None and arr.shape[0] != n:
-        raise ValueError(f"{name}: has {arr.shape[0]} rows but xyz has {n}; the lengths must match")
+        raise ValueError(f"{name}: expected {n} rows (one per point of xyz), got {arr.shape[0]}")
     if arr.dtype == np.uint8:
         return arr.astype(np.float64)
     if arr.dtype.kind == "f" and arr.dtype.itemsize in (4, 8):
@@ -79,11 +95,55 @@ def colors(rgb: Any, name: str = "rgb", *, n: Optional[int] = None) -> np.ndarra
             if not ok.all():
                 bad = np.argwhere(~ok)[0]
                 raise ValueError(
-                    f"{name}: float colours must lie in [0, 1] (they are scaled by 255); "
-                    f"row {bad[0]} is {arr[bad[0]].tolist()} (for 0..255 colours pass uint8)"
+                    f"{name}: expected float colours in [0, 1] (they are scaled by 255), "
+                    f"got row {bad[0]} = {arr[bad[0]].tolist()} (for 0..255 colours pass uint8)"
                 )
         return arr.astype(np.float64) * 255.0
     raise ValueError(f"{name}: expected dtype uint8 (0..255) or float32/float64 (0..1), got {arr.dtype}")
+
+
+def colors_uint8(rgb: Any, name: str = "rgb", *, n: Optional[int] = None) -> np.ndarray:
+    """:func:`colors` as uint8 (N, 3) on the 0..255 scale: uint8 is returned as it is, float
+    colours in [0, 1] are scaled by 255 and rounded to nearest."""
+    arr = _as_array(rgb, name)
+    if arr.dtype == np.uint8 and arr.ndim == 2 and arr.shape[1] == 3 and (n is None or arr.shape[0] == n):
+        return np.ascontiguousarray(arr)
+    return np.rint(colors(arr, name, n=n)).astype(np.uint8)
+
+
+def file_colors(values: Any, name: str = "colour") -> np.ndarray:
+    """Colour fields read from a file, (N, 3) of the file's declared type, as uint8 0..255.
+
+    By the declared type (see the module docstring): uint8 kept; uint16 scaled by 255/65535;
+    other integers must lie in 0..255; floats must lie in [0, 1] and are scaled by 255; bool
+    gives 0 / 255. Values are rounded to nearest.
+    """
+    arr = np.asarray(values)
+    kind = arr.dtype.kind
+    if arr.dtype == np.uint8:
+        return np.ascontiguousarray(arr)
+    if kind not in "biuf":
+        raise ValueError(f"{name}: expected an integer or float colour type, got {arr.dtype}")
+    if arr.size == 0:
+        return np.zeros(arr.shape, dtype=np.uint8)
+    if arr.dtype == np.uint16:
+        return np.rint(arr.astype(np.float64) * (255.0 / 65535.0)).astype(np.uint8)
+    if kind == "b":
+        return arr.astype(np.uint8) * np.uint8(255)
+    if kind in "iu":
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < 0 or hi > 255:
+            raise ValueError(f"{name}: expected integer values in [0, 255] ({arr.dtype} colour fields), "
+                             f"got {lo}..{hi}")
+        return arr.astype(np.uint8)
+    f = arr.astype(np.float64)
+    if not np.all(np.isfinite(f)):
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    flo, fhi = float(f.min()), float(f.max())
+    if flo < 0.0 or fhi > 1.0:
+        raise ValueError(f"{name}: expected float values in [0, 1] ({arr.dtype} colour fields are scaled "
+                         f"by 255), got {flo:g}..{fhi:g}")
+    return np.rint(f * 255.0).astype(np.uint8)
 
 
 def real(value: Any, name: str, *, minimum: Optional[float] = None, positive: bool = False) -> float:
@@ -92,11 +152,11 @@ def real(value: Any, name: str, *, minimum: Optional[float] = None, positive: bo
         raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
     v = float(value)
     if not np.isfinite(v):
-        raise ValueError(f"{name}: must be finite, got {v}")
+        raise ValueError(f"{name}: expected a finite number, got {v}")
     if positive and v <= 0.0:
-        raise ValueError(f"{name}: must be > 0, got {v}")
+        raise ValueError(f"{name}: expected a number > 0, got {v}")
     if minimum is not None and v < minimum:
-        raise ValueError(f"{name}: must be >= {minimum}, got {v}")
+        raise ValueError(f"{name}: expected a number >= {minimum}, got {v}")
     return v
 
 
@@ -106,7 +166,7 @@ def integer(value: Any, name: str, *, minimum: int = 1) -> int:
         raise TypeError(f"{name}: expected an integer, got {type(value).__name__}")
     v = int(value)
     if v < minimum:
-        raise ValueError(f"{name}: must be >= {minimum}, got {v}")
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {v}")
     return v
 
 
@@ -123,7 +183,7 @@ def radius3(value: Any, name: str) -> list[float]:
     if arr.shape != (3,):
         raise ValueError(f"{name}: expected a scalar or 3 per-axis values, got shape {arr.shape}")
     if not (np.isfinite(arr).all() and (arr > 0).all()):
-        raise ValueError(f"{name}: every radius must be finite and > 0, got {arr.tolist()}")
+        raise ValueError(f"{name}: expected finite radii > 0, got {arr.tolist()}")
     return [float(v) for v in arr]
 
 
@@ -139,3 +199,76 @@ def flag(value: Any, name: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name}: expected True or False, got {type(value).__name__}")
     return bool(value)
+
+
+def _real_dtype(value: Any, name: str) -> None:
+    """Refuse arrays whose values are not real numbers (bool, complex, strings, dates)."""
+    if isinstance(value, (list, tuple)):
+        try:
+            value = np.asarray(value)
+        except ValueError:
+            return  # ragged: refused by the conversion that follows
+    if isinstance(value, np.ndarray) and value.dtype.kind in "bcUSVMm":
+        raise ValueError(f"{name}: expected real numbers, got dtype {value.dtype}")
+
+
+def coordinates(value: Any, name: str) -> np.ndarray:
+    """Lenient (K, 3) coordinates (metres) as float64: real numbers of any dtype are converted,
+    values must be finite; an empty input gives (0, 3). For positions that are compared, not
+    computed on (detections, ground truth)."""
+    if isinstance(value, (str, bytes)) or value is None:
+        raise TypeError(f"{name}: expected an array of shape (K, 3), got {type(value).__name__}")
+    _real_dtype(value, name)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected a numeric array of shape (K, 3), got {type(value).__name__} ({exc})") from None
+    if arr.size == 0:
+        if arr.ndim == 2 and arr.shape[1] not in (0, 3):
+            raise ValueError(f"{name}: expected shape (K, 3), got {arr.shape}")
+        return np.zeros((0, 3), np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (K, 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite coordinates, got NaN or inf")
+    return arr
+
+
+def positive_values(value: Any, name: str, n: int, what: str) -> np.ndarray:
+    """(n,) finite values > 0 as float64 (e.g. radii, metres); ``what`` says what fixes n."""
+    if isinstance(value, (str, bytes)) or value is None:
+        raise TypeError(f"{name}: expected an array of shape ({n},), got {type(value).__name__}")
+    _real_dtype(value, name)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected a numeric array of shape ({n},), got {type(value).__name__} ({exc})") from None
+    if arr.ndim == 0:
+        raise ValueError(f"{name}: expected shape ({n},), got a scalar")
+    if arr.size == 0:
+        arr = arr.reshape(0)
+    if arr.ndim != 1 or arr.shape[0] != n:
+        raise ValueError(f"{name}: expected shape ({n},) to match {what}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    if np.any(arr <= 0):
+        raise ValueError(f"{name}: expected values > 0, got a minimum of {float(arr.min())}")
+    return arr
+
+
+def per_feature(value: Any, name: str, d: int) -> np.ndarray:
+    """A radius for d-dimensional data: a positive finite scalar or one value per feature, as a
+    (d,) float64 array."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        raise TypeError(f"{name}: expected a positive number or {d} per-feature numbers, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a positive number or {d} per-feature numbers, got {value!r}") from None
+    if arr.ndim == 0:
+        arr = np.full(d, float(arr))
+    if arr.shape != (d,):
+        raise ValueError(f"{name}: expected a scalar or one value per feature ({d}), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{name}: expected finite values > 0, got {value!r}")
+    return arr

@@ -164,17 +164,17 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
         raise ImportError("fruitcluster.batch needs dask.distributed: "
                           "pip install 'fruitcluster[batch]'") from None
     if errors not in ("raise", "record"):
-        raise ValueError(f"errors must be 'raise' or 'record', got {errors!r}")
+        raise ValueError(f"errors: expected 'raise' or 'record', got {errors!r}")
     items: List[Input] = []
     for i, item in enumerate(inputs):
         if isinstance(item, (list, tuple)):
             if len(item) != 2:
-                raise ValueError(f"inputs[{i}] must be a path or an (xyz, rgb) pair")
+                raise ValueError(f"inputs[{i}]: expected a path or an (xyz, rgb) pair, got {len(item)} items")
             items.append((item[0], item[1]))
         elif isinstance(item, (str, os.PathLike)):
             items.append(os.fspath(item))
         else:
-            raise TypeError(f"inputs[{i}] must be a path or an (xyz, rgb) pair, "
+            raise TypeError(f"inputs[{i}]: expected a path or an (xyz, rgb) pair, "
                             f"got {type(item).__name__}")
     params = dict(detect_params)
     resolved = DetectParams.from_kwargs(**params)  # bad parameters fail here, before any task
@@ -194,7 +194,8 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
     elif isinstance(scheduler, Client):
         client = scheduler
     else:
-        raise TypeError("scheduler must be None, an address string or a distributed.Client")
+        raise TypeError(f"scheduler: expected None, an address string or a distributed.Client, "
+                        f"got {type(scheduler).__name__}")
     try:
         futures = [client.submit(_detect_one, i, item, resolved, errors, pure=False)
                    for i, item in enumerate(items)]

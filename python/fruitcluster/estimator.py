@@ -17,7 +17,6 @@ generic checks use it) is clustered by a plain NumPy version of the same equatio
 
 from __future__ import annotations
 
-import numbers
 from typing import Any, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -29,6 +28,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without scikit-l
     raise ImportError("fruitcluster.SubtractiveClustering needs scikit-learn >= 1.6: "
                       "pip install 'fruitcluster[sklearn]'") from exc
 
+from . import _checks
 from .clustering import DEFAULT_T_MIN, subtractive_clustering
 
 __all__ = ["SubtractiveClustering"]
@@ -36,19 +36,6 @@ __all__ = ["SubtractiveClustering"]
 Radius = Union[float, Sequence[float]]
 
 _BLOCK = 1024  # rows per block in the NumPy fallback
-
-
-def _per_axis(value: Radius, d: int, name: str) -> np.ndarray:
-    """A positive finite radius (scalar or one per feature) as a (d,) float64 array."""
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(d, float(arr))
-    if arr.shape != (d,):
-        raise ValueError(f"{name} must be a scalar or have one value per feature ({d}), "
-                         f"got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return arr
 
 
 def _subtractive_numpy(x: np.ndarray, ra: np.ndarray, rb: np.ndarray, t_min: float, r: float,
@@ -136,11 +123,9 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
         self.cutoff = cutoff
 
     def _radii(self, d: int) -> Tuple[np.ndarray, np.ndarray, float]:
-        ra = _per_axis(self.ra, d, "ra")
-        rb = _per_axis(self.rb, d, "rb") if self.rb is not None else 1.5 * ra
-        r = float(self.r) if self.r is not None else 2.0 * float(ra.max())
-        if not np.isfinite(r) or r <= 0:
-            raise ValueError(f"r must be positive and finite, got {self.r!r}")
+        ra = _checks.per_feature(self.ra, "ra", d)
+        rb = _checks.per_feature(self.rb, "rb", d) if self.rb is not None else 1.5 * ra
+        r = _checks.real(self.r, "r", positive=True) if self.r is not None else 2.0 * float(ra.max())
         return ra, rb, r
 
     def fit(self, X: Any, y: Any = None) -> "SubtractiveClustering":
@@ -148,9 +133,7 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
         x = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=1)
         n, d = x.shape
         ra, rb, r = self._radii(d)
-        if self.cutoff is not None and (not isinstance(self.cutoff, numbers.Real)
-                                        or not np.isfinite(self.cutoff) or self.cutoff <= 0):
-            raise ValueError(f"cutoff must be a positive number or None, got {self.cutoff!r}")
+        _checks.cutoff_value(self.cutoff)
         if d <= 3:
             pad = 3 - d
             x3 = np.hstack([x, np.zeros((n, pad), dtype=x.dtype)]) if pad else x

@@ -11,62 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _checks
 from .results import Score
 
 __all__ = ["Score", "evaluate", "match_detections"]
-
-
-def _real_dtype(value: object, name: str) -> None:
-    """Refuse arrays whose values are not real numbers (bool, complex, strings, dates)."""
-    if isinstance(value, (list, tuple)):
-        try:
-            value = np.asarray(value)
-        except ValueError:
-            return  # ragged: refused by the conversion that follows
-    if isinstance(value, np.ndarray) and value.dtype.kind in "bcUSVMm":
-        raise ValueError(f"{name} must hold real numbers, got dtype {value.dtype}")
-
-
-def _points(value: object, name: str) -> np.ndarray:
-    """Validate an (n, 3) array of finite coordinates (metres); empty input gives (0, 3)."""
-    if isinstance(value, (str, bytes)) or value is None:
-        raise TypeError(f"{name} must be an array of shape (n, 3), got {type(value).__name__}")
-    _real_dtype(value, name)
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be a numeric array of shape (n, 3): {exc}") from None
-    if arr.size == 0:
-        if arr.ndim == 2 and arr.shape[1] not in (0, 3):
-            raise ValueError(f"{name} must have shape (n, 3), got {arr.shape}")
-        return np.zeros((0, 3), np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or infinite coordinates")
-    return arr
-
-
-def _radii(value: object, n: int) -> np.ndarray:
-    """Validate an (n,) array of finite positive radii (metres)."""
-    if isinstance(value, (str, bytes)) or value is None:
-        raise TypeError(f"gt_radii must be an array of shape (n,), got {type(value).__name__}")
-    _real_dtype(value, "gt_radii")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"gt_radii must be a numeric array of shape (n,): {exc}") from None
-    if arr.ndim == 0:
-        raise ValueError("gt_radii must have shape (n,), got a scalar")
-    if arr.size == 0:
-        arr = arr.reshape(0)
-    if arr.ndim != 1 or arr.shape[0] != n:
-        raise ValueError(f"gt_radii must have shape ({n},) to match gt_centers, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("gt_radii contains NaN or infinite values")
-    if np.any(arr <= 0):
-        raise ValueError("gt_radii must be positive (non-positive radii are bad input)")
-    return arr
 
 
 def match_detections(centers: np.ndarray, gt_centers: np.ndarray, gt_radii: np.ndarray,
@@ -123,14 +71,10 @@ def evaluate(centers: object, gt_centers: object, gt_radii: object,
     TypeError
         For a value that is not an array at all.
     """
-    c = _points(centers, "centers")
-    g = _points(gt_centers, "gt_centers")
-    r = _radii(gt_radii, g.shape[0])
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.integer, np.floating)):
-        raise TypeError(f"tolerance must be a number, got {type(tolerance).__name__}")
-    tol = float(tolerance)
-    if not np.isfinite(tol) or tol < 0:
-        raise ValueError(f"tolerance must be finite and >= 0, got {tolerance}")
+    c = _checks.coordinates(centers, "centers")
+    g = _checks.coordinates(gt_centers, "gt_centers")
+    r = _checks.positive_values(gt_radii, "gt_radii", g.shape[0], "gt_centers")
+    tol = _checks.real(tolerance, "tolerance", minimum=0.0)
 
     det_fruit = match_detections(c, g, r, tol)
     n_fruits, n_det = g.shape[0], c.shape[0]

@@ -143,7 +143,7 @@ class RansacParams:
         lo = _checks.real(self.r_min, "r_min", positive=True)
         hi = _checks.real(self.r_max, "r_max", positive=True)
         if hi <= lo:
-            raise ValueError(f"r_max: must be greater than r_min, got r_min={self.r_min}, r_max={self.r_max}")
+            raise ValueError(f"r_max: expected a radius greater than r_min ({self.r_min}), got {self.r_max}")
         _set(self, "r_min", lo)
         _set(self, "r_max", hi)
         _set(self, "threshold", _checks.real(self.threshold, "threshold", positive=True))
@@ -172,7 +172,7 @@ class DetectParams:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise ValueError(f"method: must be 'subtractive' or 'ransac', got {self.method!r}")
+            raise ValueError(f"method: expected 'subtractive' or 'ransac', got {self.method!r}")
         _set(self, "refine", _checks.flag(self.refine, "refine"))
 
     @classmethod
@@ -192,7 +192,7 @@ class DetectParams:
         # the method first: detect() refuses an unknown method before anything else
         method = top.get("method", "subtractive")
         if method not in METHODS:
-            raise ValueError(f"method: must be 'subtractive' or 'ransac', got {method!r}")
+            raise ValueError(f"method: expected 'subtractive' or 'ransac', got {method!r}")
         return cls(front_end=FrontEndParams(**groups["front_end"]),
                    clustering=ClusteringParams(**groups["clustering"]),
                    refinement=RefineParams(**groups["refinement"]), **top)

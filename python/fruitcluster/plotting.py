@@ -22,6 +22,8 @@ from typing import Any, Optional, Tuple, Union
 
 import numpy as np
 
+from . import _checks
+
 __all__ = ["ViewBasis", "view_basis", "plot_detections", "AXES"]
 
 AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0),
@@ -57,11 +59,11 @@ def _principal(points: np.ndarray) -> np.ndarray:
 def _direction(value: Union[str, np.ndarray], name: str) -> np.ndarray:
     if isinstance(value, str):
         if value not in AXES:
-            raise ValueError(f"{name} must be one of {', '.join(AXES)}, got {value!r}")
+            raise ValueError(f"{name}: expected one of {', '.join(AXES)}, got {value!r}")
         return np.array(AXES[value])
     v = np.asarray(value, dtype=np.float64)
     if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
-        raise ValueError(f"{name} must be a non-zero (3,) vector")
+        raise ValueError(f"{name}: expected a non-zero finite (3,) vector, got {value!r}")
     return v / np.linalg.norm(v)
 
 
@@ -134,11 +136,9 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
     except ImportError:
         raise ImportError("plotting needs matplotlib: pip install 'fruitcluster[plot]'") from None
 
-    pts = np.asarray(xyz, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"xyz must have shape (N, 3), got {pts.shape}")
+    pts = np.asarray(_checks.points(xyz, allow_nonfinite=True), dtype=np.float64)
     finite = np.all(np.isfinite(pts), axis=1)
-    colours = (np.asarray(rgb, dtype=np.float64) / 255.0 if rgb is not None
+    colours = (_checks.colors(rgb, n=pts.shape[0]) / 255.0 if rgb is not None
                else np.full((pts.shape[0], 3), 0.6))
     pts, colours = pts[finite], colours[finite]
     if pts.shape[0] > max_points:

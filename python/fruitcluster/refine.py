@@ -175,13 +175,13 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     centers = np.zeros((0, 3)) if centers is None else np.asarray(centers, np.float64).reshape(-1, 3)
     potentials = np.ones(centers.shape[0]) if potentials is None else np.asarray(potentials, np.float64).reshape(-1)
     if potentials.shape[0] != centers.shape[0]:
-        raise ValueError(f"potentials must have one value per centre ({centers.shape[0]}), got {potentials.shape[0]}")
+        raise ValueError(f"potentials: expected one value per centre ({centers.shape[0]}), got {potentials.shape[0]}")
     m = p.shape[0]
     redness = None
     if rgb is not None:
         col = np.asarray(rgb, dtype=np.float64)
         if col.shape != (m, 3):
-            raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
+            raise ValueError(f"rgb: expected shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
     reals = {name: _checks.real(v, name) for name, v in dict(
         r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,

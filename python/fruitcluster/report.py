@@ -166,7 +166,7 @@ def run_report(scenes: Sequence[Scene], params: Optional[dict[str, Any]] = None,
     rep = Report(scene_names=names)
     for m in methods:
         if m not in METHODS:
-            raise ValueError(f"methods: unknown method {m!r} (known: {', '.join(METHODS)})")
+            raise ValueError(f"methods: expected one of {', '.join(METHODS)}, got {m!r}")
         kw = {**params, **METHODS[m]}
         rows = []
         for name, sc in zip(names, scenes):

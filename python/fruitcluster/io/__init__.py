@@ -22,9 +22,14 @@ claimed by a header are checked against the size of the file *before* anything i
 header claiming 10^12 points fails at once instead of exhausting memory.
 
 Coordinates are returned as float64 (N, 3) in the file's units (metres for this package).
-Colours are returned as uint8 (N, 3) on the 0..255 scale: 8-bit colours are kept, 16-bit colours
-are scaled by 255/65535 (rounded) and float colours in [0, 1] by 255 (rounded); a file without
-colour gives ``rgb = None`` (use :meth:`PointCloud.require_rgb` where colour is needed).
+Colours are returned as uint8 (N, 3) on the 0..255 scale, converted by the type the file declares
+for its colour fields (the file rule of :mod:`fruitcluster._checks`): 8-bit colours are kept,
+16-bit colours are scaled by 255/65535 (rounded), other integer colours must lie in 0..255, float
+colours must lie in [0, 1] and are scaled by 255 (rounded; a float colour above 1 is refused, not
+guessed to be on the 0..255 scale); text files declare integers or floats by how the numbers are
+written. A file without colour gives ``rgb = None`` (use :meth:`PointCloud.require_rgb` where
+colour is needed). Colours given to the writers follow the rule of every function: uint8, or
+float in [0, 1].
 
 One module per format (``ply``, ``pcd``, ``las``, ``npz``, ``text``, ``open3d``); every writer goes
 through :func:`fruitcluster.io.atomic.atomic_write`, so a failed write leaves no partial file.

@@ -9,6 +9,8 @@ from typing import Any, Dict, Mapping, Optional, Set, Tuple, Union
 
 import numpy as np
 
+from .. import _checks
+
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -71,67 +73,35 @@ def _file_size(path: PathLike) -> int:
 
 
 def normalize_colors(values: np.ndarray, what: str = "colour") -> np.ndarray:
-    """Convert colour channels to uint8 on the 0..255 scale.
-
-    Args:
-        values: (N, 3) colour array of any numeric dtype.
-        what: name used in error messages.
-
-    Returns:
-        (N, 3) uint8. uint8 is kept; uint16 is scaled by 255/65535; other integers must lie in
-        0..255; floats in [0, 1] are scaled by 255, floats with a maximum above 1 that lie in
-        [0, 255] are taken as already on the 0..255 scale. Values are rounded to nearest.
+    """Convert colour fields read from a file to uint8 (N, 3) on the 0..255 scale, by their
+    declared type (the file rule of :mod:`fruitcluster._checks`): uint8 is kept; uint16 is
+    scaled by 255/65535; other integers must lie in 0..255; floats must lie in [0, 1] and are
+    scaled by 255 (a float colour above 1 is refused, not guessed to be on the 0..255 scale);
+    bool gives 0 / 255. Values are rounded to nearest.
 
     Raises:
-        ValueError: for NaN, negative or out-of-range values.
+        ValueError: naming ``what``, for NaN, negative or out-of-range values.
     """
-    arr = np.asarray(values)
-    if arr.dtype == np.uint8:
-        return np.ascontiguousarray(arr)
-    if arr.size == 0:
-        return np.zeros(arr.shape, dtype=np.uint8)
-    if arr.dtype == np.uint16:
-        scaled = np.rint(arr.astype(np.float64) * (255.0 / 65535.0))
-        return scaled.astype(np.uint8)
-    if arr.dtype.kind in "iu":
-        lo, hi = int(arr.min()), int(arr.max())
-        if lo < 0 or hi > 255:
-            raise ValueError(f"{what} integer values must lie in 0..255 (found {lo}..{hi})")
-        return arr.astype(np.uint8)
-    if arr.dtype.kind == "f":
-        f = arr.astype(np.float64)
-        if not np.all(np.isfinite(f)):
-            raise ValueError(f"{what} contains NaN or infinite values")
-        flo, fhi = float(f.min()), float(f.max())
-        if flo < 0.0 or fhi > 255.0:
-            raise ValueError(f"{what} float values must lie in [0, 1] or [0, 255] "
-                             f"(found {flo:g}..{fhi:g})")
-        if fhi <= 1.0:
-            f = f * 255.0
-        return np.rint(f).astype(np.uint8)
-    if arr.dtype.kind == "b":
-        return arr.astype(np.uint8) * np.uint8(255)
-    raise ValueError(f"{what} has unsupported dtype {arr.dtype}")
+    return _checks.file_colors(values, what)
 
 
 def _as_xyz(xyz: Any) -> np.ndarray:
+    """The coordinates given to a writer: (N, 3) of a numeric dtype (kept, so float32 is stored
+    as float32); NaN is allowed (some formats store it)."""
     arr = np.asarray(xyz)
     if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"xyz must have shape (N, 3), got {arr.shape}")
+        raise ValueError(f"xyz: expected shape (N, 3), got {arr.shape}")
     if arr.dtype.kind not in "fiu":
-        raise TypeError(f"xyz must be numeric, got dtype {arr.dtype}")
+        raise TypeError(f"xyz: expected a numeric dtype, got {arr.dtype}")
     return arr
 
 
 def _as_rgb(rgb: Any, n: int) -> Optional[np.ndarray]:
+    """The colours given to a writer as uint8 (N, 3): uint8, or float in [0, 1] (the array rule
+    of :mod:`fruitcluster._checks`); None stays None."""
     if rgb is None:
         return None
-    arr = np.asarray(rgb)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"rgb must have shape (N, 3), got {arr.shape}")
-    if arr.shape[0] != n:
-        raise ValueError(f"rgb has {arr.shape[0]} rows but xyz has {n}")
-    return normalize_colors(arr, "rgb")
+    return _checks.colors_uint8(rgb, "rgb", n=n)
 
 
 def _as_fields(fields: Optional[Mapping[str, Any]], n: int) -> Dict[str, np.ndarray]:
@@ -139,9 +109,9 @@ def _as_fields(fields: Optional[Mapping[str, Any]], n: int) -> Dict[str, np.ndar
     for name, values in (fields or {}).items():
         arr = np.asarray(values)
         if arr.ndim != 1 or arr.shape[0] != n:
-            raise ValueError(f"field {name!r} must have shape ({n},), got {arr.shape}")
+            raise ValueError(f"fields[{name!r}]: expected shape ({n},), got {arr.shape}")
         if arr.dtype.kind not in "fiub":
-            raise TypeError(f"field {name!r} must be numeric, got dtype {arr.dtype}")
+            raise TypeError(f"fields[{name!r}]: expected a numeric dtype, got {arr.dtype}")
         out[str(name)] = arr
     return out
 

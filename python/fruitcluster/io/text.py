@@ -45,7 +45,8 @@ def read_xyz(path: PathLike) -> PointCloud:
     """Read a text cloud: one point per line, ``x y z`` or ``x y z r g b`` (more columns go
     into ``fields`` as ``col6``, ``col7``...), separated by spaces, tabs or commas. Lines
     starting with ``#`` or ``//`` are comments; a first line of column names is skipped.
-    Colours are integers 0..255 or floats in [0, 1].
+    Colours written as integers (``255``) are on the 0..255 scale; colours written with a
+    decimal point or an exponent (``1.0``) are floats and must lie in [0, 1].
 
     Raises:
         CloudReadError: a missing or malformed file.
@@ -86,12 +87,24 @@ def read_xyz(path: PathLike) -> PointCloud:
     rgb: Optional[np.ndarray] = None
     if table.shape[1] >= 6:
         try:
-            rgb = normalize_colors(table[:, 3:6], "colour")
+            rgb = normalize_colors(_declared_colours([t for _, t in data], table[:, 3:6]), "colour")
         except ValueError as exc:
             raise _fail(path, str(exc)) from None
     fields = {f"col{j}": table[:, j].copy() for j in range(6, table.shape[1])}
     return PointCloud(xyz=np.ascontiguousarray(table[:, :3]), rgb=rgb, fields=fields,
                       path=os.fspath(path))
+
+
+def _declared_colours(lines: List[str], values: np.ndarray) -> np.ndarray:
+    """The colour columns (4 to 6) of a text cloud in the type their text declares: int64 when
+    every one is written as an integer (``255``), else the float64 ``values`` (``1.0``, ``0.5``),
+    which must then lie in [0, 1]."""
+    if not lines:
+        return values.astype(np.uint8)
+    try:
+        return np.loadtxt(lines, dtype=np.int64, ndmin=2, comments=None, usecols=(3, 4, 5))
+    except ValueError:
+        return values
 
 
 def _numeric_tokens(text: str) -> bool:
