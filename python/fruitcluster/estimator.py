@@ -8,11 +8,17 @@ used in a ``Pipeline``, cloned, grid-searched and pickled::
     model = SubtractiveClustering(ra=0.02).fit(fruit_xyz)      # (N, 3) metres
     model.cluster_centers_                                     # (K, 3)
 
-For 3-D data (point clouds) it calls :func:`fruitcluster.subtractive_clustering`, the Rust core.
-Data with fewer than three features is padded with zero columns, which changes no distance, and
-goes the same way. Data with more than three features (never a point cloud, but scikit-learn's
-generic checks use it) is clustered by a plain NumPy version of the same equations, exact
-(O(N^2) time, memory in row blocks), which is only meant for small inputs.
+For data with up to three features it calls the Rust core (``fruitcluster._native`` through
+:func:`fruitcluster.clustering.subtractive_clustering`: Eqs. 5-7, the truncated or exact density,
+the subtraction loop and the labels), the same code as :func:`fruitcluster.detect`. Data with
+fewer than three features is padded with zero columns (radius 1), which changes no distance.
+
+Data with more than three features (never a point cloud, but scikit-learn's generic checks use
+it) cannot go to the core: its kernels are written for 3-D points (``[f64; 3]`` coordinates and
+per-axis radii, Morton-ordered 3-D cells, 3-D kiddo trees, 3-lane SIMD tiles), so a d-dimensional
+point has no representation there. Those inputs are clustered by a plain NumPy version of the same
+equations: exact (O(N^2) time), its memory bounded by working in row blocks of at most
+``_BLOCK_ELEMENTS`` array elements (never an N x N array), and meant for small inputs only.
 """
 
 from __future__ import annotations
@@ -35,7 +41,14 @@ __all__ = ["SubtractiveClustering"]
 
 Radius = Union[float, Sequence[float]]
 
-_BLOCK = 1024  # rows per block in the NumPy fallback
+#: Array elements (rows x columns x features) per block of the NumPy fallback: 2^22 float64
+#: values, 32 MB per temporary, whatever N.
+_BLOCK_ELEMENTS = 1 << 22
+
+
+def _rows_per_block(cols: int, d: int) -> int:
+    """Rows per block so that a (rows, cols, d) temporary holds at most _BLOCK_ELEMENTS values."""
+    return max(1, min(1024, _BLOCK_ELEMENTS // max(1, cols * d)))
 
 
 def _subtractive_numpy(x: np.ndarray, ra: np.ndarray, rb: np.ndarray, t_min: float, r: float,
@@ -47,13 +60,14 @@ def _subtractive_numpy(x: np.ndarray, ra: np.ndarray, rb: np.ndarray, t_min: flo
     n = x.shape[0]
     dens = np.zeros(n)
     ha = ra / 2.0
-    for start in range(0, n, _BLOCK):
-        block = x[start:start + _BLOCK]
+    step = _rows_per_block(n, x.shape[1])
+    for start in range(0, n, step):
+        block = x[start:start + step]
         diff = block[:, None, :] - x[None, :, :]
         terms = np.exp(-np.sum((diff / ha) ** 2, axis=2))
         if cutoff is not None:
             terms[np.sqrt(np.sum((diff / ra) ** 2, axis=2)) > cutoff] = 0.0
-        dens[start:start + _BLOCK] = terms.sum(axis=1)
+        dens[start:start + step] = terms.sum(axis=1)
     hb = rb / 2.0
     centers: list[int] = []
     potentials: list[float] = []
@@ -80,12 +94,13 @@ def _assign(x: np.ndarray, centers: np.ndarray, rb: np.ndarray) -> np.ndarray:
     labels = np.full(x.shape[0], -1, dtype=np.int64)
     if centers.shape[0] == 0:
         return labels
-    for start in range(0, x.shape[0], _BLOCK):
-        block = x[start:start + _BLOCK]
+    step = _rows_per_block(centers.shape[0], x.shape[1])
+    for start in range(0, x.shape[0], step):
+        block = x[start:start + step]
         d2 = np.sum(((block[:, None, :] - centers[None, :, :]) / rb) ** 2, axis=2)
         best = np.argmin(d2, axis=1)
         ok = d2[np.arange(block.shape[0]), best] <= 1.0
-        labels[start:start + _BLOCK] = np.where(ok, best, -1)
+        labels[start:start + step] = np.where(ok, best, -1)
     return labels
 
 
