@@ -7,6 +7,8 @@ NumPy; the kernels run in Rust (``fruitcluster._native``).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from ._native import __version__
 from .clustering import (
     color_filter,
@@ -19,6 +21,11 @@ from .clustering import (
 from .evaluate import evaluate
 from .pipeline import detect
 from .results import Clusters, Detection, FruitModels, Score, VoxelGrid
+
+if TYPE_CHECKING:
+    # loaded lazily by __getattr__ below; imported here for the type checker only
+    from .batching import run_batch as batch
+    from .estimator import SubtractiveClustering
 
 
 def __getattr__(name: str) -> object:
