@@ -6,6 +6,19 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
+__all__ = [
+    "__version__",
+    "density",
+    "exact_kernel",
+    "fit_sphere",
+    "inlier_mask",
+    "knn_mean_distance",
+    "num_threads",
+    "refine",
+    "remove_outliers",
+    "subtractive_clustering",
+    "voxel_downsample",
+]
 
 _Points = npt.NDArray[np.floating]
 

@@ -137,8 +137,8 @@ pub(crate) fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
 
 const LOG2E: f64 = std::f64::consts::LOG2_E;
 /// ln 2 in two parts (Cody-Waite): n * LN2_HI is exact for |n| < 2^11.
-const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 
 /// exp(r) for |r| <= ln2 / 2: the Taylor series to degree 12 (truncation below 2e-16
 /// relative).
@@ -358,7 +358,7 @@ fn madd32<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 fn exp_minus32<const FMA: bool>(e: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const SHIFT: f32 = 12_582_912.0 + 127.0; // 1.5 * 2^23 + the exponent bias
-    const LN2_HI: f32 = 0.693_359_375;
+    const LN2_HI: f32 = 355.0 / 512.0; // 0.693359375, exact
     const LN2_LO: f32 = -2.121_944_4e-4;
     let e = if e > 87.0 { 87.0 } else { e };
     let t = madd32::<FMA>(e, -LOG2E, SHIFT);
@@ -826,12 +826,12 @@ fn sorted_sums(
 }
 
 fn kernel_supported(level: Kernel) -> bool {
-    match (level, kernel()) {
-        (Kernel::Baseline, _) => true,
-        (Kernel::Avx2, Kernel::Avx2 | Kernel::Avx512) => true,
-        (Kernel::Avx512, Kernel::Avx512) => true,
-        _ => false,
-    }
+    matches!(
+        (level, kernel()),
+        (Kernel::Baseline, _)
+            | (Kernel::Avx2, Kernel::Avx2 | Kernel::Avx512)
+            | (Kernel::Avx512, Kernel::Avx512)
+    )
 }
 
 #[cfg(test)]

@@ -88,7 +88,9 @@ impl Grid {
             return None;
         }
         let (lo, hi) = bounds(raw);
-        if (0..3).any(|a| !((hi[a] - lo[a]) / h[a] < MAX_CELLS_PER_AXIS)) {
+        // (NaN, from an infinite extent, refuses too)
+        let cells = |a: usize| (hi[a] - lo[a]) / h[a];
+        if (0..3).any(|a| cells(a).is_nan() || cells(a) >= MAX_CELLS_PER_AXIS) {
             return None;
         }
         // Cell indices of 21 bits per axis interleaved into one Morton key: cells sort along

@@ -740,9 +740,8 @@ fn best_first(
 fn push_cell(s: &mut Search, near: f64, li: u32, c: u32) {
     let mut low = near as f32;
     if low as f64 > near {
-        // One step down (`low` > near >= 0, so its bits are above 0; `next_down` would need
-        // Rust 1.86, above the crate's minimum).
-        low = f32::from_bits(low.to_bits() - 1);
+        // One step down (`low` > near >= 0: the next float below, never negative).
+        low = low.next_down();
     }
     // Non-negative floats order as their bits; the place in `open` fits the low 32 bits
     // (a search opens far fewer than 2^32 cells).

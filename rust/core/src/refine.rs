@@ -232,7 +232,7 @@ fn nearest_site(
                         for &s in list {
                             let d = metric(q, s);
                             if d <= max_dist
-                                && best.map_or(true, |(bd, bs)| d < bd || (d == bd && s < bs))
+                                && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
                             {
                                 best = Some((d, s));
                             }
@@ -507,7 +507,7 @@ pub fn refine(
     push_all(initial, &groups, &version, &mut heap, &mut merge_fits);
     let stop = |step: &mut usize| -> Result<()> {
         *step += 1;
-        if *step % 64 == 0 && interrupt() {
+        if step.is_multiple_of(64) && interrupt() {
             return Err(Error::Interrupted);
         }
         Ok(())
@@ -649,7 +649,7 @@ pub fn refine(
                 let (lo, hi) = (a.min(b), a.max(b));
                 let d = dist(&cen[lo], &cen[hi]);
                 if d <= prm.duplicate_distance * rad[lo].min(rad[hi])
-                    && best.map_or(true, |(bd, ba, bb)| {
+                    && best.is_none_or(|(bd, ba, bb)| {
                         (d, lo, hi).partial_cmp(&(bd, ba, bb)) == Some(Ordering::Less)
                     })
                 {

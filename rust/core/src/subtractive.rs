@@ -235,7 +235,7 @@ pub fn subtractive_clustering(
     let mut changed: Vec<(usize, f64)> = Vec::new();
     loop {
         steps += 1;
-        if steps % 1024 == 0 && interrupt() {
+        if steps.is_multiple_of(1024) && interrupt() {
             return Err(Error::Interrupted);
         }
         let c = heap.top();
