@@ -347,7 +347,7 @@ fn kernels() {
     println!(
         "threads: {}, exact kernel: {:?}",
         rayon::current_num_threads(),
-        fruitcluster_core::exact::kernel()
+        fruitcluster_core::isa::detected()
     );
     for n in [2_000usize, 5_000, 20_000] {
         let pts = plant_row(n, 1);

@@ -5,9 +5,12 @@
 //! sqrt(sum_axis (dx / ra_axis)^2) is at most `c` (the point itself included), found with a
 //! k-d tree radius query; `None` sums over all points (see [`crate::exact`]).
 
-use crate::error::{check_finite, check_positive, check_radii, Interrupt, Point, Result};
+use crate::check::{check_finite, check_positive, check_radii};
+use crate::error::Result;
 use crate::exact::{density_exact, Precision};
 use crate::grid::grid_density;
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use crate::spatial::{normalised_sq, SortedCloud};
 
 /// Beyond this normalised distance every term underflows to exactly 0 in f64
@@ -51,7 +54,7 @@ pub fn cloud_density(
 }
 
 /// Eq. 5 truncated at `cutoff` over a cloud whose tree is in ra-normalised units
-/// (`cloud.scale == 1 / ra`). The tree gathers candidates with a radius inflated by 1e-9
+/// (built with scale 1 / ra). The tree gathers candidates with a radius inflated by 1e-9
 /// relative; each candidate is then tested with the exact formula on the caller's
 /// coordinates, so the inclusion rule is the contract's, not the tree's rounding.
 pub fn truncated_density(
@@ -62,12 +65,12 @@ pub fn truncated_density(
 ) -> Result<Vec<f64>> {
     let gather = cutoff * (1.0 + 1e-9);
     cloud.map_in_original_order(interrupt, |p| {
-        let centre = &cloud.raw[p];
+        let centre = &cloud.points()[p];
         let mut sum = 0.0;
         for q in cloud.within(&cloud.scaled()[p], gather) {
-            let d2 = normalised_sq(centre, &cloud.raw[q], &ra);
+            let d2 = normalised_sq(centre, &cloud.points()[q], &ra);
             if d2.sqrt() <= cutoff {
-                sum += cloud.weight[q] * (-4.0 * d2).exp();
+                sum += cloud.weights()[q] * (-4.0 * d2).exp();
             }
         }
         sum
@@ -77,7 +80,7 @@ pub fn truncated_density(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::never;
+    use crate::interrupt::never;
 
     pub(crate) fn brute(points: &[Point], ra: [f64; 3], cutoff: Option<f64>) -> Vec<f64> {
         points

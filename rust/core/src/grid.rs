@@ -6,8 +6,11 @@
 //! cell's 27-cell block is streamed against the cell's points in a branch-free loop the
 //! compiler vectorises.
 
-use crate::error::{Error, Interrupt, Point, Result};
-use crate::exact::{exp_neg, kernel, Kernel};
+use crate::error::{Error, Result};
+use crate::interrupt::Interrupt;
+use crate::isa::{self, Isa, Kernel};
+use crate::lane::exp_neg;
+use crate::point::Point;
 use crate::spatial::{bounds, spread_bits, SortedCloud};
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -35,7 +38,7 @@ pub(crate) fn compact_bits(v: u64) -> u64 {
 
 /// A small multiplicative hasher for integer cell keys (SipHash would dominate lookups).
 #[derive(Default)]
-pub struct CellHasher(u64);
+pub(crate) struct CellHasher(u64);
 
 impl Hasher for CellHasher {
     fn write(&mut self, bytes: &[u8]) {
@@ -67,7 +70,7 @@ impl Hasher for CellHasher {
 type CellMap = HashMap<[i64; 3], usize, BuildHasherDefault<CellHasher>>;
 
 /// The distinct points of a [`SortedCloud`] grouped by cells of size `h` (per axis).
-pub struct Grid {
+pub(crate) struct Grid {
     /// Cloud sorted positions, grouped by cell.
     members: Vec<usize>,
     /// Coordinates and weights in `members` order, so that a cell's points are contiguous.
@@ -83,7 +86,7 @@ pub struct Grid {
 impl Grid {
     /// Builds the grid, or `None` when cells of size `h` would be degenerate (zero, or so
     /// small against the cloud's extent that keys lose exactness).
-    pub fn new(raw: &[Point], weight: &[f64], h: [f64; 3]) -> Option<Grid> {
+    pub(crate) fn new(raw: &[Point], weight: &[f64], h: [f64; 3]) -> Option<Grid> {
         if raw.is_empty() || !h.iter().all(|v| v.is_finite() && *v > 0.0) {
             return None;
         }
@@ -205,7 +208,7 @@ fn load_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, s: &mut Scratch) -> 
     let padded = members.len().div_ceil(ROW_PAD) * ROW_PAD;
     for (a, v) in s.rows.iter_mut().enumerate() {
         v.clear();
-        v.extend(members.iter().map(|&i| cloud.raw[i][a]));
+        v.extend(members.iter().map(|&i| cloud.points()[i][a]));
         v.resize(padded, PAD);
     }
     members.len()
@@ -304,54 +307,68 @@ fn density_rows<const FMA: bool>(
         .unwrap_or_else(|| density_rows_exact::<FMA>(grid, ra, cutoff, s, m))
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
-fn density_rows_avx512(
-    cloud: &SortedCloud,
-    grid: &Grid,
+/// [`density_rows`] of one cell as a [`Kernel`] for the dispatch.
+struct CellDensity<'a> {
+    cloud: &'a SortedCloud,
+    grid: &'a Grid,
     cell: usize,
     ra: [f64; 3],
     cutoff: f64,
-    s: &mut Scratch,
-) -> Vec<f64> {
-    density_rows::<true>(cloud, grid, cell, ra, cutoff, s)
+    scratch: &'a mut Scratch,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn density_rows_avx2(
-    cloud: &SortedCloud,
-    grid: &Grid,
-    cell: usize,
-    ra: [f64; 3],
-    cutoff: f64,
-    s: &mut Scratch,
-) -> Vec<f64> {
-    density_rows::<true>(cloud, grid, cell, ra, cutoff, s)
+impl Kernel for CellDensity<'_> {
+    type Output = Vec<f64>;
+    #[inline(always)]
+    fn run<const FMA: bool>(self) -> Vec<f64> {
+        density_rows::<FMA>(
+            self.cloud,
+            self.grid,
+            self.cell,
+            self.ra,
+            self.cutoff,
+            self.scratch,
+        )
+    }
 }
 
 /// Eq. 5 truncated at `cutoff` (ra-normalised), on cells of `cutoff * ra`; the result is
 /// per sorted position of `cloud`. `None` when the grid would be degenerate.
-pub fn grid_density(
+pub(crate) fn grid_density(
     cloud: &SortedCloud,
     ra: [f64; 3],
     cutoff: f64,
     interrupt: Interrupt,
 ) -> Option<Result<Vec<f64>>> {
-    let grid = Grid::new(&cloud.raw, &cloud.weight, ra.map(|r| r * cutoff))?;
-    let level = kernel();
+    grid_density_with(cloud, ra, cutoff, isa::detected(), interrupt)
+}
+
+/// [`grid_density`] with the kernel built for `level` (or the widest level the CPU
+/// supports, if that is narrower).
+pub(crate) fn grid_density_with(
+    cloud: &SortedCloud,
+    ra: [f64; 3],
+    cutoff: f64,
+    level: Isa,
+    interrupt: Interrupt,
+) -> Option<Result<Vec<f64>>> {
+    let grid = Grid::new(cloud.points(), cloud.weights(), ra.map(|r| r * cutoff))?;
     Some(over_cells(
         &grid,
         cloud.len(),
         interrupt,
-        |c, s| match level {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `kernel()` returned Avx512 only after checking these features at run time.
-            Kernel::Avx512 => unsafe { density_rows_avx512(cloud, &grid, c, ra, cutoff, s) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `kernel()` returned Avx2 only after checking these features at run time.
-            Kernel::Avx2 => unsafe { density_rows_avx2(cloud, &grid, c, ra, cutoff, s) },
-            _ => density_rows::<false>(cloud, &grid, c, ra, cutoff, s),
+        |cell, scratch| {
+            isa::run(
+                level,
+                CellDensity {
+                    cloud,
+                    grid: &grid,
+                    cell,
+                    ra,
+                    cutoff,
+                    scratch,
+                },
+            )
         },
     ))
 }

@@ -1,7 +1,10 @@
 //! Eq. 2: the mean Euclidean distance from each point to its k nearest other points.
 
-use crate::error::{check_finite, invalid, Interrupt, Point, Result};
+use crate::check::check_finite;
+use crate::error::{invalid, Result};
+use crate::interrupt::Interrupt;
 use crate::knn_grid::grid_knn;
+use crate::point::Point;
 use crate::spatial::SortedCloud;
 
 /// Mean distance (caller units) from each point to its `k` nearest other points, the point
@@ -29,7 +32,7 @@ pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Re
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::never;
+    use crate::interrupt::never;
 
     fn brute(points: &[Point], k: usize) -> Vec<f64> {
         let k = k.min(points.len().saturating_sub(1));

@@ -2,36 +2,46 @@
 //!
 //! Zhao et al., "Automatic sweet pepper detection based on point cloud images using
 //! subtractive clustering", IJABE 2020, 13(3):154-160:
-//! - [`knn`] and [`outliers`]: sparse outlier removal (Eqs. 2-4), the k-NN on a cell grid;
-//! - [`density`] and [`exact`]: the subtractive-clustering density (Eq. 5);
-//! - [`subtractive`]: the clustering loop (Eqs. 6-7);
-//! - [`voxel`]: voxel-grid down-sampling;
-//! - [`sphere`] and [`refine`]: the robust sphere fit and the fruit-level refinement (one
-//!   detection per fruit);
-//! - [`spatial`] and [`grid`]: the Morton ordering, k-d tree and cell grid they share.
+//! - [`knn_mean_distance`] and [`remove_outliers`]: sparse outlier removal (Eqs. 2-4), the
+//!   k-NN on the cells of the cloud's Morton order;
+//! - [`density`]: the subtractive-clustering density (Eq. 5), truncated on a cell grid or
+//!   exact over all pairs;
+//! - [`subtractive_clustering`]: the clustering loop (Eqs. 6-7);
+//! - [`voxel_downsample`]: voxel-grid down-sampling;
+//! - [`fit_sphere`] and [`refine`]: the robust sphere fit and the fruit-level refinement
+//!   (one detection per fruit).
 //!
-//! Every entry point takes an [`Interrupt`] check, called on the calling thread between
-//! chunks of work, and returns [`Result`].
+//! Every entry point validates its arguments, takes an [`Interrupt`] check (called on the
+//! calling thread between chunks of work) where it runs long, and returns [`Result`]. The
+//! SIMD kernels are compiled per instruction-set level and picked at run time ([`isa`]).
 
-pub mod density;
-pub mod error;
-pub mod exact;
-pub mod grid;
-pub mod knn;
+mod check;
+mod density;
+mod error;
+mod exact;
+mod grid;
+mod interrupt;
+pub mod isa;
+mod knn;
 mod knn_grid;
-pub mod outliers;
-pub mod refine;
-pub mod spatial;
-pub mod sphere;
-pub mod subtractive;
-pub mod voxel;
+mod lane;
+mod outliers;
+mod point;
+mod refine;
+mod spatial;
+mod sphere;
+mod subtractive;
+mod voxel;
 
 pub use density::density;
-pub use error::{never, Error, Interrupt, Point, Result};
-pub use exact::{density_exact, Kernel, Precision};
+pub use error::{Error, Result};
+pub use exact::Precision;
+pub use interrupt::{never, Interrupt};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, mean_std, remove_outliers};
+pub use point::Point;
 pub use refine::{refine, RefineParams, Refined};
+pub use spatial::current_threads;
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
 pub use subtractive::{subtractive_clustering, Clusters, Params};
 pub use voxel::{voxel_downsample, Voxels};

@@ -1,7 +1,9 @@
 //! Eqs. 3-4: statistical (sparse) outlier removal on the Eq. 2 distances.
 
-use crate::error::{invalid, Interrupt, Point, Result};
+use crate::error::{invalid, Result};
+use crate::interrupt::Interrupt;
 use crate::knn::knn_mean_distance;
+use crate::point::Point;
 
 /// Population mean and standard deviation (1/n) of `d`, summed sequentially so that the
 /// result does not depend on the thread count. When every value is the same, the mean is

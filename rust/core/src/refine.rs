@@ -17,7 +17,10 @@
 //! Independent sphere fits run in parallel (rayon); the result does not depend on the
 //! thread count.
 
-use crate::error::{check_finite, check_positive, invalid, Error, Interrupt, Point, Result};
+use crate::check::{check_finite, check_positive};
+use crate::error::{invalid, Error, Result};
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use crate::sphere::{fit_sphere, SphereFit, SphereParams};
 use rayon::prelude::*;
 use std::cmp::{Ordering, Reverse};
@@ -865,7 +868,7 @@ fn absorb_fragments(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::never;
+    use crate::interrupt::never;
 
     /// Points on spheres (centre, radius), `n` per sphere, on a spiral.
     fn spheres(list: &[(Point, f64)], n: usize) -> Vec<Point> {

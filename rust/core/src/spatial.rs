@@ -4,7 +4,9 @@
 //! consecutive queries touch the same tree leaves and cache lines; results are always
 //! returned in the caller's order.
 
-use crate::error::{Error, Interrupt, Point, Result};
+use crate::error::{Error, Result};
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
 use nalgebra::{Rotation3, Vector3};
@@ -16,13 +18,13 @@ use std::sync::OnceLock;
 const BUCKET: usize = 32;
 
 /// The tree type used everywhere: f64 coordinates, u32 item indices.
-pub type Tree = ImmutableKdTree<f64, u32, 3, BUCKET>;
+pub(crate) type Tree = ImmutableKdTree<f64, u32, 3, BUCKET>;
 
 /// How many points a parallel chunk holds between two interrupt checks.
-pub const CHUNK: usize = 1 << 15;
+pub(crate) const CHUNK: usize = 1 << 15;
 
 /// Largest number of points the u32 tree items can address.
-pub const MAX_POINTS: usize = u32::MAX as usize;
+pub(crate) const MAX_POINTS: usize = u32::MAX as usize;
 
 pub(crate) fn spread_bits(v: u64) -> u64 {
     // Spreads the low 21 bits of v so that there are two zero bits between each.
@@ -36,20 +38,21 @@ pub(crate) fn spread_bits(v: u64) -> u64 {
 }
 
 /// The Morton (Z-order) key of each point, 21 bits per axis over the cloud's bounding cube.
-pub fn morton_keys(points: &[Point]) -> Vec<u64> {
+#[cfg(test)]
+pub(crate) fn morton_keys(points: &[Point]) -> Vec<u64> {
     let frame = MortonFrame::new(points);
     points.par_iter().map(|p| frame.key(p)).collect()
 }
 
-/// The quantisation of [`morton_keys`]: the points' bounding box, the edge of its bounding
+/// The quantisation of the Morton keys: the points' bounding box, the edge of its bounding
 /// cube, and 2^21 - 1 steps per caller unit over that edge (0 for a single distinct
 /// position).
 #[derive(Clone, Copy, Debug)]
-pub struct MortonFrame {
-    pub lo: Point,
-    pub hi: Point,
-    pub extent: f64,
-    pub scale: f64,
+pub(crate) struct MortonFrame {
+    pub(crate) lo: Point,
+    pub(crate) hi: Point,
+    pub(crate) extent: f64,
+    pub(crate) scale: f64,
 }
 
 impl MortonFrame {
@@ -89,26 +92,32 @@ impl MortonFrame {
 /// point of weight 200k, not a tree whose every query visits every leaf) without changing
 /// any result: duplicates have the same neighbours, the same density and the same fate in
 /// the clustering loop.
-pub struct SortedCloud {
+///
+/// Invariants (set up by [`SortedCloud::new`], kept by having no `&mut` access): `order`,
+/// `weight`, `keys` and `raw` have one entry per distinct point (sorted position); `keys`
+/// ascend; every weight is >= 1 and they sum to the original count; `slot` maps every
+/// original point to the sorted position holding its coordinates, and `order[slot[i]]` is
+/// the lowest original index with the same coordinates.
+pub(crate) struct SortedCloud {
     /// `order[p]`: lowest original index among the points merged into sorted position `p`.
-    pub order: Vec<usize>,
+    order: Vec<usize>,
     /// `slot[i]`: the sorted position holding original point `i`.
-    pub slot: Vec<usize>,
+    slot: Vec<usize>,
     /// How many original points each sorted position stands for.
-    pub weight: Vec<f64>,
-    /// The Morton key of each sorted position (as [`morton_keys`] gives it; ascending),
-    /// and the quantisation that gave them.
-    pub keys: Vec<u64>,
-    pub morton: MortonFrame,
+    weight: Vec<f64>,
+    /// The Morton key of each sorted position (ascending), and the quantisation that gave
+    /// them.
+    keys: Vec<u64>,
+    morton: MortonFrame,
     /// The distinct points in sorted order, in the caller's units.
-    pub raw: Vec<Point>,
+    raw: Vec<Point>,
     /// The same points in the tree's space: centred on the bounding box, each axis
     /// multiplied by `scale[a]`, then
     /// turned by the fixed rotation [`tree_rotation`] (distances are unchanged by it).
     /// Built on first use (only the tree and the kernels that query it need them).
     scaled: OnceLock<Vec<Point>>,
     /// The per-axis factor from caller units to tree units.
-    pub scale: [f64; 3],
+    scale: [f64; 3],
     /// The k-d tree over `scaled` (items are sorted positions), built on first use: the
     /// grid kernels need it only for the rare point they cannot answer themselves.
     tree: OnceLock<Tree>,
@@ -116,7 +125,7 @@ pub struct SortedCloud {
 
 impl SortedCloud {
     /// Merges duplicates, sorts, and builds the tree over `points * scale` (per axis).
-    pub fn new(points: &[Point], scale: [f64; 3]) -> Result<Self> {
+    pub(crate) fn new(points: &[Point], scale: [f64; 3]) -> Result<Self> {
         if points.len() > MAX_POINTS {
             return Err(Error::InvalidArgument {
                 name: "xyz",
@@ -200,8 +209,35 @@ impl SortedCloud {
         })
     }
 
+    /// The distinct points in sorted order, in the caller's units.
+    #[inline]
+    pub(crate) fn points(&self) -> &[Point] {
+        &self.raw
+    }
+
+    /// How many original points each sorted position stands for (>= 1 each).
+    #[inline]
+    pub(crate) fn weights(&self) -> &[f64] {
+        &self.weight
+    }
+
+    /// The Morton key of each sorted position, ascending.
+    pub(crate) fn keys(&self) -> &[u64] {
+        &self.keys
+    }
+
+    /// The quantisation that gave the keys.
+    pub(crate) fn morton(&self) -> &MortonFrame {
+        &self.morton
+    }
+
+    /// The lowest original index among the points merged into each sorted position.
+    pub(crate) fn order(&self) -> &[usize] {
+        &self.order
+    }
+
     /// The points in the tree's space (see the field), built on first use.
-    pub fn scaled(&self) -> &[Point] {
+    pub(crate) fn scaled(&self) -> &[Point] {
         self.scaled.get_or_init(|| {
             let turn = tree_rotation();
             // Centred first, so that far-off coordinates (1e6 m) keep their digits in tree units.
@@ -223,24 +259,24 @@ impl SortedCloud {
     }
 
     /// The k-d tree over `scaled`, built on first use.
-    pub fn tree(&self) -> &Tree {
+    pub(crate) fn tree(&self) -> &Tree {
         self.tree
             .get_or_init(|| Tree::new_from_slice(self.scaled()))
     }
 
     /// Number of distinct points.
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.raw.len()
     }
 
     /// True when there are no points.
-    pub fn is_empty(&self) -> bool {
+    pub(crate) fn is_empty(&self) -> bool {
         self.raw.is_empty()
     }
 
     /// Sorted positions of the points within `radius` (tree units, inclusive) of `query`
     /// (tree units, e.g. `self.scaled[p]`), in no particular but deterministic order.
-    pub fn within(&self, query: &Point, radius: f64) -> impl Iterator<Item = usize> {
+    pub(crate) fn within(&self, query: &Point, radius: f64) -> impl Iterator<Item = usize> {
         self.tree()
             .within_unsorted::<SquaredEuclidean>(query, radius * radius)
             .into_iter()
@@ -248,13 +284,13 @@ impl SortedCloud {
     }
 
     /// Spreads per-sorted-position values to the original points.
-    pub fn to_original<T: Copy + Send + Sync>(&self, sorted: &[T]) -> Vec<T> {
+    pub(crate) fn to_original<T: Copy + Send + Sync>(&self, sorted: &[T]) -> Vec<T> {
         self.slot.par_iter().map(|&p| sorted[p]).collect()
     }
 
     /// Runs `f` for every sorted position in parallel, in chunks with an interrupt check
     /// between them, and returns the values in the caller's (original) order.
-    pub fn map_in_original_order<T, F>(&self, interrupt: Interrupt, f: F) -> Result<Vec<T>>
+    pub(crate) fn map_in_original_order<T, F>(&self, interrupt: Interrupt, f: F) -> Result<Vec<T>>
     where
         T: Send + Sync + Copy + Default,
         F: Fn(usize) -> T + Sync,
@@ -275,7 +311,7 @@ impl SortedCloud {
 }
 
 /// The bounding box (lowest and highest coordinate per axis) of `points`; infinite for none.
-pub fn bounds(points: &[Point]) -> (Point, Point) {
+pub(crate) fn bounds(points: &[Point]) -> (Point, Point) {
     let none = || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     let widen = |(mut lo, mut hi): (Point, Point), p: &Point| {
         for a in 0..3 {
@@ -297,7 +333,7 @@ pub fn bounds(points: &[Point]) -> (Point, Point) {
 }
 
 /// The midpoint of the bounding box of `points` (the origin for none).
-pub fn midpoint(points: &[Point]) -> Point {
+pub(crate) fn midpoint(points: &[Point]) -> Point {
     if points.is_empty() {
         return [0.0; 3];
     }
@@ -311,14 +347,14 @@ pub fn midpoint(points: &[Point]) -> Point {
 /// varies. Euclidean distances do not change.
 // (generic angles, not pi/8 or any other constant: clippy's look-alike check is wrong here)
 #[allow(clippy::approx_constant)]
-pub fn tree_rotation() -> Rotation3<f64> {
+pub(crate) fn tree_rotation() -> Rotation3<f64> {
     Rotation3::from_euler_angles(0.6154, 0.9553, 0.3927)
 }
 
 /// The squared distance between `a` and `b` with each axis divided by `radius[a]`:
 /// sum_axis ((a - b) / radius)^2, the normalised metric of the contract.
 #[inline]
-pub fn normalised_sq(a: &Point, b: &Point, radius: &[f64; 3]) -> f64 {
+pub(crate) fn normalised_sq(a: &Point, b: &Point, radius: &[f64; 3]) -> f64 {
     let dx = (a[0] - b[0]) / radius[0];
     let dy = (a[1] - b[1]) / radius[1];
     let dz = (a[2] - b[2]) / radius[2];
@@ -332,7 +368,7 @@ pub fn current_threads() -> usize {
 
 /// Plain squared Euclidean distance.
 #[inline]
-pub fn euclidean_sq(a: &Point, b: &Point) -> f64 {
+pub(crate) fn euclidean_sq(a: &Point, b: &Point) -> f64 {
     let dx = a[0] - b[0];
     let dy = a[1] - b[1];
     let dz = a[2] - b[2];

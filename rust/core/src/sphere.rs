@@ -5,7 +5,7 @@
 //! residuals |p - c| - R with Huber weights and a soft prior pulling R toward a typical fruit
 //! radius, which keeps small caps of occluded fruit well posed.
 
-use crate::error::Point;
+use crate::point::Point;
 use nalgebra::{Matrix4, Vector3, Vector4};
 
 /// The parameters of [`fit_sphere`] (metres).

@@ -6,12 +6,13 @@
 //! (a k-d tree radius query: points whose term is below 1e-12 D_cl are left alone, as the
 //! contract allows).
 
+use crate::check::{check_finite, check_positive, check_radii};
 use crate::density::cloud_density;
-use crate::error::{
-    check_finite, check_positive, check_radii, invalid, Error, Interrupt, Point, Result,
-};
+use crate::error::{invalid, Error, Result};
 use crate::exact::Precision;
 use crate::grid::CellHasher;
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
@@ -218,8 +219,8 @@ pub fn subtractive_clustering(
     let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
     let density = cloud_density(&cloud, ra, params.cutoff, params.precision, interrupt)?;
     // Duplicates share one sorted position (see SortedCloud): same density, same fate.
-    let sorted_density: Vec<f64> = cloud.order.iter().map(|&i| density[i]).collect();
-    let mut heap = MaxTree::new(sorted_density, cloud.order.clone());
+    let sorted_density: Vec<f64> = cloud.order().iter().map(|&i| density[i]).collect();
+    let mut heap = MaxTree::new(sorted_density, cloud.order().to_vec());
 
     // rb-space balls, gathered in the tree's ra-space with the widest axis ratio.
     let widest = (0..3).map(|a| rb[a] / ra[a]).fold(0.0_f64, f64::max);
@@ -251,7 +252,7 @@ pub fn subtractive_clustering(
                 break;
             }
         }
-        let pc = cloud.raw[c];
+        let pc = cloud.points()[c];
         if grid.near(&pc) {
             heap.set(c, 0.0);
             continue;
@@ -260,7 +261,7 @@ pub fn subtractive_clustering(
         centres.push(c);
         potentials.push(dc);
         changed.extend(cloud.within(&cloud.scaled()[c], subtract_gather).map(|q| {
-            let e = normalised_sq(&pc, &cloud.raw[q], &rb);
+            let e = normalised_sq(&pc, &cloud.points()[q], &rb);
             (q, heap.value[q] - dc * (-4.0 * e).exp())
         }));
         heap.set_many(&mut changed);
@@ -271,9 +272,9 @@ pub fn subtractive_clustering(
     let mut best = vec![f64::INFINITY; cloud.len()];
     let mut sorted_labels = vec![-1i64; cloud.len()];
     for (k, &c) in centres.iter().enumerate() {
-        let pc = cloud.raw[c];
+        let pc = cloud.points()[c];
         for q in cloud.within(&cloud.scaled()[c], label_gather) {
-            let e = normalised_sq(&pc, &cloud.raw[q], &rb);
+            let e = normalised_sq(&pc, &cloud.points()[q], &rb);
             if e.sqrt() <= 1.0 && e < best[q] {
                 best[q] = e;
                 sorted_labels[q] = k as i64;
@@ -282,7 +283,7 @@ pub fn subtractive_clustering(
     }
     let labels = cloud.to_original(&sorted_labels);
     Ok(Clusters {
-        center_indices: centres.iter().map(|&c| cloud.order[c]).collect(),
+        center_indices: centres.iter().map(|&c| cloud.order()[c]).collect(),
         potentials,
         labels,
     })
@@ -291,7 +292,7 @@ pub fn subtractive_clustering(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::never;
+    use crate::interrupt::never;
 
     /// The contract's loop, literally: O(N^2) and no skipping.
     fn brute(points: &[Point], p: &Params) -> Clusters {

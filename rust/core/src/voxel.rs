@@ -2,7 +2,9 @@
 //! Open3D's voxel_down_sample do), with the voxel of every input point kept so that results
 //! on the voxels can be mapped back to the input.
 
-use crate::error::{check_finite, check_positive, invalid, Point, Result};
+use crate::check::{check_finite, check_positive};
+use crate::error::{invalid, Result};
+use crate::point::Point;
 use rayon::prelude::*;
 
 /// The down-sampled cloud.

@@ -349,17 +349,13 @@ fn refine<'py>(
 /// The exact-density kernel this CPU runs: "avx512", "avx2" or "baseline".
 #[pyfunction]
 fn exact_kernel() -> &'static str {
-    match fc::exact::kernel() {
-        fc::Kernel::Avx512 => "avx512",
-        fc::Kernel::Avx2 => "avx2",
-        fc::Kernel::Baseline => "baseline",
-    }
+    fc::isa::detected().name()
 }
 
 /// The number of threads the kernels use (rayon's pool; set RAYON_NUM_THREADS before import).
 #[pyfunction]
 fn num_threads() -> usize {
-    fc::spatial::current_threads()
+    fc::current_threads()
 }
 
 #[pymodule]

@@ -1,0 +1,483 @@
+//! The grid kernel: the points of a cell's 3 x 3 x 3 block gathered once into contiguous
+//! buffers, streamed by each of the cell's points under a threshold, the few kept ranked by
+//! counting ([`cell_knn`]).
+
+use super::canonical::{canonical_mean, wanted, Cand};
+use super::levels::cascade;
+use super::{Grids, MAX_CANDIDATES, NONE, RETRY_LEVELS, TREE, UNBOUNDED};
+use crate::isa::{self, Isa, Kernel};
+use crate::spatial::SortedCloud;
+use rayon::prelude::*;
+
+/// Per-task work space, reused from cell to cell.
+#[derive(Default)]
+pub(super) struct Scratch {
+    ranges: Vec<(usize, usize)>,
+    /// The candidates (structure of arrays); weights as integers.
+    bx: Vec<f64>,
+    by: Vec<f64>,
+    bz: Vec<f64>,
+    bw: Vec<u32>,
+    /// Every candidate holds a single copy (no duplicates): counts are popcounts, and `bw`
+    /// is left empty when the whole cloud has no duplicates (`bx.len()` counts them).
+    unit: bool,
+    /// Squared distances from the current point to every candidate, NaN-padded to whole
+    /// masks of 64.
+    d2: Vec<f64>,
+    /// One bit per candidate under the current threshold.
+    masks: Vec<u64>,
+    /// The kept candidates, in candidate order: index and squared distance; for
+    /// [`nearest_single_copies`] the distance rounded to single precision, its rank, and
+    /// the root and distance of those among the nearest (0.0 for the others); for
+    /// [`canonical_mean`] the kept with their copies.
+    sel: Vec<u32>,
+    sd: Vec<f64>,
+    sd32: Vec<f32>,
+    rank: Vec<u32>,
+    roots: Vec<f64>,
+    kept: Vec<f64>,
+    cands: Vec<Cand>,
+    /// Copies found under the last threshold tried.
+    copies: u64,
+    /// Per level above the finest: the cell whose block is cached, and the block.
+    chain: Vec<(u32, [u32; 27])>,
+    /// The last farthest-neighbour distance found, squared: the next point's first
+    /// threshold guess (neighbouring points have similar ones). It changes only how much
+    /// work a point takes, never its result.
+    guess2: f64,
+}
+
+/// The sorted points (the caller's coordinates), one array per axis, and their weights as
+/// integers: a block's candidates are then a few contiguous copies.
+pub(super) struct Soa {
+    pub(super) x: Vec<f64>,
+    pub(super) y: Vec<f64>,
+    pub(super) z: Vec<f64>,
+    pub(super) w: Vec<u32>,
+    /// No point stands for several (no duplicates): every block's candidates are single
+    /// copies, without a look, and `w` is left empty.
+    pub(super) unit: bool,
+}
+
+impl Soa {
+    pub(super) fn new(cloud: &SortedCloud) -> Soa {
+        // One pass over the points for the three axes.
+        let (x, (y, z)): (Vec<f64>, (Vec<f64>, Vec<f64>)) = cloud
+            .points()
+            .par_iter()
+            .map(|q| (q[0], (q[1], q[2])))
+            .unzip();
+        let unit = cloud.weights().par_iter().all(|&w| w == 1.0);
+        // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
+        // when every point is a single copy.
+        let w: Vec<u32> = if unit {
+            Vec::new()
+        } else {
+            cloud.weights().par_iter().map(|&w| w as u32).collect()
+        };
+        Soa { x, y, z, w, unit }
+    }
+}
+
+/// Copies the points of `ranges` into the candidate buffers.
+#[inline(always)]
+pub(super) fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
+    s.bx.clear();
+    s.by.clear();
+    s.bz.clear();
+    s.bw.clear();
+    for &(a, b) in ranges {
+        s.bx.extend_from_slice(&soa.x[a..b]);
+        s.by.extend_from_slice(&soa.y[a..b]);
+        s.bz.extend_from_slice(&soa.z[a..b]);
+        // Weights only where some point stands for several.
+        if !soa.unit {
+            s.bw.extend_from_slice(&soa.w[a..b]);
+        }
+    }
+    let total = s.bx.len();
+    // (A fold rather than `all`, which stops early and so is not vectorised.)
+    s.unit = soa.unit || s.bw.iter().fold(true, |all, &w| all & (w == 1));
+    // Every distance is written before it is read; only the padding to whole masks of 64
+    // needs its NaN.
+    s.d2.resize(total.div_ceil(64) * 64, f64::NAN);
+    s.d2[total..].fill(f64::NAN);
+    s.sel.resize(total, 0);
+    s.sd.resize(total, 0.0);
+}
+
+/// The k-NN mean of sorted position `p` over the gathered candidates (`at`: its own place
+/// among them) if its nearest lie within `cert2` (squared); else minus an upper bound of
+/// the squared distance to its farthest needed neighbour (the candidates' own, if `bound`
+/// and they hold enough copies) or [`UNBOUNDED`].
+#[inline(always)]
+pub(super) fn answer(
+    cloud: &SortedCloud,
+    s: &mut Scratch,
+    p: usize,
+    at: usize,
+    cert2: f64,
+    k: usize,
+    bound: bool,
+) -> f64 {
+    let need = wanted(cloud.weights()[p], k);
+    if need <= 0.0 {
+        return 0.0;
+    }
+    let q = cloud.points()[p];
+    // Same formula and operand order as `euclidean_sq(q, candidate)`.
+    for (((d, &x), &y), &z) in s.d2.iter_mut().zip(&s.bx).zip(&s.by).zip(&s.bz) {
+        let dx = q[0] - x;
+        let dy = q[1] - y;
+        let dz = q[2] - z;
+        *d = dx * dx + dy * dy + dz * dz;
+    }
+    // The point itself: NaN passes no threshold.
+    s.d2[at] = f64::NAN;
+    match nearest(s, need as u64, k, cert2) {
+        Some((mean, last2)) => {
+            s.guess2 = last2;
+            mean
+        }
+        None if bound => {
+            // The candidates are a subset of the cloud: their own farthest needed neighbour
+            // is at least as far as the true one. It bounds the next level's search.
+            let (guess2, copies) = (s.guess2, s.copies);
+            s.guess2 = 2.25 * cert2;
+            let found = nearest(s, need as u64, k, f64::INFINITY);
+            s.guess2 = guess2;
+            s.copies = copies;
+            found.map_or(UNBOUNDED, |(_, last2)| -last2)
+        }
+        None => UNBOUNDED,
+    }
+}
+
+/// The k-NN mean over the candidates in `s.d2` if the nearest `need` copies all lie within
+/// squared radius `cert2`, with the squared distance of the farthest neighbour used.
+///
+/// A threshold around the previous point's answer keeps only ~k candidates (a count per
+/// threshold, vectorised, tells whether it keeps enough); those are ranked by counting,
+/// then summed in candidate order (the canonical rule, [`canonical_mean`]).
+#[inline(always)]
+pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Option<(f64, f64)> {
+    // Thresholds to try: around the previous answer, then the certified radius itself.
+    let mut limits = [f64::NAN; 3];
+    if s.guess2 > 0.0 {
+        // (Distance factors 1.15 and 1.6, squared.)
+        for (l, factor2) in limits.iter_mut().zip([1.3225, 2.56]) {
+            let g2 = s.guess2 * factor2;
+            if g2 < cert2 {
+                *l = g2;
+            }
+        }
+    }
+    limits[2] = cert2;
+    // The largest threshold known to keep too few, and the smallest known to keep enough.
+    let mut short = 0.0;
+    let mut enough = None;
+    for &limit in limits.iter().filter(|l| !l.is_nan()) {
+        let copies = threshold(s, limit);
+        if copies >= need {
+            enough = Some((limit, copies));
+            break;
+        }
+        short = limit;
+    }
+    let (mut limit, mut copies) = enough?;
+    if !limit.is_finite() {
+        // No bound (the whole cloud is in the block): the farthest candidate is one.
+        limit =
+            s.d2.iter()
+                .filter(|d| d.is_finite())
+                .fold(0.0, |a: f64, &d| a.max(d));
+    }
+    // Far more than needed (a poor guess): halve the threshold's excess a few times, so
+    // that ranking stays cheap. Any threshold keeping enough gives the same answer.
+    let mut tries = 0;
+    while copies > 2 * need + 16 && tries < 6 {
+        let mid = 0.5 * (short + limit);
+        let c = threshold(s, mid);
+        if c >= need {
+            (limit, copies) = (mid, c);
+        } else {
+            short = mid;
+        }
+        tries += 1;
+    }
+    if s.copies != copies {
+        threshold(s, limit);
+    }
+    // Compaction, in candidate order (ascending sorted position): only the kept
+    // candidates cost a scalar step. (Through local slices: the stores could otherwise
+    // alias the vectors' own fields, which would then be reloaded at every step.)
+    let mut n = 0;
+    {
+        let (d2, sel, sd) = (&s.d2[..], &mut s.sel[..], &mut s.sd[..]);
+        for (c, &mask) in s.masks.iter().enumerate() {
+            let mut mask = mask;
+            while mask != 0 {
+                let j = c * 64 + mask.trailing_zeros() as usize;
+                sel[n] = j as u32;
+                sd[n] = d2[j];
+                n += 1;
+                mask &= mask - 1;
+            }
+        }
+    }
+    if s.unit {
+        if let Some(found) = nearest_single_copies(s, n, need as usize, k) {
+            return Some(found);
+        }
+    }
+    // Copies, or ties at the farthest needed distance: the general rule over the kept.
+    s.cands.clear();
+    let copies_of = |j: usize| s.bw.get(j).map_or(1.0, |&w| w as f64);
+    s.cands
+        .extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], copies_of(s.sel[i] as usize))));
+    canonical_mean(&mut s.cands, need as f64, k)
+}
+
+/// The k-NN mean over the `n` kept candidates (`s.sd`, candidate order), all single copies,
+/// when their `m` nearest are set apart from the rest: ranked by counting in single
+/// precision, sixteen or thirty-two to a register, then summed in candidate order as the
+/// canonical rule does. `None` (left to [`canonical_mean`]) if a tie, true or made by the
+/// rounding, straddles the `m`-th place.
+///
+/// Exactness: with `rank(i) = #{j: f32(d_j) < f32(d_i)}`, if exactly `m` candidates rank
+/// below `m`, every candidate left out has a rounded value above every one kept (an equal
+/// or lower one would rank as low), so its distance is larger too: the kept are the `m`
+/// nearest.
+#[inline(always)]
+pub(super) fn nearest_single_copies(
+    s: &mut Scratch,
+    n: usize,
+    m: usize,
+    k: usize,
+) -> Option<(f64, f64)> {
+    let n16 = n.div_ceil(16) * 16;
+    s.sd32.clear();
+    s.sd32.extend(s.sd[..n].iter().map(|&d| d as f32));
+    s.sd32.resize(n16, f32::INFINITY);
+    s.rank.resize(n16, 0);
+    let (sd32, rank) = (&s.sd32[..], &mut s.rank[..]);
+    if n16 == 32 {
+        // The common case (a little over k kept): all ranks in one pass.
+        rank_lanes::<32>(sd32, &sd32[..n], rank);
+    } else {
+        for (r16, d16) in rank.chunks_exact_mut(16).zip(sd32.chunks_exact(16)) {
+            rank_lanes::<16>(d16, &sd32[..n], r16);
+        }
+    }
+    let below = rank[..n]
+        .iter()
+        .fold(0, |c, &r| c + ((r as usize) < m) as usize);
+    if below != m {
+        return None;
+    }
+    // The kept roots and distances, the others zeroed, in one vectorised pass (a branch per
+    // candidate would be mispredicted half the time); then the roots added in order:
+    // adding 0.0 leaves a sum of non-negative terms unchanged.
+    s.roots.resize(n, 0.0);
+    s.kept.resize(n, 0.0);
+    for (((root, kept), &d), &r) in s
+        .roots
+        .iter_mut()
+        .zip(s.kept.iter_mut())
+        .zip(&s.sd[..n])
+        .zip(&rank[..n])
+    {
+        // All ones or all zeros; applied to the bits, not chosen by a branch.
+        let mask = 0u64.wrapping_sub(((r as usize) < m) as u64);
+        *root = f64::from_bits(d.sqrt().to_bits() & mask);
+        *kept = f64::from_bits(d.to_bits() & mask);
+    }
+    let sum = s.roots.iter().fold(0.0, |sum, &root| sum + root);
+    let farthest = s.kept.iter().fold(0.0, |far: f64, &d| far.max(d));
+    Some((sum / k as f64, farthest))
+}
+
+/// `rank[l] = #{j: all[j] < of[l]}` for the `L` values `of`, in registers (`L` a multiple of
+/// the vector width).
+#[inline(always)]
+pub(super) fn rank_lanes<const L: usize>(of: &[f32], all: &[f32], rank: &mut [u32]) {
+    let mut di = [0.0f32; L];
+    di.copy_from_slice(&of[..L]);
+    let mut acc = [0u32; L];
+    // (The exit on NaN, which never comes, keeps the compiler from vectorising along the
+    // candidates instead, into L reductions.)
+    for &dj in all {
+        if dj.is_nan() {
+            break;
+        }
+        for l in 0..L {
+            acc[l] += (dj < di[l]) as u32;
+        }
+    }
+    rank[..L].copy_from_slice(&acc);
+}
+
+/// Marks the candidates within squared distance `limit` in `s.masks` (one bit each; the
+/// compares vectorise) and returns how many copies they hold (also left in `s.copies`).
+#[inline(always)]
+pub(super) fn threshold(s: &mut Scratch, limit: f64) -> u64 {
+    let total = s.bx.len();
+    s.masks.clear();
+    s.masks.extend(s.d2.chunks_exact(64).map(|chunk| {
+        let mut mask = 0u64;
+        for (b, &d) in chunk.iter().enumerate().take(64) {
+            mask |= ((d <= limit) as u64) << b;
+        }
+        mask
+    }));
+    s.copies = if s.unit {
+        s.masks.iter().map(|m| m.count_ones() as u64).sum()
+    } else {
+        s.d2[..total]
+            .iter()
+            .zip(&s.bw)
+            .map(|(&d, &w)| if d <= limit { w as u64 } else { 0 })
+            .sum()
+    };
+    s.copies
+}
+
+/// Gathers the points of the 3 x 3 x 3 block around cell `c` of `levels[li]` into the
+/// candidate buffers (`s.ranges`: their ranges of sorted positions, merged); false, with
+/// nothing gathered, if the block is too full to be worth streaming.
+#[inline(always)]
+pub(super) fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scratch) -> bool {
+    let lv = &g.levels[li];
+    // The block, through the ancestors' (looked up once for all their descendants).
+    let block = if li + 1 < g.levels.len() {
+        cascade(g.levels, &mut s.chain, li, c)
+    } else {
+        lv.block27(c)
+    };
+    // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
+    s.ranges.clear();
+    s.ranges.extend(
+        block
+            .iter()
+            .filter(|&&o| o != NONE)
+            .map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)),
+    );
+    s.ranges.sort_unstable();
+    let mut merged = 0;
+    for i in 0..s.ranges.len() {
+        if merged > 0 && s.ranges[merged - 1].1 == s.ranges[i].0 {
+            s.ranges[merged - 1].1 = s.ranges[i].1;
+        } else {
+            s.ranges[merged] = s.ranges[i];
+            merged += 1;
+        }
+    }
+    s.ranges.truncate(merged);
+    let total: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
+    if total > MAX_CANDIDATES.max(64 * k) {
+        return false;
+    }
+    let ranges = std::mem::take(&mut s.ranges);
+    gather(g.soa, &ranges, s);
+    s.ranges = ranges;
+    true
+}
+
+/// Where sorted position `p` (a point of the gathered block) sits among the candidates.
+#[inline(always)]
+pub(super) fn place_in(ranges: &[(usize, usize)], p: usize) -> usize {
+    let mut before = 0;
+    for &(a, b) in ranges {
+        if (a..b).contains(&p) {
+            return before + (p - a);
+        }
+        before += b - a;
+    }
+    before
+}
+
+/// The k-NN means of the points of cell `c` of the finest level into `out` (one per
+/// point: a mean, minus a bound ([`answer`]) or [`TREE`]).
+///
+/// Points whose neighbours reach beyond the block try the blocks of the cell's ancestors
+/// (cells twice as wide each time, up to [`RETRY_LEVELS`]), as long as those stay small
+/// enough to stream.
+#[inline(always)]
+pub(super) fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+    let cloud = g.cloud;
+    let cell = g.levels[0].cells[c];
+    let mut around = c;
+    for li in 0..g.levels.len().min(RETRY_LEVELS + 1) {
+        if li > 0 {
+            if !out.iter().any(|&o| o < 0.0) {
+                return;
+            }
+            around = g.levels[li - 1].cells[around].parent as usize;
+        }
+        if !gather_block(g, li, around, k, s) {
+            if li == 0 {
+                out.fill(TREE);
+            }
+            return;
+        }
+        let lv = &g.levels[li];
+        // `own`: where the cell's points start among the candidates (a cell lies whole in
+        // one of the block's ranges, at every level).
+        let own = place_in(&s.ranges, cell.start);
+        // The whole cloud is in the block: nothing lies outside.
+        let everything = s.bx.len() == cloud.len();
+        let cell_box = lv.cell_box(around);
+        for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
+            if li > 0 && *o >= 0.0 {
+                continue;
+            }
+            let cert = if everything {
+                f64::INFINITY
+            } else {
+                lv.certified_radius(g.frame, &cell_box, &cloud.points()[p])
+            };
+            let v = answer(cloud, s, p, own + (p - cell.start), cert * cert, k, true);
+            // A mean, or the tighter of two bounds (both negative).
+            *o = if li == 0 || v >= 0.0 { v } else { o.max(v) };
+        }
+    }
+}
+
+/// One cell's [`cell_knn`] as a [`Kernel`] for the dispatch (no FMA in it: the wider
+/// builds vectorise its distance, threshold and ranking loops).
+struct CellKnn<'a> {
+    grids: &'a Grids<'a>,
+    cell: usize,
+    k: usize,
+    scratch: &'a mut Scratch,
+    out: &'a mut [f64],
+}
+
+impl Kernel for CellKnn<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FMA: bool>(self) {
+        cell_knn(self.grids, self.cell, self.k, self.scratch, self.out)
+    }
+}
+
+/// [`cell_knn`] at instruction-set `level`.
+pub(super) fn cell_knn_on(
+    level: Isa,
+    grids: &Grids,
+    cell: usize,
+    k: usize,
+    scratch: &mut Scratch,
+    out: &mut [f64],
+) {
+    isa::run(
+        level,
+        CellKnn {
+            grids,
+            cell,
+            k,
+            scratch,
+            out,
+        },
+    )
+}

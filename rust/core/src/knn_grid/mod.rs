@@ -1,0 +1,259 @@
+//! Exact k-nearest-neighbour mean distances (Eq. 2) on the cells of the cloud's own Morton
+//! order.
+//!
+//! Why: a k-d tree query for k = 16 costs ~2.5 us at 1e6 points (a descent, a heap, a
+//! branch per candidate), while a plant scan is a surface whose k nearest neighbours sit in
+//! the few cells around each point.
+//!
+//! Cells: [`SortedCloud`] sorts its distinct points by Morton key (21 bits per axis over the
+//! bounding cube), so the points of any power-of-two cell (a key prefix) are one contiguous
+//! range of sorted positions: no second sort, and each coarser level is the finer one's
+//! runs merged. The level is chosen from the data ([`choose_level`]) so that the median
+//! point shares its cell with about k others, on surfaces, lines and volumes alike.
+//!
+//! Kernel ([`cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of cells ONCE
+//! into contiguous buffers (one per axis); each of its points streams them in a loop the
+//! compiler vectorises, marks the candidates under a threshold in bit masks, and ranks the
+//! few it keeps by counting, 16 or 32 at a time. Neighbour cells come from the parents'
+//! blocks ([`cascade`]), so only every few cells look cells up in a hash map.
+//!
+//! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
+//! cell size, `margin` its distance to the nearest face of its cell), so the kernel takes
+//! neighbours only from within that radius. The ~5 % of points whose k nearest reach
+//! beyond it (sparse points, outliers, edges) try the block of their cell's parent (cells
+//! twice as wide, already at hand through [`cascade`]); the ~2.5 % still unanswered get a
+//! best-first descent of the levels ([`best_first`]), bounded by what their blocks already
+//! found. A block too full to be
+//! worth streaming (a dense knot finer than the finest cell) leaves its points to the
+//! k-d tree, or, for a handful of points, to a scan of the whole cloud.
+//!
+//! Bit-identical results whatever the path and the thread count: squared distances use one
+//! formula (`(dx*dx + dy*dy) + dz*dz` on the caller's coordinates, even where the tree found
+//! the candidates), and every path applies one rule
+//! ([`canonical_mean`]): ties at the k-th distance go to the lowest sorted positions, and the
+//! k distances are summed in ascending sorted position (the order of the block's candidates,
+//! so the kernel sums without sorting them), so neither the order in which candidates were
+//! met nor how many equidistant points a search kept can change a bit. Thresholds and
+//! guesses change only how much work a point takes.
+
+mod best_first;
+mod block;
+mod canonical;
+mod levels;
+#[cfg(test)]
+mod tests;
+
+use crate::error::{Error, Result};
+use crate::interrupt::Interrupt;
+use crate::isa::{self, Isa};
+use crate::spatial::{SortedCloud, CHUNK};
+use best_first::{best_first_on, Search};
+use block::{cell_knn_on, Scratch, Soa};
+use canonical::{brute_knn, tree_knn};
+use levels::{choose_level, push_coarser, Frame, Level};
+use rayon::prelude::*;
+
+/// Bits per axis of the Morton keys (as in spatial.rs).
+const LEVELS: u32 = 21;
+/// Cells handed to one rayon task (a few hundred points: enough to amortise the task).
+const BLOCK: usize = 32;
+/// Cells processed between two interrupt checks.
+const CELL_CHUNK: usize = 1 << 13;
+/// Median number of distinct points per occupied cell aimed at, per neighbour asked for.
+const PER_CELL_PER_K: f64 = 0.75;
+/// Blocks with more candidates than this (or 64 k) leave their points to the tree:
+/// streaming them would cost more than a tree query.
+const MAX_CANDIDATES: usize = 4096;
+/// Cells of at most this many points are scanned whole by [`best_first`] rather than opened.
+const LEAF: usize = 32;
+/// Levels above the finest through which the blocks are derived ([`cascade`]).
+const CASCADE: usize = 3;
+/// Levels above the finest whose blocks [`cell_knn`] tries for the points its own block
+/// cannot answer.
+const RETRY_LEVELS: usize = 1;
+/// Levels above the finest that [`best_first`] starts from (cells 8 times as wide); the
+/// few points whose neighbours lie farther start again from the root.
+const SEARCH_LEVELS: usize = 3;
+/// Up to this many points the grid gives up on are answered by streaming the whole cloud
+/// (about a millisecond each at 1e6 points) rather than from a tree built for them.
+const BRUTE_MAX: usize = 64;
+/// The value of a point the finest level could not answer is minus an upper bound of the
+/// squared distance to its farthest needed neighbour, or this when none is known.
+const UNBOUNDED: f64 = f64::NEG_INFINITY;
+/// No cell.
+const NONE: u32 = u32::MAX;
+/// The value of a point the grid gives up on (its block is overfull): the tree answers it.
+const TREE: f64 = f64::INFINITY;
+
+/// A point the finest level could not answer.
+#[derive(Clone, Copy)]
+struct Pending {
+    p: usize,
+    /// Enough copies lie within this squared distance (infinite if unknown).
+    upper2: f64,
+    /// The answer once found, NaN before.
+    value: f64,
+}
+
+/// The grid data the kernel reads.
+struct Grids<'a> {
+    cloud: &'a SortedCloud,
+    frame: &'a Frame<'a>,
+    soa: &'a Soa,
+    /// The finest level and a few above it.
+    levels: &'a [Level],
+}
+
+/// Mean distance to the k nearest other points (1 <= k < original point count) for every
+/// sorted position of `cloud`, exact.
+pub(crate) fn grid_knn(cloud: &SortedCloud, k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
+    grid_knn_with(cloud, k, isa::detected(), interrupt)
+}
+
+/// [`grid_knn`] with the kernels built for `level` (or the widest level the CPU supports,
+/// if that is narrower); the result is the same bits at every level.
+pub(crate) fn grid_knn_with(
+    cloud: &SortedCloud,
+    k: usize,
+    level: Isa,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
+    let n = cloud.len();
+    let mut out = vec![TREE; n];
+    if let Some(frame) = Frame::new(cloud) {
+        on_grid(cloud, &frame, k, level, interrupt, &mut out)?;
+    }
+    // The rest (normally none: dense knots, a single distinct point) from the tree.
+    let rest: Vec<usize> = (0..n)
+        .filter(|&p| !(out[p] >= 0.0 && out[p].is_finite()))
+        .collect();
+    for chunk in rest.chunks(CHUNK) {
+        if interrupt() {
+            return Err(Error::Interrupted);
+        }
+        // Streaming the cloud once per point beats building the tree for a few points.
+        let brute = rest.len() <= BRUTE_MAX;
+        let values: Vec<f64> = chunk
+            .par_iter()
+            .map(|&p| {
+                if brute {
+                    brute_knn(cloud, p, k)
+                } else {
+                    tree_knn(cloud, p, k)
+                }
+            })
+            .collect();
+        for (&p, v) in chunk.iter().zip(values) {
+            out[p] = v;
+        }
+    }
+    Ok(out)
+}
+
+/// The grid: every point from its cell's block at the chosen level, then a best-first
+/// descent for the points that reach beyond it; leaves [`TREE`] where the tree must answer.
+fn on_grid(
+    cloud: &SortedCloud,
+    frame: &Frame,
+    k: usize,
+    level: Isa,
+    interrupt: Interrupt,
+    out: &mut [f64],
+) -> Result<()> {
+    let mut levels = vec![Level::new(frame, choose_level(frame.keys, k))];
+    // A few levels up, for the blocks: a lookup per ancestor rather than per cell.
+    while levels.len() <= CASCADE {
+        if !push_coarser(frame, &mut levels) {
+            break;
+        }
+    }
+    let fine = &levels[0];
+    let soa = Soa::new(cloud);
+    // The finest level: cells tile the sorted positions, so each task owns a slice of `out`.
+    let ncells = fine.cells.len();
+    let mut rest: &mut [f64] = out;
+    let mut c0 = 0;
+    while c0 < ncells {
+        if interrupt() {
+            return Err(Error::Interrupted);
+        }
+        let c1 = (c0 + CELL_CHUNK).min(ncells);
+        let mut tasks = Vec::with_capacity((c1 - c0).div_ceil(BLOCK));
+        for b in (c0..c1).step_by(BLOCK) {
+            let e = (b + BLOCK).min(c1);
+            let len = fine.cells[e - 1].end - fine.cells[b].start;
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+            tasks.push((b, e, head));
+            rest = tail;
+        }
+        let g = Grids {
+            cloud,
+            frame,
+            soa: &soa,
+            levels: &levels,
+        };
+        let g = &g;
+        tasks
+            .into_par_iter()
+            .for_each_init(Scratch::default, |s, (b, e, slice)| {
+                let base = fine.cells[b].start;
+                for c in b..e {
+                    let cell = fine.cells[c];
+                    cell_knn_on(
+                        level,
+                        g,
+                        c,
+                        k,
+                        s,
+                        &mut slice[cell.start - base..cell.end - base],
+                    );
+                }
+            });
+        c0 = c1;
+    }
+    // The points not answered yet (negative values: minus a bound): a best-first descent
+    // from a few levels up; from the root, whose block is everything, for the isolated
+    // points (no bound) and the rare point whose neighbours lie farther still.
+    let mut pending: Vec<Pending> = out
+        .iter()
+        .enumerate()
+        .filter(|(_, &v)| v < 0.0)
+        .map(|(p, &v)| Pending {
+            p,
+            upper2: -v,
+            value: f64::NAN,
+        })
+        .collect();
+    for top in [SEARCH_LEVELS, LEVELS as usize] {
+        if pending.is_empty() {
+            break;
+        }
+        while levels.len() <= top && push_coarser(frame, &mut levels) {}
+        let levels = &levels;
+        for chunk in pending.chunks_mut(CHUNK) {
+            if interrupt() {
+                return Err(Error::Interrupted);
+            }
+            chunk.par_iter_mut().for_each_init(Search::default, |s, q| {
+                // Points whose blocks held too few points for a bound are isolated: a search
+                // from a few levels up often fails for them and is repeated from the root;
+                // starting there costs less in all.
+                if top == SEARCH_LEVELS && q.upper2 == f64::INFINITY {
+                    return;
+                }
+                q.value = best_first_on(level, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s)
+                    .unwrap_or(f64::NAN);
+            });
+        }
+        for q in &pending {
+            if !q.value.is_nan() {
+                out[q.p] = q.value;
+            }
+        }
+        pending.retain(|q| q.value.is_nan());
+    }
+    for q in &pending {
+        out[q.p] = TREE;
+    }
+    Ok(())
+}

@@ -1,0 +1,350 @@
+use super::canonical::{brute_knn, canonical_mean, tree_knn, Cand};
+use super::levels::{cascade, median_occupancy, push_coarser, Frame, Level};
+use super::*;
+use crate::interrupt::never;
+use crate::knn::knn_mean_distance;
+use crate::point::Point;
+use crate::spatial::euclidean_sq;
+
+/// The definition, on the original points (copies included): the k smallest of all
+/// distances, summed in ascending order.
+fn brute(points: &[Point], k: usize) -> Vec<f64> {
+    let k = k.min(points.len().saturating_sub(1));
+    points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            if k == 0 {
+                return 0.0;
+            }
+            let mut d: Vec<f64> = points
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, q)| euclidean_sq(p, q).sqrt())
+                .collect();
+            d.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
+            d[..k].sort_by(|a, b| a.total_cmp(b));
+            d[..k].iter().sum::<f64>() / k as f64
+        })
+        .collect()
+}
+
+fn assert_close(got: &[f64], want: &[f64], what: &str) {
+    assert_eq!(got.len(), want.len());
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= 1e-12 * w.abs().max(1e-300),
+            "{what}: point {i}: {g} vs {w}"
+        );
+    }
+}
+
+/// xorshift64*, uniform in [0, 1).
+struct Rng(u64);
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// Leaves (noisy discs) of varying density, sparse outliers around them, and a few
+/// exact copies: every path of the kernel (blocks, bounds, descents) gets used.
+fn scan_like(n: usize, seed: u64) -> Vec<Point> {
+    let mut rng = Rng(seed | 1);
+    let mut pts = Vec::with_capacity(n);
+    while pts.len() < n * 95 / 100 {
+        let leaf = (pts.len() / 300) as f64;
+        let (cx, cy) = ((leaf * 0.37).sin() * 0.3, (leaf * 0.71).cos() * 0.3);
+        let r = 0.05 * rng.uniform().sqrt() * (1.0 + (leaf * 0.13).sin().abs());
+        let a = std::f64::consts::TAU * rng.uniform();
+        pts.push([
+            cx + r * a.cos(),
+            cy + r * a.sin(),
+            0.3 * cx + 0.2 * cy + 0.002 * rng.uniform(),
+        ]);
+    }
+    while pts.len() < n * 99 / 100 {
+        pts.push([
+            rng.uniform() - 0.5,
+            rng.uniform() - 0.5,
+            rng.uniform() - 0.5,
+        ]);
+    }
+    while pts.len() < n {
+        let copy = pts[(rng.uniform() * pts.len() as f64) as usize];
+        pts.push(copy);
+    }
+    pts
+}
+
+#[test]
+fn matches_the_definition_on_a_scan() {
+    let pts = scan_like(3000, 7);
+    for k in [1, 2, 5, 16, 40] {
+        assert_close(
+            &knn_mean_distance(&pts, k, &never).unwrap(),
+            &brute(&pts, k),
+            &format!("k={k}"),
+        );
+    }
+}
+
+#[test]
+fn matches_the_definition_on_degenerate_layouts() {
+    // A lattice (ties everywhere), a line and a plane at 1 mm, far from the origin.
+    let lattice: Vec<Point> = (0..1000)
+        .map(|i| [(i % 10) as f64, (i / 10 % 10) as f64, (i / 100) as f64])
+        .collect();
+    let line: Vec<Point> = (0..1500)
+        .map(|i| [1e6 + i as f64 * 1e-3, -2e6, 3e6])
+        .collect();
+    let plane: Vec<Point> = (0..1600)
+        .map(|i| [(i % 40) as f64 * 1e-3, (i / 40) as f64 * 1e-3, 0.5])
+        .collect();
+    for (name, pts) in [("lattice", &lattice), ("line", &line), ("plane", &plane)] {
+        for k in [1, 6, 16, 30] {
+            assert_close(
+                &knn_mean_distance(pts, k, &never).unwrap(),
+                &brute(pts, k),
+                &format!("{name} k={k}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn dense_knots_and_far_points() {
+    // A knot far finer than the finest cell, too full for a block (the tree answers),
+    // beside clusters and points 1e3 away; the knot sits at the middle of the bounding
+    // box, where tree coordinates keep all its digits.
+    let mut rng = Rng(11);
+    let knot = |rng: &mut Rng| {
+        [
+            rng.uniform() * 1e-9,
+            rng.uniform() * 1e-9,
+            rng.uniform() * 1e-9,
+        ]
+    };
+    let mut pts: Vec<Point> = (0..MAX_CANDIDATES + 100).map(|_| knot(&mut rng)).collect();
+    pts.extend((0..300).map(|_| {
+        [
+            5.0 + rng.uniform(),
+            rng.uniform() - 0.5,
+            rng.uniform() - 0.5,
+        ]
+    }));
+    pts.extend((0..300).map(|_| {
+        [
+            -6.0 + rng.uniform(),
+            rng.uniform() - 0.5,
+            rng.uniform() - 0.5,
+        ]
+    }));
+    pts.extend([[1e3, 1.0, 1.0], [-1e3, -1.0, -1.0]]);
+    assert_close(
+        &knn_mean_distance(&pts, 16, &never).unwrap(),
+        &brute(&pts, 16),
+        "k=16",
+    );
+    // A knot small enough for one block, with far points.
+    let mut few: Vec<Point> = (0..40).map(|_| knot(&mut rng)).collect();
+    few.extend([[1e3, 1.0, 1.0], [-1e3, -1.0, -1.0]]);
+    for k in [1, 8, 41] {
+        assert_close(
+            &knn_mean_distance(&few, k, &never).unwrap(),
+            &brute(&few, k),
+            &format!("few k={k}"),
+        );
+    }
+}
+
+#[test]
+fn near_ties_in_single_precision_take_the_exact_rule() {
+    // Shells of points whose distances from the middle differ by ~1e-13 relative: equal
+    // once rounded to single precision, so the kernel's ranking cannot part them and
+    // must leave them to the canonical rule; exact ties (the two shells' mirror points)
+    // too. Every point's answer must equal the whole-cloud scan bit for bit.
+    let mut pts: Vec<Point> = vec![[0.0; 3]];
+    for i in 0..60 {
+        let f = i as f64;
+        let r = 1.0 + f * 1e-13;
+        let (a, b) = (f * 0.713, f * 1.117);
+        let dir = [a.cos() * b.sin(), a.sin() * b.sin(), b.cos()];
+        pts.push(dir.map(|v| v * r));
+        pts.push(dir.map(|v| -v * r));
+    }
+    pts.extend((0..400).map(|i| {
+        let f = i as f64;
+        [3.0 + (f * 0.37).sin(), (f * 0.53).cos(), (f * 0.91).sin()]
+    }));
+    let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+    for k in [5, 16, 40] {
+        let grid = grid_knn(&cloud, k, &never).unwrap();
+        let scan: Vec<f64> = (0..cloud.len()).map(|p| brute_knn(&cloud, p, k)).collect();
+        assert!(
+            grid.iter()
+                .zip(&scan)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "k={k}"
+        );
+    }
+}
+
+#[test]
+fn fallbacks_match_the_definition() {
+    let pts = scan_like(800, 9);
+    let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+    let want = brute(&pts, 16);
+    let tree: Vec<f64> = (0..cloud.len()).map(|p| tree_knn(&cloud, p, 16)).collect();
+    let scan: Vec<f64> = (0..cloud.len()).map(|p| brute_knn(&cloud, p, 16)).collect();
+    assert_close(&cloud.to_original(&tree), &want, "tree");
+    assert_close(&cloud.to_original(&scan), &want, "scan");
+    // The grid's own answers agree bit for bit with both.
+    let grid = grid_knn(&cloud, 16, &never).unwrap();
+    assert!(grid
+        .iter()
+        .zip(&scan)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+}
+
+#[test]
+fn same_bits_whatever_the_thread_count() {
+    let pts = scan_like(10_000, 3);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| knn_mean_distance(&pts, 16, &never).unwrap())
+    };
+    let one = run(1);
+    for threads in [2, 3, 8] {
+        let other = run(threads);
+        assert!(
+            one.iter()
+                .zip(&other)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{threads} threads"
+        );
+    }
+}
+
+#[test]
+fn canonical_mean_ignores_the_order_met() {
+    // Sorted positions 0..5; positions 2, 3 and 4 tie at the farthest needed distance.
+    let cands: Vec<Cand> = vec![
+        (4, 2.0, 5.0),
+        (0, 1.0, 1.0),
+        (3, 2.0, 1.0),
+        (2, 2.0, 2.0),
+        (1, 3.0, 1.0),
+    ];
+    let mut a = cands.clone();
+    let mut b: Vec<Cand> = cands.iter().rev().copied().collect();
+    let (ma, mb) = (
+        canonical_mean(&mut a, 4.0, 4),
+        canonical_mean(&mut b, 4.0, 4),
+    );
+    assert_eq!(ma, mb);
+    // 1 copy at 1, then 3 at 2 by ascending position: 2 from position 2, 1 from 3;
+    // summed in position order.
+    let want = ((1.0 + 2.0 * 2f64.sqrt()) + 2f64.sqrt()) / 4.0;
+    assert_eq!(ma, Some((want, 2.0)));
+    assert_eq!(canonical_mean(&mut [(0, 1.0, 1.0)], 2.0, 2), None);
+}
+
+#[test]
+fn occupancy_counts_runs_across_parts() {
+    // Runs of 1..=700 equal prefixes at level 20 (keys grouped by 8), straddling the
+    // parallel parts: the histogram must be the sequential one.
+    let mut keys = Vec::new();
+    let mut run = 0u64;
+    while keys.len() < 300_000 {
+        let len = 1 + (run * 7919) % 700;
+        keys.extend((0..len).map(|i| (run << 3) | (i % 8)));
+        run += 1;
+    }
+    let sequential = |level: u32| {
+        let shift = 3 * (LEVELS - level);
+        let mut sizes: Vec<usize> = Vec::new();
+        let mut start = 0;
+        while start < keys.len() {
+            let end = start
+                + keys[start..]
+                    .iter()
+                    .take_while(|&&k| k >> shift == keys[start] >> shift)
+                    .count();
+            sizes.extend(std::iter::repeat_n(end - start, end - start));
+            start = end;
+        }
+        sizes.sort_unstable();
+        sizes[keys.len().div_ceil(2) - 1]
+    };
+    for level in [LEVELS, LEVELS - 1, LEVELS - 2, 10] {
+        assert_eq!(
+            median_occupancy(&keys, level),
+            sequential(level).min(1 << 12),
+            "level {level}"
+        );
+    }
+}
+
+#[test]
+fn occupancy_of_runs() {
+    // Level 21: every key its own cell; level 0: one cell; level 20 groups keys by 8.
+    let keys: Vec<u64> = (0..100).collect();
+    assert_eq!(median_occupancy(&keys, LEVELS), 1);
+    assert_eq!(median_occupancy(&keys, 0), 100);
+    assert_eq!(median_occupancy(&keys, LEVELS - 1), 8);
+}
+
+#[test]
+fn level_cells_are_the_runs_of_prefixes_across_parts() {
+    // Runs straddling the parallel parts of `Level::new` (64 k keys each) must come out
+    // whole, once each, in order.
+    let pts = scan_like(300_000, 9);
+    let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+    let frame = Frame::new(&cloud).unwrap();
+    for level in [4, 9, 14] {
+        let lv = Level::new(&frame, level);
+        let shift = 3 * (LEVELS - level);
+        let mut at = 0;
+        for cell in &lv.cells {
+            assert_eq!(cell.start, at);
+            assert!(cell.end > cell.start);
+            assert!(frame.keys[cell.start..cell.end]
+                .iter()
+                .all(|&key| key >> shift == cell.prefix));
+            at = cell.end;
+        }
+        assert_eq!(at, frame.keys.len());
+        assert!(
+            lv.cells.windows(2).all(|w| w[0].prefix < w[1].prefix),
+            "level {level}"
+        );
+    }
+}
+
+#[test]
+fn child_blocks_match_lookups() {
+    // Deriving a block from the parent's must give what the hash lookups give.
+    let pts = scan_like(5000, 5);
+    let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+    let frame = Frame::new(&cloud).unwrap();
+    let mut levels = vec![Level::new(&frame, 7)];
+    for _ in 0..3 {
+        assert!(push_coarser(&frame, &mut levels));
+    }
+    let mut chain = Vec::new();
+    for c in 0..levels[0].cells.len() {
+        assert_eq!(
+            cascade(&levels, &mut chain, 0, c),
+            levels[0].block27(c),
+            "cell {c}"
+        );
+    }
+}
