@@ -372,3 +372,148 @@ pub(crate) fn grid_density_with(
         },
     ))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::interrupt::never;
+    use crate::isa::supported_levels;
+    use crate::spatial::normalised_sq;
+
+    /// Eq. 5 truncated at `cutoff`, by brute force over the original points (std's exp, the
+    /// contract's inclusion rule), in the caller's order.
+    fn brute(points: &[Point], ra: [f64; 3], cutoff: f64) -> Vec<f64> {
+        points
+            .iter()
+            .map(|p| {
+                points
+                    .iter()
+                    .map(|q| normalised_sq(p, q, &ra))
+                    .filter(|d2| d2.sqrt() <= cutoff)
+                    .map(|d2| (-4.0 * d2).exp())
+                    .sum()
+            })
+            .collect()
+    }
+
+    /// Blobs and a sparse spray, every ninth point an exact copy (weights above 1).
+    fn cloud(n: usize, seed: u64) -> Vec<Point> {
+        let mut s = seed | 1;
+        let mut u = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut pts: Vec<Point> = Vec::with_capacity(n);
+        while pts.len() < n {
+            if pts.len() % 9 == 8 {
+                let p = pts[pts.len() / 3];
+                pts.push(p);
+            } else if pts.len().is_multiple_of(13) {
+                pts.push([u() - 0.5, u() - 0.5, 0.2 * u()]);
+            } else {
+                let blob = (u() * 6.0).floor();
+                pts.push([0.1 * blob + 0.03 * u(), 0.04 * u(), 0.02 * u() - 0.3]);
+            }
+        }
+        pts
+    }
+
+    fn density_at(pts: &[Point], ra: [f64; 3], cutoff: f64, level: Isa) -> Vec<f64> {
+        let cloud = SortedCloud::new(pts, ra.map(|r| 1.0 / r)).unwrap();
+        let sorted = grid_density_with(&cloud, ra, cutoff, level, &never)
+            .expect("a regular grid")
+            .unwrap();
+        cloud.to_original(&sorted)
+    }
+
+    #[test]
+    fn matches_brute_force_at_every_level() {
+        for (n, ra, cutoff) in [
+            (1, [0.02; 3], 1.0),
+            (2000, [0.02; 3], 1.0),
+            (1500, [0.02, 0.035, 0.01], 1.5),
+            (800, [0.05; 3], 0.3),
+        ] {
+            let pts = cloud(n, 17 + n as u64);
+            let want = brute(&pts, ra, cutoff);
+            let base = density_at(&pts, ra, cutoff, Isa::Baseline);
+            for level in supported_levels() {
+                let got = density_at(&pts, ra, cutoff, level);
+                for (i, ((g, w), b)) in got.iter().zip(&want).zip(&base).enumerate() {
+                    assert!(
+                        (g - w).abs() <= 1e-13 * w,
+                        "n={n} {level:?} point {i}: {g} vs {w}"
+                    );
+                    assert!((g - b).abs() <= 1e-14 * b, "{level:?} vs baseline: {g} {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_fma_levels_agree_bit_for_bit() {
+        // AVX2 and AVX-512 run the same fused operations per row; only the width differs.
+        let levels: Vec<Isa> = supported_levels()
+            .into_iter()
+            .filter(|&l| l > Isa::Baseline)
+            .collect();
+        let pts = cloud(3000, 5);
+        let ra = [0.02, 0.03, 0.025];
+        if let Some(&first) = levels.first() {
+            let one = density_at(&pts, ra, 1.0, first);
+            for &level in &levels[1..] {
+                let other = density_at(&pts, ra, 1.0, level);
+                assert!(one
+                    .iter()
+                    .zip(&other)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()));
+            }
+        }
+    }
+
+    #[test]
+    fn pairs_at_the_cutoff_follow_the_contract() {
+        // A lattice whose spacing is exactly the cutoff radius: every neighbour sits on
+        // the boundary, within rounding, and the slow exact path must decide it as the
+        // contract's formula does.
+        let ra = [0.1; 3];
+        let pts: Vec<Point> = (0..125)
+            .map(|i| {
+                [
+                    (i % 5) as f64 * 0.1,
+                    (i / 5 % 5) as f64 * 0.1,
+                    (i / 25) as f64 * 0.1,
+                ]
+            })
+            .collect();
+        for level in supported_levels() {
+            let got = density_at(&pts, ra, 1.0, level);
+            for (g, w) in got.iter().zip(brute(&pts, ra, 1.0)) {
+                assert!((g - w).abs() <= 1e-13 * w, "{level:?}: {g} vs {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn degenerate_cells_are_refused() {
+        let pts = cloud(50, 3);
+        let w = vec![1.0; pts.len()];
+        assert!(Grid::new(&pts, &w, [0.0, 1.0, 1.0]).is_none());
+        assert!(Grid::new(&pts, &w, [f64::NAN, 1.0, 1.0]).is_none());
+        assert!(Grid::new(&[], &[], [1.0; 3]).is_none());
+        // More than 2e6 cells along an axis: the keys would lose their exactness.
+        assert!(Grid::new(&pts, &w, [1e-9; 3]).is_none());
+        assert!(Grid::new(&pts, &w, [0.01; 3]).is_some());
+    }
+
+    #[test]
+    fn interrupt_stops() {
+        let pts = cloud(40_000, 9);
+        let ra = [0.02; 3];
+        let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
+        let got = grid_density(&cloud, ra, 1.0, &|| true).expect("a regular grid");
+        assert_eq!(got, Err(Error::Interrupted));
+    }
+}

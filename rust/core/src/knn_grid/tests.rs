@@ -348,3 +348,23 @@ fn child_blocks_match_lookups() {
         );
     }
 }
+
+#[test]
+fn every_level_gives_the_same_bits() {
+    // No fused operation in the k-NN: the wider builds only vectorise it, so every level
+    // gives the baseline's bits, on every path (blocks, descents, copies).
+    let pts = scan_like(6000, 13);
+    let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+    for k in [1, 16, 40] {
+        let base = grid_knn_with(&cloud, k, Isa::Baseline, &never).unwrap();
+        for level in crate::isa::supported_levels() {
+            let got = grid_knn_with(&cloud, k, level, &never).unwrap();
+            assert!(
+                got.iter()
+                    .zip(&base)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "k={k} {level:?}"
+            );
+        }
+    }
+}
