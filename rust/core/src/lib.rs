@@ -9,7 +9,8 @@
 //! - [`subtractive_clustering`]: the clustering loop (Eqs. 6-7);
 //! - [`voxel_downsample`]: voxel-grid down-sampling;
 //! - [`fit_sphere`] and [`refine`]: the robust sphere fit and the fruit-level refinement
-//!   (one detection per fruit).
+//!   (one detection per fruit);
+//! - [`lzf`]: the LZF codec of PCD `binary_compressed` files (bounded decompression).
 //!
 //! Every entry point validates its arguments, takes an [`Interrupt`] check (called on the
 //! calling thread between chunks of work) where it runs long, and returns [`Result`]. The
@@ -25,6 +26,7 @@ pub mod isa;
 mod knn;
 mod knn_grid;
 mod lane;
+pub mod lzf;
 mod outliers;
 mod point;
 mod refine;

@@ -11,6 +11,7 @@ use numpy::ndarray::{Array2, ArrayView2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyBytes;
 use rayon::prelude::*;
 use std::sync::Mutex;
 
@@ -346,6 +347,35 @@ fn refine<'py>(
     ))
 }
 
+/// LZF-decompresses `data` into exactly `expected` bytes (PCD binary_compressed). `expected`
+/// is checked against the most `data` can expand to before anything is allocated; corrupt data
+/// raises ValueError.
+#[pyfunction]
+fn lzf_decompress<'py>(
+    py: Python<'py>,
+    data: &[u8],
+    expected: usize,
+) -> PyResult<Bound<'py, PyBytes>> {
+    if expected > fc::lzf::max_decompressed_len(data.len()) {
+        return Err(PyValueError::new_err(format!(
+            "expected: {expected} bytes cannot come from {} bytes of LZF data (at most {}x)",
+            data.len(),
+            fc::lzf::MAX_RATIO
+        )));
+    }
+    PyBytes::new_with(py, expected, |out| {
+        py.detach(|| fc::lzf::decompress_into(data, out))
+            .map_err(|e| PyValueError::new_err(e.to_string()))
+    })
+}
+
+/// LZF-compresses `data` (liblzf's format, as PCL writes binary_compressed).
+#[pyfunction]
+fn lzf_compress<'py>(py: Python<'py>, data: &[u8]) -> Bound<'py, PyBytes> {
+    let out = py.detach(|| fc::lzf::compress(data));
+    PyBytes::new(py, &out)
+}
+
 /// The exact-density kernel this CPU runs: "avx512", "avx2" or "baseline".
 #[pyfunction]
 fn exact_kernel() -> &'static str {
@@ -370,6 +400,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(lzf_decompress, m)?)?;
+    m.add_function(wrap_pyfunction!(lzf_compress, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
