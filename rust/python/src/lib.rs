@@ -9,11 +9,12 @@
 use fruitcluster_core as fc;
 use numpy::ndarray::{Array2, ArrayView2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
-use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
+use pyo3::exceptions::{PyKeyboardInterrupt, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 use rayon::prelude::*;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// The extension's Rust allocations (not Python's or numpy's) go through mimalloc, which keeps
 /// freed memory for reuse: a 1e6-point call allocates ~150 MB of buffers, and faulting them in
@@ -21,6 +22,45 @@ use std::sync::Mutex;
 /// benchmark machine.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// The process's cancelled state (fruitcluster._cancel): while set, every kernel call stops at
+/// its next interrupt check and new calls refuse to start, in every thread. One per process,
+/// as SIGINT is; set from the main thread's SIGINT handler or by a front end.
+static CANCELLED: AtomicBool = AtomicBool::new(false);
+
+/// The process that first used rayon's global pool. A child forked after that has no pool
+/// threads (fork copies only the forking thread), so jobs sent to the global pool would wait
+/// forever: such a child runs its kernels on a pool of its own instead.
+static POOL_PID: OnceLock<u32> = OnceLock::new();
+/// The pool of a forked child: (its process id, the pool).
+static CHILD_POOL: Mutex<Option<(u32, Arc<rayon::ThreadPool>)>> = Mutex::new(None);
+
+/// Runs `f` on rayon's global pool, or, in a process forked after the global pool was started,
+/// on a pool made for this process (same size rules: RAYON_NUM_THREADS or the CPU count).
+fn pooled<T: Send, F: FnOnce() -> T + Send>(f: F) -> PyResult<T> {
+    let pid = std::process::id();
+    if *POOL_PID.get_or_init(|| pid) == pid {
+        return Ok(f());
+    }
+    let pool = {
+        let mut slot = CHILD_POOL
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        match slot.as_ref() {
+            Some((owner, pool)) if *owner == pid => Arc::clone(pool),
+            _ => {
+                let pool = Arc::new(rayon::ThreadPoolBuilder::new().build().map_err(|e| {
+                    PyRuntimeError::new_err(format!(
+                        "cannot start the kernels' threads in this forked process: {e}"
+                    ))
+                })?);
+                *slot = Some((pid, Arc::clone(&pool)));
+                pool
+            }
+        }
+    };
+    Ok(pool.install(f))
+}
 
 fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
     if a.ncols() != 3 {
@@ -31,10 +71,11 @@ fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResul
     }
     // The usual C-ordered array on all cores; any other layout row by row.
     if let Some(flat) = a.as_slice() {
-        return Ok(flat
-            .par_chunks_exact(3)
-            .map(|r| [r[0].into(), r[1].into(), r[2].into()])
-            .collect());
+        return pooled(|| {
+            flat.par_chunks_exact(3)
+                .map(|r| [r[0].into(), r[1].into(), r[2].into()])
+                .collect()
+        });
     }
     Ok(a.rows()
         .into_iter()
@@ -87,22 +128,26 @@ where
     T: Send,
     F: FnOnce(fc::Interrupt) -> fc::Result<T> + Send,
 {
+    if CANCELLED.load(Ordering::Relaxed) {
+        return Err(PyKeyboardInterrupt::new_err("interrupted"));
+    }
     let pending: Mutex<Option<PyErr>> = Mutex::new(None);
     let result = py.detach(|| {
         let check = || {
-            Python::attach(|py| match py.check_signals() {
-                Ok(()) => false,
-                Err(e) => {
-                    if let Ok(mut p) = pending.lock() {
-                        *p = Some(e);
+            CANCELLED.load(Ordering::Relaxed)
+                || Python::attach(|py| match py.check_signals() {
+                    Ok(()) => false,
+                    Err(e) => {
+                        if let Ok(mut p) = pending.lock() {
+                            *p = Some(e);
+                        }
+                        true
                     }
-                    true
-                }
-            })
+                })
         };
-        work(&check)
+        pooled(|| work(&check))
     });
-    result.map_err(|e| to_py(e, &pending))
+    result?.map_err(|e| to_py(e, &pending))
 }
 
 fn as_i64(v: Vec<usize>) -> Vec<i64> {
@@ -146,8 +191,8 @@ fn inlier_mask<'py>(
     two_sided: bool,
 ) -> PyResult<Bound<'py, PyArray1<bool>>> {
     let d: Vec<f64> = d.as_array().iter().copied().collect();
-    let mask =
-        fc::inlier_mask(&d, alpha, two_sided).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    let mask = pooled(|| fc::inlier_mask(&d, alpha, two_sided))?
+        .map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(mask.into_pyarray(py))
 }
 
@@ -249,7 +294,7 @@ fn fit_sphere(
         init,
         max_points,
     };
-    let f = py.detach(|| fc::fit_sphere(&pts, &params));
+    let f = py.detach(|| pooled(|| fc::fit_sphere(&pts, &params)))?;
     Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
 }
 
@@ -376,6 +421,20 @@ fn lzf_compress<'py>(py: Python<'py>, data: &[u8]) -> Bound<'py, PyBytes> {
     PyBytes::new(py, &out)
 }
 
+/// Sets or clears the process's cancelled state (see fruitcluster._cancel): while set, running
+/// kernel calls in every thread stop at their next check with KeyboardInterrupt and new ones
+/// refuse to start.
+#[pyfunction]
+fn set_cancelled(value: bool) {
+    CANCELLED.store(value, Ordering::SeqCst);
+}
+
+/// Whether the process is cancelled (see set_cancelled).
+#[pyfunction]
+fn is_cancelled() -> bool {
+    CANCELLED.load(Ordering::SeqCst)
+}
+
 /// The exact-density kernel this CPU runs: "avx512", "avx2" or "baseline".
 #[pyfunction]
 fn exact_kernel() -> &'static str {
@@ -400,6 +459,9 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(set_cancelled, m)?)?;
+    m.add_function(wrap_pyfunction!(is_cancelled, m)?)?;
+
     m.add_function(wrap_pyfunction!(lzf_decompress, m)?)?;
     m.add_function(wrap_pyfunction!(lzf_compress, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
