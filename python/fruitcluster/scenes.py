@@ -733,8 +733,11 @@ def _gt_path(path: Path) -> Path:
 
 def save_scene(scene: Scene, path: Union[str, Path], *, text: bool = False) -> tuple[Path, Path]:
     """Write ``path`` (PLY: x, y, z as double, red, green, blue uchar, fruit_id int, part uchar)
-    and the ground truth beside it (``path`` with suffix ``.gt.json``). Returns both paths."""
+    and the ground truth beside it (``path`` with suffix ``.gt.json``), each atomically (a failed
+    write, e.g. a full disk, leaves no partial file). Returns both paths."""
     from plyfile import PlyData, PlyElement
+
+    from .io.atomic import atomic_write, atomic_write_text
 
     path = Path(path)
     n = len(scene)
@@ -743,28 +746,37 @@ def save_scene(scene: Scene, path: Union[str, Path], *, text: bool = False) -> t
     vert["x"], vert["y"], vert["z"] = scene.xyz[:, 0], scene.xyz[:, 1], scene.xyz[:, 2]
     vert["red"], vert["green"], vert["blue"] = scene.rgb[:, 0], scene.rgb[:, 1], scene.rgb[:, 2]
     vert["fruit_id"], vert["part"] = scene.fruit_id, scene.part
-    PlyData([PlyElement.describe(vert, "vertex")], text=text,
-            comments=[f"fruitcluster synthetic scene, frame={scene.frame}, seed={scene.params.get('seed')}"]).write(str(path))
+    ply = PlyData([PlyElement.describe(vert, "vertex")], text=text,
+                  comments=[f"fruitcluster synthetic scene, frame={scene.frame}, seed={scene.params.get('seed')}"])
     gt = {"format": "fruitcluster-scene-gt/1", "frame": scene.frame, "n_points": n,
           "to_map": scene.to_map.tolist(), "cameras": scene.cameras.tolist(), "params": scene.params,
           "fruits": scene.fruits.to_dict(), "part_names": list(PART_NAMES), "kind_names": list(KIND_NAMES)}
     gpath = _gt_path(path)
-    gpath.write_text(json.dumps(gt))
+    text_gt = json.dumps(gt)
+    atomic_write(path, lambda tmp: ply.write(tmp))
+    try:
+        atomic_write_text(gpath, text_gt)
+    except BaseException:
+        path.unlink(missing_ok=True)  # no scene without its ground truth
+        raise
     return path, gpath
 
 
 def load_scene(path: Union[str, Path], gt_path: Optional[Union[str, Path]] = None) -> Scene:
-    """Read a scene written by ``save_scene`` (the PLY and its ``.gt.json`` side file)."""
-    from plyfile import PlyData
+    """Read a scene written by ``save_scene`` (the PLY and its ``.gt.json`` side file). The PLY
+    goes through the checked reader (:func:`fruitcluster.io.read_ply`: sizes checked against
+    the file before anything is allocated); a malformed file raises ``CloudReadError``."""
+    from .io import read_ply
 
     path = Path(path)
-    v = PlyData.read(str(path))["vertex"].data
-    xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
-    rgb = np.column_stack([v["red"], v["green"], v["blue"]]).astype(np.uint8)
+    cloud = read_ply(path)
+    xyz = cloud.xyz
+    rgb = cloud.require_rgb()
+    v = cloud.fields
     gt = json.loads(Path(gt_path or _gt_path(path)).read_text())
     if gt.get("n_points") != xyz.shape[0]:
         raise ValueError(f"gt_path does not match {path}: {gt.get('n_points')} != {xyz.shape[0]} points")
-    names = v.dtype.names or ()
+    names = tuple(v)
     fruit_id = np.asarray(v["fruit_id"], np.int64) if "fruit_id" in names else np.full(xyz.shape[0], -1, np.int64)
     part = np.asarray(v["part"], np.int64) if "part" in names else np.zeros(xyz.shape[0], np.int64)
     return Scene(xyz=xyz, rgb=rgb, fruit_id=fruit_id, part=part, fruits=Fruits.from_dict(gt["fruits"]),

@@ -45,7 +45,7 @@ from .atomic import atomic_write, atomic_write_text
 from .las import read_las, write_las
 from .npz import read_npz, write_npz
 from .open3d import from_open3d, to_open3d
-from .pcd import _lzf_decompress, _lzf_literal, read_pcd, write_pcd
+from .pcd import _lzf_compress, _lzf_decompress, read_pcd, write_pcd
 from .ply import read_ply, write_ply
 from .text import read_xyz, write_xyz
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import struct
 from typing import Any, Optional
 
 import numpy as np
@@ -20,6 +21,44 @@ def _laspy() -> Any:
     return laspy
 
 
+def _check_las_header(path: PathLike, size: int) -> None:
+    """Check the counts and offsets a LAS/LAZ header declares against the file's length before
+    laspy reads anything: the VLRs (54-byte headers each) must fit between the header and the
+    point data, the point data must start inside the file, and LAS 1.4's EVLRs (60-byte headers
+    each) must fit after their declared start."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(375)
+    except OSError as exc:
+        raise _fail(path, exc.strerror or str(exc)) from None
+    if len(head) < 227 or head[:4] != b"LASF":
+        raise _fail(path, "not a LAS/LAZ file (no 'LASF' signature or a header shorter than "
+                          "227 bytes)")
+    minor = head[25]
+    (header_size,) = struct.unpack_from("<H", head, 94)
+    offset, n_vlrs = struct.unpack_from("<II", head, 96)
+    if header_size < 227 or header_size > size:
+        raise _fail(path, f"the LAS header declares a header size of {header_size} bytes "
+                          f"(the file has {size})")
+    if offset < header_size or offset > size:
+        raise _fail(path, f"the LAS header puts the point data at byte {offset} but the file has "
+                          f"{size} bytes and a {header_size}-byte header")
+    room = offset - header_size
+    if n_vlrs * 54 > room:
+        raise _fail(path, f"the LAS header declares {n_vlrs} VLRs (at least {n_vlrs * 54} "
+                          f"bytes) but only {room} bytes lie between the header and the points")
+    if minor >= 4 and len(head) >= 247:
+        (start,) = struct.unpack_from("<Q", head, 235)
+        (n_evlrs,) = struct.unpack_from("<I", head, 243)
+        if n_evlrs and (start < offset or start > size):
+            raise _fail(path, f"the LAS header puts {n_evlrs} EVLRs at byte {start} but the "
+                              f"file has {size} bytes")
+        if n_evlrs and n_evlrs * 60 > size - start:
+            raise _fail(path, f"the LAS header declares {n_evlrs} EVLRs (at least "
+                              f"{n_evlrs * 60} bytes) but only {size - start} bytes follow "
+                              f"byte {start}")
+
+
 def read_las(path: PathLike) -> PointCloud:
     """Read a LAS or LAZ file with laspy (extra ``las``; LAZ needs its ``lazrs`` backend).
 
@@ -34,6 +73,7 @@ def read_las(path: PathLike) -> PointCloud:
     """
     laspy = _laspy()
     size = _file_size(path)
+    _check_las_header(path, size)
     try:
         with laspy.open(os.fspath(path)) as reader:
             hdr = reader.header

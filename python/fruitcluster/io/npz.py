@@ -4,13 +4,41 @@ from __future__ import annotations
 
 import os
 import zipfile
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
 from ._base import (CloudReadError, PathLike, PointCloud, _as_fields, _as_rgb, _as_xyz, _fail, _file_size,
                     normalize_colors)
 from .atomic import atomic_write
+
+
+#: The largest compression ratio accepted for the coordinates: real coordinates compress a
+#: few times at most; a member of zeros inflates ~1000:1 (a decompression bomb).
+_XYZ_MAX_RATIO = 64
+#: Per-point fields larger than this per point (bytes) are not read.
+_FIELD_MAX_BYTES_PER_POINT = 256
+
+
+def _member_header(path: PathLike, zf: zipfile.ZipFile, key: str, info: zipfile.ZipInfo
+                   ) -> Tuple[Tuple[int, ...], np.dtype, int]:
+    """(shape, dtype, bytes) an NPZ member declares, checked against its size in the archive
+    before anything is inflated."""
+    with zf.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, _fortran, dtype = read_header(member)
+    if dtype.hasobject:
+        raise _fail(path, f"NPZ array {key!r} holds Python objects "
+                          "(refused: only numeric arrays are loaded)")
+    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if nbytes > info.file_size:
+        raise _fail(path, f"NPZ array {key!r} declares shape {shape} "
+                          f"({nbytes} bytes) but holds only {info.file_size}")
+    if info.file_size > 1100 * max(info.compress_size, 1) + 4096:
+        raise _fail(path, f"NPZ member {key!r} claims an impossible compression ratio")
+    return tuple(int(v) for v in shape), dtype, nbytes
 
 
 def read_npz(path: PathLike) -> PointCloud:
@@ -30,24 +58,25 @@ def read_npz(path: PathLike) -> PointCloud:
             if "xyz" not in infos:
                 raise _fail(path, f"NPZ archive has no 'xyz' array (found: "
                                   f"{', '.join(sorted(infos)) or 'nothing'})")
-            for key, info in infos.items():
-                with zf.open(info) as member:
-                    version = np.lib.format.read_magic(member)
-                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                                   else np.lib.format.read_array_header_2_0)
-                    shape, _fortran, dtype = read_header(member)
-                    if dtype.hasobject:
-                        raise _fail(path, f"NPZ array {key!r} holds Python objects "
-                                          "(refused: only numeric arrays are loaded)")
-                    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
-                    if nbytes > info.file_size:
-                        raise _fail(path, f"NPZ array {key!r} declares shape {shape} "
-                                          f"({nbytes} bytes) but holds only {info.file_size}")
-                    if info.file_size > 1100 * max(info.compress_size, 1) + 4096:
-                        raise _fail(path, f"NPZ member {key!r} claims an impossible "
-                                          "compression ratio")
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
+            declared = {key: _member_header(path, zf, key, info) for key, info in infos.items()}
+            shape, _dtype, nbytes = declared["xyz"]
+            info = infos["xyz"]
+            if nbytes > _XYZ_MAX_RATIO * max(info.compress_size, 1) + 4096:
+                raise _fail(path, f"NPZ 'xyz' inflates to {nbytes} bytes from "
+                                  f"{info.compress_size} compressed "
+                                  f"({nbytes // max(info.compress_size, 1)}:1): refused as a "
+                                  f"decompression bomb (coordinates compress far less than "
+                                  f"{_XYZ_MAX_RATIO}:1)")
+            n = int(shape[0]) if len(shape) == 2 and shape[1] == 3 else -1
+            # only the members a cloud uses are inflated: rgb and per-point fields of at most
+            # a few values per point; other members are never read
+            wanted = ["xyz"] + [k for k, (shp, _dt, nb) in declared.items()
+                                if k != "xyz" and (k == "rgb" or (len(shp) >= 1 and shp[0] == n))
+                                and nb <= _FIELD_MAX_BYTES_PER_POINT * max(n, 1)]
+            arrays: Dict[str, np.ndarray] = {}
+            for key in wanted:
+                with zf.open(infos[key]) as member:
+                    arrays[key] = np.lib.format.read_array(member, allow_pickle=False)
     except CloudReadError:
         raise
     except MemoryError:

@@ -20,55 +20,24 @@ _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "V
              "POINTS", "DATA")
 
 
+#: The most one byte of LZF can expand to (a 3-byte back reference copies 264 bytes).
+_LZF_MAX_RATIO = 88
+
+
 def _lzf_decompress(src: bytes, expected: int) -> bytes:
     """Decompress LZF data (the codec of PCD ``binary_compressed``) into exactly ``expected``
-    bytes; raise ValueError on corrupt input."""
-    out = bytearray(expected)
-    ip, op, n = 0, 0, len(src)
-    while ip < n:
-        ctrl = src[ip]
-        ip += 1
-        if ctrl < 32:  # literal run of ctrl + 1 bytes
-            length = ctrl + 1
-            if ip + length > n or op + length > expected:
-                raise ValueError("corrupt LZF data (literal run past the end)")
-            out[op:op + length] = src[ip:ip + length]
-            ip += length
-            op += length
-        else:  # back reference
-            length = ctrl >> 5
-            if length == 7:
-                if ip >= n:
-                    raise ValueError("corrupt LZF data (truncated back reference)")
-                length += src[ip]
-                ip += 1
-            if ip >= n:
-                raise ValueError("corrupt LZF data (truncated back reference)")
-            ref = op - ((ctrl & 0x1F) << 8) - src[ip] - 1
-            ip += 1
-            length += 2
-            if ref < 0 or op + length > expected:
-                raise ValueError("corrupt LZF data (bad back reference)")
-            if ref + length <= op:
-                out[op:op + length] = out[ref:ref + length]
-            else:  # overlapping copy repeats the pattern
-                for k in range(length):
-                    out[op + k] = out[ref + k]
-            op += length
-    if op != expected:
-        raise ValueError(f"LZF data decompressed to {op} bytes, expected {expected}")
-    return bytes(out)
+    bytes with the native codec (bounded: ``expected`` is checked against what ``src`` can
+    expand to before anything is allocated); raise ValueError on corrupt input."""
+    from .. import _native
+
+    return _native.lzf_decompress(src, expected)
 
 
-def _lzf_literal(data: bytes) -> bytes:
-    """Encode ``data`` as LZF literal runs only (valid LZF that any decoder reads; no
-    compression, 1 byte overhead per 32)."""
-    parts = []
-    for start in range(0, len(data), 32):
-        chunk = data[start:start + 32]
-        parts.append(bytes([len(chunk) - 1]))
-        parts.append(chunk)
-    return b"".join(parts)
+def _lzf_compress(data: bytes) -> bytes:
+    """LZF-compress ``data`` with the native codec (liblzf's format, which PCL reads)."""
+    from .. import _native
+
+    return _native.lzf_compress(data)
 
 
 def read_pcd(path: PathLike) -> PointCloud:
@@ -134,6 +103,10 @@ def read_pcd(path: PathLike) -> PointCloud:
                                       f"bytes but only {len(body) - 8} follow (truncated?)")
                 if usize > 0 and csize == 0:
                     raise _fail(path, "binary_compressed PCD data is empty")
+                if usize > _LZF_MAX_RATIO * csize:
+                    raise _fail(path, f"binary_compressed PCD data claims {usize} bytes "
+                                      f"uncompressed from {csize} compressed bytes (LZF expands "
+                                      f"at most {_LZF_MAX_RATIO}x)")
                 raw = _lzf_decompress(body[8:8 + csize], usize) if usize else b""
                 rec = _pcd_columns_to_records(raw, dtype, npoints)
     except CloudReadError:
@@ -275,10 +248,8 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
         path: destination; written atomically.
         xyz: (N, 3) coordinates, metres; float32 input is stored as F4, anything else as F8.
         rgb: optional (N, 3) colours, stored as PCL's packed float32 ``rgb`` field.
-        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (valid LZF that
-            PCL reads, made of literal runs only: a pure-Python LZF matcher costs seconds per MB
-            and gains almost nothing on float coordinates, so the file is 3 % larger than
-            ``binary``).
+        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (each field's
+            values stored together and LZF-compressed by the native codec, as PCL does).
         fields: optional extra (N,) numeric fields.
     """
     if data not in ("ascii", "binary", "binary_compressed"):
@@ -327,7 +298,7 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
             else:
                 raw = b"".join(np.ascontiguousarray(rec[name]).tobytes()
                                for name in dtype.names or ())
-                comp = _lzf_literal(raw)
+                comp = _lzf_compress(raw)
                 out.write(struct.pack("<II", len(comp), len(raw)))
                 out.write(comp)
 

@@ -140,7 +140,19 @@ def read_ply(path: PathLike) -> PointCloud:
                     raise _fail(path, f"the header declares {el.count} '{el.name}' records "
                                       f"(at least {el.count * per} bytes) but the file has only "
                                       f"{body} bytes after the header (truncated?)")
-            if binary or vertex.lists:
+            offset = (_binary_vertex_offset(path, fh, fmt, elements, vertex, header_len, size)
+                      if binary and not vertex.lists else None)
+            if offset is not None:
+                # only the vertex records are read: other elements (faces...) cost nothing
+                order = "<" if fmt == "binary_little_endian" else ">"
+                vdt = np.dtype([(n, order + code) for n, code in vertex.scalars])
+                if offset + vertex.count * vdt.itemsize > size:
+                    raise _fail(path, f"the header declares {vertex.count} vertices "
+                                      f"({vertex.count * vdt.itemsize} bytes from byte {offset}) "
+                                      f"but the file has only {size} bytes (truncated?)")
+                fh.seek(offset)
+                data = np.fromfile(fh, dtype=vdt, count=vertex.count)
+            elif binary or vertex.lists:
                 # plyfile memory-maps binary data (copy-on-write); the columns are copied below
                 fh.seek(0)
                 data = PlyData.read(fh)["vertex"].data
@@ -165,6 +177,48 @@ def read_ply(path: PathLike) -> PointCloud:
     fields = {n: np.array(data[n], dtype=np.dtype(data[n].dtype).newbyteorder("="))
               for n in names if n not in used}
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields, path=os.fspath(path))
+
+
+def _binary_vertex_offset(path: PathLike, fh: IO[bytes], fmt: str, elements: List[_PlyElement],
+                          vertex: _PlyElement, header_len: int, size: int) -> Optional[int]:
+    """Where the vertex records of a binary PLY start: the elements before them skipped by
+    their sizes (fixed-size records by arithmetic; list records by their length bytes, checked
+    in one vectorised step when every list of the element has the same length, as in a
+    triangle mesh). None when an element before the vertices cannot be skipped that way."""
+    order = "<" if fmt == "binary_little_endian" else ">"
+    offset = header_len
+    for el in elements:
+        if el is vertex:
+            return offset
+        fixed = sum(int(code[1]) for _, code in el.scalars)
+        if el.count == 0:
+            continue
+        if not el.lists:
+            offset += el.count * fixed
+            continue
+        if len(el.lists) != 1 or el.scalars:
+            return None
+        _, len_code, item_code = el.lists[0]
+        lsize, isize = int(len_code[1]), int(item_code[1])
+        fh.seek(offset)
+        first = np.fromfile(fh, dtype=order + len_code, count=1)
+        if first.size != 1:
+            raise _fail(path, f"the '{el.name}' element is truncated")
+        length = int(first[0])
+        if length < 0:
+            raise _fail(path, f"the '{el.name}' element has a negative list length")
+        stride = lsize + length * isize
+        end = offset + el.count * stride
+        if end > size:
+            return None
+        # every record's length field, read with one strided view of the mapped bytes
+        raw = np.memmap(fh, dtype=np.uint8, mode="r", offset=offset, shape=(el.count * stride,))
+        lengths = raw.reshape(el.count, stride)[:, :lsize].copy().view(order + len_code)
+        del raw
+        if not np.all(lengths == length):
+            return None
+        offset = end
+    return offset
 
 
 def _ply_ascii_vertices(path: PathLike, body: bytes, elements: List[_PlyElement],
