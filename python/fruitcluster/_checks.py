@@ -74,6 +74,8 @@ def points(xyz: Any, name: str = "xyz", *, allow_nonfinite: bool = False) -> np.
                 f"{name}: expected finite coordinates, got NaN or inf in {bad.size} of {arr.shape[0]} rows "
                 f"(first: row {bad[0]} = {arr[bad[0]].tolist()}); pass drop_invalid=True to detect() to drop them"
             )
+    if not allow_nonfinite:
+        spread(arr, name)
     return arr
 
 
@@ -150,7 +152,11 @@ def real(value: Any, name: str, *, minimum: Optional[float] = None, positive: bo
     """Checks a finite real scalar, optionally > 0 or >= ``minimum``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ValueError(f"{name}: expected a finite number, got an integer of "
+                         f"{int(value).bit_length()} bits (it overflows a float)") from None
     if not np.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {v}")
     if positive and v <= 0.0:
@@ -160,13 +166,20 @@ def real(value: Any, name: str, *, minimum: Optional[float] = None, positive: bo
     return v
 
 
+#: The largest integer argument (the kernels take 64-bit integers).
+MAX_INTEGER = 2**63 - 1
+
+
 def integer(value: Any, name: str, *, minimum: int = 1) -> int:
-    """Checks an integer >= ``minimum`` (bools and floats are refused)."""
+    """Checks an integer in [``minimum``, 2**63 - 1] (bools and floats are refused)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name}: expected an integer, got {type(value).__name__}")
     v = int(value)
     if v < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {v}")
+        shown = v if v.bit_length() <= 64 else f"an integer of {v.bit_length()} bits"
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {shown}")
+    if v > MAX_INTEGER:
+        raise ValueError(f"{name}: expected an integer <= 2**63 - 1, got one of {v.bit_length()} bits")
     return v
 
 
@@ -175,16 +188,44 @@ def radius3(value: Any, name: str) -> list[float]:
     if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
         raise TypeError(f"{name}: expected a positive number or 3 per-axis numbers, got {type(value).__name__}")
     if isinstance(value, numbers.Real):
-        return [real(value, name, positive=True)] * 3
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected a positive number or 3 per-axis numbers, got {value!r}") from None
-    if arr.shape != (3,):
-        raise ValueError(f"{name}: expected a scalar or 3 per-axis values, got shape {arr.shape}")
-    if not (np.isfinite(arr).all() and (arr > 0).all()):
-        raise ValueError(f"{name}: expected finite radii > 0, got {arr.tolist()}")
-    return [float(v) for v in arr]
+        radii = [real(value, name, positive=True)] * 3
+    else:
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except OverflowError:
+            raise ValueError(f"{name}: expected finite radii, got an integer that overflows a float") from None
+        except (TypeError, ValueError):
+            raise TypeError(f"{name}: expected a positive number or 3 per-axis numbers, got {value!r}"[:180]) from None
+        if arr.shape != (3,):
+            raise ValueError(f"{name}: expected a scalar or 3 per-axis values, got shape {arr.shape}")
+        if not (np.isfinite(arr).all() and (arr > 0).all()):
+            raise ValueError(f"{name}: expected finite radii > 0, got {arr.tolist()}")
+        radii = [float(v) for v in arr]
+    for v in radii:
+        if not MIN_RADIUS <= v <= 1.0 / MIN_RADIUS:
+            raise ValueError(f"{name}: {v:.3g} m is outside [{MIN_RADIUS:.0e}, {1 / MIN_RADIUS:.0e}] m "
+                             "(its square under- or overflows)")
+    return radii
+
+
+#: Radii (and voxel sizes) below this underflow when squared; above its inverse they overflow.
+MIN_RADIUS = 1e-150
+#: Coordinates spanning more than this overflow when their differences are squared.
+MAX_SPREAD = 1e150
+
+
+def spread(pts: np.ndarray, name: str = "xyz") -> float:
+    """The largest extent (max - min over an axis) of finite (N, 3) coordinates, refused with a
+    ValueError naming ``name`` when their differences overflow (above MAX_SPREAD)."""
+    if pts.shape[0] < 2:
+        return 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        ext = pts.max(axis=0).astype(np.float64) - pts.min(axis=0)
+    widest = float(np.max(ext)) if ext.size else 0.0
+    if not (widest <= MAX_SPREAD):
+        raise ValueError(f"{name}: coordinates span {widest:.3g} (at most {MAX_SPREAD:.0e}): their "
+                         "squared differences overflow; use metres")
+    return widest
 
 
 def cutoff_value(value: Any, name: str = "cutoff") -> Optional[float]:

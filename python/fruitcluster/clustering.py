@@ -11,7 +11,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from . import _checks, _native
+from . import _checks, _guards, _native
 from ._checks import Radius
 from .results import Clusters, VoxelGrid
 
@@ -45,33 +45,44 @@ def red_minus_green_above(rgb255: np.ndarray, delta: float) -> np.ndarray:
     return np.asarray((rgb255[:, 0] - rgb255[:, 1]) > delta, dtype=bool)
 
 
-def knn_mean_distance(xyz: Any, k: int = 16) -> np.ndarray:
+def knn_mean_distance(xyz: Any, k: int = 16, *, allow_large: bool = False) -> np.ndarray:
     """Eq. 2: mean Euclidean distance (metres) from each point to its ``k`` nearest other points.
 
-    The point itself is excluded; ``k`` is clamped to N - 1 (a lone point gets 0.0).
+    The point itself is excluded; ``k`` is clamped to N - 1 (a lone point gets 0.0). A ``k``
+    whose cost estimate is far beyond ordinary use (see ``_guards.check_knn``) is refused with a
+    ValueError stating the cost, unless ``allow_large=True``.
 
     Returns:
         (N,) float64.
     """
     pts = _checks.points(xyz)
     kk = _checks.integer(k, "k")
-    return np.asarray(_native.knn_mean_distance(pts, kk))
+    _guards.check_knn(pts.shape[0], kk, _checks.flag(allow_large, "allow_large"))
+    return np.asarray(_native.knn_mean_distance(pts, _clamped(kk, pts.shape[0])))
 
 
-def remove_outliers(xyz: Any, k: int = 16, alpha: float = 0.6, two_sided: bool = True) -> np.ndarray:
+def _clamped(k: int, n: int) -> int:
+    """k clamped to N - 1 (at least 1), as the contract says."""
+    return max(1, min(k, n - 1))
+
+
+def remove_outliers(xyz: Any, k: int = 16, alpha: float = 0.6, two_sided: bool = True, *,
+                    allow_large: bool = False) -> np.ndarray:
     """Eqs. 3-4: sparse outlier removal; returns the (N,) bool inlier mask.
 
     mu and sigma are the population mean and standard deviation (1/n) of the Eq. 2
     distances; a point is kept when its distance lies in the open interval
     (mu - alpha sigma, mu + alpha sigma), or below mu + alpha sigma with ``two_sided=False``
     (the PCL / Open3D rule). When every distance is equal (sigma = 0) the open interval is
-    empty and nothing is kept, as the formula says.
+    empty and nothing is kept, as the formula says. ``allow_large`` as in
+    :func:`knn_mean_distance`.
     """
     pts = _checks.points(xyz)
     kk = _checks.integer(k, "k")
     a = _checks.real(alpha, "alpha", minimum=0.0)
     ts = _checks.flag(two_sided, "two_sided")
-    return np.asarray(_native.remove_outliers(pts, kk, a, ts))
+    _guards.check_knn(pts.shape[0], kk, _checks.flag(allow_large, "allow_large"))
+    return np.asarray(_native.remove_outliers(pts, _clamped(kk, pts.shape[0]), a, ts))
 
 
 def _exact_allowed(n: int, allow_large_exact: bool) -> None:
@@ -85,7 +96,8 @@ def _exact_allowed(n: int, allow_large_exact: bool) -> None:
         )
 
 
-def density(xyz: Any, ra: Radius = 0.02, cutoff: Optional[float] = 1.0, *, allow_large_exact: bool = False) -> np.ndarray:
+def density(xyz: Any, ra: Radius = 0.02, cutoff: Optional[float] = 1.0, *, allow_large_exact: bool = False,
+            allow_large: bool = False) -> np.ndarray:
     """Eq. 5: D_i = sum_j exp(-sum_axis (dx / (ra_axis / 2))^2).
 
     Args:
@@ -96,6 +108,9 @@ def density(xyz: Any, ra: Radius = 0.02, cutoff: Optional[float] = 1.0, *, allow
             Pair terms below exp(-746) are exactly 0 in float64, so the exact sum skips
             groups of points that far apart without changing a bit of the result.
         allow_large_exact: permit ``cutoff=None`` above EXACT_POINT_LIMIT points.
+        allow_large: permit a truncated density whose estimated pair count is far beyond
+            ordinary use (a radius that puts the cloud in a few cells, see
+            ``_guards.check_density``); refused with a ValueError stating the cost otherwise.
 
     Returns:
         (N,) float64 densities.
@@ -105,6 +120,7 @@ def density(xyz: Any, ra: Radius = 0.02, cutoff: Optional[float] = 1.0, *, allow
     c = _checks.cutoff_value(cutoff)
     if c is None:
         _exact_allowed(pts.shape[0], _checks.flag(allow_large_exact, "allow_large_exact"))
+    _guards.check_density(pts, r, c, _checks.flag(allow_large, "allow_large"))
     return np.asarray(_native.density(pts, r, c))
 
 
@@ -117,6 +133,7 @@ def subtractive_clustering(
     cutoff: Optional[float] = 1.0,
     *,
     allow_large_exact: bool = False,
+    allow_large: bool = False,
 ) -> Clusters:
     """Subtractive clustering (Chiu 1994) as in Eqs. 5-7 of the paper.
 
@@ -134,6 +151,7 @@ def subtractive_clustering(
         t_min: the Eq. 7 ratio threshold.
         r: minimum distance between centres, metres.
         cutoff: density truncation (see :func:`density`); ``None`` is exact.
+        allow_large_exact, allow_large: as in :func:`density`.
 
     Returns:
         :class:`Clusters`.
@@ -146,6 +164,7 @@ def subtractive_clustering(
     c = _checks.cutoff_value(cutoff)
     if c is None:
         _exact_allowed(pts.shape[0], _checks.flag(allow_large_exact, "allow_large_exact"))
+    _guards.check_density(pts, ra3, c, _checks.flag(allow_large, "allow_large"))
     idx, pot, labels = _native.subtractive_clustering(pts, ra3, rb3, tm, rr, c)
     centers = np.asarray(pts[idx], dtype=np.float64).reshape(-1, 3)
     return Clusters(centers=centers, center_indices=np.asarray(idx), potentials=np.asarray(pot), labels=np.asarray(labels))
@@ -158,5 +177,6 @@ def voxel_downsample(xyz: Any, voxel_size: float) -> VoxelGrid:
     """
     pts = _checks.points(xyz)
     v = _checks.real(voxel_size, "voxel_size", positive=True)
+    _guards.check_voxels(pts, v)
     centroids, inverse, counts = _native.voxel_downsample(pts, v)
     return VoxelGrid(xyz=np.asarray(centroids), inverse=np.asarray(inverse), counts=np.asarray(counts))

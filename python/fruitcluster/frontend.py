@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _checks
+from . import _checks, _guards
 from .clustering import red_minus_green_above, remove_outliers, voxel_downsample
 from .params import FrontEndParams
 
@@ -96,10 +96,13 @@ class FrontEnd:
         return labels
 
 
-def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str, float]) -> FrontEnd:
+def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str, float], *,
+                  allow_large: bool = False) -> FrontEnd:
     """Check ``xyz`` (N, 3) metres and ``rgb`` (N, 3) and run colour filter, voxel grid and
     outlier removal with ``params``; the seconds of each stage go into ``timings`` (keys
-    ``validate``, ``color_filter``, ``voxel``, ``outliers``)."""
+    ``validate``, ``color_filter``, ``voxel``, ``outliers``). Warns (``ScaleWarning``) when the
+    fruit points' spacing does not look like metres; ``allow_large`` as in
+    :func:`fruitcluster.detect`."""
     t0 = time.perf_counter()
     drop = params.drop_invalid
     pts = _checks.points(xyz, allow_nonfinite=drop)
@@ -112,6 +115,7 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
     fruit_mask = red_minus_green_above(col, params.delta) & valid
     fruit_idx = np.flatnonzero(fruit_mask)
     fruit_pts = np.asarray(pts[fruit_idx], dtype=np.float64)
+    _guards.warn_if_not_metres(fruit_pts, params.voxel_size or 0.004, stacklevel=4)
     timings["color_filter"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -124,7 +128,7 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
 
     t0 = time.perf_counter()
     if params.alpha is not None:
-        keep = remove_outliers(cloud, params.k, params.alpha, params.two_sided)
+        keep = remove_outliers(cloud, params.k, params.alpha, params.two_sided, allow_large=allow_large)
     else:
         keep = np.ones(cloud.shape[0], dtype=bool)
     timings["outliers"] = time.perf_counter() - t0

@@ -114,8 +114,13 @@ class RefineParams:
 
     def __post_init__(self) -> None:
         _set(self, "min_redness", _checks.real(self.min_redness, "min_redness"))
-        _set(self, "r_min", _checks.real(self.r_min, "r_min", positive=True))
-        _set(self, "r_max", _checks.real(self.r_max, "r_max", positive=True))
+        lo = _checks.real(self.r_min, "r_min", positive=True)
+        hi = _checks.real(self.r_max, "r_max", positive=True)
+        if lo > hi:
+            raise ValueError(f"r_min: expected at most r_max ({hi:g} m), got {lo:g} m "
+                             "(no fitted radius could be kept)")
+        _set(self, "r_min", lo)
+        _set(self, "r_max", hi)
 
     def kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :func:`fruitcluster.refine.refine_detections`."""
@@ -160,7 +165,9 @@ class DetectParams:
 
     ``refine`` switches the fruit-level refinement (its settings are in ``refinement``);
     ``method`` is ``"subtractive"`` (the paper's method) or ``"ransac"`` (the baseline,
-    seeded by ``seed``, with the sphere radii ``refinement.r_min`` / ``r_max``).
+    seeded by ``seed``, with the sphere radii ``refinement.r_min`` / ``r_max``);
+    ``allow_large`` lets the k-NN and the density run parameters whose cost estimate is far
+    beyond ordinary use (they are refused with the cost otherwise).
     """
 
     front_end: FrontEndParams = field(default_factory=FrontEndParams)
@@ -169,11 +176,14 @@ class DetectParams:
     refinement: RefineParams = field(default_factory=RefineParams)
     method: str = "subtractive"
     seed: int = 0
+    allow_large: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"method: expected 'subtractive' or 'ransac', got {self.method!r}")
         _set(self, "refine", _checks.flag(self.refine, "refine"))
+        _set(self, "seed", _checks.integer(self.seed, "seed", minimum=0))
+        _set(self, "allow_large", _checks.flag(self.allow_large, "allow_large"))
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> "DetectParams":
@@ -207,7 +217,7 @@ class DetectParams:
         out.update(dataclasses.asdict(self.front_end))
         out.update(dataclasses.asdict(self.clustering))
         out.update(refine=self.refine, **dataclasses.asdict(self.refinement))
-        out.update(method=self.method, seed=self.seed)
+        out.update(method=self.method, seed=self.seed, allow_large=self.allow_large)
         return out
 
     def replace(self, **kwargs: Any) -> "DetectParams":
@@ -221,5 +231,5 @@ _GROUP_OF: Mapping[str, str] = {
     **{f.name: "front_end" for f in dataclasses.fields(FrontEndParams)},
     **{f.name: "clustering" for f in dataclasses.fields(ClusteringParams)},
     **{f.name: "refinement" for f in dataclasses.fields(RefineParams)},
-    "refine": "", "method": "", "seed": "",
+    "refine": "", "method": "", "seed": "", "allow_large": "",
 }

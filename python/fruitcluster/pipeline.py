@@ -36,6 +36,7 @@ def detect(
     r_max: float = 0.075,
     method: str = "subtractive",
     seed: int = 0,
+    allow_large: bool = False,
 ) -> Detection:
     """Detects fruit in a coloured point cloud (metres, any frame: no axis is assumed up).
 
@@ -68,6 +69,12 @@ def detect(
         rgb: (N, 3) uint8 colours, or float in [0, 1].
         drop_invalid: drop points with NaN/inf coordinates (counted in ``n_dropped``)
             instead of raising ``ValueError``.
+        allow_large: run parameters whose cost estimate is far beyond ordinary use (a huge
+            ``k``, an ``ra`` that puts the cloud in a few cells); refused with a ValueError
+            stating the cost otherwise.
+
+    A scan whose point spacing looks like millimetres (or far sparser than a fruit scan) gives
+    a ``fruitcluster._guards.ScaleWarning``: coordinates must be metres.
 
     Returns:
         :class:`Detection` with the centres and the per-stage masks over the input points.
@@ -75,7 +82,8 @@ def detect(
     params = DetectParams.from_kwargs(
         delta=delta, voxel_size=voxel_size, k=k, alpha=alpha, two_sided=two_sided, ra=ra, rb=rb,
         t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=refine,
-        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method, seed=seed)
+        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method, seed=seed,
+        allow_large=allow_large)
     return run_detect(xyz, rgb, params)
 
 
@@ -84,11 +92,12 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams) -> Detection:
     if params.method == "ransac":
         return ransac.run_ransac(xyz, rgb, params.front_end, params.ransac())
     timings: dict[str, float] = {}
-    fe = run_front_end(xyz, rgb, params.front_end, timings)
+    fe = run_front_end(xyz, rgb, params.front_end, timings, allow_large=params.allow_large)
 
     t0 = time.perf_counter()
     cp = params.clustering
-    clusters = subtractive_clustering(fe.points, ra=cp.ra, rb=cp.rb, t_min=cp.t_min, r=cp.r, cutoff=cp.cutoff)
+    clusters = subtractive_clustering(fe.points, ra=cp.ra, rb=cp.rb, t_min=cp.t_min, r=cp.r, cutoff=cp.cutoff,
+                                      allow_large=params.allow_large)
     timings["clustering"] = time.perf_counter() - t0
 
     centers, potentials, point_labels = clusters.centers, clusters.potentials, clusters.labels
