@@ -28,6 +28,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from . import _cancel
 from .params import DetectParams
 from .scan import ScanError, scan_arrays, scan_file
 
@@ -72,6 +73,27 @@ class BatchResult:
         except ImportError:
             raise ImportError("BatchResult.to_pandas needs pandas: pip install pandas") from None
         return pd.DataFrame(self.detections), pd.DataFrame(self.scans)
+
+
+def _source(index: int, item: Input) -> str:
+    return f"array[{index}]" if isinstance(item, tuple) else os.fspath(item)
+
+
+def _empty_row(index: int, item: Input) -> Dict[str, Any]:
+    return {"scan": index, "source": _source(index, item), "n_points": 0, "n_fruit_points": 0,
+            "n_inliers": 0, "n_detections": 0, "seconds": 0.0, "error": "",
+            "centers": np.zeros((0, 3)), "potentials": np.zeros(0),
+            "refined": np.full((0, 3), np.nan), "radii": np.zeros(0)}
+
+
+def _lost_scan(item: Input, index: int, exc: BaseException) -> str:
+    """The one-line error of a scan whose task failed outside detect (its worker died)."""
+    source = _source(index, item)
+    if type(exc).__name__ == "KilledWorker":
+        return (f"{source}: the scan killed every worker that ran it (a crash or running out of "
+                "memory); no result")
+    text = " ".join(str(exc).split())[:160]
+    return f"{source}: the task failed on its worker ({type(exc).__name__}: {text})"
 
 
 def _detect_one(index: int, item: Input, params: DetectParams, errors: str) -> Dict[str, Any]:
@@ -150,7 +172,11 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
             worker processes of one thread each, no dashboard); ignored otherwise.
         errors: ``"raise"`` (default: the first failing input raises ValueError naming it) or
             ``"record"`` (the failure goes into the scans table's ``error`` column and the run
-            goes on).
+            goes on). A scan that kills the worker processes running it (a crash, running out
+            of memory) is, after the scheduler's retries (``distributed.scheduler.allowed-failures``),
+            recorded as an error naming it, every other result kept; with ``"raise"`` it raises
+            RuntimeError naming it. Ctrl-C cancels the tasks, closes the cluster and raises
+            KeyboardInterrupt.
         progress: show a tqdm progress bar while tasks finish.
         **detect_params: passed to :func:`fruitcluster.detect` (``delta``, ``ra``, ``t_min``...);
             checked before any task starts (:class:`fruitcluster.params.DetectParams`).
@@ -196,29 +222,61 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
     else:
         raise TypeError(f"scheduler: expected None, an address string or a distributed.Client, "
                         f"got {type(scheduler).__name__}")
-    try:
-        futures = [client.submit(_detect_one, i, item, resolved, errors, pure=False)
-                   for i, item in enumerate(items)]
-        rows: List[Dict[str, Any]] = [{} for _ in items]
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=len(futures), unit="scan", desc="detect")
+    futures: List[Any] = []
+    # Ctrl-C: the futures are cancelled, kernels running in this process (a threaded cluster)
+    # stop at their next check, and the cluster is closed before KeyboardInterrupt goes on
+    with _cancel.sigint_cancels():
         try:
-            for fut in as_completed(futures):
-                row = fut.result()
-                rows[row["scan"]] = row
+            futures = [client.submit(_detect_one, i, item, resolved, errors, pure=False)
+                       for i, item in enumerate(items)]
+            index = {fut.key: i for i, fut in enumerate(futures)}
+            lost: List[int] = []
+            rows: List[Dict[str, Any]] = [{} for _ in items]
+            bar = None
+            if progress:
+                from tqdm.auto import tqdm
+
+                bar = tqdm(total=len(futures), unit="scan", desc="detect")
+            try:
+                for fut in as_completed(futures):
+                    i = index[fut.key]
+                    try:
+                        row = fut.result()
+                    except (ImportError, ValueError, TypeError, KeyboardInterrupt):
+                        raise  # the scan's own error (errors="raise"), as detect gives it
+                    except Exception:  # KilledWorker: the scan, or a neighbour, killed its worker
+                        lost.append(i)
+                        continue
+                    rows[i] = row
+                    if bar is not None:
+                        bar.update(1)
+            finally:
                 if bar is not None:
-                    bar.update(1)
+                    bar.close()
+            # A worker that dies takes the tasks queued on it along: each lost scan runs again
+            # alone, so only a scan that kills its worker by itself is recorded as lost.
+            for i in lost:
+                fut = client.submit(_detect_one, i, items[i], resolved, errors, pure=False)
+                futures.append(fut)
+                try:
+                    rows[i] = fut.result()
+                except (ImportError, ValueError, TypeError, KeyboardInterrupt):
+                    raise
+                except Exception as exc:
+                    message = _lost_scan(items[i], i, exc)
+                    if errors == "raise":
+                        raise RuntimeError(message) from None
+                    rows[i] = _empty_row(i, items[i])
+                    rows[i]["error"] = message
+        except BaseException:
+            _cancel.cancel()
+            _cancel.cancel_dask(client, futures)
+            raise
         finally:
-            if bar is not None:
-                bar.close()
-    finally:
-        if own_client:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+            if own_client:
+                client.close()
+            if cluster is not None:
+                cluster.close()
     detections, scans = _tables(rows)
     return BatchResult(detections=detections, scans=scans, seconds=time.perf_counter() - t0,
                        params=params)

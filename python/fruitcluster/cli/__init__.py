@@ -15,8 +15,10 @@ import argparse
 import os
 import sys
 import textwrap
-from typing import Callable, Optional, Sequence
+import traceback
+from typing import Callable, NoReturn, Optional, Sequence
 
+from .. import _cancel
 from . import convert, detect, plot, scenes
 from ._common import (EXIT_CODES, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL,
                       EXIT_USAGE, CliError, _centers_csv, _exit_text)
@@ -27,9 +29,17 @@ __all__ = ["EXIT_CODES", "EXIT_INPUT", "EXIT_INTERRUPTED", "EXIT_MISSING_DEPENDE
            "EXIT_USAGE", "FOLDER_EXTENSIONS", "CliError", "ScanResult", "build_parser", "main"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its usage errors on one line (``fruitcluster VERB: error: ...``), exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(str(message).split())
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {text} (usage: {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``fruitcluster`` command."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="fruitcluster",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.fill(
@@ -45,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  fruitcluster convert scan.pcd scan.ply\n"
                "  fruitcluster demo\n\n" + _exit_text(),
     )
+    parser.add_argument("--debug", action="store_true",
+                        help="show the Python traceback of an unexpected error (otherwise one line)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     for module in (detect, plot, convert, scenes):
@@ -53,7 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status.
+
+    Every failure is one line on stderr (``--debug`` adds the traceback of an unexpected one);
+    Ctrl-C cancels the work in every thread (:mod:`fruitcluster._cancel`) and exits 130 without
+    writing output.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Optional[Callable[[argparse.Namespace], int]] = getattr(args, "handler", None)
@@ -63,8 +80,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if getattr(args, "jobs", None) is not None and args.jobs < 1:
         parser.error("--jobs must be at least 1")
     try:
-        return int(handler(args))
+        with _cancel.sigint_cancels():
+            return int(handler(args))
     except CliError as exc:
+        if args.debug:
+            traceback.print_exc()
         print(f"fruitcluster: {exc}", file=sys.stderr)
         return exc.status
     except KeyboardInterrupt:
@@ -77,6 +97,30 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except OSError:
             pass
         return EXIT_OK
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"fruitcluster: {args.command}: not enough memory", file=sys.stderr)
+        return EXIT_INPUT
+    except OSError as exc:
+        if args.debug:
+            raise
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"fruitcluster: {args.command}:{where} {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except (ValueError, TypeError) as exc:
+        if args.debug:
+            raise
+        text = " ".join(str(exc).split())[:300]
+        print(f"fruitcluster: {args.command}: {text}", file=sys.stderr)
+        return EXIT_INPUT
+    except Exception as exc:
+        if args.debug:
+            raise
+        text = " ".join(str(exc).split())[:200]
+        print(f"fruitcluster: {args.command}: unexpected {type(exc).__name__}: {text} "
+              "(--debug shows the traceback)", file=sys.stderr)
+        return EXIT_INPUT
 
 
 if __name__ == "__main__":

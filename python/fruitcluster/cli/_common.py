@@ -4,13 +4,14 @@ the detection options and their parsing."""
 from __future__ import annotations
 
 import argparse
+import os
 import io as _stdio
 import json
 import math
 import re
 import sys
 import textwrap
-from typing import Any, Dict, Optional
+from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -66,8 +67,29 @@ def _write_atomic(path: str, text: str) -> None:
         raise CliError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
+def same_file(a: str, b: str) -> bool:
+    """Whether paths ``a`` and ``b`` name the same file (an existing file by its inode, else by
+    the normalised absolute path)."""
+    try:
+        if os.path.exists(a) and os.path.exists(b):
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return os.path.normcase(os.path.abspath(a)) == os.path.normcase(os.path.abspath(b))
+
+
+def check_out(out: Optional[str], inputs: Sequence[str], option: str = "--out") -> None:
+    """Refuse an output path that is one of the inputs (a usage error): it would replace a scan."""
+    if not out or out == "-":
+        return
+    for item in inputs:
+        if same_file(out, item):
+            raise CliError(f"{option} {out} is the input {item}: refusing to overwrite it", EXIT_USAGE)
+
+
 def _emit(text: str, out: Optional[str]) -> None:
-    if out:
+    """Write ``text`` to ``out`` atomically, or to stdout when ``out`` is None or ``-``."""
+    if out and out != "-":
         _write_atomic(out, text)
     else:
         sys.stdout.write(text)
@@ -87,6 +109,36 @@ def _parse_radius(text: str) -> Any:
     if len(values) == 3:
         return tuple(values)
     raise argparse.ArgumentTypeError(f"expected 1 or 3 values, got {len(values)}")
+
+
+def int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse type: an integer in [lo, hi]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"expected {lo}..{hi}, got {value}")
+        return value
+
+    return parse
+
+
+def float_in(lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse type: a finite number in [lo, hi]."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo <= value <= hi:  # NaN fails too
+            raise argparse.ArgumentTypeError(f"expected a number in [{lo:g}, {hi:g}], got {text}")
+        return value
+
+    return parse
 
 
 def _parse_optional_float(text: str) -> Optional[float]:

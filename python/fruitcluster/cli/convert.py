@@ -6,13 +6,14 @@ import argparse
 import sys
 from typing import Any
 
-from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, CliError, _exit_text, _para, formats_text
+from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, CliError, _exit_text, _para, check_out, formats_text
 
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
     from ..io import CloudReadError, read_cloud, write_cloud
 
+    check_out(args.target, [args.source], "TARGET")
     try:
         cloud = read_cloud(args.source)
     except CloudReadError as exc:

@@ -12,10 +12,11 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .. import _cancel
 from ..params import DetectParams
 from ..scan import ScanError, ScanResult, scan_file
 from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, CliError, _add_detect_options,
-                      _centers_csv, _dump_json, _emit, _exit_text, _jsonable, _para, detect_params, formats_text)
+                      _centers_csv, _dump_json, _emit, _exit_text, _jsonable, _para, check_out, detect_params, formats_text)
 
 
 def _detect_file(path: str, params: DetectParams) -> ScanResult:
@@ -88,7 +89,10 @@ def _run_many(files: Sequence[str], params: DetectParams, jobs: int, keep_going:
             if bar is not None:
                 bar.update(1)
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
+        # Ctrl-C (or a failure): the kernels in the worker threads stop at their next check
+        # (fruitcluster._cancel), so waiting for the threads is short
+        _cancel.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
         raise
     finally:
         if bar is not None:
@@ -102,6 +106,7 @@ def _run_many(files: Sequence[str], params: DetectParams, jobs: int, keep_going:
 def _cmd_detect(args: argparse.Namespace) -> int:
     params = detect_params(args)
     files = _expand_inputs(args.inputs, args.recursive)
+    check_out(args.out, files)
     single = len(args.inputs) == 1 and len(files) == 1 and not os.path.isdir(args.inputs[0])
     jobs = args.jobs if args.jobs is not None else min(4, os.cpu_count() or 1, len(files))
     show = args.progress if args.progress is not None else (len(files) > 1 and sys.stderr.isatty())
@@ -149,7 +154,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("inputs", nargs="+", metavar="SCAN",
                    help="point-cloud file(s) or folder(s) of them (from folders: "
                         f"{' '.join(FOLDER_EXTENSIONS)})")
-    p.add_argument("--out", metavar="PATH", help="write here instead of stdout (atomically)")
+    p.add_argument("--out", metavar="PATH", help="write here instead of stdout (atomically; '-' is "
+                                                 "stdout; an input is refused)")
     p.add_argument("--json", action="store_true", help="JSON output instead of CSV")
     p.add_argument("--recursive", action="store_true", help="look into sub-folders too")
     p.add_argument("--jobs", "-j", type=int, default=None, metavar="N",

@@ -10,7 +10,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from ._common import (EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _add_detect_options, detect_params,
+from ._common import (EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _add_detect_options, detect_params, int_in,
                       _exit_text, _para)
 
 
@@ -119,7 +119,8 @@ def add_parser(sub: Any) -> None:
                    help="the viewing direction of the scanner (camera frames: z)")
     q.add_argument("--gt", choices=["auto", "none", "require"], default="auto",
                    help="use the scene's .gt.json ground truth if present / never / must")
-    q.add_argument("--dpi", type=int, default=150, help="resolution of the image")
+    q.add_argument("--dpi", type=int_in(10, 1200), default=150,
+                   help="resolution of the image, 10..1200 (default 150)")
     q.add_argument("--max-points", type=int, default=200_000, metavar="N",
                    help="draw at most N points (a fixed random subset)")
     _add_detect_options(q)

@@ -14,7 +14,7 @@ from ..evaluate import evaluate
 from ..pipeline import detect
 from ..report import METHODS, run_report, write_figure
 from ..scenes import VALIDATION_SEEDS, Scene, default_scene, load_scene, make_scene, save_scene
-from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, CliError, _centers_csv
+from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _centers_csv, float_in, int_in
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -41,7 +41,12 @@ def _scenes_from_args(args: argparse.Namespace) -> tuple[list[Scene], list[str]]
                 raise CliError(f"cannot read scene {p}: {exc}") from None
             names.append(Path(p).name)
         return out, names
-    seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    try:
+        seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    except ValueError:
+        raise CliError(f"--seeds: expected comma-separated integers, got {args.seeds!r}", EXIT_USAGE) from None
+    if not seeds:
+        raise CliError("--seeds: expected at least one seed", EXIT_USAGE)
     return [make_scene(seed=s, frame=args.frame) for s in seeds], [f"seed {s}" for s in seeds]
 
 
@@ -89,7 +94,10 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_scene(args: argparse.Namespace) -> int:
     sc = make_scene(seed=args.seed, n_plants=args.plants, frame=args.frame, resolution=args.resolution,
                     voxel_size=args.voxel_size, progress=args.progress)
-    ply, gt = save_scene(sc, args.out)
+    try:
+        ply, gt = save_scene(sc, args.out)
+    except OSError as exc:
+        raise CliError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     print(f"wrote {ply} ({len(sc)} points, {len(sc.fruits)} fruits, {len(sc.gt_centers)} targets) and {gt}",
           file=sys.stderr)
     return 0
@@ -137,9 +145,10 @@ def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser("scene", help="generate a synthetic scan and save it (PLY + .gt.json)",
                               description="Generate a seeded synthetic sweet-pepper scan with ground truth.")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--plants", type=int, default=1, help="plants in the row")
+    p.add_argument("--plants", type=int_in(1, 1000), default=1, help="plants in the row")
     p.add_argument("--frame", choices=("map", "camera"), default="map")
-    p.add_argument("--resolution", type=float, default=1.0, help="image size factor (1 = 640 x 480)")
+    p.add_argument("--resolution", type=float_in(0.05, 8.0), default=1.0,
+                   help="image size factor (1 = 640 x 480), 0.05..8")
     p.add_argument("--voxel-size", dest="voxel_size", type=float, default=0.004)
     p.add_argument("--progress", action="store_true")
     p.add_argument("--out", required=True, help="output PLY path")

@@ -1,0 +1,137 @@
+"""Issue 16, finding 1 (and the interrupt half of 7): Ctrl-C stops the work on every path.
+
+Before: ``fruitcluster detect`` printed "interrupted" at once but exited only when detect had
+finished (21 s later on a 1e7-point PLY): the work ran in a ThreadPoolExecutor thread, and only
+the main thread sees signals. The Dask path likewise. Now SIGINT cancels (fruitcluster._cancel):
+the kernels in every thread stop at their next check, the command exits 130 with one line and
+no output file.
+
+Each test starts work that runs far longer than the bound it waits after SIGINT, so a child that
+is still running at the bound (killed by us) is a failure; the measured latency is printed.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import fruitcluster as fc
+from reliability_tools import cli, python
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a child is POSIX")
+
+BOUND = 15.0  # seconds we wait after SIGINT; the uninterrupted work takes minutes
+
+
+def _slow_scan(path, n=240_000):
+    """Red points in a 0.3 m box: with --cutoff none the exact density is ~n^2/2 pairs."""
+    from fruitcluster.io import write_ply
+
+    rng = np.random.default_rng(0)
+    write_ply(path, rng.random((n, 3)) * 0.3, np.tile(np.array([[230, 20, 20]], np.uint8), (n, 1)))
+    return path
+
+
+def _interrupted(r, what: str) -> None:
+    print(f"\n{what}: SIGINT -> {r.line()}; stderr: {r.err.strip()[-300:]!r}")
+    assert not r.killed, f"still running {BOUND} s after SIGINT"
+    assert r.status == 130, f"exit {r.status}: {r.err[-2000:]}"
+    assert "Traceback" not in r.err, r.err[-2000:]
+    lines = [ln for ln in r.err.strip().splitlines() if ln.strip()]
+    assert lines and "interrupted" in lines[-1], r.err
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_ctrl_c_stops_cli_detect_in_worker_threads(tmp_path, jobs):
+    scan = _slow_scan(tmp_path / "slow.ply")
+    inputs = [str(scan)] if jobs == "1" else [str(scan), str(_slow_scan(tmp_path / "b.ply"))]
+    out = tmp_path / "out.csv"
+    r = cli("detect", *inputs, "--cutoff", "none", "--voxel-size", "none", "--no-refine",
+            "--jobs", jobs, "--out", str(out), signal_after=4.0, timeout=BOUND)
+    _interrupted(r, f"detect --jobs {jobs}")
+    assert not out.exists(), "an output file was written"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temporary file left"
+
+
+BATCH = r"""
+import numpy as np, fruitcluster as fc, sys
+rng = np.random.default_rng(0)
+xyz = rng.random((240_000, 3)) * 0.3
+rgb = np.tile(np.array([[230, 20, 20]], np.uint8), (len(xyz), 1))
+print("STARTED", flush=True)
+try:
+    fc.batch([(xyz, rgb), (xyz, rgb)], cutoff=None, voxel_size=None, refine=False,
+             cluster_kwargs={CLUSTER})
+except KeyboardInterrupt:
+    print("interrupted", file=sys.stderr)
+    sys.exit(130)
+print("FINISHED")
+"""
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("processes", [False, True], ids=["threads", "processes"])
+def test_ctrl_c_stops_a_dask_batch(processes):
+    pytest.importorskip("distributed")
+    cluster = f'{{"n_workers": 1, "threads_per_worker": 2, "processes": {processes}}}'
+    r = python(BATCH.replace("{CLUSTER}", cluster), signal_after=6.0, wait_for="STARTED",
+               timeout=BOUND + 10)
+    print(f"\nbatch ({'processes' if processes else 'threads'}): SIGINT -> {r.line()}")
+    assert not r.killed, f"still running {BOUND + 10} s after SIGINT"
+    assert "FINISHED" not in r.out
+    assert r.status == 130, r.err[-3000:]
+
+
+# ------------------------------------------------------------------------ the _cancel API
+
+
+def test_cancel_stops_a_kernel_running_in_another_thread():
+    from fruitcluster import _cancel
+
+    xyz = np.random.default_rng(0).random((200_000, 3)) * 0.3
+    caught: list = []
+
+    def work() -> None:
+        try:
+            fc.density(xyz, cutoff=None)
+            caught.append("finished")
+        except KeyboardInterrupt as exc:
+            caught.append(exc)
+
+    t = threading.Thread(target=work)
+    try:
+        t.start()
+        time.sleep(1.0)
+        _cancel.cancel()
+        t.join(BOUND)
+        assert not t.is_alive(), "the kernel in the thread did not stop"
+        assert caught and isinstance(caught[0], KeyboardInterrupt), caught
+        with pytest.raises(KeyboardInterrupt):  # a kernel started while cancelled refuses
+            fc.knn_mean_distance(xyz[:100])
+        with pytest.raises(_cancel.Cancelled):
+            _cancel.check()
+    finally:
+        _cancel.reset()
+        t.join()
+    assert not _cancel.cancelled()
+    assert fc.knn_mean_distance(xyz[:100]).shape == (100,)  # works again after reset
+
+
+def test_sigint_cancels_scope_restores_the_handler():
+    import signal
+
+    from fruitcluster import _cancel
+
+    before = signal.getsignal(signal.SIGINT)
+    with _cancel.sigint_cancels():
+        assert signal.getsignal(signal.SIGINT) is not before
+        with _cancel.sigint_cancels():
+            pass
+        assert not _cancel.cancelled()
+    assert signal.getsignal(signal.SIGINT) is before
+    assert not _cancel.cancelled()
