@@ -1,12 +1,14 @@
 """Type stubs of the Rust extension (rust/python/src/lib.rs)."""
 
-from typing import Optional
+from typing import Optional, final
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
 __all__ = [
+    "ClusterArrays",
+    "VoxelArrays",
     "__version__",
     "density",
     "exact_kernel",
@@ -26,12 +28,32 @@ def knn_mean_distance(xyz: _Points, k: int) -> npt.NDArray[np.float64]: ...
 def remove_outliers(xyz: _Points, k: int, alpha: float, two_sided: bool) -> npt.NDArray[np.bool_]: ...
 def inlier_mask(d: npt.NDArray[np.float64], alpha: float, two_sided: bool) -> npt.NDArray[np.bool_]: ...
 def density(xyz: _Points, ra: list[float], cutoff: Optional[float]) -> npt.NDArray[np.float64]: ...
+@final
+class ClusterArrays:
+    """The result of :func:`subtractive_clustering`."""
+
+    @property
+    def center_indices(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def potentials(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def labels(self) -> npt.NDArray[np.int64]: ...
+
+@final
+class VoxelArrays:
+    """The result of :func:`voxel_downsample`."""
+
+    @property
+    def centroids(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def inverse(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def counts(self) -> npt.NDArray[np.int64]: ...
+
 def subtractive_clustering(
     xyz: _Points, ra: list[float], rb: list[float], t_min: float, r: float, cutoff: Optional[float]
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]: ...
-def voxel_downsample(
-    xyz: _Points, voxel_size: float
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64], npt.NDArray[np.int64]]: ...
+) -> ClusterArrays: ...
+def voxel_downsample(xyz: _Points, voxel_size: float) -> VoxelArrays: ...
 def fit_sphere(
     xyz: _Points,
     radius_prior: float,

@@ -185,9 +185,10 @@ def subtractive_clustering(
     c = _checks.cutoff_value(cutoff)
     if c is None:
         _exact_allowed(pts.shape[0], _checks.flag(allow_large_exact, "allow_large_exact"))
-    idx, pot, labels = _native.subtractive_clustering(pts, ra3, rb3, tm, rr, c)
+    res = _native.subtractive_clustering(pts, ra3, rb3, tm, rr, c)
+    idx = np.asarray(res.center_indices)
     centers = np.asarray(pts[idx], dtype=np.float64).reshape(-1, 3)
-    return Clusters(centers=centers, center_indices=np.asarray(idx), potentials=np.asarray(pot), labels=np.asarray(labels))
+    return Clusters(centers=centers, center_indices=idx, potentials=np.asarray(res.potentials), labels=np.asarray(res.labels))
 
 
 def voxel_downsample(xyz: Any, voxel_size: float) -> VoxelGrid:
@@ -197,5 +198,5 @@ def voxel_downsample(xyz: Any, voxel_size: float) -> VoxelGrid:
     """
     pts = _checks.points(xyz)
     v = _checks.real(voxel_size, "voxel_size", positive=True)
-    centroids, inverse, counts = _native.voxel_downsample(pts, v)
-    return VoxelGrid(xyz=np.asarray(centroids), inverse=np.asarray(inverse), counts=np.asarray(counts))
+    res = _native.voxel_downsample(pts, v)
+    return VoxelGrid(xyz=np.asarray(res.centroids), inverse=np.asarray(res.inverse), counts=np.asarray(res.counts))

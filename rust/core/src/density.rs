@@ -15,7 +15,7 @@ use crate::spatial::{normalised_sq, SortedCloud};
 
 /// Beyond this normalised distance every term underflows to exactly 0 in f64
 /// (exp(-4 c^2) with 4 c^2 > 746), so a truncated sum equals the exact one.
-pub const EXACT_CUTOFF: f64 = 13.66;
+pub(crate) const EXACT_CUTOFF: f64 = 13.66;
 
 /// Validates `ra` and `cutoff` and computes Eq. 5, truncated or exact. `precision` picks the
 /// exact kernel's arithmetic (the truncated sum is always f64).
@@ -37,7 +37,7 @@ pub fn density(
 
 /// Eq. 5 on a prepared cloud (tree in ra-normalised units), truncated or exact; the
 /// result is in the caller's order.
-pub fn cloud_density(
+pub(crate) fn cloud_density(
     cloud: &SortedCloud,
     ra: [f64; 3],
     cutoff: Option<f64>,
@@ -57,7 +57,7 @@ pub fn cloud_density(
 /// (built with scale 1 / ra). The tree gathers candidates with a radius inflated by 1e-9
 /// relative; each candidate is then tested with the exact formula on the caller's
 /// coordinates, so the inclusion rule is the contract's, not the tree's rounding.
-pub fn truncated_density(
+pub(crate) fn truncated_density(
     cloud: &SortedCloud,
     ra: [f64; 3],
     cutoff: f64,

@@ -13,7 +13,7 @@ use crate::spatial::SortedCloud;
 /// Duplicates are merged into weighted points: the k nearest others of an original are its
 /// own copies (distance 0), then the nearest distinct points, each counted up to its weight.
 /// The distinct points are answered exactly on the cells of the cloud's Morton order, the
-/// k-d tree only for dense knots finer than a cell (knn_grid.rs).
+/// k-d tree only for dense knots finer than a cell (knn_grid/).
 pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Result<Vec<f64>> {
     if k < 1 {
         return Err(invalid("k", format!("must be >= 1, got {k}")));

@@ -38,7 +38,7 @@ pub use error::{Error, Result};
 pub use exact::Precision;
 pub use interrupt::{never, Interrupt};
 pub use knn::knn_mean_distance;
-pub use outliers::{inlier_mask, mean_std, remove_outliers};
+pub use outliers::{inlier_mask, remove_outliers};
 pub use point::Point;
 pub use refine::{refine, RefineParams, Refined};
 pub use spatial::current_threads;

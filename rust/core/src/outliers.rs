@@ -8,7 +8,7 @@ use crate::point::Point;
 /// Population mean and standard deviation (1/n) of `d`, summed sequentially so that the
 /// result does not depend on the thread count. When every value is the same, the mean is
 /// that value exactly and sigma is 0.
-pub fn mean_std(d: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_std(d: &[f64]) -> (f64, f64) {
     if d.is_empty() {
         return (0.0, 0.0);
     }

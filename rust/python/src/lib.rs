@@ -1,14 +1,21 @@
 //! The pyo3 binding of fruitcluster-core, imported as `fruitcluster._native`.
 //!
 //! Each function borrows its numpy arrays (float32 or float64, any memory order or
-//! strides), copies the rows into the core's point type, releases the GIL and calls the
-//! core. Core errors become `ValueError`; a Ctrl-C during a long call stops the kernel at its
-//! next check and raises `KeyboardInterrupt`. The user-facing validation lives in Python
-//! (fruitcluster/_checks.py); the checks here only keep the binding safe on its own.
+//! strides): a C-contiguous float64 (N, 3) array is read in place as the core's points,
+//! anything else is converted row by row into a copy. It then releases the GIL and calls the
+//! core. Results cross as numpy arrays, several of them as a small class with named
+//! attributes. Core errors become `ValueError`; a Ctrl-C during a long call stops the kernel
+//! at its next check and raises `KeyboardInterrupt`. The user-facing validation lives in
+//! Python (fruitcluster/_checks.py); the checks here only keep the binding safe on its own.
+//!
+//! As with any numpy function that releases the GIL, an input array must not be written by
+//! another thread while a call reads it.
 
 use fruitcluster_core as fc;
 use numpy::ndarray::{Array2, ArrayView2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::prelude::*;
@@ -21,14 +28,20 @@ use std::sync::Mutex;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
-    if a.ncols() != 3 {
-        return Err(PyValueError::new_err(format!(
-            "{name}: expected shape (N, 3), got {:?}",
-            a.shape()
-        )));
+fn check_shape(shape: &[usize], name: &str) -> PyResult<()> {
+    if shape.len() == 2 && shape[1] == 3 {
+        Ok(())
+    } else {
+        Err(PyValueError::new_err(format!(
+            "{name}: expected shape (N, 3), got {shape:?}"
+        )))
     }
-    // The usual C-ordered array on all cores; any other layout row by row.
+}
+
+/// The rows of an (N, 3) array of another dtype or layout, converted to the core's points.
+fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResult<Vec<fc::Point>> {
+    check_shape(a.shape(), name)?;
+    // A C-ordered array on all cores; any other layout row by row.
     if let Some(flat) = a.as_slice() {
         return Ok(flat
             .par_chunks_exact(3)
@@ -41,13 +54,47 @@ fn rows<T: Copy + Into<f64> + Sync>(a: ArrayView2<'_, T>, name: &str) -> PyResul
         .collect())
 }
 
-/// Reads an (N, 3) float32 or float64 array without a Python-side copy.
-fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<fc::Point>> {
-    if let Ok(a) = obj.extract::<PyReadonlyArray2<'_, f64>>() {
-        return rows(a.as_array(), name);
+/// An (N, 3) coordinate array as the core reads it: the caller's buffer itself when it is
+/// C-contiguous float64 (held borrowed, so numpy keeps it alive and refuses writers from
+/// Rust), else a converted copy.
+enum Points<'py> {
+    Borrowed(PyReadonlyArray2<'py, f64>),
+    Owned(Vec<fc::Point>),
+}
+
+impl Points<'_> {
+    /// The rows as the core's points.
+    fn rows(&self) -> PyResult<&[fc::Point]> {
+        match self {
+            Points::Borrowed(a) => {
+                // Shape (N, 3) and C order (checked when it was borrowed, and here again
+                // rather than assumed): the flat buffer is exactly N whole rows, which
+                // `as_chunks` reinterprets in place, safely.
+                match (a.shape(), a.is_c_contiguous(), a.as_slice()) {
+                    ([_, 3], true, Ok(flat)) => Ok(flat.as_chunks::<3>().0),
+                    _ => Err(PyValueError::new_err(
+                        "an input array changed shape or layout before the call could read it",
+                    )),
+                }
+            }
+            Points::Owned(v) => Ok(v),
+        }
     }
-    if let Ok(a) = obj.extract::<PyReadonlyArray2<'_, f32>>() {
-        return rows(a.as_array(), name);
+}
+
+/// Reads an (N, 3) float32 or float64 array without a Python-side copy (and without any
+/// copy when it is C-contiguous float64).
+fn points<'py>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<Points<'py>> {
+    if let Ok(a) = obj.extract::<PyReadonlyArray2<'py, f64>>() {
+        check_shape(a.shape(), name)?;
+        // (C order only: `as_slice` also accepts a Fortran-ordered buffer, axis by axis.)
+        if a.is_c_contiguous() && a.as_slice().is_ok() {
+            return Ok(Points::Borrowed(a));
+        }
+        return Ok(Points::Owned(rows(a.as_array(), name)?));
+    }
+    if let Ok(a) = obj.extract::<PyReadonlyArray2<'py, f32>>() {
+        return Ok(Points::Owned(rows(a.as_array(), name)?));
     }
     Err(PyTypeError::new_err(format!(
         "{name}: expected a float32 or float64 numpy array of shape (N, 3)"
@@ -56,10 +103,10 @@ fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<fc::Point>> {
 
 /// The points, and the arithmetic the exact density may use for them: float32 input may be
 /// computed in float32 (the contract's 1e-4), float64 input is computed in float64.
-fn points_and_precision(
-    obj: &Bound<'_, PyAny>,
+fn points_and_precision<'py>(
+    obj: &Bound<'py, PyAny>,
     name: &str,
-) -> PyResult<(Vec<fc::Point>, fc::Precision)> {
+) -> PyResult<(Points<'py>, fc::Precision)> {
     let precision = if obj.extract::<PyReadonlyArray2<'_, f32>>().is_ok() {
         fc::Precision::Single
     } else {
@@ -116,7 +163,8 @@ fn knn_mean_distance<'py>(
     k: usize,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let pts = points(xyz, "xyz")?;
-    let d = detached(py, |stop| fc::knn_mean_distance(&pts, k, stop))?;
+    let pts = pts.rows()?;
+    let d = detached(py, |stop| fc::knn_mean_distance(pts, k, stop))?;
     Ok(d.into_pyarray(py))
 }
 
@@ -130,8 +178,9 @@ fn remove_outliers<'py>(
     two_sided: bool,
 ) -> PyResult<Bound<'py, PyArray1<bool>>> {
     let pts = points(xyz, "xyz")?;
+    let pts = pts.rows()?;
     let mask = detached(py, |stop| {
-        fc::remove_outliers(&pts, k, alpha, two_sided, stop)
+        fc::remove_outliers(pts, k, alpha, two_sided, stop)
     })?;
     Ok(mask.into_pyarray(py))
 }
@@ -144,9 +193,17 @@ fn inlier_mask<'py>(
     alpha: f64,
     two_sided: bool,
 ) -> PyResult<Bound<'py, PyArray1<bool>>> {
-    let d: Vec<f64> = d.as_array().iter().copied().collect();
+    // Read in place when contiguous, else copied.
+    let copy: Vec<f64>;
+    let d: &[f64] = match d.as_slice() {
+        Ok(flat) => flat,
+        Err(_) => {
+            copy = d.as_array().iter().copied().collect();
+            &copy
+        }
+    };
     let mask =
-        fc::inlier_mask(&d, alpha, two_sided).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        fc::inlier_mask(d, alpha, two_sided).map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(mask.into_pyarray(py))
 }
 
@@ -160,17 +217,24 @@ fn density<'py>(
     cutoff: Option<f64>,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let (pts, precision) = points_and_precision(xyz, "xyz")?;
-    let d = detached(py, |stop| fc::density(&pts, ra, cutoff, precision, stop))?;
+    let pts = pts.rows()?;
+    let d = detached(py, |stop| fc::density(pts, ra, cutoff, precision, stop))?;
     Ok(d.into_pyarray(py))
 }
 
-type ClusterArrays<'py> = (
-    Bound<'py, PyArray1<i64>>,
-    Bound<'py, PyArray1<f64>>,
-    Bound<'py, PyArray1<i64>>,
-);
+/// The result of `subtractive_clustering`, by name.
+#[pyclass(frozen, get_all, module = "fruitcluster._native")]
+struct ClusterArrays {
+    /// (K,) int64: the input row of each accepted centre, in the order accepted.
+    center_indices: Py<PyArray1<i64>>,
+    /// (K,) float64: each centre's density when it was accepted.
+    potentials: Py<PyArray1<f64>>,
+    /// (N,) int64: the centre each input point belongs to (index into the centres), -1 if
+    /// there is none.
+    labels: Py<PyArray1<i64>>,
+}
 
-/// Subtractive clustering (Eqs. 5-7): (center_indices, potentials, labels).
+/// Subtractive clustering (Eqs. 5-7).
 #[pyfunction]
 #[pyo3(signature = (xyz, ra, rb, t_min, r, cutoff))]
 fn subtractive_clustering<'py>(
@@ -181,8 +245,9 @@ fn subtractive_clustering<'py>(
     t_min: f64,
     r: f64,
     cutoff: Option<f64>,
-) -> PyResult<ClusterArrays<'py>> {
+) -> PyResult<ClusterArrays> {
     let (pts, precision) = points_and_precision(xyz, "xyz")?;
+    let pts = pts.rows()?;
     let params = fc::Params {
         ra,
         rb,
@@ -191,34 +256,40 @@ fn subtractive_clustering<'py>(
         cutoff,
         precision,
     };
-    let c = detached(py, |stop| fc::subtractive_clustering(&pts, &params, stop))?;
-    Ok((
-        as_i64(c.center_indices).into_pyarray(py),
-        c.potentials.into_pyarray(py),
-        c.labels.into_pyarray(py),
-    ))
+    let c = detached(py, |stop| fc::subtractive_clustering(pts, &params, stop))?;
+    Ok(ClusterArrays {
+        center_indices: as_i64(c.center_indices).into_pyarray(py).unbind(),
+        potentials: c.potentials.into_pyarray(py).unbind(),
+        labels: c.labels.into_pyarray(py).unbind(),
+    })
 }
 
-type VoxelArrays<'py> = (
-    Bound<'py, PyArray2<f64>>,
-    Bound<'py, PyArray1<i64>>,
-    Bound<'py, PyArray1<i64>>,
-);
+/// The result of `voxel_downsample`, by name.
+#[pyclass(frozen, get_all, module = "fruitcluster._native")]
+struct VoxelArrays {
+    /// (M, 3) float64: the centroid of each occupied voxel, metres.
+    centroids: Py<PyArray2<f64>>,
+    /// (N,) int64: the voxel of each input point.
+    inverse: Py<PyArray1<i64>>,
+    /// (M,) int64: the input points in each voxel.
+    counts: Py<PyArray1<i64>>,
+}
 
-/// Voxel-grid down-sampling: (centroids (M, 3), inverse (N,), counts (M,)).
+/// Voxel-grid down-sampling.
 #[pyfunction]
-fn voxel_downsample<'py>(
-    py: Python<'py>,
-    xyz: &Bound<'py, PyAny>,
+fn voxel_downsample(
+    py: Python<'_>,
+    xyz: &Bound<'_, PyAny>,
     voxel_size: f64,
-) -> PyResult<VoxelArrays<'py>> {
+) -> PyResult<VoxelArrays> {
     let pts = points(xyz, "xyz")?;
-    let v = detached(py, |_| fc::voxel_downsample(&pts, voxel_size))?;
-    Ok((
-        point_array(py, v.centroids)?,
-        as_i64(v.inverse).into_pyarray(py),
-        as_i64(v.counts).into_pyarray(py),
-    ))
+    let pts = pts.rows()?;
+    let v = detached(py, |_| fc::voxel_downsample(pts, voxel_size))?;
+    Ok(VoxelArrays {
+        centroids: point_array(py, v.centroids)?.unbind(),
+        inverse: as_i64(v.inverse).into_pyarray(py).unbind(),
+        counts: as_i64(v.counts).into_pyarray(py).unbind(),
+    })
 }
 
 type SphereTuple = ([f64; 3], f64, f64, f64, usize, bool);
@@ -239,6 +310,7 @@ fn fit_sphere(
     max_points: usize,
 ) -> PyResult<SphereTuple> {
     let pts = points(xyz, "xyz")?;
+    let pts = pts.rows()?;
     let params = fc::SphereParams {
         radius_prior,
         prior_weight,
@@ -248,7 +320,7 @@ fn fit_sphere(
         init,
         max_points,
     };
-    let f = py.detach(|| fc::fit_sphere(&pts, &params));
+    let f = py.detach(|| fc::fit_sphere(pts, &params));
     Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
 }
 
@@ -306,7 +378,9 @@ fn refine<'py>(
     merge_max_rms: f64,
 ) -> PyResult<RefineArrays<'py>> {
     let pts = points(xyz, "xyz")?;
+    let pts = pts.rows()?;
     let cen = points(centers, "centers")?;
+    let cen = cen.rows()?;
     let pot: Vec<f64> = potentials.as_array().iter().copied().collect();
     let red: Option<Vec<f64>> = redness.map(|r| r.as_array().iter().copied().collect());
     let prm = fc::RefineParams {
@@ -330,7 +404,7 @@ fn refine<'py>(
         merge_max_rms,
     };
     let r = detached(py, |stop| {
-        fc::refine(&pts, &cen, &pot, red.as_deref(), &prm, stop)
+        fc::refine(pts, cen, &pot, red.as_deref(), &prm, stop)
     })?;
     Ok((
         point_array(py, r.centers)?,
@@ -370,6 +444,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_class::<ClusterArrays>()?;
+    m.add_class::<VoxelArrays>()?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
