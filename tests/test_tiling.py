@@ -1,0 +1,277 @@
+"""Tiled detection of scans larger than memory (fruitcluster.tiling, issue 14).
+
+The tiled run must find what the in-memory run finds: the scenes here are small rows forced
+into many tiles with a tiny ``tile_points``, so that tile edges cut through fruits.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import fruitcluster
+from fruitcluster import tiling
+from fruitcluster.io import read_cloud, write_las, write_pcd, write_ply
+from fruitcluster.scenes import make_scene
+
+
+@pytest.fixture(scope="module")
+def row() -> Any:
+    """A 5-plant row (about 2e5 points, 73 detections), z up, x along the row."""
+    return make_scene(seed=21, n_plants=5, resolution=0.5)
+
+
+@pytest.fixture(scope="module")
+def row_ply(row: Any, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("tiling") / "row.ply"
+    write_ply(p, row.xyz.astype(np.float32), row.rgb)
+    return p
+
+
+@pytest.fixture(scope="module")
+def in_memory(row_ply: Path) -> Any:
+    cloud = read_cloud(row_ply)
+    return fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+
+
+#: Small enough for several tiles on the row, large enough for its densest tile (the
+#: smallest tile is a 0.71 m square: a cell and the 0.31 m default overlap on each side).
+TILE_POINTS = 12000
+
+
+def _match(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from each centre of a to the nearest of b (metres)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    if not len(b):
+        return np.full(len(a), np.inf)
+    return np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)).min(axis=1)
+
+
+def _assert_same(tiled: Any, ref: Any, tol: float = 1e-6) -> None:
+    assert len(tiled) == len(ref) > 0
+    assert _match(ref.centers, tiled.centers).max() <= tol
+    assert _match(tiled.centers, ref.centers).max() <= tol
+
+
+def _edge_fruits(tiled: Any, ref: Any) -> int:
+    """How many in-memory fruits straddle a core boundary of the tiled run (their fitted
+    sphere crosses it)."""
+    axes = tiled.params["axes"]
+    cuts: list[set[float]] = [set(), set()]
+    for t in tiled.tiles:
+        u0, u1, v0, v1 = t["core"]
+        for j, (lo, hi) in enumerate(((u0, u1), (v0, v1))):
+            cuts[j].update(c for c in (lo, hi) if c is not None)
+    n = 0
+    for c, rad in zip(ref.centers, ref.radii):
+        if any(abs(c[axes[j]] - cut) < rad for j in range(2) for cut in cuts[j]):
+            n += 1
+    return n
+
+
+def test_tiled_equals_in_memory_with_fruits_on_tile_edges(row_ply: Path, in_memory: Any,
+                                                          tmp_path: Path) -> None:
+    tiled = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS,
+                               progress=False, tmpdir=str(tmp_path))
+    assert tiled.counts["tiles"] >= 5
+    assert _edge_fruits(tiled, in_memory) >= 5  # the test exercises fruits cut by tile edges
+    _assert_same(tiled, in_memory)
+    np.testing.assert_allclose(np.sort(tiled.radii), np.sort(in_memory.radii), atol=1e-9)
+    assert tiled.counts["fruit"] == int(in_memory.fruit_mask.sum())
+    assert tiled.counts["voxels"] == in_memory.counts["voxels"]
+    assert tiled.counts["inliers"] == in_memory.counts["inliers"]
+    assert tiled.counts["input"] == len(in_memory.fruit_mask)
+    assert list(tmp_path.iterdir()) == []  # the temporary directory is gone
+
+
+def test_one_tile_equals_in_memory(row_ply: Path, in_memory: Any) -> None:
+    tiled = tiling.detect_file(row_ply, max_memory="1G", progress=False)
+    assert tiled.counts["tiles"] == 1
+    _assert_same(tiled, in_memory, tol=0.0)
+    np.testing.assert_array_equal(tiled.potentials, np.sort(in_memory.potentials)[::-1])
+
+
+def test_tiling_axes_follow_the_extents(row: Any, in_memory: Any, tmp_path: Path) -> None:
+    """The same row in a camera-like frame (z depth, y down): the tiling axes move with it."""
+    perm = [2, 0, 1]  # new x = old z (up), new y = old x (along the row), new z = old y
+    p = tmp_path / "turned.ply"
+    write_ply(p, row.xyz[:, perm].astype(np.float32), row.rgb)
+    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    assert sorted(tiled.params["axes"]) == [0, 1]
+    cloud = read_cloud(p)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+    _assert_same(tiled, ref)
+    # the same fruits as in the row's own frame (the voxels' order differs, so not every bit)
+    assert abs(len(ref) - len(in_memory)) <= 1
+    assert np.mean(_match(in_memory.centers[:, perm], ref.centers) <= 0.01) >= 0.97
+
+
+def test_big_endian_ply_and_float_colours(row: Any, in_memory: Any, tmp_path: Path) -> None:
+    from plyfile import PlyData, PlyElement
+
+    v = np.empty(len(row), dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("red", ">f4"),
+                                  ("green", ">f4"), ("blue", ">f4")])
+    for j, c in enumerate("xyz"):
+        v[c] = row.xyz[:, j]
+    for j, c in enumerate(("red", "green", "blue")):
+        v[c] = row.rgb[:, j] / 255.0
+    p = tmp_path / "big.ply"
+    PlyData([PlyElement.describe(v, "vertex")], byte_order=">").write(str(p))
+    cloud = read_cloud(p)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    _assert_same(tiled, ref)
+    assert len(ref) == len(in_memory)
+
+
+def test_las_and_pcd(row: Any, tmp_path: Path) -> None:
+    pytest.importorskip("laspy")
+    for name, write in (("row.las", write_las), ("row.pcd", write_pcd)):
+        p = tmp_path / name
+        write(p, row.xyz, row.rgb)
+        cloud = read_cloud(p)
+        ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+        tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False,
+                                   parts=3)
+        _assert_same(tiled, ref)
+
+
+def test_ascii_ply_in_memory_when_it_fits(row: Any, tmp_path: Path) -> None:
+    p = tmp_path / "ascii.ply"
+    write_ply(p, row.xyz[:30000], row.rgb[:30000], binary=False)
+    cloud = read_cloud(p)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    assert len(tiled) == len(ref)
+    assert _match(ref.centers, tiled.centers).max() <= 1e-6 if len(ref) else True
+    with pytest.raises(tiling.MemoryBudgetError, match="cannot be read in parts"):
+        big = tmp_path / "big-ascii.ply"
+        big.write_bytes(p.read_bytes() + b" " * (40 << 20))  # pad: reading it whole is too big
+        tiling.detect_file(big, max_memory="300M", progress=False)
+
+
+def test_parts_and_drop_invalid(row: Any, tmp_path: Path) -> None:
+    xyz = row.xyz.copy()
+    xyz[[5, 777, 5000]] = np.nan
+    p = tmp_path / "nan.ply"
+    write_ply(p, xyz, row.rgb)
+    (tmp_path / "t").mkdir()
+    with pytest.raises(ValueError, match="drop_invalid"):
+        tiling.detect_file(p, max_memory="1G", progress=False, tmpdir=str(tmp_path / "t"))
+    assert list((tmp_path / "t").iterdir()) == []  # removed on errors too
+    ref = fruitcluster.detect(xyz, row.rgb, drop_invalid=True)
+    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False,
+                               parts=4, drop_invalid=True)
+    _assert_same(tiled, ref)
+    assert tiled.counts["valid"] == len(xyz) - 3
+
+
+def test_detect_parameters_pass_through(row_ply: Path) -> None:
+    cloud = read_cloud(row_ply)
+    for params in ({"refine": False}, {"voxel_size": None, "alpha": None},
+                   {"delta": 30.0, "ra": 0.02, "two_sided": False}):
+        ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **params)
+        tiled = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS,
+                                   progress=False, **params)
+        _assert_same(tiled, ref)
+    with pytest.raises(TypeError, match="colour_space"):
+        tiling.detect_file(row_ply, max_memory="1G", colour_space="hsv")
+    with pytest.raises(ValueError, match="method"):
+        tiling.detect_file(row_ply, max_memory="1G", method="ransac")
+
+
+def test_every_point_goes_to_the_tiles_within_the_margin(tmp_path: Path) -> None:
+    """Bucketing against brute force: a point is in tile t's file iff its key lies in t's
+    core grown by the margin; the cores partition the plane."""
+    rng = np.random.default_rng(5)
+    xyz = np.concatenate([rng.normal([0, 0, 0], [2.0, 0.3, 0.5], (6000, 3)),
+                          rng.uniform([-1, -1, -1], [6, 1, 1], (3000, 3))])
+    rgb = np.tile(np.array([[200, 30, 30]], np.uint8), (len(xyz), 1))
+    fruit = tmp_path / "fruit.bin"
+    rec = np.empty(len(xyz), dtype=tiling._FRUIT_DTYPE)
+    rec["xyz"], rec["a"], rec["b"] = xyz, rgb, rgb
+    rec.tofile(fruit)
+    lat = tiling._Lattice(0.004, (0, 2))
+    keys = lat.keys(xyz)
+    kmin = (int(keys[:, 0].min()), int(keys[:, 1].min()))
+    g = (30, 20)
+    n = tuple(int((keys[:, j].max() - kmin[j]) // g[j] + 1) for j in range(2))
+    grid = tiling._Grid(lat, kmin, g, n)
+    m = 40
+    cells, counts, total = tiling._histogram_part(str(fruit), len(xyz), grid, False, 40.0, 1000)
+    hist = np.zeros(n[0] * n[1], np.int64)
+    hist[cells] = counts
+    assert total == len(xyz) == hist.sum()
+    rects, largest = tiling._plan_tiles(hist, grid, m, 1500)
+    assert len(rects) > 10 and largest <= 1500
+    tiles = tiling._tiles_from_cells(rects, grid, m)
+    written = tiling._bucket_part(str(fruit), len(xyz), 0, grid, tiles, False, 40.0, 777,
+                                  str(tmp_path))
+    owners = np.zeros(len(xyz), np.int64)
+    for t, core in enumerate(tiles.core):
+        inside = tiling._in_core(tuple(int(v) for v in core), keys)
+        owners += inside
+        ext = tiles.ext[t]
+        want = ((keys[:, 0] >= ext[0]) & (keys[:, 0] < ext[1]) & (keys[:, 1] >= ext[2])
+                & (keys[:, 1] < ext[3]))
+        path = Path(tiling._tile_file(str(tmp_path), t, 0))
+        got = np.fromfile(path, dtype=tiling._TILE_DTYPE) if path.exists() else \
+            np.zeros(0, tiling._TILE_DTYPE)
+        assert written[t] == len(got) == want.sum()
+        np.testing.assert_array_equal(got["xyz"], xyz[want])  # file order kept
+    np.testing.assert_array_equal(owners, 1)
+
+
+def test_outlier_statistics_combine_exactly() -> None:
+    rng = np.random.default_rng(3)
+    d = rng.gamma(2.0, 0.003, 10_000)
+    parts = np.split(d, [17, 1000, 1001, 6000])
+    stats = []
+    for p in parts:
+        s = tiling._KnnStats(owned=len(p), mean=float(p.mean()),
+                             m2=float(((p - p.mean()) ** 2).sum()), dmin=float(p.min()),
+                             dmax=float(p.max()))
+        stats.append(s)
+    mu, sigma = tiling._combine(stats)
+    assert abs(mu - d.mean()) <= 1e-15 * d.mean() * 10
+    assert abs(sigma - d.std()) <= 1e-12 * d.std()
+    assert tiling._combine([tiling._KnnStats(owned=3, mean=0.5, m2=0.0, dmin=0.5,
+                                             dmax=0.5)]) == (0.5, 0.0)
+
+
+def test_parse_size() -> None:
+    assert tiling.parse_size("512M") == 512 << 20
+    assert tiling.parse_size("4G") == 4 << 30
+    assert tiling.parse_size("1.5g") == 3 << 29
+    assert tiling.parse_size("800MiB") == 800 << 20
+    assert tiling.parse_size("64K") == 64 << 10
+    assert tiling.parse_size(1000) == 1000
+    for bad in ("", "12Q", "-1G", "0", "M"):
+        with pytest.raises(ValueError, match="max_memory"):
+            tiling.parse_size(bad)
+
+
+def test_budget_too_small(row_ply: Path, tmp_path: Path) -> None:
+    with pytest.raises(tiling.MemoryBudgetError, match="too small"):
+        tiling.detect_file(row_ply, max_memory="100M", progress=False)
+    with pytest.raises(tiling.MemoryBudgetError, match="densest tile"):
+        tiling.detect_file(row_ply, max_memory="1G", tile_points=50, progress=False)
+
+
+@pytest.mark.timeout(300)
+def test_two_workers_equal_one_process(row_ply: Path, in_memory: Any) -> None:
+    pytest.importorskip("distributed")
+    one = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    two = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS, progress=False,
+                             workers=2)
+    np.testing.assert_array_equal(two.centers, one.centers)
+    np.testing.assert_array_equal(two.potentials, one.potentials)
+    np.testing.assert_array_equal(two.radii, one.radii)
+    assert two.counts == one.counts
+    assert two.params["workers"] == 2
+    assert any(k.startswith("worker") for k in two.peak_rss)
+    _assert_same(two, in_memory)
