@@ -40,7 +40,7 @@ on errors and on Ctrl-C too; with ``client`` / ``scheduler`` the workers must se
 
 from __future__ import annotations
 
-import inspect
+import logging
 import math
 import os
 import re
@@ -52,6 +52,10 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from .params import DetectParams
+from .results import FruitModels
+from .scan import ScanResult
 
 __all__ = [
     "TiledDetection",
@@ -138,32 +142,22 @@ def _size_text(n: float) -> str:
 # ------------------------------------------------------------------------------ parameters
 
 
-def _detect_defaults() -> Dict[str, Any]:
-    from .pipeline import detect
-
-    return {name: p.default for name, p in inspect.signature(detect).parameters.items()
-            if p.kind is inspect.Parameter.KEYWORD_ONLY}
-
-
-def _reach(params: Dict[str, Any]) -> float:
+def _reach(params: DetectParams) -> float:
     """How far (metres) one voxel's presence changes another's result in detect(): the density
     cutoff, the subtraction's skip radius (terms below 1e-12 D are skipped: 2.63 rb), the
-    minimum centre distance and the refinement's reach (assignment radius 6 cm)."""
-    from ._checks import radius3
-
-    ra = max(radius3(params["ra"], "ra"))
-    rb = 1.5 * ra if params.get("rb") is None else max(radius3(params["rb"], "rb"))
-    cutoff = params.get("cutoff")
-    dens = ra * (cutoff if cutoff is not None else 10.0)
+    minimum centre distance and the refinement's reach (its 6 cm assignment radius)."""
+    cp = params.clustering
+    ra = float(np.max(np.asarray(cp.ra, dtype=np.float64)))
+    rb = float(np.max(np.asarray(cp.rb, dtype=np.float64)))
+    dens = ra * (cp.cutoff if cp.cutoff is not None else 10.0)
     sub = rb / 2.0 * math.sqrt(-math.log(1e-12))
-    return max(dens, sub, float(params.get("r", 0.04)), 0.06)
+    return float(max(dens, sub, cp.r, 0.06))
 
 
 def default_margin(**detect_params: Any) -> float:
     """The default tile overlap (metres): :data:`DEFAULT_FRUIT_SIZE` plus the clustering reach
     of the given :func:`fruitcluster.detect` parameters (0.31 m at the defaults)."""
-    params = {**_detect_defaults(), **detect_params}
-    return DEFAULT_FRUIT_SIZE + _reach(params)
+    return DEFAULT_FRUIT_SIZE + _reach(DetectParams.from_kwargs(**detect_params))
 
 
 # ------------------------------------------------------------------------------ result
@@ -171,43 +165,71 @@ def default_margin(**detect_params: Any) -> float:
 
 @dataclass(frozen=True)
 class TiledDetection:
-    """Result of :func:`detect_file`: the detections of a whole scan.
+    """Result of :func:`detect_file`: the detections of a whole scan (no per-point arrays).
 
     Attributes:
-        centers: (K, 3) float64, one point per detected fruit (metres, the scan's frame).
+        centers: (K, 3) float64, one point per detected fruit (metres, the scan's frame), as
+            :attr:`fruitcluster.Detection.centers`; sorted by potential, highest first.
         potentials: (K,) float64 density of each centre when it was chosen.
-        refined_centers, radii, n_points, paper_centers: as in :class:`fruitcluster.Detection`
-            (sphere-fit centres (K, 3), radii (K,), inlier voxels per fruit (K,), the paper's
-            cluster centres (K, 3), metres) when the pipeline refines, else None.
+        fruits: the per-fruit model (:class:`fruitcluster.results.FruitModels`: fitted centres,
+            radii, supporting voxels, the paper's centres) when the pipeline refines, else None.
         counts: points after each stage over the whole scan (``input``, ``valid``, ``fruit``,
-            ``voxels``, ``inliers``, ``detections``) and the number of ``tiles``.
+            ``voxels``, ``inliers``, ``detections``), the number of ``tiles``, and
+            ``far_voxels`` (see :func:`detect_file`).
         timings: seconds per step (``read``, ``plan``, ``bucket``, ``knn``, ``detect``, ``total``).
-        params: the detect() parameters used, plus ``max_memory`` (bytes), ``margin`` (m),
-            ``axes`` (the two tiling axes) and ``workers``.
-        peak_rss: peak resident memory (bytes) per process: ``main`` and one entry per Dask
-            worker (``worker <address>``) and nanny, when the platform reports it.
-        tiles: per tile (core bounds on the two axes in metres, points, voxels, detections).
+        params: the detect() parameters used (resolved), plus ``max_memory`` (bytes),
+            ``margin`` (m), ``axes`` (the two tiling axes), ``workers`` (0: this process) and
+            ``tile_points`` (the most fruit points a tile may hold).
+        peak_rss: peak resident memory (bytes) per process: ``main`` (this process, over its
+            whole life) and ``worker <address>`` per Dask worker, where the platform reports it.
+        tiles: per tile: ``core`` bounds on the two tiling axes (metres, None = unbounded),
+            ``points`` (fruit points with the overlap), ``voxels``, ``owned_voxels``,
+            ``detections``.
+        source: the scan's path.
     """
 
     centers: np.ndarray
     potentials: np.ndarray
-    refined_centers: Optional[np.ndarray] = None
-    radii: Optional[np.ndarray] = None
-    n_points: Optional[np.ndarray] = None
-    paper_centers: Optional[np.ndarray] = None
+    fruits: Optional[FruitModels] = None
     counts: Dict[str, int] = field(default_factory=dict)
     timings: Dict[str, float] = field(default_factory=dict)
     params: Dict[str, Any] = field(default_factory=dict)
     peak_rss: Dict[str, int] = field(default_factory=dict)
     tiles: List[Dict[str, Any]] = field(default_factory=list)
+    source: str = ""
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])
 
+    @property
+    def refined_centers(self) -> Optional[np.ndarray]:
+        """(K, 3) fitted fruit centres, or None."""
+        return None if self.fruits is None else self.fruits.centers
 
-#: Per-detection fields of fruitcluster.Detection collected from the tiles (when present).
-_DETECTION_FIELDS = ("centers", "potentials", "refined_centers", "radii", "n_points",
-                     "paper_centers")
+    @property
+    def radii(self) -> Optional[np.ndarray]:
+        """(K,) fitted fruit radii in metres, or None."""
+        return None if self.fruits is None else self.fruits.radii
+
+    @property
+    def n_points(self) -> Optional[np.ndarray]:
+        """(K,) voxels supporting each fruit's model, or None."""
+        return None if self.fruits is None else self.fruits.n_points
+
+    @property
+    def paper_centers(self) -> Optional[np.ndarray]:
+        """(K, 3) the paper's cluster centre of each fruit, or None."""
+        return None if self.fruits is None else self.fruits.paper_centers
+
+    def to_scan_result(self) -> ScanResult:
+        """The same detections as a :class:`fruitcluster.scan.ScanResult` (what the command
+        line writes)."""
+        return ScanResult(source=self.source, centers=self.centers, potentials=self.potentials,
+                          fruits=self.fruits, n_points=int(self.counts.get("input", 0)),
+                          n_fruit_points=int(self.counts.get("fruit", 0)),
+                          n_inliers=int(self.counts.get("inliers", 0)),
+                          seconds=float(self.timings.get("total", 0.0)), counts=dict(self.counts),
+                          timings=dict(self.timings), params=dict(self.params))
 
 
 # ------------------------------------------------------------------------------ memory
@@ -329,7 +351,8 @@ class _DaskRunner(_Runner):
                                                     "OMP_NUM_THREADS": "1"}}
             with dask.config.set(config):
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                            memory_limit=budget, dashboard_address=None)
+                                            memory_limit=budget, dashboard_address=None,
+                                            silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
             self.own_client = True
             self.description = f"a local Dask cluster of {n} worker processes"
@@ -377,11 +400,9 @@ class _DaskRunner(_Runner):
     def peaks(self) -> Dict[str, int]:
         out = {"main": peak_rss()}
         try:
+            # (a LocalCluster's nannies live in this process: "main" covers them)
             for addr, v in self.client.run(peak_rss).items():
                 out[f"worker {addr}"] = int(v)
-            if self.cluster is not None:
-                for addr, v in self.client.run(peak_rss, nanny=True).items():
-                    out[f"nanny {addr}"] = int(v)
         except Exception:  # a worker that went away: report what is known
             pass
         return out
@@ -585,7 +606,7 @@ def _read_part(src: Any, start: int, stop: Optional[int], out: str, delta: float
                chunk: int) -> _PartStats:
     """Task 1: read points [start, stop) of the scan, keep those that pass the colour filter
     under either colour reading (the final choice needs the whole file's colour range)."""
-    from ._stream import iter_chunks
+    from .io.stream import iter_chunks
 
     t0 = time.perf_counter()
     st = _PartStats()
@@ -814,14 +835,15 @@ def _combine(stats: Sequence[_KnnStats]) -> Tuple[float, float]:
 
 
 def _tile_detect(task: _TileTask, rule: Optional[Tuple[float, float, bool]], alone: bool,
-                 params: Dict[str, Any]) -> Dict[str, Any]:
-    """Task 5: the Eq. 4 rule with the global mu and sigma; detect() on the inlier voxels; keep
-    the detections whose centre lies in the tile's core.
+                 params: DetectParams) -> Dict[str, Any]:
+    """Task 5: the Eq. 4 rule with the global mu and sigma; detect() on the inlier voxels
+    (``params`` has no voxel grid and no outlier removal: that was done); keep the detections
+    whose centre lies in the tile's core.
 
     ``alone``: the tile holds at most k voxels while the whole cloud holds more, so its k-NN
     ran with fewer neighbours than the in-memory one: its voxels have no other voxel within the
-    margin, and count as outliers (as they are, far ones, in the whole cloud)."""
-    from .pipeline import detect
+    margin and count as outliers (as they are, far ones, in the whole cloud)."""
+    from .pipeline import run_detect
 
     vox = np.fromfile(task.voxel_file, dtype=_VOXEL_DTYPE)
     os.unlink(task.voxel_file)
@@ -841,28 +863,23 @@ def _tile_detect(task: _TileTask, rule: Optional[Tuple[float, float, bool]], alo
     # passes the colour filter again, since a mean of values above delta is above delta
     rgb = np.clip(vox["rgb"][keep] / 255.0, 0.0, 1.0)
     del vox, keep
-    det = detect(xyz, rgb, **params)
+    det = run_detect(xyz, rgb, params)
     centers = np.asarray(det.centers, dtype=np.float64).reshape(-1, 3)
     mine = _in_core(task.core, task.lattice.keys(centers))
-    out: Dict[str, Any] = {"inliers": inliers}
-    for name in _DETECTION_FIELDS:
-        value = getattr(det, name, None)
-        out[name] = None if value is None else np.asarray(value)[mine]
-    return out
+    fruits = None if det.fruits is None else \
+        {name: np.asarray(v)[mine] for name, v in det.fruits.columns().items()}
+    return {"inliers": inliers, "centers": centers[mine],
+            "potentials": np.asarray(det.potentials, dtype=np.float64)[mine], "fruits": fruits}
 
 
 # ------------------------------------------------------------------------------ driver
 
 
-def _check_params(detect_params: Dict[str, Any]) -> Dict[str, Any]:
-    defaults = _detect_defaults()
-    unknown = sorted(set(detect_params) - set(defaults))
-    if unknown:
-        raise TypeError(f"detect_file() got unexpected detect parameters: {', '.join(unknown)}")
-    params = {**defaults, **detect_params}
-    if params.get("method", "subtractive") != "subtractive":
+def _check_params(detect_params: Dict[str, Any]) -> DetectParams:
+    params = DetectParams.from_kwargs(**detect_params)
+    if params.method != "subtractive":
         raise ValueError(f"method: tiled detection runs the subtractive pipeline only, "
-                         f"got {params['method']!r}")
+                         f"got {params.method!r}")
     return params
 
 
@@ -913,23 +930,18 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
             (NaN/inf coordinates without ``drop_invalid=True``, as :func:`fruitcluster.detect`).
         ImportError: ``workers`` / ``client`` without dask.distributed, LAS without laspy.
     """
-    from ._stream import bytes_per_point, open_source
+    from .io.stream import bytes_per_point, open_source
 
     t_start = time.perf_counter()
     budget_total = parse_size(max_memory)
     params = _check_params(detect_params)
     from . import _checks
 
-    delta = _checks.real(params["delta"], "delta")
-    vs = None if params["voxel_size"] is None else _checks.real(params["voxel_size"], "voxel_size",
-                                                                positive=True)
-    kk = _checks.integer(params["k"], "k")
-    alpha = None if params["alpha"] is None else _checks.real(params["alpha"], "alpha", minimum=0.0)
-    two_sided = _checks.flag(params["two_sided"], "two_sided")
-    drop_invalid = _checks.flag(params["drop_invalid"], "drop_invalid")
-    refine = _checks.flag(params["refine"], "refine")
-    mg = default_margin(**detect_params) if margin is None else _checks.real(margin, "margin",
-                                                                              positive=True)
+    fe = params.front_end
+    delta, vs, kk, alpha = fe.delta, fe.voxel_size, fe.k, fe.alpha
+    two_sided, drop_invalid = fe.two_sided, fe.drop_invalid
+    mg = DEFAULT_FRUIT_SIZE + _reach(params) if margin is None else \
+        _checks.real(margin, "margin", positive=True)
     if workers is not None and client is not None:
         raise ValueError("give either workers (a local Dask cluster) or client, not both")
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
@@ -1069,8 +1081,7 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
 
             # 5. detect per tile
             t0 = time.perf_counter()
-            p2 = dict(detect_params)
-            p2.update(voxel_size=None, alpha=None, drop_invalid=False)
+            p2 = params.replace(voxel_size=None, alpha=None, drop_invalid=False)
             bar = _bar(progress, len(tasks), "tiles: detect", "tile")
             try:
                 n_vox = sum(st.owned for st in knn_stats)
@@ -1094,36 +1105,28 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
 
-    fields: Dict[str, Optional[np.ndarray]] = {}
-    for name in _DETECTION_FIELDS:
-        vals = [r[name] for r in det_rows if r.get(name) is not None]
-        if name in ("centers", "potentials") or (vals and len(vals) == len(det_rows)):
-            width = 3 if name in ("centers", "refined_centers", "paper_centers") else 0
-            empty = np.zeros((0, 3) if width else (0,))
-            fields[name] = np.concatenate(vals) if vals else empty
-        elif not det_rows and refine:
-            fields[name] = np.zeros((0, 3) if name in ("refined_centers", "paper_centers") else (0,))
-        else:
-            fields[name] = None
-    centers = np.asarray(fields["centers"], dtype=np.float64).reshape(-1, 3)
-    pot = np.asarray(fields["potentials"], dtype=np.float64).reshape(-1)
-    order = np.lexsort((centers[:, 2], centers[:, 1], centers[:, 0], -pot)) if pot.size else \
-        np.zeros(0, dtype=np.int64)
-    for name, value in fields.items():
-        if value is not None:
-            fields[name] = value[order]
+    centers = np.concatenate([r["centers"] for r in det_rows]) if det_rows else np.zeros((0, 3))
+    pot = np.concatenate([r["potentials"] for r in det_rows]) if det_rows else np.zeros(0)
+    order = np.lexsort((centers[:, 2], centers[:, 1], centers[:, 0], -pot))
+    centers, pot = centers[order], pot[order]
+    fruits: Optional[FruitModels] = None
+    if params.refine:
+        if det_rows and all(r["fruits"] is not None for r in det_rows):
+            cols = {name: np.concatenate([r["fruits"][name] for r in det_rows])[order]
+                    for name in det_rows[0]["fruits"]}
+            fruits = FruitModels(**cols)
+        elif not det_rows:
+            fruits = FruitModels(centers=np.zeros((0, 3)), radii=np.zeros(0),
+                                 n_points=np.zeros(0, np.int64), paper_centers=np.zeros((0, 3)))
     counts = {"input": n_total, "valid": n_total - nonfinite, "fruit": n_fruit,
               "voxels": sum(s.owned for s in knn_stats),
               "inliers": sum(int(r["inliers"]) for r in det_rows),
               "detections": int(centers.shape[0]), "tiles": len(tiles_info),
               "far_voxels": sum(s.far for s in knn_stats)}
-    used = dict(params)
+    used = params.as_dict()
     used.update(max_memory=budget_total, margin=mg, axes=list(axes), workers=runner.workers,
                 tile_points=cap)
     timings["total"] = time.perf_counter() - t_start
-    return TiledDetection(
-        centers=fields["centers"] if fields["centers"] is not None else np.zeros((0, 3)),
-        potentials=fields["potentials"] if fields["potentials"] is not None else np.zeros(0),
-        refined_centers=fields["refined_centers"], radii=fields["radii"],
-        n_points=fields["n_points"], paper_centers=fields["paper_centers"], counts=counts,
-        timings=timings, params=used, peak_rss=peaks, tiles=tiles_info)
+    return TiledDetection(centers=centers, potentials=pot, fruits=fruits, counts=counts,
+                          timings=timings, params=used, peak_rss=peaks, tiles=tiles_info,
+                          source=src.path)

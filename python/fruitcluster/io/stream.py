@@ -12,13 +12,14 @@ of a range). Everything else that :func:`fruitcluster.io.read_cloud` reads (ASCI
 ``binary_compressed`` PCD, NPZ, text) is ``in memory``: read whole, and only when its estimated
 reading cost (:attr:`ScanSource.read_bytes`) fits the caller's memory budget.
 
-Each chunk gives float64 coordinates (metres, as the whole-file readers return them) and the
-colours as two uint8 candidates: a few colour encodings are scaled by a rule that depends on the
-whole file (float colours are taken as [0, 1] when no value exceeds 1, as 0..255 otherwise; LAS
-16-bit colours are kept when no value exceeds 255, scaled by 255/65535 otherwise), so a chunk
-carries both readings (``rgb_a`` for "no value above :attr:`ScanSource.colour_limit`", ``rgb_b``
-for the other) and the largest raw colour value it saw; the caller picks one reading once the
-whole file has been seen. For other encodings the two readings are the same array.
+Each chunk gives float64 coordinates (metres, as the whole-file readers return them) and uint8
+colours converted as :func:`fruitcluster.io.read_cloud` converts them, value by value by the
+type the file declares (:func:`fruitcluster._checks.file_colors`). One rule depends on the whole
+file: LAS 16-bit colours are kept as they are when no value exceeds 255 (writers that store 8-bit
+values unscaled), scaled by 255/65535 otherwise. So a chunk carries two readings (``rgb_a`` for
+"no value above :attr:`ScanSource.colour_limit`", ``rgb_b`` for the other) and the largest raw
+colour value it saw, and the caller picks one reading once the whole file has been seen; for
+every other encoding the two readings are the same array.
 """
 
 from __future__ import annotations
@@ -29,24 +30,19 @@ from typing import IO, Any, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 
-from .io import CloudReadError, read_cloud  # noqa: F401
-from .io import _fail, _file_size
-from .io import _pcd_layout
-from .io import _ply_header
+from .. import _checks
+from ._base import _COLOR_NAMES, _MAX_HEADER, CloudReadError, _fail, _file_size
+from .pcd import _pcd_layout
+from .ply import _ply_header
 
 __all__ = ["ScanSource", "Chunk", "open_source", "iter_chunks", "STREAMED"]
 
-#: How the colour of a point record is encoded (:attr:`ScanSource.colour_kind`).
-_COLOUR_KINDS = ("u8", "u16", "int", "float", "bool", "packed", "las16")
+#: How the colour of a point record is encoded (:attr:`ScanSource.colour_kind`): colour fields
+#: of the file's declared type, PCL's packed ``rgb``, or LAS 16-bit colour.
+_COLOUR_KINDS = ("fields", "packed", "las16")
 
 #: Formats read in ranges (any size): binary PLY, binary PCD, LAS/LAZ.
 STREAMED = ("ply (binary)", "pcd (binary)", "las", "laz")
-
-_COLOR_NAMES: Tuple[Tuple[str, str, str], ...] = (
-    ("red", "green", "blue"),
-    ("r", "g", "b"),
-    ("diffuse_red", "diffuse_green", "diffuse_blue"),
-)
 
 #: Reading a file whole costs about this many bytes of memory per byte of file: text formats
 #: hold the text, its lines and a float64 table at once (measured ~6-8x for ASCII PLY), binary
@@ -69,7 +65,7 @@ class ScanSource:
         dtype: the record layout as a numpy dtype description (``records``).
         xyz_names: the record fields holding x, y, z (``records``).
         colour_names: the colour fields (three names, or one packed PCD ``rgb`` field).
-        colour_kind: the colour encoding, one of ``u8 u16 int float bool packed las16``.
+        colour_kind: the colour encoding, one of ``fields packed las16``.
         colour_limit: the largest raw colour value for which reading ``a`` applies (None when
             the two readings are the same).
         read_bytes: estimated memory (bytes) needed to read the file whole (``memory``), 0
@@ -84,7 +80,7 @@ class ScanSource:
     dtype: Any = None
     xyz_names: Tuple[str, str, str] = ("x", "y", "z")
     colour_names: Tuple[str, ...] = ()
-    colour_kind: str = "u8"
+    colour_kind: str = "fields"
     colour_limit: Optional[float] = None
     read_bytes: int = 0
 
@@ -126,20 +122,6 @@ def _colour_triple(names: List[str]) -> Optional[Tuple[str, str, str]]:
         if all(c in names for c in triple):
             return triple
     return None
-
-
-def _kind_of(dtype: np.dtype) -> str:
-    if dtype.kind == "u" and dtype.itemsize == 1:
-        return "u8"
-    if dtype.kind == "u" and dtype.itemsize == 2:
-        return "u16"
-    if dtype.kind in "iu":
-        return "int"
-    if dtype.kind == "f":
-        return "float"
-    if dtype.kind == "b":
-        return "bool"
-    raise ValueError(f"unsupported colour dtype {dtype}")
 
 
 def _no_colour(path: str) -> CloudReadError:
@@ -199,11 +181,9 @@ def _open_ply(path: str, size: int) -> ScanSource:
         raise _fail(path, f"the header declares {vertex.count} vertices ({vertex.count * dtype.itemsize} "
                           f"bytes) but the file has only {size - offset} bytes of vertex data "
                           "(truncated?)")
-    kind = _kind_of(np.result_type(*[dtype[c] for c in triple]))
     return ScanSource(path=path, layout="records", n_points=vertex.count,
                       fmt=f"binary PLY ({fmt.split('_')[1]} endian)", offset=offset,
-                      dtype=dtype.descr, colour_names=triple, colour_kind=kind,
-                      colour_limit=1.0 if kind == "float" else None)
+                      dtype=dtype.descr, colour_names=triple)
 
 
 def _pcd_header(path: str, fh: IO[bytes]) -> Tuple[Dict[str, List[str]], int]:
@@ -215,7 +195,7 @@ def _pcd_header(path: str, fh: IO[bytes]) -> Tuple[Dict[str, List[str]], int]:
         if not line:
             raise _fail(path, "PCD header has no DATA line (truncated or not a PCD file)")
         header_len += len(line)
-        if header_len > 1 << 20:
+        if header_len > _MAX_HEADER:
             raise _fail(path, "PCD header is too long (not a PCD file?)")
         try:
             text = line.decode("ascii").strip()
@@ -248,10 +228,8 @@ def _open_pcd(path: str, size: int) -> ScanSource:
     triple = _colour_triple(names)
     if triple is None:
         raise _no_colour(path)
-    ck = _kind_of(np.result_type(*[dtype[c] for c in triple]))
     return ScanSource(path=path, layout="records", n_points=npoints, fmt="binary PCD",
-                      offset=header_len, dtype=dtype.descr, colour_names=triple, colour_kind=ck,
-                      colour_limit=1.0 if ck == "float" else None)
+                      offset=header_len, dtype=dtype.descr, colour_names=triple)
 
 
 def _laspy() -> Any:
@@ -295,8 +273,8 @@ def bytes_per_point(src: ScanSource) -> int:
 
 
 def _decode(kind: str, cols: List[np.ndarray], path: str) -> Tuple[np.ndarray, np.ndarray, float]:
-    """Raw colour columns -> (rgb_a, rgb_b, largest raw value); the same rules as
-    :func:`fruitcluster.io.normalize_colors` and the LAS reader, chunk by chunk."""
+    """Raw colour columns -> (rgb_a, rgb_b, largest raw value), by the rules of the whole-file
+    readers (:func:`fruitcluster._checks.file_colors`; PCL's packed rgb; the LAS rule)."""
     n = cols[0].shape[0] if cols else 0
     if n == 0:
         z = np.zeros((0, 3), np.uint8)
@@ -309,38 +287,16 @@ def _decode(kind: str, cols: List[np.ndarray], path: str) -> Tuple[np.ndarray, n
         rgb[:, 2] = bits & 0xFF
         return rgb, rgb, 255.0
     raw = np.stack(cols, axis=1)
-    if kind == "u8":
-        rgb = np.ascontiguousarray(raw)
-        return rgb, rgb, float(raw.max())
-    if kind == "u16":
-        rgb = np.rint(raw.astype(np.float64) * (255.0 / 65535.0)).astype(np.uint8)
-        return rgb, rgb, float(raw.max())
-    if kind == "bool":
-        rgb = raw.astype(np.uint8) * np.uint8(255)
-        return rgb, rgb, 1.0
-    if kind == "int":
-        lo, hi = int(raw.min()), int(raw.max())
-        if lo < 0 or hi > 255:
-            raise _fail(path, f"colour integer values must lie in 0..255 (found {lo}..{hi})")
-        rgb = raw.astype(np.uint8)
-        return rgb, rgb, float(hi)
     if kind == "las16":
-        hi16 = int(raw.max())
+        hi16 = float(raw.max())
         a = np.minimum(raw, 255).astype(np.uint8)
-        b = np.rint(raw.astype(np.float64) * (255.0 / 65535.0)).astype(np.uint8)
-        return a, b, float(hi16)
-    if kind == "float":
-        f = raw.astype(np.float64)
-        if not np.all(np.isfinite(f)):
-            raise _fail(path, "colour contains NaN or infinite values")
-        flo, fhi = float(f.min()), float(f.max())
-        if flo < 0.0 or fhi > 255.0:
-            raise _fail(path, f"colour float values must lie in [0, 1] or [0, 255] "
-                              f"(found {flo:g}..{fhi:g} in a part of the file)")
-        a = np.rint(np.minimum(f, 1.0) * 255.0).astype(np.uint8)
-        b = np.rint(f).astype(np.uint8)
-        return a, b, fhi
-    raise ValueError(f"unknown colour kind {kind!r}")
+        b = _checks.file_colors(raw.astype(np.uint16), "colour")
+        return a, b, hi16
+    try:
+        rgb = _checks.file_colors(raw, "colour")
+    except ValueError as exc:
+        raise _fail(path, str(exc)) from None
+    return rgb, rgb, 255.0
 
 
 def iter_chunks(src: ScanSource, start: int = 0, stop: Optional[int] = None,
@@ -420,11 +376,12 @@ def _las_chunks(src: ScanSource, start: int, end: int, chunk: int) -> Iterator[C
 
 
 def _memory_chunks(src: ScanSource, chunk: int) -> Iterator[Chunk]:
+    from . import read_cloud
+
     cloud = read_cloud(src.path)
     rgb = cloud.require_rgb()
     xyz = np.asarray(cloud.xyz, dtype=np.float64)
     del cloud
     for pos in range(0, xyz.shape[0], chunk):
         c = np.ascontiguousarray(rgb[pos:pos + chunk])
-        yield Chunk(pos, np.ascontiguousarray(xyz[pos:pos + chunk]), c, c,
-                    float(c.max()) if c.size else float("-inf"))
+        yield Chunk(pos, np.ascontiguousarray(xyz[pos:pos + chunk]), c, c, 255.0)
