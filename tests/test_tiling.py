@@ -6,6 +6,7 @@ into many tiles with a tiny ``tile_points``, so that tile edges cut through frui
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,8 @@ import fruitcluster
 from fruitcluster import tiling
 from fruitcluster.io import read_cloud, write_las, write_pcd, write_ply
 from fruitcluster.scenes import make_scene
+
+from conftest import cli_cmd
 
 
 @pytest.fixture(scope="module")
@@ -260,6 +263,46 @@ def test_budget_too_small(row_ply: Path, tmp_path: Path) -> None:
         tiling.detect_file(row_ply, max_memory="100M", progress=False)
     with pytest.raises(tiling.MemoryBudgetError, match="densest tile"):
         tiling.detect_file(row_ply, max_memory="1G", tile_points=50, progress=False)
+
+
+def test_cli_max_memory(row_ply: Path, in_memory: Any, tmp_path: Path) -> None:
+    out = tmp_path / "c.csv"
+    r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--max-memory", "1G", "--out",
+                                    str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    assert out.read_text().splitlines()[0].split(",")[:3] == ["x", "y", "z"]
+    assert len(rows) == len(in_memory)
+    assert _match(in_memory.centers, rows).max() <= 1e-5  # the CSV's 6 decimals
+    js = tmp_path / "c.json"
+    r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--max-memory", "1G", "--json",
+                                    "--out", str(js), "--no-progress"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    scan = json.loads(js.read_text())["scans"][0]
+    assert scan["n_detections"] == len(in_memory)
+    assert scan["peak_rss"]["main"] > 0 and scan["counts"]["tiles"] >= 1
+    assert "radius" in scan["detections"][0]
+
+
+def test_cli_max_memory_too_small(row_ply: Path, tmp_path: Path) -> None:
+    out = tmp_path / "c.csv"
+    for size in ("10M", "64K"):
+        r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--max-memory", size, "--out",
+                                        str(out)], capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "too small" in lines[0], r.stderr
+        assert not out.exists()
+    r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--max-memory", "lots"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "max-memory" in r.stderr
+    r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--workers", "2"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == \
+        "fruitcluster: --workers and --scheduler need --max-memory SIZE"
 
 
 @pytest.mark.timeout(300)

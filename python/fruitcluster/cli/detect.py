@@ -14,6 +14,7 @@ import numpy as np
 
 from ..params import DetectParams
 from ..scan import ScanError, ScanResult, scan_file
+from . import tiled
 from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, CliError, _add_detect_options,
                       _centers_csv, _dump_json, _emit, _exit_text, _jsonable, _para, detect_params, formats_text)
 
@@ -101,6 +102,8 @@ def _run_many(files: Sequence[str], params: DetectParams, jobs: int, keep_going:
 
 def _cmd_detect(args: argparse.Namespace) -> int:
     params = detect_params(args)
+    if tiled.requested(args):  # --max-memory: one scan of any size, in tiles
+        return tiled.run(args, params)
     files = _expand_inputs(args.inputs, args.recursive)
     single = len(args.inputs) == 1 and len(files) == 1 and not os.path.isdir(args.inputs[0])
     jobs = args.jobs if args.jobs is not None else min(4, os.cpu_count() or 1, len(files))
@@ -162,5 +165,6 @@ def add_parser(sub: Any) -> None:
                            "terminal)")
     prog.add_argument("--no-progress", dest="progress", action="store_false",
                       help="never show a progress bar")
+    tiled.add_options(p)
     _add_detect_options(p)
     p.set_defaults(handler=_cmd_detect)
