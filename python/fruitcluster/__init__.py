@@ -32,6 +32,10 @@ def __getattr__(name: str) -> object:
         from .batching import run_batch
 
         return run_batch
+    if name in ("detect_file", "TiledDetection"):
+        from . import tiling
+
+        return getattr(tiling, name)
     raise AttributeError(f"module 'fruitcluster' has no attribute {name!r}")
 
 
@@ -41,12 +45,14 @@ __all__ = [
     "FruitModels",
     "Score",
     "SubtractiveClustering",
+    "TiledDetection",
     "VoxelGrid",
     "__version__",
     "batch",
     "color_filter",
     "density",
     "detect",
+    "detect_file",
     "evaluate",
     "knn_mean_distance",
     "remove_outliers",

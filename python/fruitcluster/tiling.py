@@ -480,9 +480,11 @@ def _in_core(core: Tuple[int, int, int, int], keys: np.ndarray) -> np.ndarray:
     return ((keys[:, 0] >= u0) & (keys[:, 0] < u1) & (keys[:, 1] >= v0) & (keys[:, 1] < v1))
 
 
-def _plan_tiles(hist: np.ndarray, grid: _Grid, margin_keys: int, cap: int
-                ) -> Tuple[List[Tuple[int, int, int, int]], int]:
-    """Recursive halving of the cell grid until each tile plus its margin holds <= cap points.
+def _plan_tiles(hist: np.ndarray, grid: _Grid, margin_keys: int, cap: int,
+                target: Optional[int] = None) -> Tuple[List[Tuple[int, int, int, int]], int]:
+    """Recursive halving of the cell grid until each tile plus its margin holds <= cap points
+    (or <= ``target`` points, when given and the densest tile allows it: smaller tiles for
+    spreading the work over workers).
 
     Returns (tiles as cell rectangles (a0, a1, b0, b1), largest estimated points of a tile).
     Raises MemoryBudgetError (message, points) when one cell with its margin holds more than
@@ -517,6 +519,7 @@ def _plan_tiles(hist: np.ndarray, grid: _Grid, margin_keys: int, cap: int
             f"holds {densest} fruit-coloured points, about "
             f"{_mib(densest * BYTES_PER_TILE_POINT)} to detect, but the budget leaves room for "
             f"{cap} points", densest)
+    limit = cap if target is None else max(densest, min(cap, int(target)))
     out: List[Tuple[int, int, int, int]] = []
     largest = 0
     stack = [(0, nu, 0, nv)]
@@ -524,7 +527,7 @@ def _plan_tiles(hist: np.ndarray, grid: _Grid, margin_keys: int, cap: int
     while stack:
         a0, a1, b0, b1 = stack.pop()
         ext = total(a0 - mu_c, a1 + mu_c, b0 - mv_c, b1 + mv_c)
-        if ext <= cap or (a1 - a0 == 1 and b1 - b0 == 1):
+        if ext <= limit or (a1 - a0 == 1 and b1 - b0 == 1):
             if ext > 0:
                 out.append((a0, a1, b0, b1))
                 largest = max(largest, ext)
@@ -1018,8 +1021,8 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
         axes: Tuple[int, int] = (0, 1)
         if n_cand:
             span = hi - lo
-            order = sorted(range(3), key=lambda a: (-span[a], a))
-            axes = (min(order[:2]), max(order[:2]))
+            longest = sorted(range(3), key=lambda a: (-span[a], a))[:2]
+            axes = (min(longest), max(longest))
             lattice = _Lattice(unit, axes)
             kmin = (int(math.floor(lo[axes[0]] / unit)), int(math.floor(lo[axes[1]] / unit)))
             kmax = (int(math.floor(hi[axes[0]] / unit)), int(math.floor(hi[axes[1]] / unit)))
@@ -1034,8 +1037,12 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
                                       for i in range(len(ranges))]):
                 hist[cells] += counts
                 n_fruit += int(total)
+            # on workers, at least two tiles per worker (when the budget does not already ask
+            # for more), so that they share the work
+            target = -(-n_fruit // (2 * runner.workers)) if tile_points is None and \
+                runner.workers > 1 else None
             try:
-                rects, _ = _plan_tiles(hist, grid, margin_keys, cap)
+                rects, _ = _plan_tiles(hist, grid, margin_keys, cap, target)
             except MemoryBudgetError as exc:
                 ext = int(exc.args[1])
                 need = budget.base + budget.reserve + ext * BYTES_PER_TILE_POINT
@@ -1055,13 +1062,14 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
             for f in fruit_files:
                 os.unlink(f)
             per_tile = np.vstack(written)  # (parts, T)
-            tasks = []
-            for t in range(tiles.core.shape[0]):
-                prts = tuple((_tile_file(tmp, t, p), int(per_tile[p, t]))
-                             for p in range(per_tile.shape[0]) if per_tile[p, t] > 0)
+            tasks: List[_TileTask] = []
+            for ti in range(tiles.core.shape[0]):
+                prts = tuple((_tile_file(tmp, ti, p), int(per_tile[p, ti]))
+                             for p in range(per_tile.shape[0]) if per_tile[p, ti] > 0)
                 if prts:
-                    tasks.append(_TileTask(t, prts, tuple(int(v) for v in tiles.core[t]),
-                                           lattice, _voxel_file(tmp, t)))
+                    c = tiles.core[ti]
+                    tasks.append(_TileTask(ti, prts, (int(c[0]), int(c[1]), int(c[2]), int(c[3])),
+                                           lattice, _voxel_file(tmp, ti)))
             timings["bucket"] = time.perf_counter() - t0
 
             # 4. k-NN per tile, global mu and sigma
