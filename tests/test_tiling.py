@@ -318,3 +318,16 @@ def test_two_workers_equal_one_process(row_ply: Path, in_memory: Any) -> None:
     assert two.params["workers"] == 2
     assert any(k.startswith("worker") for k in two.peak_rss)
     _assert_same(two, in_memory)
+
+
+def test_existing_cluster_by_address(row_ply: Path, in_memory: Any) -> None:
+    """``client`` as a scheduler address (``--scheduler``): the tiles run on that cluster."""
+    pytest.importorskip("distributed")
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                      dashboard_address=None) as cl:
+        res = tiling.detect_file(row_ply, max_memory="1G", client=cl.scheduler_address,
+                                 tile_points=TILE_POINTS, progress=False)
+    assert res.params["workers"] == 1
+    _assert_same(res, in_memory)

@@ -36,6 +36,11 @@ small for the smallest possible tile raises :class:`MemoryBudgetError` before th
 (from the fixed costs) or before any tile is detected (from the scan's densest tile).
 Temporary files live in a fresh directory (``tmpdir``, default the system's) removed at the end,
 on errors and on Ctrl-C too; with ``client`` / ``scheduler`` the workers must see it.
+
+Cancellation: every step is a list of independent tasks (a range of the scan, a tile) whose
+results come back to this process; an error in a task or a KeyboardInterrupt here stops the
+step (in this process: the running kernel stops on Ctrl-C; on Dask: the pending futures are
+cancelled) and the temporary directory goes with it. Nothing a task leaves behind is read again.
 """
 
 from __future__ import annotations
@@ -85,6 +90,10 @@ BASE_ALLOWANCE = 128 << 20
 
 #: A tile must be able to hold at least this many points (else the budget is refused at once).
 MIN_TILE_POINTS = 50_000
+
+#: Points per reading range (a task, and a step of the progress bar); at most _MAX_PARTS ranges.
+_PART_POINTS = 4_000_000
+_MAX_PARTS = 256
 
 #: At most this many histogram cells per tiling axis.
 _MAX_CELLS = 512
@@ -919,7 +928,8 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
         tile_points: at most this many points per tile (default: what the budget allows);
             a small value forces many tiles (tests).
         tmpdir: where the temporary directory is made (default: the system's temp dir).
-        parts: ranges the scan is read in (default 1 in this process, 4 per Dask worker).
+        parts: ranges the scan is read in (default: one per 4e6 points, at least 4 per Dask
+            worker; each is a task and a step of the progress bar).
         **detect_params: :func:`fruitcluster.detect` parameters (``delta``, ``voxel_size``,
             ``ra`` ...; ``method="ransac"`` is not available here).
 
@@ -981,18 +991,21 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
         # 1. read and filter
         t0 = time.perf_counter()
         if src.streamed and src.n_points > 0:
-            nparts = parts if parts is not None else (1 if runner.workers == 0 else 4 * runner.workers)
+            # ranges of about _PART_POINTS points (progress), at least 4 per worker (balance)
+            nparts = parts if parts is not None else \
+                min(_MAX_PARTS, max(4 * runner.workers, -(-src.n_points // _PART_POINTS)))
             nparts = max(1, min(int(nparts), -(-src.n_points // 4096)))
             cuts = [src.n_points * i // nparts for i in range(nparts + 1)]
             ranges: List[Tuple[int, Optional[int]]] = [(cuts[i], cuts[i + 1]) for i in range(nparts)]
         else:
             ranges = [(0, None)]
         fruit_files = [os.path.join(tmp, f"fruit-{i:04d}.bin") for i in range(len(ranges))]
-        bar = _bar(progress, len(ranges), "read", "part")
+        sizes = [(b if b is not None else 1) - a for a, b in ranges]
+        bar = _bar(progress, sum(sizes), "read", "pt")
         try:
             stats: List[_PartStats] = runner.map(
                 _read_part, [(src, a, b, fruit_files[i], delta, chunk)
-                             for i, (a, b) in enumerate(ranges)], bar)
+                             for i, (a, b) in enumerate(ranges)], bar, sizes)
         finally:
             if bar is not None:
                 bar.close()
