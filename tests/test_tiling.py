@@ -187,6 +187,18 @@ def test_detect_parameters_pass_through(row_ply: Path) -> None:
         tiling.detect_file(row_ply, max_memory="1G", method="ransac")
 
 
+def test_no_fruit_points_and_empty_scans(row: Any, tmp_path: Path) -> None:
+    green = np.tile(np.array([[40, 160, 40]], np.uint8), (len(row), 1))
+    for name, xyz, rgb in (("green.ply", row.xyz, green),
+                           ("empty.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8))):
+        p = tmp_path / name
+        write_ply(p, xyz, rgb)
+        res = tiling.detect_file(p, max_memory="1G", progress=False)
+        assert len(res) == 0 and res.centers.shape == (0, 3) and res.potentials.shape == (0,)
+        assert res.radii is not None and res.radii.shape == (0,)
+        assert res.counts["input"] == len(xyz) and res.counts["tiles"] == 0
+
+
 def test_every_point_goes_to_the_tiles_within_the_margin(tmp_path: Path) -> None:
     """Bucketing against brute force: a point is in tile t's file iff its key lies in t's
     core grown by the margin; the cores partition the plane."""
