@@ -78,9 +78,10 @@ __all__ = [
 DEFAULT_FRUIT_SIZE = 0.25
 
 #: Peak memory of one tile's work (k-NN round or detection round) per fruit point in the tile,
-#: overlap included, bytes. Measured: voxel grid ~140 B per point, k-NN ~200 B per voxel,
-#: clustering + refinement ~250 B per voxel, detect() on voxel-down-sampled points ~450 B per
-#: point in all (2-core EPYC, 4.5e5 points); 600 leaves room for the allocators' slack.
+#: overlap included, bytes. Measured (2-core EPYC): voxel grid ~140 B per point, k-NN ~200 B
+#: per voxel, clustering + refinement ~250 B per voxel, detect() on 4.5e5 voxel-down-sampled
+#: points ~450 B per point in all; a whole tiled run with one tile of 5e5 fruit points peaked
+#: at 261 MiB (~420 B per point above the interpreter). 600 leaves room for allocator slack.
 BYTES_PER_TILE_POINT = 600
 
 #: Memory a process holds before its first tile (Python, NumPy, the extension; a Dask worker
@@ -366,7 +367,11 @@ class _DaskRunner(_Runner):
             self.own_client = True
             self.description = f"a local Dask cluster of {n} worker processes"
         elif isinstance(client, str):
-            self.client = Client(client)
+            try:
+                self.client = Client(client, timeout=30)
+            except (OSError, TimeoutError) as exc:
+                raise ValueError(f"cannot reach the Dask scheduler at {client}: "
+                                 f"{' '.join(str(exc).split()) or type(exc).__name__}") from None
             self.own_client = True
             self.description = f"the Dask cluster at {client}"
         elif isinstance(client, Client):
@@ -398,7 +403,14 @@ class _DaskRunner(_Runner):
         try:
             for fut in as_completed(futures):
                 i = index[fut.key]
-                out[i] = fut.result()
+                try:
+                    out[i] = fut.result()
+                except Exception as exc:
+                    if type(exc).__name__ != "KilledWorker":
+                        raise
+                    raise RuntimeError(
+                        f"a Dask worker died running {fn.__name__.lstrip('_')} (over its memory "
+                        f"limit of {_mib(self.budget.total)}, or killed): {exc}") from None
                 if bar is not None:
                     bar.update(1 if weights is None else weights[i])
         except BaseException:

@@ -87,6 +87,8 @@ def run(args: argparse.Namespace, params: DetectParams) -> int:
     except OSError as exc:
         raise CliError(f"{path}: {exc.strerror or exc} (temporary tile files in "
                        f"{args.tmpdir or 'the temporary directory'})", EXIT_INPUT) from None
+    except RuntimeError as exc:  # a Dask worker died
+        raise CliError(f"{path}: {exc}", EXIT_INPUT) from None
     scan = res.to_scan_result()
     if args.json:
         entry: Dict[str, Any] = scan.as_json()
