@@ -131,9 +131,9 @@ def test_big_endian_ply_and_float_colours(row: Any, in_memory: Any, tmp_path: Pa
     assert len(ref) == len(in_memory)
 
 
-def test_las_and_pcd(row: Any, tmp_path: Path) -> None:
+def test_las_laz_and_pcd(row: Any, tmp_path: Path) -> None:
     pytest.importorskip("laspy")
-    for name, write in (("row.las", write_las), ("row.pcd", write_pcd)):
+    for name, write in (("row.las", write_las), ("row.laz", write_las), ("row.pcd", write_pcd)):
         p = tmp_path / name
         write(p, row.xyz, row.rgb)
         cloud = read_cloud(p)
