@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     # loaded lazily by __getattr__ below; imported here for the type checker only
     from .batching import run_batch as batch
     from .estimator import SubtractiveClustering
+    from .tiling import TiledDetection, detect_file
 
 
 def __getattr__(name: str) -> object:
@@ -39,6 +40,10 @@ def __getattr__(name: str) -> object:
         from .batching import run_batch
 
         return run_batch
+    if name in ("detect_file", "TiledDetection"):
+        from . import tiling
+
+        return getattr(tiling, name)
     raise AttributeError(f"module 'fruitcluster' has no attribute {name!r}")
 
 
@@ -48,12 +53,14 @@ __all__ = [
     "FruitModels",
     "Score",
     "SubtractiveClustering",
+    "TiledDetection",
     "VoxelGrid",
     "__version__",
     "batch",
     "color_filter",
     "density",
     "detect",
+    "detect_file",
     "evaluate",
     "knn_mean_distance",
     "remove_outliers",
