@@ -25,11 +25,21 @@ Notes on the individual peers:
   with the |a|^2 + |b|^2 - 2 a.b expansion in scaled coordinates (one small matmul per
   chunk), clamps it at -700 before ``np.exp`` (NumPy's SIMD exp drops to a slow path for
   arguments that underflow: see ``EXP_CLAMP``) and sums in float64.
+* The subtractive clustering peer (and the clustering stage of ``numpy_detect``) is the
+  strongest NumPy/SciPy loop found (benches/README.md, "The detect peer", lists what was
+  tried, with times; ``benches/peer_alternatives.py`` times the alternatives): points within
+  ``r`` of an accepted centre leave the candidate set when it is accepted (no discarded-
+  candidate rounds), the next candidate comes from maintained block maxima, and each
+  accepted centre touches only its neighbours. It returns fruitcluster's centres, potentials
+  (to the density's rounding) and labels.
+* The voxel peer averages each voxel relative to its first point, summed in index order, as
+  fruitcluster does: its centroids are bit-identical, so the stages after it get equal input.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
@@ -49,6 +59,9 @@ SUBTRACT_RADIUS = math.sqrt(math.log(1e12) / 4.0)
 
 #: Pairs processed at a time by the truncated density peer (keeps its temporaries ~100 MB).
 PAIR_CHUNK = 4_000_000
+
+#: Points per block of the subtraction loop's maintained maxima (see :func:`subtract_loop`).
+BLOCK = 256
 
 
 def available() -> dict[str, bool]:
@@ -91,7 +104,7 @@ def scipy_knn_mean_distance(xyz: np.ndarray, k: int = 16) -> np.ndarray:
     kk = min(int(k), n - 1)
     if kk <= 0:
         return np.zeros(n)
-    d, _ = cKDTree(p).query(p, k=kk + 1, workers=-1)
+    d, _ = cKDTree(p, leafsize=32, balanced_tree=False).query(p, k=kk + 1, workers=-1)
     # column 0 is the point itself (or a duplicate of it: distance 0 either way)
     return d[:, 1:].mean(axis=1)
 
@@ -122,7 +135,7 @@ def scipy_density(xyz: np.ndarray, ra: Radius = 0.02, cutoff: float = 1.0) -> np
     dens = np.ones(n)                          # the point itself: exp(0)
     if n < 2:
         return dens
-    pairs = cKDTree(q).query_pairs(float(cutoff), output_type="ndarray")
+    pairs = cKDTree(q, balanced_tree=False).query_pairs(float(cutoff), output_type="ndarray")
     cols = [np.ascontiguousarray(q[:, ax]) for ax in range(3)]
     for a in range(0, len(pairs), PAIR_CHUNK):     # bounded temporaries
         i = pairs[a:a + PAIR_CHUNK, 0]
@@ -232,9 +245,13 @@ class PeerVoxels:
 
 
 def numpy_voxel_downsample(xyz: np.ndarray, voxel_size: float) -> PeerVoxels:
-    """Voxel key floor(x / voxel_size), packed into one int64, np.unique + bincount sums.
+    """Voxel key floor(x / voxel_size), packed into one int64, ``np.unique`` (first index,
+    inverse, counts) and one ``np.bincount`` per axis.
 
-    Voxels come out sorted by the packed key (x-major), not in fruitcluster's order."""
+    Voxels come out sorted by the packed key, i.e. in (i, j, k) order as fruitcluster's. Each
+    centroid is averaged relative to the voxel's first point (lowest index), with the
+    differences summed in index order (``np.bincount`` adds sequentially): the arithmetic of
+    fruitcluster's kernel, so the centroids are bit-identical to it."""
     p = _as_f64(xyz)
     n = len(p)
     if n == 0:
@@ -244,14 +261,18 @@ def numpy_voxel_downsample(xyz: np.ndarray, voxel_size: float) -> PeerVoxels:
     span = keys.max(axis=0) + 1
     if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
         packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-        _, inv, counts = np.unique(packed, return_inverse=True, return_counts=True)
+        _, first, inv, counts = np.unique(packed, return_index=True, return_inverse=True,
+                                          return_counts=True)
     else:                                       # enormous extent: unique on rows
-        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        _, first, inv, counts = np.unique(keys, axis=0, return_index=True,
+                                          return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     m = len(counts)
     cent = np.empty((m, 3))
     for ax in range(3):
-        cent[:, ax] = np.bincount(inv, weights=p[:, ax], minlength=m) / counts
+        origin = p[first, ax]
+        cent[:, ax] = origin + np.bincount(inv, weights=p[:, ax] - origin[inv],
+                                           minlength=m) / counts
     return PeerVoxels(cent, inv.astype(np.int64), counts.astype(np.int64))
 
 
@@ -266,55 +287,120 @@ class PeerClusters:
     labels: np.ndarray
 
 
+def _flatten(lists: Sequence[Sequence[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """A list of index lists -> (concatenated int64 indices, int64 length of each list)."""
+    lens = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
+    flat = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64,
+                       count=int(lens.sum()))
+    return flat, lens
+
+
+def subtract_loop(p: np.ndarray, dens: np.ndarray, rb: Radius, t_min: float, r: float,
+                  block: int = BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """The loop of Eqs. 6-7 on densities ``dens``: (centre indices, potentials).
+
+    Two observations make it cost O(accepted centres), not O(candidates):
+
+    * A candidate within ``r`` of an accepted centre is discarded; densities only fall (each
+      subtraction term is positive), so every point within ``r`` of an accepted centre would
+      only ever be discarded, or end the loop by the ratio test, which the next point not
+      near a centre (whose density is lower) ends too. Such points leave the candidate set
+      when the centre is accepted (their entry set to -inf): no discarded-candidate rounds.
+      On the 1e6-point benchmark scene this removes 115k of the loop's 116k rounds.
+    * The next candidate is an argmax over a maintained array of per-block maxima (blocks of
+      ``block`` points, ties to the lowest index as np.argmax gives them), and only the
+      blocks a subtraction touched are re-reduced.
+
+    Each accepted centre queries a cKDTree (rb-normalised) once for the points within
+    SUBTRACT_RADIUS; the same list gives the points within ``r`` (Euclidean) whenever that
+    ball lies inside it (``r <= SUBTRACT_RADIUS * min(rb)``, the case of the defaults), else
+    a second tree answers."""
+    from scipy.spatial import cKDTree
+
+    n = len(p)
+    rb_v = _axes(rb)
+    reach = SUBTRACT_RADIUS * (1.0 + 1e-9)
+    nblk = -(-n // block)
+    flat = np.full(nblk * block, -np.inf)
+    flat[:n] = dens
+    blocks = flat.reshape(nblk, block)
+    bmax = blocks.max(axis=1)
+    qb = p / rb_v
+    tree_b = cKDTree(qb)
+    tree_r = None if r <= SUBTRACT_RADIUS * float(rb_v.min()) else cKDTree(p)
+    idx: list[int] = []
+    pots: list[float] = []
+    while True:
+        b = int(bmax.argmax())
+        c = b * block + int(blocks[b].argmax())
+        dc = float(flat[c])
+        if dc <= 0.0 or (pots and dc / pots[-1] <= t_min):   # (-inf: no candidate left)
+            break
+        idx.append(c)
+        pots.append(dc)
+        pc = p[c]
+        nb = np.fromiter(tree_b.query_ball_point(qb[c], reach, return_sorted=False),
+                         dtype=np.int64)
+        diff = p[nb] - pc
+        u = diff / rb_v
+        flat[nb] -= dc * np.exp(-4.0 * (u * u).sum(axis=1))
+        if tree_r is None:
+            near = nb[np.sqrt((diff * diff).sum(axis=1)) <= r]
+        else:
+            near = np.fromiter(tree_r.query_ball_point(pc, r * (1.0 + 1e-9)), dtype=np.int64)
+            near = near[np.sqrt(((p[near] - pc) ** 2).sum(axis=1)) <= r]
+        flat[near] = -np.inf
+        touched = np.unique(nb // block)
+        bmax[touched] = blocks[touched].max(axis=1)
+    return np.asarray(idx, dtype=np.int64), np.asarray(pots, dtype=np.float64)
+
+
+def nearest_centre_labels(p: np.ndarray, centre_idx: np.ndarray, rb: Radius) -> np.ndarray:
+    """Per point the nearest accepted centre in the rb-normalised metric (ties to the
+    earlier centre), -1 beyond distance 1: one batched ball query from the centres
+    (``workers=-1``), the contract's formula on each (centre, point) pair found, and a
+    lexsort that keeps each point's smallest distance."""
+    from scipy.spatial import cKDTree
+
+    n = len(p)
+    labels = np.full(n, -1, dtype=np.int64)
+    if len(centre_idx) == 0:
+        return labels
+    rb_v = _axes(rb)
+    qb = p / rb_v
+    lists = cKDTree(qb).query_ball_point(qb[centre_idx], 1.0 + 1e-9, workers=-1,
+                                         return_sorted=False)
+    q, lens = _flatten(lists)
+    k = np.repeat(np.arange(len(centre_idx)), lens)
+    u = (p[centre_idx][k] - p[q]) / rb_v
+    e = (u * u).sum(axis=1)
+    ok = np.sqrt(e) <= 1.0
+    q, k, e = q[ok], k[ok], e[ok]
+    o = np.lexsort((k, e, q))
+    q, k = q[o], k[o]
+    first = np.ones(len(q), dtype=bool)
+    first[1:] = q[1:] != q[:-1]
+    labels[q[first]] = k[first]
+    return labels
+
+
 def scipy_subtractive_clustering(xyz: np.ndarray, ra: Radius = 0.02,
                                  rb: Optional[Radius] = None, t_min: float = 0.15,
                                  r: float = 0.04, cutoff: float = 1.0,
                                  dens: Optional[np.ndarray] = None) -> PeerClusters:
-    """Subtractive clustering (Eqs. 5-7, the contract's loop) with NumPy and cKDTree.
-
-    Density from :func:`scipy_density`; each accepted centre subtracts its Gaussian only
-    from the points within SUBTRACT_RADIUS (rb-normalised, found with a tree on the
-    rb-normalised cloud); the next candidate is np.argmax (ties -> lowest index)."""
-    from scipy.spatial import cKDTree
-
+    """Subtractive clustering (Eqs. 5-7, the contract's loop) with NumPy and cKDTree:
+    :func:`scipy_density`, :func:`subtract_loop`, :func:`nearest_centre_labels`."""
     p = _as_f64(xyz)
     n = len(p)
     ra_v = _axes(ra)
     rb_v = 1.5 * ra_v if rb is None else _axes(rb)
-    D = scipy_density(p, ra_v, cutoff) if dens is None else np.array(dens, dtype=np.float64)
-    empty = PeerClusters(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0),
-                         np.full(n, -1, np.int64))
     if n == 0:
-        return empty
-    qb = p / rb_v
-    tree_b = cKDTree(qb)
-    idx: list[int] = []
-    pots: list[float] = []
-    while True:
-        c = int(np.argmax(D))
-        dc = float(D[c])
-        if dc <= 0.0:
-            break
-        if pots and dc / pots[-1] <= t_min:
-            break
-        if idx:
-            dist = np.sqrt(((p[idx] - p[c]) ** 2).sum(axis=1))
-            if np.any(dist <= r):
-                D[c] = 0.0
-                continue
-        idx.append(c)
-        pots.append(dc)
-        nb = np.asarray(tree_b.query_ball_point(qb[c], SUBTRACT_RADIUS), dtype=np.int64)
-        diff = qb[nb] - qb[c]
-        D[nb] -= dc * np.exp(-4.0 * np.einsum("ij,ij->i", diff, diff))
-    ci = np.asarray(idx, dtype=np.int64)
-    labels = np.full(n, -1, dtype=np.int64)
-    if len(ci):
-        dist, lab = cKDTree(qb[ci]).query(qb, k=1, distance_upper_bound=1.0 + 1e-12,
-                                          workers=-1)
-        ok = dist <= 1.0
-        labels[ok] = lab[ok]
-    return PeerClusters(p[ci].reshape(-1, 3), ci, np.asarray(pots), labels)
+        return PeerClusters(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0),
+                            np.zeros(0, np.int64))
+    D = scipy_density(p, ra_v, cutoff) if dens is None else np.array(dens, dtype=np.float64)
+    ci, pots = subtract_loop(p, D, rb_v, t_min, r)
+    labels = nearest_centre_labels(p, ci, rb_v)
+    return PeerClusters(p[ci].reshape(-1, 3), ci, pots, labels)
 
 
 # ------------------------------------------------------------------ whole pipeline

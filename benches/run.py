@@ -608,7 +608,7 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
                             lambda: peers.scipy_subtractive_clustering(x, **sc_kernel),
                             _summ_clusters))
         return ims
-    cases.append(Case("subtractive_clustering", big, s_sub, 1.5, "numpy/scipy subtractive",
+    cases.append(Case("subtractive_clustering", big, s_sub, 1.2, "numpy/scipy subtractive",
                       [f"on the whole cloud (leaves too), the function's defaults {sc_kernel}"]))
 
     # -- voxel grid
@@ -671,11 +671,12 @@ def build_cases(args: argparse.Namespace, fc: Any, avail: dict[str, bool]) -> li
     import inspect
 
     has_refine = "refine" in inspect.signature(fc.detect).parameters
-    # 1.5: the peer pipeline's subtractive loop (argmax over all points per candidate)
-    # grows towards N^2 once it dominates, faster than its growth at small N shows
-    cases.append(Case("detect", big, s_det, 1.5, "numpy/scipy pipeline",
+    # 1.2: the peer's stages are near-linear (tree queries, one subtraction per accepted
+    # centre); a little margin for the trees' n log n
+    cases.append(Case("detect", big, s_det, 1.2, "numpy/scipy pipeline",
                       [f"defaults of fruitcluster.detect: {params}",
-                       "the NumPy/SciPy pipeline is the paper's (no refinement stage): "
+                       "the NumPy/SciPy pipeline (the strongest found, benches/README.md) is "
+                       "the paper's (no refinement stage): "
                        "detect(refine=False) is the equal-work comparison, default detect "
                        "(what a user calls, more work) the one the target is checked on"]))
     if args.only:

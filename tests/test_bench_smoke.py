@@ -117,10 +117,11 @@ def test_numpy_voxel_matches() -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 8])
-def test_scipy_subtractive_matches(seed: int) -> None:
+@pytest.mark.parametrize("r", [0.04, 0.1])   # 0.1: beyond the subtraction reach (2nd tree)
+def test_scipy_subtractive_matches(seed: int, r: float) -> None:
     x = cloud(seed)
-    a = peers.scipy_subtractive_clustering(x, ra=0.02, t_min=0.15, r=0.04)
-    b = fc.subtractive_clustering(x, ra=0.02, t_min=0.15, r=0.04)
+    a = peers.scipy_subtractive_clustering(x, ra=0.02, t_min=0.15, r=r)
+    b = fc.subtractive_clustering(x, ra=0.02, t_min=0.15, r=r)
     np.testing.assert_array_equal(a.center_indices, b.center_indices)
     assert rel(a.potentials, np.asarray(b.potentials)) < 1e-9
     np.testing.assert_array_equal(a.labels, b.labels)
@@ -143,6 +144,7 @@ def test_numpy_pipeline_matches_detect() -> None:
     sa = a.centers[np.lexsort(a.centers.T)]
     sb = np.asarray(b.centers)[np.lexsort(np.asarray(b.centers).T)]
     np.testing.assert_allclose(sa, sb, atol=1e-9)
+    np.testing.assert_array_equal(a.labels, np.asarray(b.labels))
 
 
 def two_blobs() -> np.ndarray:
