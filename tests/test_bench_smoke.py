@@ -19,7 +19,7 @@ import fruitcluster as fc
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benches"))
 import peers  # noqa: E402
-import run as harness  # noqa: E402
+import harness  # noqa: E402  (benches/harness/)
 
 pytest.importorskip("scipy")
 
