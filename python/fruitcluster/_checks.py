@@ -155,8 +155,8 @@ def real(value: Any, name: str, *, minimum: Optional[float] = None, positive: bo
     try:
         v = float(value)
     except OverflowError:
-        raise ValueError(f"{name}: expected a finite number, got an integer of "
-                         f"{int(value).bit_length()} bits (it overflows a float)") from None
+        size = f"an integer of {value.bit_length()} bits" if isinstance(value, int) else "a value"
+        raise ValueError(f"{name}: expected a finite number, got {size} (it overflows a float)") from None
     if not np.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {v}")
     if positive and v <= 0.0:
