@@ -136,3 +136,173 @@ def test_size_knobs() -> None:
 def test_bad_arguments(bad: dict) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
         make_scene(**bad)
+
+
+# --------------------------------------------------------------------------- scene families
+
+from fruitcluster.scenes import (  # noqa: E402
+    CULTIVARS, FAMILIES, FAMILY_TUNING_SEEDS, FAMILY_VALIDATION_SEEDS, HELDOUT_FAMILIES, SENSORS,
+    TUNING_FAMILIES, default_scene, family_seeds, family_split, make_family_scene, transform_scene,
+)
+from fruitcluster.scenes import _fruit  # noqa: E402
+
+#: one cheap (single-view) family per cultivar
+_SINGLE = {c: f"{c}/rgbd-single" for c in ("bell", "lamuyo", "pointed", "conical")}
+
+
+@pytest.fixture(scope="module")
+def family_scenes() -> dict[str, Scene]:
+    return {c: make_family_scene(f, 9101) for c, f in _SINGLE.items()}
+
+
+def test_legacy_ground_truth_has_sizes_and_groups() -> None:
+    f = make_scene(seed=3, resolution=0.5).fruits
+    assert np.all(np.isfinite(f.lengths)) and np.all(np.isfinite(f.widths))
+    # the original fruits: radius 3-4.8 cm, up to 1.45x elongated
+    assert np.all((f.widths > 0.05) & (f.widths < 0.11)) and np.all((f.lengths > 0.045) & (f.lengths < 0.15))
+    assert np.all(f.cultivar == 0)
+    # they are made in touching groups of 1-3: some groups have several fruits
+    assert f.group_sizes().max() >= 2 and f.group_sizes().max() <= len(f)
+
+
+def test_family_scene_is_deterministic_per_seed() -> None:
+    a = make_family_scene("pointed/rgbd-single", 7)
+    b = make_scene(7, family="pointed/rgbd-single")
+    c = make_family_scene("pointed/rgbd-single", 8)
+    assert np.array_equal(a.xyz, b.xyz) and np.array_equal(a.rgb, b.rgb) and np.array_equal(a.fruit_id, b.fruit_id)
+    assert np.array_equal(a.fruits.centers, b.fruits.centers) and a.params == b.params
+    assert len(a) != len(c) or not np.array_equal(a.xyz, c.xyz)
+    assert a.params["family"] == "pointed/rgbd-single" and a.params["cultivar"] == "pointed"
+
+
+@pytest.mark.parametrize("cultivar", list(_SINGLE))
+def test_family_ground_truth_is_consistent(family_scenes: dict[str, Scene], cultivar: str) -> None:
+    s = family_scenes[cultivar]
+    cv = CULTIVARS[cultivar]
+    f = s.fruits
+    assert len(f) >= 4 and s.gt_mask().sum() >= 3
+    assert np.allclose(np.linalg.norm(f.axes, axis=1), 1.0)
+    assert np.all(f.cultivar == cv.index)
+    # measured sizes follow the cultivar's ranges (lobes, bumps and the stalk cavity move them a little)
+    assert np.all((f.lengths >= 0.85 * cv.length[0]) & (f.lengths <= 1.05 * cv.length[1]))
+    assert np.all((f.widths >= 0.85 * cv.width[0]) & (f.widths <= 1.08 * cv.width[1]))
+    if cultivar != "bell":  # a blocky bell may be wider than long
+        assert np.all(f.lengths >= f.widths)
+    assert np.all(f.radii >= 0.5 * np.maximum(f.lengths, f.widths) - 1e-9)
+    assert np.all(f.radii <= 0.5 * np.hypot(f.lengths, f.widths * 1.6) + 0.005)
+    ids = s.fruit_id
+    on = ids >= 0
+    # fruit points lie on their fruit: within its bounding radius (+ noise), within its length
+    # along the axis and its (bent) width across it; and far from the centre (inside the fruit)
+    rel = s.xyz[on] - f.centers[ids[on]]
+    d = np.linalg.norm(rel, axis=1)
+    noise = 0.012  # depth noise at up to 1 m, voxel, flying-pixel-free fruit points
+    assert np.quantile(d - f.radii[ids[on]], 0.99) <= noise
+    along = np.abs((rel * f.axes[ids[on]]).sum(1))
+    assert np.quantile(along - f.lengths[ids[on]] / 2, 0.99) <= noise
+    for k in np.flatnonzero(s.gt_mask()):
+        dk = d[ids[on] == k]
+        if dk.size >= 50:
+            # the centre is inside: no measured point of the fruit is near it
+            assert dk.min() >= 0.3 * f.widths[k] / 2
+    assert np.all(f.target[ids[on]]) and np.all(s.part[on] == FRUIT)
+    counts = np.bincount(ids[on], minlength=len(f))
+    assert np.array_equal(counts, f.n_points)
+
+
+def test_cultivar_surface_model() -> None:
+    """Samples lie on the analytic surface, the centre is inside, and the shape is no ellipsoid."""
+    rng = np.random.default_rng(0)
+    for name, cv in CULTIVARS.items():
+        sh = _fruit._draw_shapes(rng, cv, 6)
+        pts, nrm, fi, s, phi = _fruit._mesh_sample(rng, sh, 0.002)
+        assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0)
+        one = sh.take(fi)
+        # normals point outward: a step out along the normal leaves the fruit, a step in enters
+        # it (away from the poles, the stalk cavity and the blossom-end feet the test ignores)
+        mid = np.abs(s) < 0.6
+        out = _fruit._inside(one, pts + 0.003 * nrm)
+        inn = _fruit._inside(one, pts - 0.003 * nrm)
+        assert np.mean(out[mid]) < 0.02 and np.mean(inn[mid]) > 0.95, name
+        assert np.all(_fruit._inside(sh, np.zeros((6, 3))))  # the centre is inside every fruit
+        # not an ellipsoid: the best algebraic quadric through the samples leaves residuals of
+        # several percent of the size (lobes, taper, shoulder, cavity)
+        for k in range(2):
+            p = pts[fi == k]
+            x, y, z = p.T
+            a = np.column_stack([x * x, y * y, z * z, x * y, x * z, y * z, x, y, z, np.ones_like(x)])
+            _, sv, _ = np.linalg.svd(a / np.linalg.norm(a, axis=0), full_matrices=False)
+            assert sv[-1] / sv[0] > 1e-3, name
+
+
+def test_frames_transform_consistently() -> None:
+    s = make_family_scene("bell/rgbd-single", 9102)
+    assert s.frame in ("camera", "rotated")
+    m = to_frame(s, "map")
+    assert m.frame == "map" and np.allclose(m.up, [0, 0, 1])
+    back = s.xyz @ s.to_map[:3, :3].T + s.to_map[:3, 3]
+    assert np.allclose(back, m.xyz, atol=1e-9)
+    assert np.allclose(s.fruits.axes @ s.to_map[:3, :3].T, m.fruits.axes, atol=1e-12)
+    assert np.array_equal(s.fruits.lengths, m.fruits.lengths) and np.array_equal(s.fruits.group, m.fruits.group)
+    # in the map frame the plant stands on the floor and its fruits hang 0-60 degrees off vertical
+    assert np.median(m.fruits.centers[:, 2]) > 0.3
+    assert np.all(m.fruits.axes[:, 2] >= np.cos(np.radians(60)) - 1e-9)
+    # an arbitrary rigid transform and back
+    t = np.eye(4)
+    t[:3, :3] = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+    if np.linalg.det(t[:3, :3]) < 0:
+        t[:3, 0] *= -1
+    t[:3, 3] = [35.0, -12.0, 2.0]
+    g = transform_scene(m, t, "greenhouse")
+    assert np.linalg.norm(g.xyz.mean(0)) > 30
+    assert np.allclose(to_frame(g, "map").xyz, m.xyz, atol=1e-8)
+    assert np.allclose(g.fruits.centers, m.fruits.centers @ t[:3, :3].T + t[:3, 3])
+    assert np.allclose(to_frame(g, "camera").xyz, to_frame(m, "camera").xyz, atol=1e-8)
+
+
+def test_far_frames_are_far() -> None:
+    for fam in ("lamuyo/rgbd-multi", "conical/photo"):
+        frames = set()
+        for seed in FAMILY_VALIDATION_SEEDS[:2]:
+            from fruitcluster.scenes.families import sensor_settings
+            frames.add(sensor_settings(fam, seed)["frame"])
+        assert frames <= set(SENSORS[fam.split("/")[1]].frames)
+
+
+def test_registry_and_splits() -> None:
+    assert len(FAMILIES) == len(set(FAMILIES)) >= 8
+    assert len(HELDOUT_FAMILIES) >= 2 and not set(HELDOUT_FAMILIES) & set(TUNING_FAMILIES)
+    assert set(HELDOUT_FAMILIES) | set(TUNING_FAMILIES) == set(FAMILIES)
+    assert not set(FAMILY_TUNING_SEEDS) & set(FAMILY_VALIDATION_SEEDS)
+    tuning = family_seeds("tuning")
+    assert {f for f, _ in tuning} == set(TUNING_FAMILIES) and {s for _, s in tuning} == set(FAMILY_TUNING_SEEDS)
+    val = family_seeds("validation")
+    assert {f for f, _ in val} == set(FAMILIES) and {s for _, s in val} == set(FAMILY_VALIDATION_SEEDS)
+    assert {f for f, _ in family_seeds("heldout")} == set(HELDOUT_FAMILIES)
+    assert family_split(HELDOUT_FAMILIES[0]) == "heldout" and family_split(TUNING_FAMILIES[0]) == "tuning"
+    # every cultivar and every sensor set-up is in tuning; the held-out combinations are not
+    assert {f.split("/")[0] for f in TUNING_FAMILIES} == {f.split("/")[0] for f in FAMILIES}
+    assert {f.split("/")[1] for f in TUNING_FAMILIES} == set(SENSORS)
+    for bad in ("bell", "bell/lidar", "kiwi/rgbd-multi", 3):
+        with pytest.raises(ValueError):
+            make_family_scene(bad, 1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        family_seeds("test")
+
+
+def test_family_save_load_keeps_new_fields(tmp_path: Path, family_scenes: dict[str, Scene]) -> None:
+    s = family_scenes["lamuyo"]
+    ply, _ = save_scene(s, tmp_path / "lamuyo.ply")
+    t = load_scene(ply)
+    assert t.frame == s.frame and np.allclose(t.to_map, s.to_map)
+    for name in ("lengths", "widths", "group", "cultivar", "axes", "centers"):
+        assert np.array_equal(getattr(t.fruits, name), getattr(s.fruits, name)), name
+    assert t.params["family"] == "lamuyo/rgbd-single"
+
+
+def test_default_scene_unchanged_by_the_families() -> None:
+    """The demo scene is the original generator's seed-0 plant (the families use other RNG streams)."""
+    d = default_scene()
+    m = make_scene(seed=0, n_plants=1)
+    assert np.array_equal(d.xyz, m.xyz) and np.array_equal(d.rgb, m.rgb)
+    assert d.params.get("family") is None and np.all(d.fruits.cultivar == 0)
