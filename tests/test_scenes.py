@@ -237,7 +237,7 @@ def test_cultivar_surface_model() -> None:
 
 def test_frames_transform_consistently() -> None:
     s = make_family_scene("bell/rgbd-single", 9102)
-    assert s.frame in ("camera", "rotated")
+    assert s.frame in SENSORS["rgbd-single"].frames
     m = to_frame(s, "map")
     assert m.frame == "map" and np.allclose(m.up, [0, 0, 1])
     back = s.xyz @ s.to_map[:3, :3].T + s.to_map[:3, 3]
@@ -260,13 +260,18 @@ def test_frames_transform_consistently() -> None:
     assert np.allclose(to_frame(g, "camera").xyz, to_frame(m, "camera").xyz, atol=1e-8)
 
 
-def test_far_frames_are_far() -> None:
-    for fam in ("lamuyo/rgbd-multi", "conical/photo"):
-        frames = set()
-        for seed in FAMILY_VALIDATION_SEEDS[:2]:
-            from fruitcluster.scenes.families import sensor_settings
-            frames.add(sensor_settings(fam, seed)["frame"])
-        assert frames <= set(SENSORS[fam.split("/")[1]].frames)
+def test_family_frames(family_scenes: dict[str, Scene]) -> None:
+    """Each scene is in one of its sensor's frames: far ones are tens of metres from the origin."""
+    for cultivar, s in family_scenes.items():
+        assert s.frame in SENSORS[s.params["sensor"]].frames
+        if s.frame in ("greenhouse", "rotated"):
+            assert np.linalg.norm(s.xyz.mean(axis=0)) > 9.0
+        if s.frame == "greenhouse":  # a map frame: z stays up
+            assert np.allclose(s.up, [0, 0, 1])
+        if s.frame == "camera":  # depth along +z, in front of the camera
+            assert np.median(s.xyz[:, 2]) > 0.3
+        m = to_frame(s, "map")
+        assert np.allclose(m.up, [0, 0, 1]) and np.median(m.fruits.centers[:, 2]) > 0.3
 
 
 def test_registry_and_splits() -> None:

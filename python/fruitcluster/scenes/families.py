@@ -36,13 +36,14 @@ Sensor set-ups (``SENSORS``; each scene draws its own values from the ranges wit
 ===============  =====  ==========  ===========  =====================  ========================
 sensor           views  voxel (mm)  depth sd     other                  frames
 ===============  =====  ==========  ===========  =====================  ========================
-rgbd-multi       2-6    3-5         1-3 mm       flying pixels, 1e-3    map (z up) or greenhouse
-                                                 registration                 (map ~40 m away, yawed)
-rgbd-single      1      raw or 2-6  1.5-5 mm     more flying pixels     camera (z depth, y down)
-                                                                        or rotated (arbitrary)
+rgbd-multi       2-6    3-5         1-3 mm       flying pixels, 1e-3    map (z up), greenhouse
+                                                 registration           (map ~40 m away, yawed)
+                                                                        or camera (z depth)
+rgbd-single      1      raw or 2-6  1.5-5 mm     more flying pixels     camera, rotated
+                                                                        (arbitrary) or greenhouse
 photo            6-9    none (raw)  0.3-1 mm     photogrammetry-like    rotated (arbitrary
-                                                 dense cloud: no flying rotation, 10-60 m away)
-                                                 pixels, few outliers
+                                                 dense cloud: no flying rotation, 10-60 m
+                                                 pixels, few outliers   away) or greenhouse
 ===============  =====  ==========  ===========  =====================  ========================
 
 Depth noise is along each pixel ray with sigma ``depth_sd * (1 + 1.5 (z - 0.5)^2)`` (z in
@@ -56,7 +57,8 @@ flying pixels).
 Splits (``TUNING_FAMILIES``, ``HELDOUT_FAMILIES``, ``FAMILY_TUNING_SEEDS``,
 ``FAMILY_VALIDATION_SEEDS``): choose parameters only on tuning families with tuning seeds;
 report on validation seeds of every family; the held-out families (``pointed/rgbd-single``:
-pointed fruit on a single-view sensor in a camera or arbitrary far frame; ``conical/photo``:
+pointed fruit on a single-view sensor in a camera, greenhouse or arbitrary far frame;
+``conical/photo``:
 cones on a dense photogrammetry cloud) never appear in tuning at all.
 """
 
@@ -98,14 +100,15 @@ SENSORS: dict[str, Sensor] = {
     "rgbd-multi": Sensor("rgbd-multi", views=((2, 1), (3, 1), (2, 2), (3, 2)), voxel=(0.003, 0.004, 0.005),
                          depth_sd=(0.001, 0.003), camera_distance=(0.6, 0.9), resolution=1.0,
                          flying_rate=(0.2, 0.45), outlier_rate=(0.002, 0.006), registration_sd=(0.0005, 0.0015),
-                         frames=("map", "greenhouse")),
+                         frames=("map", "greenhouse", "camera")),
     "rgbd-single": Sensor("rgbd-single", views=((1, 1),), voxel=(None, 0.002, 0.004, 0.006),
                           depth_sd=(0.0015, 0.005), camera_distance=(0.55, 0.95), resolution=1.0,
                           flying_rate=(0.3, 0.6), outlier_rate=(0.002, 0.008), registration_sd=(0.0, 0.0),
-                          frames=("camera", "rotated")),
+                          frames=("camera", "rotated", "greenhouse")),
     "photo": Sensor("photo", views=((3, 2), (3, 3)), voxel=(None,), depth_sd=(0.0003, 0.001),
                     camera_distance=(0.55, 0.8), resolution=0.6, flying_rate=(0.0, 0.0),
-                    outlier_rate=(0.0005, 0.002), registration_sd=(0.0002, 0.0006), frames=("rotated",)),
+                    outlier_rate=(0.0005, 0.002), registration_sd=(0.0002, 0.0006),
+                    frames=("rotated", "greenhouse")),
 }
 
 #: Every family: each cultivar on each sensor set-up.
