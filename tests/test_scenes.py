@@ -311,3 +311,21 @@ def test_default_scene_unchanged_by_the_families() -> None:
     m = make_scene(seed=0, n_plants=1)
     assert np.array_equal(d.xyz, m.xyz) and np.array_equal(d.rgb, m.rgb)
     assert d.params.get("family") is None and np.all(d.fruits.cultivar == 0)
+
+
+def test_touch_groups_and_sizes_on_hand_made_points() -> None:
+    from fruitcluster.scenes import _calliper_widths, _extent, _touch_groups
+    rng = np.random.default_rng(2)
+    u = rng.normal(size=(4000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    # spheres of radius 4 cm: 0 and 1 touch (centres 7.9 cm apart), 2 is 1 cm clear of 1, 3 far
+    centres = np.array([[0.0, 0, 0], [0.079, 0, 0], [0.179, 0, 0], [1.0, 0, 0]])
+    xyz = np.concatenate([c + 0.04 * u for c in centres])
+    fi = np.repeat(np.arange(4), u.shape[0])
+    assert _touch_groups(xyz, fi, 4).tolist() == [0, 0, 2, 3]
+    # a chain links transitively
+    chain = np.concatenate([c + 0.04 * u for c in centres[:2]] + [np.array([0.158, 0, 0]) + 0.04 * u])
+    assert _touch_groups(chain, np.repeat(np.arange(3), u.shape[0]), 3).tolist() == [0, 0, 0]
+    # sizes: a sphere's extent along any axis and its calliper width are its diameter
+    assert np.allclose(_extent(xyz[:, 2], fi, 4), 0.08, atol=2e-3)
+    assert np.allclose(_calliper_widths(xyz[:, :2], fi, 4), 0.08, atol=2e-3)

@@ -98,3 +98,24 @@ def test_run_with_a_perfect_detector_and_the_cache(tmp_path: Path) -> None:
         run(split=None, families=[fam], detector=perfect)
     with pytest.raises(ValueError):
         run(split="validation", families=["bell/lidar"], detector=perfect)
+
+
+def test_counts_add_up_for_any_detections() -> None:
+    """Whatever the detections: tp + fp = K, tp + fn = fruits, fp = extra detections on fruits
+    + detections on no fruit, separated group fruits <= group fruits."""
+    hypothesis = pytest.importorskip("hypothesis")
+    st = pytest.importorskip("hypothesis.strategies")
+    s = _hand_scene()
+
+    @hypothesis.settings(max_examples=60, deadline=None)
+    @hypothesis.given(st.lists(st.tuples(st.floats(-0.2, 2.2), st.floats(-0.1, 0.1), st.floats(-0.1, 0.1)),
+                               max_size=12))
+    def check(pts: list[tuple[float, float, float]]) -> None:
+        det = np.array(pts, np.float64).reshape(-1, 3)
+        t = score_scene(s, det, np.full(len(det), 0.1), np.full(len(det), 0.08))
+        assert t.tp + t.fp == len(det) and t.tp + t.fn == t.n_fruits == 3
+        assert t.fp == t.n_second + t.fp_none and t.second_fruits <= t.n_second
+        assert 0 <= t.fp_green <= t.fp_none and 0 <= t.group_separated <= t.group_fruits == 2
+        assert len(t.centre_err) <= t.tp and len(t.length_err) == len(t.centre_err)
+
+    check()
