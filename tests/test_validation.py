@@ -10,7 +10,8 @@ import pytest
 
 from fruitcluster.scenes import BICOLOUR, GREEN, RED, Fruits, Scene
 from fruitcluster.validation import (
-    cached_scene, detection_sizes, markdown, run, scene_cache_key, score_scene, to_json, total,
+    cached_scene, describe, detection_sizes, markdown, run, scene_cache_key, score_scene, select, to_json,
+    total,
 )
 
 
@@ -70,7 +71,7 @@ def test_size_contract() -> None:
 
 
 def test_run_with_a_perfect_detector_and_the_cache(tmp_path: Path) -> None:
-    fam, seed = "bell/rgbd-single", 9103
+    fam, seed = "bell/rgbd-single", 9102
     a = cached_scene(fam, seed, tmp_path)
     assert (tmp_path / (scene_cache_key(fam, seed) + ".npz")).exists()
     b = cached_scene(fam, seed, tmp_path)  # read back from the cache
@@ -87,13 +88,21 @@ def test_run_with_a_perfect_detector_and_the_cache(tmp_path: Path) -> None:
               detector=perfect)
     r = res["perfect"][fam].row()
     assert r["tpr"] == 1.0 and r["fpr"] == 0.0 and r["second"] == 0.0 and r["misses"] == 0
-    assert r["centre_mm"] == 0.0 and r["length_pct"] == 0.0 and r["width_pct"] == 0.0
+    n_vis = int((a.fruits.visible_fraction[g] > 0.5).sum())
+    assert r["n_sized"] == n_vis
+    if n_vis:
+        assert r["centre_mm"] == 0.0 and r["length_pct"] == 0.0 and r["width_pct"] == 0.0
+    else:
+        assert np.isnan(r["centre_mm"]) and np.isnan(r["length_pct"])
     if r["group_fruits"]:
         assert r["group_sep"] == 1.0
     md = markdown(res)
     assert fam in md and "| **all** |" in md and "TPR 100.0 %" in md
     js = to_json(res, split="none")
     assert js["methods"]["perfect"]["families"][fam]["rates"]["tp"] == int(g.sum())
+    table = describe(select(None, [fam], [seed]), tmp_path)
+    assert f"| {fam} | tuning | 1 |" in table and f"| {int(g.sum())} |" in table
+    assert select("heldout", seeds=[9101]) == [(f, 9101) for f in ("pointed/rgbd-single", "conical/photo")]
     with pytest.raises(ValueError):
         run(split=None, families=[fam], detector=perfect)
     with pytest.raises(ValueError):

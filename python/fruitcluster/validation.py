@@ -55,7 +55,7 @@ from .scenes._model import GREEN
 
 __all__ = [
     "METHODS", "Tally", "score_scene", "detection_sizes", "cached_scene", "scene_cache_key", "run",
-    "markdown", "summary_line", "default_cache_dir", "total", "to_json",
+    "markdown", "summary_line", "default_cache_dir", "total", "to_json", "select", "describe",
 ]
 
 #: The parameter sets the tables report: detect()'s defaults, the paper as published, RANSAC.
@@ -229,6 +229,59 @@ def cached_scene(family: str, seed: int, cache_dir: Optional[Union[str, Path]] =
 Detector = Callable[..., Any]
 
 
+def select(split: Optional[str], families: Optional[Sequence[str]] = None,
+           seeds: Optional[Sequence[int]] = None) -> list[tuple[str, int]]:
+    """The (family, seed) pairs of ``split`` restricted to ``families`` / ``seeds`` (see ``run``)."""
+    if split is None:
+        if not families or not seeds:
+            raise ValueError("with split=None give both families and seeds")
+        for fam in families:
+            family_split(fam)  # validates the name
+        return [(f, int(s)) for f in families for s in seeds]
+    pairs = family_seeds(split)
+    if families:
+        for fam in families:
+            family_split(fam)
+        pairs = [p for p in pairs if p[0] in set(families)]
+    if seeds:
+        pairs = [p for p in pairs if p[1] in {int(s) for s in seeds}]
+    return pairs
+
+
+def describe(pairs: Sequence[tuple[str, int]], cache_dir: Optional[Union[str, Path]] = None) -> str:
+    """A Markdown table of what the scenes hold, per family (counted fruits; measured in the
+    map frame; tilt = main axis off vertical)."""
+    from .scenes import to_frame
+
+    by_family: dict[str, list[Scene]] = {}
+    for fam, seed in pairs:
+        by_family.setdefault(fam, []).append(cached_scene(fam, seed, cache_dir))
+    lines = ["| family | split | plants | points per plant | counted fruits | > 50 % occluded | "
+             "in touching groups | bicolour | bounding radius cm (median, max) | "
+             "length / width (median, max) | tilt deg (median, max) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for fam, scenes in by_family.items():
+        occl, grp, bic, rb, lw, tilt = [], [], [], [], [], []
+        for sc in scenes:
+            f = to_frame(sc, "map").fruits
+            g = sc.gt_mask()
+            occl += (f.visible_fraction[g] < 0.5).tolist()
+            _, inv, cnt = np.unique(np.asarray(f.group)[g], return_inverse=True, return_counts=True)
+            grp += (cnt[inv] >= 2).tolist()
+            bic += (f.kind[g] == 1).tolist()
+            rb += f.radii[g].tolist()
+            lw += (np.asarray(f.lengths)[g] / np.asarray(f.widths)[g]).tolist()
+            tilt += np.degrees(np.arccos(np.clip(f.axes[g][:, 2], -1.0, 1.0))).tolist()
+        if not occl:
+            continue
+        pts = np.mean([len(sc) for sc in scenes])
+        lines.append(f"| {fam} | {family_split(fam)} | {len(scenes)} | {pts / 1e3:.0f} k | {len(occl)} | "
+                     f"{100 * np.mean(occl):.0f} % | {100 * np.mean(grp):.0f} % | {100 * np.mean(bic):.0f} % | "
+                     f"{100 * np.median(rb):.1f}, {100 * np.max(rb):.1f} | {np.median(lw):.2f}, {np.max(lw):.2f} | "
+                     f"{np.median(tilt):.0f}, {np.max(tilt):.0f} |")
+    return "\n".join(lines)
+
+
 def run(*, split: Optional[str] = "validation", families: Optional[Sequence[str]] = None,
         seeds: Optional[Sequence[int]] = None, methods: Optional[Mapping[str, Mapping[str, Any]]] = None,
         cache_dir: Optional[Union[str, Path]] = None, detector: Optional[Detector] = None,
@@ -245,18 +298,7 @@ def run(*, split: Optional[str] = "validation", families: Optional[Sequence[str]
         from .pipeline import detect as detector_
         detector = detector_
     methods = dict(METHODS if methods is None else methods)
-    if split is None:
-        if not families or not seeds:
-            raise ValueError("with split=None give both families and seeds")
-        pairs = [(f, int(s)) for f in families for s in seeds]
-    else:
-        pairs = family_seeds(split)
-        if families:
-            for fam in families:
-                family_split(fam)  # validates the name
-            pairs = [p for p in pairs if p[0] in set(families)]
-        if seeds:
-            pairs = [p for p in pairs if p[1] in {int(s) for s in seeds}]
+    pairs = select(split, families, seeds)
     out: dict[str, dict[str, Tally]] = {m: {} for m in methods}
     for fam, seed in pairs:
         t0 = time.perf_counter()

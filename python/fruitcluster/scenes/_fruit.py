@@ -363,7 +363,9 @@ def cultivar_fruits(rng: np.random.Generator, cv: Cultivar, parts: list[_Samples
             keep[m[ins]] = False
     loc, xyz, nrm, fi, s_smp, phi_smp = loc[keep], xyz[keep], nrm[keep], fi[keep], s_smp[keep], phi_smp[keep]
     # colour: red / green / bicolour (a soft boundary across the fruit, as in the legacy fruit)
-    red = np.column_stack([rng.uniform(150, 215, n_f), rng.uniform(10, 45, n_f), rng.uniform(12, 40, n_f)])
+    # ripe red from dark to orange-red: G 6-25 % of R (R - G 105-207 before shading)
+    red_r = rng.uniform(140, 220, n_f)
+    red = np.column_stack([red_r, red_r * rng.uniform(0.06, 0.25, n_f), rng.uniform(10, 45, n_f)])
     grn = np.column_stack([rng.uniform(40, 90, n_f), rng.uniform(95, 150, n_f), rng.uniform(25, 60, n_f)])
     mix_dir = _unit(rng.normal(size=(n_f, 3)))
     mix_off = rng.uniform(-0.35, 0.35, n_f)

@@ -25,7 +25,8 @@ All cultivars: fruits hang 0-60 degrees off vertical (``60 deg * U^1.5``: median
 in touching groups of 1-4 (group members press slightly into each other: each loses the
 surface that lies inside its neighbour), 30-35 % of the targets partly ripe (red / green
 bicolour with a soft boundary), 1-3 unripe green fruits per plant; a green calyx in the stalk
-cavity and a stalk to the node. Sizes: the issue-13 ranges, which agree with the cultivar-type
+cavity and a stalk to the node; foliage density (``leaf_scale``) 0.8-1.3 of the original
+plant's. Sizes: the issue-13 ranges, which agree with the cultivar-type
 descriptors of the UPOV guideline TG/76/8 (2006) for Capsicum annuum ("fruit: length",
 "fruit: diameter", "shape in longitudinal section": square / rectangular / triangular /
 narrowly triangular / horn-shaped, "number of locules" 2-4, "curvature") and seed catalogues
@@ -37,10 +38,11 @@ Sensor set-ups (``SENSORS``; each scene draws its own values from the ranges wit
 sensor           views  voxel (mm)  depth sd     other                  frames
 ===============  =====  ==========  ===========  =====================  ========================
 rgbd-multi       2-6    3-5         1-3 mm       flying pixels, 1e-3    map (z up), greenhouse
-                                                 registration           (map ~40 m away, yawed)
-                                                                        or camera (z depth)
-rgbd-single      1      raw or 2-6  1.5-5 mm     more flying pixels     camera, rotated
-                                                                        (arbitrary) or greenhouse
+                                                 registration, 480 or   (map ~40 m away, yawed)
+                                                 360 pixel rows         or camera (z depth)
+rgbd-single      1      raw or 2-6  1.5-5 mm     more flying pixels,    camera, rotated
+                                                 480, 360 or 240 rows   (arbitrary) or greenhouse
+                                                 (raw: 1.5-4 mm apart)
 photo            6-9    none (raw)  0.3-1 mm     photogrammetry-like    rotated (arbitrary
                                                  dense cloud: no flying rotation, 10-60 m
                                                  pixels, few outliers   away) or greenhouse
@@ -89,7 +91,7 @@ class Sensor:
     voxel: tuple[Optional[float], ...]       # voxel sizes to pick from (None = raw cloud)
     depth_sd: tuple[float, float]
     camera_distance: tuple[float, float]
-    resolution: float
+    resolution: tuple[float, ...]            # image size factors to pick from (1 = 640 x 480)
     flying_rate: tuple[float, float]
     outlier_rate: tuple[float, float]
     registration_sd: tuple[float, float]
@@ -98,15 +100,15 @@ class Sensor:
 
 SENSORS: dict[str, Sensor] = {
     "rgbd-multi": Sensor("rgbd-multi", views=((2, 1), (3, 1), (2, 2), (3, 2)), voxel=(0.003, 0.004, 0.005),
-                         depth_sd=(0.001, 0.003), camera_distance=(0.6, 0.9), resolution=1.0,
+                         depth_sd=(0.001, 0.003), camera_distance=(0.6, 0.9), resolution=(0.75, 1.0),
                          flying_rate=(0.2, 0.45), outlier_rate=(0.002, 0.006), registration_sd=(0.0005, 0.0015),
                          frames=("map", "greenhouse", "camera")),
     "rgbd-single": Sensor("rgbd-single", views=((1, 1),), voxel=(None, 0.002, 0.004, 0.006),
-                          depth_sd=(0.0015, 0.005), camera_distance=(0.55, 0.95), resolution=1.0,
+                          depth_sd=(0.0015, 0.005), camera_distance=(0.55, 0.95), resolution=(0.5, 0.75, 1.0),
                           flying_rate=(0.3, 0.6), outlier_rate=(0.002, 0.008), registration_sd=(0.0, 0.0),
                           frames=("camera", "rotated", "greenhouse")),
     "photo": Sensor("photo", views=((3, 2), (3, 3)), voxel=(None,), depth_sd=(0.0003, 0.001),
-                    camera_distance=(0.55, 0.8), resolution=0.6, flying_rate=(0.0, 0.0),
+                    camera_distance=(0.55, 0.8), resolution=(0.6,), flying_rate=(0.0, 0.0),
                     outlier_rate=(0.0005, 0.002), registration_sd=(0.0002, 0.0006),
                     frames=("rotated", "greenhouse")),
 }
@@ -166,10 +168,12 @@ def sensor_settings(family: str, seed: int) -> dict[str, Any]:
         return float(rng.uniform(r[0], r[1]))
     views = sn.views[int(rng.integers(0, len(sn.views)))]
     voxel = sn.voxel[int(rng.integers(0, len(sn.voxel)))]
-    return dict(views=tuple(int(v) for v in views), voxel_size=None if voxel is None else float(voxel),
-                depth_sd=u(sn.depth_sd), camera_distance=u(sn.camera_distance), resolution=float(sn.resolution),
-                flying_rate=u(sn.flying_rate), outlier_rate=u(sn.outlier_rate),
-                registration_sd=u(sn.registration_sd), frame=sn.frames[int(rng.integers(0, len(sn.frames)))])
+    out = dict(views=tuple(int(v) for v in views), voxel_size=None if voxel is None else float(voxel),
+               depth_sd=u(sn.depth_sd), camera_distance=u(sn.camera_distance), flying_rate=u(sn.flying_rate),
+               outlier_rate=u(sn.outlier_rate), registration_sd=u(sn.registration_sd),
+               frame=sn.frames[int(rng.integers(0, len(sn.frames)))])
+    out["resolution"] = float(sn.resolution[int(rng.integers(0, len(sn.resolution)))])
+    return out
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -208,10 +212,12 @@ def make_family_scene(family: str, seed: int, n_plants: int = 1, *, progress: bo
     st = sensor_settings(family, seed)
     frame = st.pop("frame")
     cv = CULTIVARS[cultivar]
+    # foliage density is the plant's (cultivar and seed), not the sensor's
+    leaf_scale = float(np.random.default_rng([_key(cultivar), int(seed), 17]).uniform(0.8, 1.3))
     extra = dict(family=family, cultivar=cultivar, sensor=sensor)
     scene = _generate(int(seed), int(n_plants), voxel_size=st["voxel_size"], resolution=st["resolution"],
                       views=st["views"], camera_distance=st["camera_distance"], plant_spacing=0.6,
-                      leaf_scale=1.0, n_target=cv.n_target, n_green=cv.n_green, depth_sd=st["depth_sd"],
+                      leaf_scale=leaf_scale, n_target=cv.n_target, n_green=cv.n_green, depth_sd=st["depth_sd"],
                       colour_sd=5.0, outlier_rate=st["outlier_rate"], flying_rate=st["flying_rate"],
                       registration_sd=st["registration_sd"], progress=progress,
                       plant_key=(_key(cultivar),), view_key=(_key(family),), cultivar=cv, extra_params=extra)
