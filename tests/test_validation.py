@@ -66,6 +66,12 @@ def test_size_contract() -> None:
     ln, wd = detection_sizes(SimpleNamespace(radii=np.array([0.03, 0.04])))
     assert ln is not None and wd is not None
     assert np.allclose(ln, [0.06, 0.08]) and np.allclose(wd, [0.06, 0.08])
+    # lengths / widths on the detection itself (no ``fruits``), preferred to the radii
+    ln, wd = detection_sizes(SimpleNamespace(lengths=np.array([0.2]), widths=np.array([0.05]),
+                                             radii=np.array([0.03])))
+    assert ln is not None and wd is not None and np.allclose(ln, [0.2]) and np.allclose(wd, [0.05])
+    ln, wd = detection_sizes(SimpleNamespace(lengths=None, widths=None, radii=np.array([0.03])))
+    assert ln is not None and np.allclose(ln, [0.06])
     assert detection_sizes(SimpleNamespace(radii=None)) == (None, None)
     assert detection_sizes(SimpleNamespace(fruits=None, radii=None)) == (None, None)
 

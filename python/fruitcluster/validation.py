@@ -18,12 +18,13 @@ every further one a false positive) and sums per family:
   (and ``centre_p90_mm``), ``length_pct`` / ``width_pct`` the median of
   ``|detected - true| / true`` (%) of the fruit's length and width.
 
-**Size contract with the detector.** The length / width of detection k are read from
-``det.fruits.lengths[k]`` and ``det.fruits.widths[k]`` (metres: the fruit's full extent along
-its main axis and its largest width across it, as ``Fruits.lengths`` / ``Fruits.widths``)
-when ``det`` has a ``fruits`` attribute with both fields; else from ``2 * det.radii[k]`` for
-both (a sphere's length and width); else (``radii`` None, e.g. ``refine=False``) no size error
-is reported for that detector.
+**Size contract with the detector.** The length / width of detection k are read, in this
+order of preference, from ``det.fruits.lengths[k]`` / ``det.fruits.widths[k]`` (when ``det``
+has a ``fruits`` attribute with both fields not None), from ``det.lengths[k]`` /
+``det.widths[k]`` (both not None), else from ``2 * det.radii[k]`` for both (a sphere's length
+and width); with none of them (``radii`` None, e.g. ``refine=False``) no size error is
+reported for that detector. Lengths and widths are metres: the fruit's full extent along its
+main axis and its largest width across it, as ``Fruits.lengths`` / ``Fruits.widths``.
 
 Generated scenes are cached on disk (``cache_dir``, default ``$FRUITCLUSTER_SCENE_CACHE`` or
 ``/tmp/fruitcluster-scenes``) as ``.npz`` + ``.json`` under a key that includes a hash of the
@@ -69,9 +70,10 @@ METHODS: dict[str, dict[str, Any]] = {
 def detection_sizes(det: Any) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
     """(lengths, widths) (K,) of the detections, metres, by the size contract of this module;
     (None, None) when the detector reports no size."""
-    fr = getattr(det, "fruits", None)
-    if fr is not None and getattr(fr, "lengths", None) is not None and getattr(fr, "widths", None) is not None:
-        return np.asarray(fr.lengths, np.float64), np.asarray(fr.widths, np.float64)
+    for holder in (getattr(det, "fruits", None), det):
+        if holder is not None and getattr(holder, "lengths", None) is not None \
+                and getattr(holder, "widths", None) is not None:
+            return np.asarray(holder.lengths, np.float64), np.asarray(holder.widths, np.float64)
     radii = getattr(det, "radii", None)
     if radii is not None:
         r = 2.0 * np.asarray(radii, np.float64)
