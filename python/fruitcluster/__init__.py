@@ -7,10 +7,10 @@ NumPy; the kernels run in Rust (``fruitcluster._native``).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from ._native import __version__
 from .clustering import (
-    Clusters,
-    VoxelGrid,
     color_filter,
     density,
     knn_mean_distance,
@@ -18,9 +18,15 @@ from .clustering import (
     subtractive_clustering,
     voxel_downsample,
 )
-from .evaluate import Score, evaluate
-from .pipeline import Detection, detect
+from .evaluate import evaluate
+from .pipeline import detect
+from .results import Clusters, Detection, FruitModels, Score, VoxelGrid
 
+if TYPE_CHECKING:
+    # loaded lazily by __getattr__ below; imported here for the type checker only
+    from .batching import run_batch as batch
+    from .estimator import SubtractiveClustering
+    from .tiling import TiledDetection, detect_file
 
 
 def __getattr__(name: str) -> object:
@@ -34,20 +40,27 @@ def __getattr__(name: str) -> object:
         from .batching import run_batch
 
         return run_batch
+    if name in ("detect_file", "TiledDetection"):
+        from . import tiling
+
+        return getattr(tiling, name)
     raise AttributeError(f"module 'fruitcluster' has no attribute {name!r}")
 
 
 __all__ = [
     "Clusters",
     "Detection",
+    "FruitModels",
     "Score",
     "SubtractiveClustering",
+    "TiledDetection",
     "VoxelGrid",
     "__version__",
     "batch",
     "color_filter",
     "density",
     "detect",
+    "detect_file",
     "evaluate",
     "knn_mean_distance",
     "remove_outliers",

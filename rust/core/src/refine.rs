@@ -17,7 +17,10 @@
 //! Independent sphere fits run in parallel (rayon); the result does not depend on the
 //! thread count.
 
-use crate::error::{check_finite, check_positive, invalid, Error, Interrupt, Point, Result};
+use crate::check::{check_finite, check_positive};
+use crate::error::{invalid, Error, Result};
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use crate::sphere::{fit_sphere, SphereFit, SphereParams};
 use rayon::prelude::*;
 use std::cmp::{Ordering, Reverse};
@@ -232,7 +235,7 @@ fn nearest_site(
                         for &s in list {
                             let d = metric(q, s);
                             if d <= max_dist
-                                && best.map_or(true, |(bd, bs)| d < bd || (d == bd && s < bs))
+                                && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
                             {
                                 best = Some((d, s));
                             }
@@ -507,7 +510,7 @@ pub fn refine(
     push_all(initial, &groups, &version, &mut heap, &mut merge_fits);
     let stop = |step: &mut usize| -> Result<()> {
         *step += 1;
-        if *step % 64 == 0 && interrupt() {
+        if step.is_multiple_of(64) && interrupt() {
             return Err(Error::Interrupted);
         }
         Ok(())
@@ -649,7 +652,7 @@ pub fn refine(
                 let (lo, hi) = (a.min(b), a.max(b));
                 let d = dist(&cen[lo], &cen[hi]);
                 if d <= prm.duplicate_distance * rad[lo].min(rad[hi])
-                    && best.map_or(true, |(bd, ba, bb)| {
+                    && best.is_none_or(|(bd, ba, bb)| {
                         (d, lo, hi).partial_cmp(&(bd, ba, bb)) == Some(Ordering::Less)
                     })
                 {
@@ -865,7 +868,7 @@ fn absorb_fragments(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::never;
+    use crate::interrupt::never;
 
     /// Points on spheres (centre, radius), `n` per sphere, on a spiral.
     fn spheres(list: &[(Point, f64)], n: usize) -> Vec<Point> {
