@@ -40,7 +40,7 @@ and held-out families. ``make_family_scene("pointed/rgbd-single", 9101)`` or
 
 The package: ``_model`` (Scene, Fruits, codes), ``_geometry`` (sampling helpers), ``_plant``
 (the plant and the original fruits), ``_fruit`` (cultivar fruit shapes), ``_scan`` (cameras,
-rendering, voxel merge), ``_make`` (make_scene, frames), ``families`` (families and splits),
+rendering, voxel merge), ``_row`` (the generator, frames), ``_make`` (make_scene), ``families`` (families and splits),
 ``_io`` (save / load).
 """
 
@@ -52,10 +52,8 @@ from ._geometry import (
     _Samples, _touch_groups, _unit,
 )
 from ._io import _gt_path, load_scene, save_scene
-from ._make import (
-    TUNING_SEEDS, VALIDATION_SEEDS, _apply, default_scene, make_scene, reference_camera, to_frame,
-    transform_scene, validation_scenes,
-)
+from ._make import TUNING_SEEDS, VALIDATION_SEEDS, default_scene, make_scene, validation_scenes
+from ._row import _apply, reference_camera, to_frame, transform_scene
 from ._model import (
     _BASE_H, _BASE_W, _VFOV_DEG, BACKGROUND, BICOLOUR, FLYING, FRUIT, GREEN, KIND_NAMES, LEAF,
     MIN_POINTS, MIN_VISIBLE, OUTLIER, PART_NAMES, PEDUNCLE, RED, STEM, Fruits, Scene,

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ._geometry import _colour_noise, _counts, _cylinders, _perp_basis, _Samples, _unit
-from ._model import BICOLOUR, FRUIT, GREEN, PEDUNCLE, RED
+from ._model import BICOLOUR, FRUIT, GREEN, PEDUNCLE, RED, _FruitSet
 
 #: Cultivar index (``Fruits.cultivar``) -> name; 0 is the original generator's fruit.
 CULTIVAR_NAMES = ("legacy", "bell", "lamuyo", "pointed", "conical")
@@ -264,8 +264,6 @@ def cultivar_fruits(rng: np.random.Generator, cv: Cultivar, parts: list[_Samples
                     stem_xy: tuple[float, float], stem_r: float) -> Any:
     """Place and sample a plant's fruits of cultivar ``cv`` (appends fruit, calyx and stalk
     samples to ``parts``); returns the plant's ``_FruitSet``."""
-    from ._plant import _FruitSet
-
     n_t = int(rng.integers(cv.n_target[0], cv.n_target[1] + 1))
     n_g = int(rng.integers(cv.n_green[0], cv.n_green[1] + 1))
     kinds = np.concatenate([np.where(rng.random(n_t) < cv.bicolour_share, BICOLOUR, RED), np.full(n_g, GREEN)])

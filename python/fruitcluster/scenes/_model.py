@@ -159,3 +159,15 @@ class Scene:
         return self.to_map[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
+@dataclass
+class _FruitSet:
+    """The fruits of one plant: surface samples and the geometry the ground truth needs."""
+
+    xyz: np.ndarray      # (M, 3) fruit surface samples, map frame
+    fi: np.ndarray       # (M,) local fruit index
+    across: np.ndarray   # (M, 2) sample coordinates across the main axis (straightened fruit)
+    along: np.ndarray    # (M,) sample coordinate along the main axis
+    centers: np.ndarray  # (F, 3)
+    axes: np.ndarray     # (F, 3) unit, blossom end to stalk
+    kinds: np.ndarray    # (F,) int64
+    cultivar: int        # index into CULTIVAR_NAMES

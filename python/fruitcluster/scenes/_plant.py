@@ -8,7 +8,6 @@ a cultivar's fruits from :mod:`._fruit`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
@@ -17,21 +16,9 @@ from ._geometry import (
     _calliper_widths, _colour_noise, _counts, _cylinders, _extent, _leaf_palette, _perp_basis,
     _Samples, _touch_groups, _unit,
 )
-from ._model import BACKGROUND, BICOLOUR, FRUIT, GREEN, LEAF, PEDUNCLE, RED, STEM
+from ._model import BACKGROUND, BICOLOUR, FRUIT, GREEN, LEAF, PEDUNCLE, RED, STEM, _FruitSet
 
 
-@dataclass
-class _FruitSet:
-    """The fruits of one plant: surface samples and the geometry the ground truth needs."""
-
-    xyz: np.ndarray      # (M, 3) fruit surface samples, map frame
-    fi: np.ndarray       # (M,) local fruit index
-    across: np.ndarray   # (M, 2) sample coordinates across the main axis (straightened fruit)
-    along: np.ndarray    # (M,) sample coordinate along the main axis
-    centers: np.ndarray  # (F, 3)
-    axes: np.ndarray     # (F, 3) unit, blossom end to stalk
-    kinds: np.ndarray    # (F,) int64
-    cultivar: int        # index into CULTIVAR_NAMES
 
 
 def _plant(rng: np.random.Generator, x0: float, spacing: float, fruit_base: int,

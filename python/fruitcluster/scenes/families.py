@@ -73,7 +73,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ._fruit import CULTIVARS
-from ._make import _generate, to_frame, transform_scene
+from ._row import _generate, to_frame, transform_scene
 from ._model import Scene
 
 __all__ = [
