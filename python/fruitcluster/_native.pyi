@@ -15,6 +15,8 @@ __all__ = [
     "fit_sphere",
     "inlier_mask",
     "knn_mean_distance",
+    "lzf_compress",
+    "lzf_decompress",
     "num_threads",
     "refine",
     "remove_outliers",
