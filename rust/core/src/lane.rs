@@ -77,10 +77,11 @@ pub(crate) fn exp_minus<const FMA: bool>(e: f64) -> f64 {
     const SHIFT: f64 = 6755399441055744.0 + 1023.0;
     let e = if e > 708.0 { 708.0 } else { e };
     let t = madd::<FMA>(e, -LOG2E, SHIFT);
-    let n = t - SHIFT; // round(-e log2 e), in -1022 ..= 0
-    let r = -madd::<FMA>(n, LN2_LO, madd::<FMA>(n, LN2_HI, e)); // -e - n ln2
-                                                                // n + 1023 is in 1 ..= 1023: shifted left by 52 it is the exponent field of 2^n, and
-                                                                // every higher bit of t falls off the end.
+    // n = round(-e log2 e), in -1022 ..= 0; r = -e - n ln2
+    let n = t - SHIFT;
+    let r = -madd::<FMA>(n, LN2_LO, madd::<FMA>(n, LN2_HI, e));
+    // n + 1023 is in 1 ..= 1023: shifted left by 52 it is the exponent field of 2^n, and
+    // every higher bit of t falls off the end.
     let scale = f64::from_bits(t.to_bits() << 52);
     exp_taylor::<FMA>(r) * scale
 }
@@ -96,9 +97,10 @@ pub(crate) fn exp_minus32<const FMA: bool>(e: f32) -> f32 {
     const LN2_LO: f32 = -2.121_944_4e-4;
     let e = if e > 87.0 { 87.0 } else { e };
     let t = madd32::<FMA>(e, -LOG2E, SHIFT);
-    let n = t - SHIFT; // round(-e log2 e), in -126 ..= 0
-    let r = -madd32::<FMA>(n, LN2_LO, madd32::<FMA>(n, LN2_HI, e)); // -e - n ln2
-                                                                    // Taylor series to degree 7 on |r| <= ln2 / 2: truncation below 6e-9 relative.
+    // n = round(-e log2 e), in -126 ..= 0; r = -e - n ln2
+    let n = t - SHIFT;
+    let r = -madd32::<FMA>(n, LN2_LO, madd32::<FMA>(n, LN2_HI, e));
+    // Taylor series to degree 7 on |r| <= ln2 / 2: truncation below 6e-9 relative.
     let mut p = 1.0 / 5040.0;
     p = madd32::<FMA>(p, r, 1.0 / 720.0);
     p = madd32::<FMA>(p, r, 1.0 / 120.0);

@@ -5,36 +5,38 @@
 //! branch per candidate), while a plant scan is a surface whose k nearest neighbours sit in
 //! the few cells around each point.
 //!
-//! Cells: [`SortedCloud`] sorts its distinct points by Morton key (21 bits per axis over the
-//! bounding cube), so the points of any power-of-two cell (a key prefix) are one contiguous
-//! range of sorted positions: no second sort, and each coarser level is the finer one's
-//! runs merged. The level is chosen from the data ([`choose_level`]) so that the median
-//! point shares its cell with about k others, on surfaces, lines and volumes alike.
+//! Cells: [`SortedCloud`] sorts its distinct points by Morton key (21 bits per axis over
+//! the bounding cube), so the points of any power-of-two cell (a key prefix) are one
+//! contiguous range of sorted positions: no second sort, and each coarser level is the
+//! finer one's runs merged. The level is chosen from the data ([`levels::choose_level`]) so
+//! that the median point shares its cell with about k others, on surfaces, lines and
+//! volumes alike.
 //!
-//! Kernel ([`cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of cells ONCE
-//! into contiguous buffers (one per axis); each of its points streams them in a loop the
-//! compiler vectorises, marks the candidates under a threshold in bit masks, and ranks the
-//! few it keeps by counting, 16 or 32 at a time. Neighbour cells come from the parents'
-//! blocks ([`cascade`]), so only every few cells look cells up in a hash map.
+//! Kernel ([`block::cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of
+//! cells ONCE into contiguous buffers (one per axis); each of its points streams them in a
+//! loop the compiler vectorises, marks the candidates under a threshold in bit masks, and
+//! ranks the few it keeps by counting, 16 or 32 at a time. Neighbour cells come from the
+//! parents' blocks ([`levels::cascade`]), so only every few cells look cells up in a hash
+//! map.
 //!
 //! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
 //! cell size, `margin` its distance to the nearest face of its cell), so the kernel takes
-//! neighbours only from within that radius. The ~5 % of points whose k nearest reach
-//! beyond it (sparse points, outliers, edges) try the block of their cell's parent (cells
-//! twice as wide, already at hand through [`cascade`]); the ~2.5 % still unanswered get a
-//! best-first descent of the levels ([`best_first`]), bounded by what their blocks already
-//! found. A block too full to be
-//! worth streaming (a dense knot finer than the finest cell) leaves its points to the
-//! k-d tree, or, for a handful of points, to a scan of the whole cloud.
+//! neighbours only from within that radius. The ~5 % of points whose k nearest reach beyond
+//! it (sparse points, outliers, edges) try the block of their cell's parent (cells twice as
+//! wide, already at hand through [`levels::cascade`]); the ~2.5 % still unanswered get a
+//! best-first descent of the levels ([`best_first::best_first`]), bounded by what their
+//! blocks already found. A block too full to be worth streaming (a dense knot finer than
+//! the finest cell) leaves its points to the k-d tree, or, for a handful of points, to a
+//! scan of the whole cloud.
 //!
 //! Bit-identical results whatever the path and the thread count: squared distances use one
-//! formula (`(dx*dx + dy*dy) + dz*dz` on the caller's coordinates, even where the tree found
-//! the candidates), and every path applies one rule
-//! ([`canonical_mean`]): ties at the k-th distance go to the lowest sorted positions, and the
-//! k distances are summed in ascending sorted position (the order of the block's candidates,
-//! so the kernel sums without sorting them), so neither the order in which candidates were
-//! met nor how many equidistant points a search kept can change a bit. Thresholds and
-//! guesses change only how much work a point takes.
+//! formula (`(dx*dx + dy*dy) + dz*dz` on the caller's coordinates, even where the tree
+//! found the candidates), and every path applies one rule ([`canonical::canonical_mean`]):
+//! ties at the k-th distance go to the lowest sorted positions, and the k distances are
+//! summed in ascending sorted position (the order of the block's candidates, so the kernel
+//! sums without sorting them), so neither the order in which candidates were met nor how
+//! many equidistant points a search kept can change a bit. Thresholds and guesses change
+//! only how much work a point takes.
 
 mod best_first;
 mod block;
@@ -64,14 +66,15 @@ const PER_CELL_PER_K: f64 = 0.75;
 /// Blocks with more candidates than this (or 64 k) leave their points to the tree:
 /// streaming them would cost more than a tree query.
 const MAX_CANDIDATES: usize = 4096;
-/// Cells of at most this many points are scanned whole by [`best_first`] rather than opened.
+/// Cells of at most this many points are scanned whole by [`best_first::best_first`]
+/// rather than opened.
 const LEAF: usize = 32;
-/// Levels above the finest through which the blocks are derived ([`cascade`]).
+/// Levels above the finest through which the blocks are derived ([`levels::cascade`]).
 const CASCADE: usize = 3;
-/// Levels above the finest whose blocks [`cell_knn`] tries for the points its own block
+/// Levels above the finest whose blocks [`block::cell_knn`] tries for the points its own block
 /// cannot answer.
 const RETRY_LEVELS: usize = 1;
-/// Levels above the finest that [`best_first`] starts from (cells 8 times as wide); the
+/// Levels above the finest that [`best_first::best_first`] starts from (cells 8 times as wide); the
 /// few points whose neighbours lie farther start again from the root.
 const SEARCH_LEVELS: usize = 3;
 /// Up to this many points the grid gives up on are answered by streaming the whole cloud
