@@ -248,6 +248,16 @@ def render(res: Dict[str, Any]) -> str:
                      f"{r['n'] / r['seconds']:.3g} | {len(r.get('centers', []))} | {per} | "
                      f"{r['tree_maxrss'] / MIB:.0f} |")
     lines.append("")
+    mem = [r for r in res["runs"] if r.get("rc") == 0 and "in memory" in r["name"]]
+    big = max((r["n"] for r in res["runs"] if "tiled" in r["name"]), default=0)
+    if mem and big > max(r["n"] for r in mem):
+        m = max(mem, key=lambda r: r["n"])
+        per = m["tree_maxrss"] / m["n"]
+        lines.append(f"In memory, the {m['n']:.0e}-point row peaked at {m['tree_maxrss'] / MIB:.0f} "
+                     f"MiB ({per:.0f} B a point, the interpreter included): the {big:.0e}-point "
+                     f"row would need about {per * big / 2 ** 30:.1f} GiB, so it is detected "
+                     "tiled only.")
+        lines.append("")
     if res.get("contract"):
         lines.append("Contract check (issue 14): tiled against in-memory centres on the same row.")
         lines.append("")
