@@ -40,6 +40,12 @@ def in_memory(row_ply: Path) -> Any:
     return fruitcluster.detect(cloud.xyz, cloud.require_rgb())
 
 
+def _roomy(extra_mib: int = 1024) -> str:
+    """A budget of ``extra_mib`` above what this (test) process already holds: the fixed-cost
+    check counts the process's resident memory, which other tests in the run have grown."""
+    return f"{(tiling._rss_now() >> 20) + extra_mib}M"
+
+
 #: Small enough for several tiles on the row, large enough for its densest tile (the
 #: smallest tile is a 0.71 m square: a cell and the 0.31 m default overlap on each side).
 TILE_POINTS = 12000
@@ -78,7 +84,7 @@ def _edge_fruits(tiled: Any, ref: Any) -> int:
 
 def test_tiled_equals_in_memory_with_fruits_on_tile_edges(row_ply: Path, in_memory: Any,
                                                           tmp_path: Path) -> None:
-    tiled = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS,
+    tiled = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS,
                                progress=False, tmpdir=str(tmp_path))
     assert tiled.counts["tiles"] >= 5
     assert _edge_fruits(tiled, in_memory) >= 5  # the test exercises fruits cut by tile edges
@@ -92,7 +98,7 @@ def test_tiled_equals_in_memory_with_fruits_on_tile_edges(row_ply: Path, in_memo
 
 
 def test_one_tile_equals_in_memory(row_ply: Path, in_memory: Any) -> None:
-    tiled = tiling.detect_file(row_ply, max_memory="1G", progress=False)
+    tiled = tiling.detect_file(row_ply, max_memory=_roomy(), progress=False)
     assert tiled.counts["tiles"] == 1
     _assert_same(tiled, in_memory, tol=0.0)
     np.testing.assert_array_equal(tiled.potentials, np.sort(in_memory.potentials)[::-1])
@@ -103,7 +109,7 @@ def test_tiling_axes_follow_the_extents(row: Any, in_memory: Any, tmp_path: Path
     perm = [2, 0, 1]  # new x = old z (up), new y = old x (along the row), new z = old y
     p = tmp_path / "turned.ply"
     write_ply(p, row.xyz[:, perm].astype(np.float32), row.rgb)
-    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
     assert sorted(tiled.params["axes"]) == [0, 1]
     cloud = read_cloud(p)
     ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
@@ -126,7 +132,7 @@ def test_big_endian_ply_and_float_colours(row: Any, in_memory: Any, tmp_path: Pa
     PlyData([PlyElement.describe(v, "vertex")], byte_order=">").write(str(p))
     cloud = read_cloud(p)
     ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
-    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
     _assert_same(tiled, ref)
     assert len(ref) == len(in_memory)
 
@@ -138,7 +144,7 @@ def test_las_laz_and_pcd(row: Any, tmp_path: Path) -> None:
         write(p, row.xyz, row.rgb)
         cloud = read_cloud(p)
         ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
-        tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False,
+        tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
                                    parts=3)
         _assert_same(tiled, ref)
 
@@ -148,13 +154,15 @@ def test_ascii_ply_in_memory_when_it_fits(row: Any, tmp_path: Path) -> None:
     write_ply(p, row.xyz[:30000], row.rgb[:30000], binary=False)
     cloud = read_cloud(p)
     ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
-    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
     assert len(tiled) == len(ref)
     assert _match(ref.centers, tiled.centers).max() <= 1e-6 if len(ref) else True
+    budget = _roomy(256)
     with pytest.raises(tiling.MemoryBudgetError, match="cannot be read in parts"):
         big = tmp_path / "big-ascii.ply"
-        big.write_bytes(p.read_bytes() + b" " * (40 << 20))  # pad: reading it whole is too big
-        tiling.detect_file(big, max_memory="300M", progress=False)
+        pad = tiling.parse_size(budget) // 8  # reading it whole: ~10x the file, too big
+        big.write_bytes(p.read_bytes() + b" " * pad)
+        tiling.detect_file(big, max_memory=budget, progress=False)
 
 
 def test_parts_and_drop_invalid(row: Any, tmp_path: Path) -> None:
@@ -164,10 +172,10 @@ def test_parts_and_drop_invalid(row: Any, tmp_path: Path) -> None:
     write_ply(p, xyz, row.rgb)
     (tmp_path / "t").mkdir()
     with pytest.raises(ValueError, match="drop_invalid"):
-        tiling.detect_file(p, max_memory="1G", progress=False, tmpdir=str(tmp_path / "t"))
+        tiling.detect_file(p, max_memory=_roomy(), progress=False, tmpdir=str(tmp_path / "t"))
     assert list((tmp_path / "t").iterdir()) == []  # removed on errors too
     ref = fruitcluster.detect(xyz, row.rgb, drop_invalid=True)
-    tiled = tiling.detect_file(p, max_memory="1G", tile_points=TILE_POINTS, progress=False,
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
                                parts=4, drop_invalid=True)
     _assert_same(tiled, ref)
     assert tiled.counts["valid"] == len(xyz) - 3
@@ -178,13 +186,13 @@ def test_detect_parameters_pass_through(row_ply: Path) -> None:
     for params in ({"refine": False}, {"voxel_size": None, "alpha": None},
                    {"delta": 30.0, "ra": 0.02, "two_sided": False}):
         ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **params)
-        tiled = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS,
+        tiled = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS,
                                    progress=False, **params)
         _assert_same(tiled, ref)
     with pytest.raises(TypeError, match="colour_space"):
-        tiling.detect_file(row_ply, max_memory="1G", colour_space="hsv")
+        tiling.detect_file(row_ply, max_memory=_roomy(), colour_space="hsv")
     with pytest.raises(ValueError, match="method"):
-        tiling.detect_file(row_ply, max_memory="1G", method="ransac")
+        tiling.detect_file(row_ply, max_memory=_roomy(), method="ransac")
 
 
 def test_no_fruit_points_and_empty_scans(row: Any, tmp_path: Path) -> None:
@@ -193,7 +201,7 @@ def test_no_fruit_points_and_empty_scans(row: Any, tmp_path: Path) -> None:
                            ("empty.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8))):
         p = tmp_path / name
         write_ply(p, xyz, rgb)
-        res = tiling.detect_file(p, max_memory="1G", progress=False)
+        res = tiling.detect_file(p, max_memory=_roomy(), progress=False)
         assert len(res) == 0 and res.centers.shape == (0, 3) and res.potentials.shape == (0,)
         assert res.radii is not None and res.radii.shape == (0,)
         assert res.counts["input"] == len(xyz) and res.counts["tiles"] == 0
@@ -274,7 +282,7 @@ def test_budget_too_small(row_ply: Path, tmp_path: Path) -> None:
     with pytest.raises(tiling.MemoryBudgetError, match="too small"):
         tiling.detect_file(row_ply, max_memory="100M", progress=False)
     with pytest.raises(tiling.MemoryBudgetError, match="densest tile"):
-        tiling.detect_file(row_ply, max_memory="1G", tile_points=50, progress=False)
+        tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=50, progress=False)
 
 
 def test_cli_max_memory(row_ply: Path, in_memory: Any, tmp_path: Path) -> None:
@@ -320,8 +328,8 @@ def test_cli_max_memory_too_small(row_ply: Path, tmp_path: Path) -> None:
 @pytest.mark.timeout(300)
 def test_two_workers_equal_one_process(row_ply: Path, in_memory: Any) -> None:
     pytest.importorskip("distributed")
-    one = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS, progress=False)
-    two = tiling.detect_file(row_ply, max_memory="1G", tile_points=TILE_POINTS, progress=False,
+    one = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
+    two = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
                              workers=2)
     np.testing.assert_array_equal(two.centers, one.centers)
     np.testing.assert_array_equal(two.potentials, one.potentials)
@@ -339,7 +347,7 @@ def test_existing_cluster_by_address(row_ply: Path, in_memory: Any) -> None:
 
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                       dashboard_address=None) as cl:
-        res = tiling.detect_file(row_ply, max_memory="1G", client=cl.scheduler_address,
+        res = tiling.detect_file(row_ply, max_memory=_roomy(), client=cl.scheduler_address,
                                  tile_points=TILE_POINTS, progress=False)
     assert res.params["workers"] == 1
     _assert_same(res, in_memory)
