@@ -3,8 +3,8 @@
 //! Densities come from [`crate::density`]; the loop then repeatedly takes the point of
 //! highest current density (a tournament tree gives it in O(log N)), applies the ratio and
 //! distance tests, and subtracts the accepted centre's Gaussian from the points near it only
-//! (a k-d tree radius query: points whose term is below 1e-12 D_cl are left alone, as the
-//! contract allows).
+//! (points whose term is below 1e-12 D_cl are left alone, as the contract allows; they are
+//! found through a grid of cells as wide as that reach).
 
 use crate::check::{check_finite, check_positive, check_radii};
 use crate::density::cloud_density;
@@ -13,7 +13,8 @@ use crate::exact::Precision;
 use crate::grid::CellHasher;
 use crate::interrupt::Interrupt;
 use crate::point::Point;
-use crate::spatial::{euclidean_sq, normalised_sq, SortedCloud};
+use crate::spatial::{bounds, euclidean_sq, normalised_sq, SortedCloud};
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 
@@ -128,6 +129,8 @@ impl MaxTree {
         self.node[1]
     }
 
+    /// One leaf at a time (the reference `set_many` is tested against).
+    #[cfg(test)]
     fn set(&mut self, p: usize, v: f64) {
         self.value[p] = v;
         let mut i = (p + self.size) / 2;
@@ -164,37 +167,67 @@ impl MaxTree {
     }
 }
 
-/// Accepted centres hashed on a grid of cell `r`, for the Eq. 7 distance test.
-struct CentreGrid {
-    r: f64,
-    cells: HashMap<[i64; 3], Vec<Point>, BuildHasherDefault<CellHasher>>,
+/// The distinct points bucketed by cells of `h` metres per axis, for the few ball queries of
+/// the loop (one per accepted centre) and of the labels: cheaper than a k-d tree, whose
+/// construction cost more than all those queries together.
+struct Buckets {
+    lo: Point,
+    h: [f64; 3],
+    /// Sorted positions, grouped by cell.
+    members: Vec<u32>,
+    /// Per occupied cell: its range in `members`.
+    cells: HashMap<[i64; 3], (usize, usize), BuildHasherDefault<CellHasher>>,
 }
 
-impl CentreGrid {
-    fn cell(&self, p: &Point) -> [i64; 3] {
-        p.map(|v| (v / self.r).floor() as i64)
+impl Buckets {
+    fn new(raw: &[Point], h: [f64; 3]) -> Buckets {
+        let (lo, hi) = bounds(raw);
+        // At most 1e9 cells per axis, so that cell coordinates stay exact to 1e-6 of a cell.
+        let h: [f64; 3] = std::array::from_fn(|a| h[a].max((hi[a] - lo[a]) * 1e-9));
+        let cell = |p: &Point| -> [i64; 3] {
+            std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64)
+        };
+        let mut keyed: Vec<([i64; 3], u32)> = raw
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| (cell(p), i as u32))
+            .collect();
+        keyed.par_sort_unstable();
+        let mut cells = HashMap::default();
+        let mut start = 0;
+        for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+            cells.insert(run[0].0, (start, start + run.len()));
+            start += run.len();
+        }
+        Buckets {
+            lo,
+            h,
+            members: keyed.into_iter().map(|(_, i)| i).collect(),
+            cells,
+        }
     }
 
-    fn insert(&mut self, p: Point) {
-        let c = self.cell(&p);
-        self.cells.entry(c).or_default().push(p);
-    }
-
-    /// True when some accepted centre lies within `r` (Euclidean, inclusive) of `p`.
-    fn near(&self, p: &Point) -> bool {
-        let c = self.cell(p);
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    if let Some(list) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
-                        if list.iter().any(|q| euclidean_sq(p, q).sqrt() <= self.r) {
-                            return true;
+    /// Calls `f` with every sorted position whose point may lie within `half[a]` metres of
+    /// `centre` on every axis (all of those, and others of the same cells).
+    fn visit(&self, centre: &Point, half: [f64; 3], mut f: impl FnMut(usize)) {
+        // (a margin of 1e-6 cell against the rounding of the cell coordinates)
+        let range = |a: usize| {
+            let t = (centre[a] - self.lo[a]) / self.h[a];
+            let w = half[a] / self.h[a] + 1e-6;
+            ((t - w).floor() as i64, (t + w).floor() as i64)
+        };
+        let (x, y, z) = (range(0), range(1), range(2));
+        for i in x.0..=x.1 {
+            for j in y.0..=y.1 {
+                for k in z.0..=z.1 {
+                    if let Some(&(s, e)) = self.cells.get(&[i, j, k]) {
+                        for &m in &self.members[s..e] {
+                            f(m as usize);
                         }
                     }
                 }
             }
         }
-        false
     }
 }
 
@@ -222,21 +255,29 @@ pub fn subtractive_clustering(
     let sorted_density: Vec<f64> = cloud.order().iter().map(|&i| density[i]).collect();
     let mut heap = MaxTree::new(sorted_density, cloud.order().to_vec());
 
-    // rb-space balls, gathered in the tree's ra-space with the widest axis ratio.
-    let widest = (0..3).map(|a| rb[a] / ra[a]).fold(0.0_f64, f64::max);
-    let subtract_gather = SUBTRACT_REACH * widest * (1.0 + 1e-9);
+    // Subtraction terms below 1e-12 D_cl (rb-normalised distance beyond SUBTRACT_REACH) are
+    // skipped; the cells are as wide as that reach, so that its box spans 3 x 3 x 3 cells.
+    let reach = SUBTRACT_REACH * (1.0 + 1e-9);
+    let reach_sq = reach * reach;
+    let subtract_half = rb.map(|b| reach * b);
+    let buckets = Buckets::new(cloud.points(), subtract_half);
+    // With the defaults the Euclidean ball of radius r lies inside the subtraction's box.
+    let r_half = [params.r * (1.0 + 1e-9); 3];
+    let r_inside = (0..3).all(|a| r_half[a] <= subtract_half[a]);
 
-    let mut grid = CentreGrid {
-        r: params.r,
-        cells: HashMap::default(),
-    };
+    // Every point within r of an accepted centre leaves the candidate set when the centre is
+    // accepted (its value set to -inf) instead of waiting for its turn as a candidate to be
+    // discarded: densities only fall (each subtraction term is positive), so such a point
+    // would only ever be discarded, or end the loop by the ratio test or D <= 0, which the
+    // next candidate not near a centre (of lower density: `dc / previous` does not increase
+    // when dc falls) ends as well. The accepted centres, their potentials and the loop's end
+    // are those of the contract's loop; its discarded-candidate rounds (115k of the 116k
+    // rounds on the 1e6-point benchmark scene) are gone.
     let mut centres: Vec<usize> = Vec::new(); // sorted positions
     let mut potentials: Vec<f64> = Vec::new();
-    let mut steps: usize = 0;
     let mut changed: Vec<(usize, f64)> = Vec::new();
     loop {
-        steps += 1;
-        if steps.is_multiple_of(1024) && interrupt() {
+        if centres.len() % 64 == 63 && interrupt() {
             return Err(Error::Interrupted);
         }
         let c = heap.top();
@@ -245,41 +286,50 @@ pub fn subtractive_clustering(
         }
         let dc = heap.value[c];
         if dc <= 0.0 {
-            break;
+            break; // (-inf: every point left is near a centre)
         }
         if let Some(&previous) = potentials.last() {
             if dc / previous <= params.t_min {
                 break;
             }
         }
-        let pc = cloud.points()[c];
-        if grid.near(&pc) {
-            heap.set(c, 0.0);
-            continue;
-        }
-        grid.insert(pc);
         centres.push(c);
         potentials.push(dc);
-        changed.extend(cloud.within(&cloud.scaled()[c], subtract_gather).map(|q| {
+        let pc = cloud.points()[c];
+        let near = |q: usize| euclidean_sq(&pc, &cloud.points()[q]).sqrt() <= params.r;
+        let value = &heap.value;
+        buckets.visit(&pc, subtract_half, |q| {
             let e = normalised_sq(&pc, &cloud.points()[q], &rb);
-            (q, heap.value[q] - dc * (-4.0 * e).exp())
-        }));
+            if r_inside && near(q) {
+                changed.push((q, f64::NEG_INFINITY));
+            } else if e <= reach_sq {
+                changed.push((q, value[q] - dc * (-4.0 * e).exp()));
+            }
+        });
+        if !r_inside {
+            // (later entries win in set_many)
+            buckets.visit(&pc, r_half, |q| {
+                if near(q) {
+                    changed.push((q, f64::NEG_INFINITY));
+                }
+            });
+        }
         heap.set_many(&mut changed);
     }
 
     // Labels: nearest centre in the rb-normalised metric, within distance 1.
-    let label_gather = widest * (1.0 + 1e-9);
+    let label_half = rb.map(|b| b * (1.0 + 1e-9));
     let mut best = vec![f64::INFINITY; cloud.len()];
     let mut sorted_labels = vec![-1i64; cloud.len()];
     for (k, &c) in centres.iter().enumerate() {
         let pc = cloud.points()[c];
-        for q in cloud.within(&cloud.scaled()[c], label_gather) {
+        buckets.visit(&pc, label_half, |q| {
             let e = normalised_sq(&pc, &cloud.points()[q], &rb);
             if e.sqrt() <= 1.0 && e < best[q] {
                 best[q] = e;
                 sorted_labels[q] = k as i64;
             }
-        }
+        });
     }
     let labels = cloud.to_original(&sorted_labels);
     Ok(Clusters {
