@@ -29,8 +29,21 @@ def run(*args: str, cwd: Path | None = None, module: bool = True
 
 
 def expected_csv(centers: np.ndarray) -> str:
+    """The x,y,z columns the detections CSV must hold (6 decimals), with its header."""
     rows = "".join(f"{x:.6f},{y:.6f},{z:.6f}\n" for x, y, z in centers)
     return "x,y,z\n" + rows
+
+
+def xyz_columns(csv_text: str) -> str:
+    """The first three columns of a detections CSV (header included): the contract's x,y,z."""
+    return "".join(",".join(line.split(",")[:3]) + "\n" for line in csv_text.splitlines())
+
+
+def scan_column(csv_text: str) -> list[str]:
+    import csv as _csv
+    import io as _io
+
+    return [row["scan"] for row in _csv.DictReader(_io.StringIO(csv_text))]
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +79,8 @@ def test_detect_prints_the_contract_csv(scans: dict[str, Any]) -> None:
     for module in (False, True):
         proc = run("detect", str(path), module=module)
         assert proc.returncode == 0, proc.stderr
-        assert proc.stdout == expected_csv(det.centers)
+        assert xyz_columns(proc.stdout) == expected_csv(det.centers)
+        assert scan_column(proc.stdout) == [str(path)] * len(det)
         assert proc.stderr == ""
 
 
@@ -74,7 +88,7 @@ def test_detect_ascii_ply_gives_the_same_rows(scans: dict[str, Any]) -> None:
     binary = run("detect", str(scans["paths"][0]))
     text = run("detect", str(scans["ascii"]))
     assert text.returncode == 0, text.stderr
-    assert text.stdout == binary.stdout
+    assert xyz_columns(text.stdout) == xyz_columns(binary.stdout)
 
 
 def test_detect_out_file(scans: dict[str, Any], tmp_path: Path) -> None:
@@ -127,7 +141,7 @@ def test_nan_points_are_accepted_with_drop_invalid(scans: dict[str, Any],
     proc = run("detect", str(path), "--drop-invalid")
     assert proc.returncode == 0, proc.stderr
     det = fruitcluster.detect(xyz, cloud.rgb, drop_invalid=True)
-    assert proc.stdout == expected_csv(det.centers)
+    assert xyz_columns(proc.stdout) == expected_csv(det.centers)
 
 
 # --------------------------------------------------------------------------- many files
@@ -137,13 +151,15 @@ def test_detect_folder_csv_and_progress(scans: dict[str, Any]) -> None:
     proc = run("detect", str(scans["folder"]), "--progress", "--jobs", "2")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[0] == "file,x,y,z"
+    assert lines[0].startswith("x,y,z,scan,")  # the same schema as for one scan
     expected = []
     for p in scans["paths"]:
         cloud = read_ply(p)
         det = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
         expected += [f"{p},{x:.6f},{y:.6f},{z:.6f}" for x, y, z in det.centers]
-    assert lines[1:] == expected
+    got = [f"{s},{xyz}" for s, xyz in zip(scan_column(proc.stdout),
+                                          xyz_columns(proc.stdout).splitlines()[1:])]
+    assert got == expected
     assert "3/3" in proc.stderr and "detect" in proc.stderr  # the tqdm bar
 
 
@@ -181,9 +197,9 @@ def test_keep_going_and_fail_fast(scans: dict[str, Any], tmp_path: Path) -> None
     proc = run("detect", good, str(bad), "--keep-going", "--out", str(out))
     assert proc.returncode == 3
     assert "broken.ply" in _one_line(proc.stderr)
-    rows = out.read_text().splitlines()
-    assert rows[0] == "file,x,y,z" and len(rows) > 1
-    assert all(r.startswith(good + ",") for r in rows[1:])
+    rows = out.read_text()
+    assert rows.startswith("x,y,z,scan,") and len(rows.splitlines()) > 1
+    assert set(scan_column(rows)) == {good}
 
 
 def test_empty_folder_is_an_input_error(tmp_path: Path) -> None:
@@ -196,7 +212,7 @@ def test_detection_parameters_are_passed(scans: dict[str, Any]) -> None:
     # no colour passes R - G > 255, so nothing is detected
     proc = run("detect", str(scans["paths"][0]), "--delta", "255")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout == "x,y,z\n"
+    assert proc.stdout.startswith("x,y,z,") and len(proc.stdout.splitlines()) == 1
     # the paper's method as published, with per-axis radii
     proc = run("detect", str(scans["paths"][0]), "--no-refine", "--ra", "0.02,0.02,0.025",
                "--voxel-size", "none")
@@ -204,7 +220,7 @@ def test_detection_parameters_are_passed(scans: dict[str, Any]) -> None:
     cloud = read_ply(scans["paths"][0])
     det = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), refine=False,
                               ra=(0.02, 0.02, 0.025), voxel_size=None)
-    assert proc.stdout == expected_csv(det.centers)
+    assert xyz_columns(proc.stdout) == expected_csv(det.centers)
 
 
 def test_other_formats(scans: dict[str, Any], tmp_path: Path) -> None:
@@ -215,7 +231,7 @@ def test_other_formats(scans: dict[str, Any], tmp_path: Path) -> None:
         fruitcluster.io.write_cloud(path, cloud.xyz, cloud.rgb)
         proc = run("detect", str(path))
         assert proc.returncode == 0, proc.stderr
-        assert proc.stdout == reference
+        assert xyz_columns(proc.stdout) == xyz_columns(reference)
 
 
 # --------------------------------------------------------------------------- usage
@@ -287,9 +303,8 @@ def test_folder_ignores_result_tables(scans: dict[str, Any], tmp_path: Path) -> 
     (folder / "notes.txt").write_text("scanned on Monday\n")
     proc = run("detect", str(folder))
     assert proc.returncode == 0, proc.stderr
-    rows = proc.stdout.splitlines()
-    assert rows[0] == "file,x,y,z" and len(rows) > 1
-    assert all(r.startswith(str(folder / "plant.ply") + ",") for r in rows[1:])
+    assert proc.stdout.startswith("x,y,z,scan,") and len(proc.stdout.splitlines()) > 1
+    assert set(scan_column(proc.stdout)) == {str(folder / "plant.ply")}
 
 
 def test_plot_takes_up_and_viewing_direction_from_a_camera_frame_scene(tmp_path: Path) -> None:
@@ -307,7 +322,7 @@ def test_convert_between_formats(scans: dict[str, Any], tmp_path: Path) -> None:
     src = scans["paths"][0]
     cloud = read_ply(src)
     pcd, ply = tmp_path / "a.pcd", tmp_path / "b.ply"
-    assert run("convert", str(src), str(pcd)).returncode == 0
+    assert run("convert", str(src), str(pcd), "--double").returncode == 0
     proc = run("convert", str(pcd), str(ply), "--ascii")
     assert proc.returncode == 0, proc.stderr
     assert b"format ascii" in ply.read_bytes()[:40]

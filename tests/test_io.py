@@ -32,7 +32,10 @@ EXACT = [("ply", True), ("ply", False), ("pcd", True), ("pcd", False), ("npz", T
 def test_round_trip_exact(tmp_path: Path, ext: str, binary: bool) -> None:
     xyz, rgb = _cloud()
     path = tmp_path / f"scene.{ext}"
-    fio.write_cloud(path, xyz, rgb, binary=binary)
+    if ext == "pcd":  # PCD stores float32 by default (what PCL reads): float64 on request
+        fio.write_pcd(path, xyz, rgb, data="binary" if binary else "ascii", dtype=np.float64)
+    else:
+        fio.write_cloud(path, xyz, rgb, binary=binary)
     cloud = fio.read_cloud(path)
     assert isinstance(cloud, PointCloud)
     assert cloud.xyz.dtype == np.float64 and cloud.xyz.shape == (200, 3)
@@ -49,7 +52,8 @@ def test_round_trip_without_colour(tmp_path: Path, ext: str) -> None:
     path = tmp_path / f"plain.{ext}"
     fio.write_cloud(path, xyz)
     cloud = fio.read_cloud(path)
-    np.testing.assert_array_equal(cloud.xyz, xyz)
+    # PCD holds float32 by default (PCL's point types): exact to float32
+    np.testing.assert_array_equal(cloud.xyz, xyz.astype(np.float32) if ext == "pcd" else xyz)
     assert cloud.rgb is None
     with pytest.raises(CloudReadError, match="no colour"):
         cloud.require_rgb()
@@ -69,11 +73,12 @@ def test_float32_is_kept_exactly(tmp_path: Path, ext: str) -> None:
 def test_pcd_binary_compressed_round_trip(tmp_path: Path) -> None:
     xyz, rgb = _cloud(100)
     path = tmp_path / "c.pcd"
-    fio.write_pcd(path, xyz, rgb, data="binary_compressed")
-    assert b"DATA binary_compressed" in path.read_bytes()[:400]
-    cloud = fio.read_pcd(path)
-    np.testing.assert_array_equal(cloud.xyz, xyz)
-    np.testing.assert_array_equal(cloud.rgb, rgb)
+    for dtype in (np.float64, np.float32):
+        fio.write_pcd(path, xyz, rgb, data="binary_compressed", dtype=dtype)
+        assert b"DATA binary_compressed" in path.read_bytes()[:400]
+        cloud = fio.read_pcd(path)
+        np.testing.assert_array_equal(cloud.xyz, xyz.astype(dtype))
+        np.testing.assert_array_equal(cloud.rgb, rgb)
 
 
 @pytest.mark.parametrize("ext", ["las", "laz"])
@@ -398,7 +403,8 @@ def test_large_clouds_round_trip_quickly(tmp_path: Path) -> None:
                          ("big.xyz", True)]:
         path = tmp_path / name
         t0 = time.perf_counter()
-        fio.write_cloud(path, xyz, rgb, binary=binary)
+        # PCD exact in float64 on request (its default is float32, what PCL reads)
+        fio.write_cloud(path, xyz, rgb, binary=binary, pcd_dtype=np.float64)
         cloud = fio.read_cloud(path)
         elapsed = time.perf_counter() - t0
         np.testing.assert_array_equal(cloud.xyz, xyz)

@@ -229,7 +229,7 @@ def test_cli_detect_good_file(tmp_path):
     out = tmp_path / "centers.csv"
     proc = run_cli("detect", str(path), "--out", str(out), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert out.read_text().splitlines()[0].strip() == "x,y,z"
+    assert out.read_text().splitlines()[0].strip().split(",")[:3] == ["x", "y", "z"]
     proc = run_cli("detect", str(path), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.splitlines()[0].strip() == "x,y,z"
+    assert proc.stdout.splitlines()[0].strip().split(",")[:3] == ["x", "y", "z"]

@@ -17,7 +17,7 @@ import sys
 import textwrap
 from typing import Callable, Optional, Sequence
 
-from . import convert, detect, plot, scenes
+from . import convert, detect, plot, scenes, tune
 from ._common import (EXIT_CODES, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL,
                       EXIT_USAGE, CliError, _centers_csv, _exit_text)
 from .detect import FOLDER_EXTENSIONS, ScanResult
@@ -25,6 +25,14 @@ from .plot import _ground_truth
 
 __all__ = ["EXIT_CODES", "EXIT_INPUT", "EXIT_INTERRUPTED", "EXIT_MISSING_DEPENDENCY", "EXIT_OK", "EXIT_PARTIAL",
            "EXIT_USAGE", "FOLDER_EXTENSIONS", "CliError", "ScanResult", "build_parser", "main"]
+
+
+def _version_text() -> str:
+    import numpy as np
+
+    from .. import __version__
+
+    return f"fruitcluster {__version__} (numpy {np.__version__}, python {sys.version.split()[0]})"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,11 +51,15 @@ def build_parser() -> argparse.ArgumentParser:
                "  fruitcluster detect scans/ --json --out all.json --progress\n"
                "  fruitcluster plot scan.ply --out fig.png\n"
                "  fruitcluster convert scan.pcd scan.ply\n"
+               "  fruitcluster detect run.bag --topic /camera/points --out fruit.csv --labels fruit.ply\n"
+               "  fruitcluster tune my_scans/ --out tuned.json\n"
                "  fruitcluster demo\n\n" + _exit_text(),
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    for module in (detect, plot, convert, scenes):
+    parser.add_argument("--version", action="version", version=_version_text(),
+                        help="print the versions of fruitcluster and NumPy and exit")
+    for module in (detect, plot, convert, scenes, tune):
         module.add_parser(sub)
     return parser
 

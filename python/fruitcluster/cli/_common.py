@@ -158,44 +158,88 @@ def _exit_text() -> str:
     return "\n".join(lines)
 
 
-def _add_detect_options(p: argparse.ArgumentParser) -> None:
-    from ..clustering import DEFAULT_T_MIN
+def detect_defaults() -> Dict[str, Any]:
+    """detect()'s keyword defaults, read from its signature (so help texts cannot drift)."""
+    import inspect
 
-    g = p.add_argument_group("detection parameters (lengths in metres; defaults as in "
-                             "fruitcluster.detect)")
+    from ..pipeline import detect
+
+    return {n: p.default for n, p in inspect.signature(detect).parameters.items()
+            if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+def _default_text(value: Any) -> str:
+    """A default as the help shows it: 0.015, none, (0.02, 0.02, 0.03)."""
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (tuple, list)):
+        return ",".join(_default_text(v) for v in value)
+    return str(value)
+
+
+#: The command-line option of each detect() keyword (flags: what they set).
+_OPTION_OF = {"delta": "--delta", "voxel_size": "--voxel-size", "k": "--k", "alpha": "--alpha",
+              "two_sided": "--one-sided (sets False)", "ra": "--ra", "rb": "--rb",
+              "t_min": "--t-min", "r": "--r", "cutoff": "--cutoff",
+              "drop_invalid": "--drop-invalid (sets True)", "refine": "--no-refine (sets False)",
+              "min_redness": "--min-redness", "r_min": "--r-min", "r_max": "--r-max",
+              "method": "--method", "seed": "--seed"}
+
+
+def defaults_markdown() -> str:
+    """The Markdown table of detect()'s defaults (parameter, default, option), made from its
+    signature; docs/USER_GUIDE.md holds it between ``defaults-table`` markers
+    (``python scripts/gen_docs.py`` rewrites it)."""
+    rows = ["| parameter | default | command-line option |", "|---|---|---|"]
+    for name, value in detect_defaults().items():
+        shown = "None (1.5 ra)" if name == "rb" and value is None else repr(value)
+        rows.append(f"| `{name}` | `{shown}` | `{_OPTION_OF.get(name, '')}` |")
+    return "\n".join(rows)
+
+
+def _add_detect_options(p: argparse.ArgumentParser) -> None:
+    d = {k: _default_text(v) for k, v in detect_defaults().items()}
+    g = p.add_argument_group("detection parameters (lengths in metres; defaults are "
+                             "fruitcluster.detect's)")
     s = argparse.SUPPRESS
     g.add_argument("--delta", type=float, default=s,
-                   help="colour filter: keep points with R - G > DELTA, 0..255 scale (default 30)")
+                   help=f"colour filter: keep points with R - G > DELTA, 0..255 scale (default {d['delta']})")
     g.add_argument("--voxel-size", dest="voxel_size", type=_parse_optional_float, default=s,
                    metavar="M", help="voxel down-sampling of the fruit points, 'none' to skip "
-                                     "(default 0.004)")
-    g.add_argument("--k", type=int, default=s, help="neighbours for outlier removal (default 16)")
+                                     f"(default {d['voxel_size']})")
+    g.add_argument("--k", type=int, default=s,
+                   help=f"neighbours for outlier removal (default {d['k']})")
     g.add_argument("--alpha", type=_parse_optional_float, default=s,
-                   help="outlier band mu +- ALPHA sigma, 'none' to skip (default 0.6)")
+                   help=f"outlier band mu +- ALPHA sigma, 'none' to skip (default {d['alpha']})")
     g.add_argument("--one-sided", action="store_true",
                    help="drop only far outliers (the PCL / Open3D rule) instead of both tails")
     g.add_argument("--ra", type=_parse_radius, default=s, metavar="M[,M,M]",
-                   help="density radius, about the fruit radius (default 0.02)")
+                   help=f"density radius, about the fruit radius (default {d['ra']})")
     g.add_argument("--rb", type=_parse_radius, default=s, metavar="M[,M,M]",
-                   help="subtraction radius (default 1.5 ra)")
+                   help="subtraction radius (default 1.5 ra)" if d["rb"] == "none"
+                   else f"subtraction radius (default {d['rb']})")
     g.add_argument("--t-min", dest="t_min", type=float, default=s,
                    help="stop when a candidate's density over the last centre's is <= T_MIN "
-                        f"(default {DEFAULT_T_MIN:g})")
+                        f"(default {d['t_min']})")
     g.add_argument("--r", type=float, default=s, metavar="M",
-                   help="minimum distance between two fruit centres (default 0.04)")
+                   help=f"minimum distance between two fruit centres (default {d['r']})")
     g.add_argument("--cutoff", type=_parse_optional_float, default=s,
-                   help="density truncation in units of ra, 'none' for exact (default 1.0)")
+                   help=f"density truncation in units of ra, 'none' for exact (default {d['cutoff']})")
     g.add_argument("--drop-invalid", action="store_true",
                    help="drop points with NaN/inf coordinates instead of failing")
     g.add_argument("--no-refine", dest="no_refine", action="store_true",
                    help="report the paper's cluster centres as published, without merging "
                         "centres per fruit and fitting a sphere to each")
     g.add_argument("--min-redness", dest="min_redness", type=float, default=s,
-                   help="refinement: drop fruit whose mean R - G is below this (default 60)")
+                   help=f"refinement: drop fruit whose mean R - G is below this (default {d['min_redness']})")
     g.add_argument("--r-min", dest="r_min", type=float, default=s, metavar="M",
-                   help="refinement: smallest fitted fruit radius kept (default 0.015)")
+                   help=f"refinement: smallest fitted fruit radius kept (default {d['r_min']})")
     g.add_argument("--r-max", dest="r_max", type=float, default=s, metavar="M",
-                   help="refinement: largest fitted fruit radius kept (default 0.075)")
+                   help=f"refinement: largest fitted fruit radius kept (default {d['r_max']})")
     g.add_argument("--method", choices=["subtractive", "ransac"], default=s,
                    help="subtractive clustering (the paper's method, default) or the RANSAC "
                         "sphere-fitting baseline")

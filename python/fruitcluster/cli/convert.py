@@ -20,7 +20,10 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise CliError(f"cannot read {args.source}: {exc}", EXIT_MISSING_DEPENDENCY) from None
     try:
-        write_cloud(args.target, cloud.xyz, cloud.rgb, binary=not args.ascii)
+        import numpy as np
+
+        write_cloud(args.target, cloud.xyz, cloud.rgb, binary=not args.ascii,
+                    pcd_dtype=np.float64 if args.double else np.float32)
     except ImportError as exc:
         raise CliError(f"cannot write {args.target}: {exc}", EXIT_MISSING_DEPENDENCY) from None
     except (ValueError, TypeError) as exc:
@@ -47,4 +50,7 @@ def add_parser(sub: Any) -> None:
     c.add_argument("source", metavar="SOURCE", help="point-cloud file to read")
     c.add_argument("target", metavar="TARGET", help="point-cloud file to write (atomically)")
     c.add_argument("--ascii", action="store_true", help="ASCII PLY / PCD instead of binary")
+    c.add_argument("--double", action="store_true",
+                   help="PCD coordinates as float64 (F 8, exact) instead of float32 (F 4, what "
+                        "PCL's point types read)")
     c.set_defaults(handler=_cmd_convert)

@@ -48,6 +48,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
         score = evaluate(det.centers, gt[0], gt[1])
         title += (f" / {len(gt[1])} fruits (TP {score.tp}, FP {score.fp}, FN {score.fn})")
+    if args.title is not None:
+        title = args.title
     out = args.out
     from ..io.atomic import atomic_write
 
@@ -55,7 +57,10 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         plot_detections(cloud.xyz, rgb, det.centers, radii=det.radii,
                         refined_centers=det.refined_centers,
                         gt_centers=None if gt is None else gt[0], up=up, forward=forward,
-                        title=title, out=tmp, dpi=args.dpi, max_points=args.max_points)
+                        title=title, out=tmp, dpi=args.dpi, max_points=args.max_points,
+                        figsize=args.size, fontsize=args.font_size,
+                        views=("front", "top") if args.view == "both" else (args.view,),
+                        legend=not args.no_legend)
 
     try:
         atomic_write(out, draw)
@@ -78,6 +83,20 @@ def _ground_truth(scene: str, mode: str
     side = (p.with_suffix(".gt.json") if p.suffix.lower() == ".ply"
             else p.with_name(p.name + ".gt.json"))
     if not side.is_file():
+        # ground truth in the minimal format (fruitcluster.groundtruth): centres and radii only
+        from ..groundtruth import find_ground_truth, read_ground_truth
+
+        other = find_ground_truth(p) if p.is_file() else None
+        if other is not None:
+            try:
+                g = read_ground_truth(other, scan=str(p))
+                return (g.centers, g.radii), None, None
+            except ValueError as exc:
+                if mode == "require":
+                    raise CliError(str(exc)) from None
+                print(f"fruitcluster: ignoring {other}: {' '.join(str(exc).split())}",
+                      file=sys.stderr)
+                return None, None, None
         if mode == "require":
             raise CliError(f"{scene}: no ground-truth file {side}")
         return None, None, None
@@ -99,6 +118,16 @@ def _ground_truth(scene: str, mode: str
 
 
 
+def _size(text: str) -> Tuple[float, float]:
+    try:
+        w, h = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected W,H in inches, got {text!r}") from None
+    if not (w > 0 and h > 0):
+        raise argparse.ArgumentTypeError(f"expected positive W,H, got {text!r}")
+    return (w, h)
+
+
 def add_parser(sub: Any) -> None:
     """Register the ``plot`` verb."""
     q = sub.add_parser(
@@ -118,8 +147,18 @@ def add_parser(sub: Any) -> None:
     q.add_argument("--forward", choices=["x", "y", "z", "-x", "-y", "-z"], default=None,
                    help="the viewing direction of the scanner (camera frames: z)")
     q.add_argument("--gt", choices=["auto", "none", "require"], default="auto",
-                   help="use the scene's .gt.json ground truth if present / never / must")
+                   help="use the scan's ground truth if present (a scene's .gt.json, or NAME.gt.csv / "
+                        ".gt.json in the format of fruitcluster.groundtruth) / never / must")
     q.add_argument("--dpi", type=int, default=150, help="resolution of the image")
+    q.add_argument("--title", default=None,
+                   help="figure title ('' for none; default: file name, detections and score)")
+    q.add_argument("--size", type=_size, default=None, metavar="W,H",
+                   help="figure size in inches (default: 6 high, the width following the views)")
+    q.add_argument("--font-size", dest="font_size", type=float, default=None, metavar="PT",
+                   help="base font size in points")
+    q.add_argument("--view", choices=["both", "front", "top"], default="both",
+                   help="which views to draw (default both)")
+    q.add_argument("--no-legend", dest="no_legend", action="store_true", help="leave the legend out")
     q.add_argument("--max-points", type=int, default=200_000, metavar="N",
                    help="draw at most N points (a fixed random subset)")
     _add_detect_options(q)

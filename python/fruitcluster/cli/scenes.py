@@ -54,7 +54,26 @@ def _detect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return kw
 
 
+def _is_saved_scene(path: str) -> bool:
+    """A scan saved by save_scene: a file whose ground truth is a scene .gt.json."""
+    from ..groundtruth import find_ground_truth
+
+    gt = find_ground_truth(path) if Path(path).is_file() else None
+    if gt is None or gt.suffix.lower() != ".json":
+        return False
+    try:
+        head = gt.read_text(encoding="utf-8")[:200]
+    except (OSError, UnicodeDecodeError):
+        return False
+    return "fruitcluster-scene-gt" in head
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.scenes and not all(_is_saved_scene(p) for p in args.scenes):
+        # scans with ground truth in the minimal format (fruitcluster.groundtruth)
+        from .tune import evaluate_labelled
+
+        return evaluate_labelled(args)
     scenes, names = _scenes_from_args(args)
     rep = run_report(scenes, _detect_kwargs(args), methods=[args.method], names=names)
     res = rep.results[args.method]
@@ -118,10 +137,17 @@ def add_parser(subparsers: Any) -> None:
                                    "the fruit and score the detections with the paper's rule.")
     d.set_defaults(handler=_cmd_demo)
 
-    p = subparsers.add_parser("evaluate", help="detect on scenes with ground truth and print the score",
-                              description="Run detect() on scenes with ground truth and count with the "
-                                          "paper's rule (TP, FP, FN, rates over the fruits, precision/recall/F1).")
+    p = subparsers.add_parser("evaluate", help="detect on scans with ground truth and print the score",
+                              description="Run detect() on scans with ground truth and count with the "
+                                          "paper's rule (TP, FP, FN, rates over the fruits, precision/recall/F1). "
+                                          "SCANS may be saved synthetic scenes, or any scans (or folders of them) "
+                                          "with ground truth in the minimal format of fruitcluster.groundtruth: "
+                                          "NAME.gt.csv (x,y,z,radius) or NAME.gt.json beside the scan, a "
+                                          "ground_truth.csv with a scan column, or per-point fruit ids.")
     _common(p)
+    from .tune import add_ground_truth_options
+
+    add_ground_truth_options(p)
     p.add_argument("--method", choices=tuple(METHODS), default="refined",
                    help="refined (default), paper (as published) or ransac")
     p.set_defaults(handler=_cmd_evaluate)

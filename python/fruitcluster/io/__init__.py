@@ -38,7 +38,9 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, Mapping, Optional
+
+import numpy as np
 
 from ._base import CloudReadError, PathLike, PointCloud, normalize_colors
 from .atomic import atomic_write, atomic_write_text
@@ -109,26 +111,36 @@ def read_cloud(path: PathLike, format: Optional[str] = None) -> PointCloud:
 
 
 def write_cloud(path: PathLike, xyz: Any, rgb: Any = None, *, format: Optional[str] = None,
-                binary: bool = True) -> None:
+                binary: bool = True, fields: Optional[Mapping[str, Any]] = None,
+                pcd_dtype: Any = np.float32) -> None:
     """Write a point cloud in the format chosen by the extension (or ``format``).
 
     ``binary`` selects binary PLY / PCD (True, default) or ASCII; other formats ignore it.
-    A :class:`PointCloud` may be passed as ``xyz``.
+    ``fields`` (name -> (N,) numeric array) are extra per-point properties: PLY properties,
+    PCD fields, LAS ``classification`` / ``intensity`` or extra-bytes dimensions, NPZ arrays;
+    text files cannot hold them (ValueError). ``pcd_dtype`` is the coordinates' type in a
+    PCD (float32 by default, what PCL reads; float64 keeps them exact). A :class:`PointCloud` may be passed as ``xyz``
+    (its ``fields`` are then written unless ``fields`` is given).
     """
     if isinstance(xyz, PointCloud):
+        fields = xyz.fields if fields is None else fields
         xyz, rgb = xyz.xyz, xyz.rgb if rgb is None else rgb
     try:
         kind = _format_of(path, format)
     except CloudReadError as exc:
         raise ValueError(str(exc).replace("cannot read", "cannot write")) from None
     if kind == "ply":
-        write_ply(path, xyz, rgb, binary=binary)
+        write_ply(path, xyz, rgb, binary=binary, fields=fields)
     elif kind == "pcd":
-        write_pcd(path, xyz, rgb, data="binary" if binary else "ascii")
+        write_pcd(path, xyz, rgb, data="binary" if binary else "ascii", fields=fields,
+                  dtype=pcd_dtype)
     elif kind == "las":
-        write_las(path, xyz, rgb)
+        write_las(path, xyz, rgb, fields=fields)
     elif kind == "npz":
-        write_npz(path, xyz, rgb)
+        write_npz(path, xyz, rgb, fields=fields)
     else:
+        if fields:
+            raise ValueError(f"cannot write {os.fspath(path)}: text clouds hold x y z [r g b] "
+                             "only, not the fields " + ", ".join(fields))
         write_xyz(path, xyz, rgb)
 

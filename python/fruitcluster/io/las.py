@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Optional
+from typing import Any, Dict, Mapping, Optional
 
 import numpy as np
 
-from ._base import PathLike, PointCloud, CloudReadError, _as_rgb, _as_xyz, _fail, _file_size, normalize_colors
+from ._base import (PathLike, PointCloud, CloudReadError, _as_fields, _as_rgb, _as_xyz, _fail, _file_size,
+                    normalize_colors)
 from .atomic import atomic_write
 
 
@@ -26,7 +27,8 @@ def read_las(path: PathLike) -> PointCloud:
     Coordinates are the scaled x/y/z (float64). Colour comes from the RGB point formats;
     LAS stores 16-bit colour, scaled here to 0..255 -- unless every value is at most 255, the
     common case of writers that store 8-bit values unscaled, which are then kept as they are.
-    ``intensity`` and ``classification`` go into ``fields``.
+    ``intensity``, ``classification`` and every extra-bytes dimension (e.g. the ``fruit`` id
+    of ``fruitcluster detect --labels``) go into ``fields``.
 
     Raises:
         CloudReadError: a missing, truncated or malformed file (one line, naming the file).
@@ -76,11 +78,15 @@ def read_las(path: PathLike) -> PointCloud:
             else normalize_colors(c16)
     fields = {name: column(name, dtype) for name, dtype in
               (("intensity", np.uint16), ("classification", np.uint8)) if name in dims}
+    for name in getattr(hdr.point_format, "extra_dimension_names", ()):
+        sample = np.asarray(getattr(chunks[0], name)) if chunks else np.zeros(0)
+        if sample.ndim == 1:
+            fields[str(name)] = column(name, sample.dtype)
     return PointCloud(xyz=xyz, rgb=rgb, fields=fields, path=os.fspath(path))
 
 
-def write_las(path: PathLike, xyz: Any, rgb: Any = None, *, scale: Optional[float] = None
-              ) -> None:
+def write_las(path: PathLike, xyz: Any, rgb: Any = None, *, scale: Optional[float] = None,
+              fields: Optional[Mapping[str, Any]] = None) -> None:
     """Write a LAS (``.las``) or LAZ (``.laz``, compressed with lazrs) file.
 
     Args:
@@ -91,6 +97,11 @@ def write_las(path: PathLike, xyz: Any, rgb: Any = None, *, scale: Optional[floa
         rgb: optional (N, 3) colours; stored 16-bit (value * 257, so 255 -> 65535), point
             format 2 (format 0 without colour).
         scale: quantum in metres, or None for the default.
+        fields: per-point (N,) arrays: ``classification`` (0..255) and ``intensity``
+            (0..65535) fill the standard dimensions, any other name becomes an extra-bytes
+            dimension of its dtype (int64 stored as int32 when it fits). With fields the file
+            is LAS 1.4, point format 7 (6 without colour), whose classification has 8 bits
+            (64..255 are user classes).
     """
     laspy = _laspy()
     pts = np.asarray(_as_xyz(xyz), dtype=np.float64)
@@ -103,13 +114,36 @@ def write_las(path: PathLike, xyz: Any, rgb: Any = None, *, scale: Optional[floa
     q = scale if scale is not None else max(1e-6, span / 2.0e9)
     if q <= 0:
         raise ValueError(f"scale must be positive, got {q}")
-    header = laspy.LasHeader(point_format=2 if colors is not None else 0, version="1.2")
+    extra = _as_fields(fields, n)
+    if extra:
+        header = laspy.LasHeader(point_format=7 if colors is not None else 6, version="1.4")
+    else:
+        header = laspy.LasHeader(point_format=2 if colors is not None else 0, version="1.2")
     header.offsets = lo
     header.scales = np.array([q, q, q])
+    standard = {"classification": (np.uint8, 255), "intensity": (np.uint16, 65535)}
+    stored: Dict[str, np.ndarray] = {}
+    for name, values in extra.items():
+        arr = np.asarray(values)
+        if name in standard:
+            dtype, top = standard[name]
+            if arr.size and (arr.min() < 0 or arr.max() > top):
+                raise ValueError(f"fields[{name!r}]: LAS {name} must lie in 0..{top}")
+            stored[name] = arr.astype(dtype)
+            continue
+        if arr.dtype.kind == "b":
+            arr = arr.astype(np.uint8)
+        if arr.dtype.itemsize == 8 and arr.dtype.kind in "iu" and (
+                not arr.size or (arr.min() >= np.iinfo(np.int32).min and arr.max() <= np.iinfo(np.int32).max)):
+            arr = arr.astype(np.int32)
+        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=arr.dtype))
+        stored[name] = arr
     las = laspy.LasData(header)
     las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
     if colors is not None:
         c16 = colors.astype(np.uint16) * np.uint16(257)
         las.red, las.green, las.blue = c16[:, 0], c16[:, 1], c16[:, 2]
+    for name, arr in stored.items():
+        las[name] = arr
     compress = os.fspath(path).lower().endswith(".laz")
     atomic_write(path, lambda tmp: las.write(tmp, do_compress=compress))

@@ -268,13 +268,20 @@ def _pcd_cloud(path: PathLike, rec: np.ndarray, names: List[str], counts: List[i
 
 
 def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary",
-              fields: Optional[Mapping[str, Any]] = None) -> None:
-    """Write a PCD v0.7 file.
+              fields: Optional[Mapping[str, Any]] = None, dtype: Any = np.float32) -> None:
+    """Write a PCD v0.7 file that PCL's point types (``PointXYZRGB``) and Open3D read.
 
     Args:
         path: destination; written atomically.
-        xyz: (N, 3) coordinates, metres; float32 input is stored as F4, anything else as F8.
-        rgb: optional (N, 3) colours, stored as PCL's packed float32 ``rgb`` field.
+        xyz: (N, 3) coordinates, metres.
+        dtype: the coordinates' type in the file: float32 (``F 4``, default: what PCL's point
+            types hold; float64 input is rounded to the nearest float32, about 0.06 µm at 1 m)
+            or float64 (``F 8``, exact, for tools that read any field type).
+        rgb: optional (N, 3) colours as PCL packs them, 0x00RRGGBB in a 32-bit ``rgb`` field:
+            ``TYPE F`` (the bits of that integer as a float32, what PCL writes) in binary files;
+            in ascii files ``TYPE U`` with the integer written out, which PCL (its ``rgb`` field
+            matches float32 or uint32) and Open3D (which takes an ascii ``F`` value as a float,
+            not as bits) both read as the same colour.
         data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (valid LZF that
             PCL reads, made of literal runs only: a pure-Python LZF matcher costs seconds per MB
             and gains almost nothing on float coordinates, so the file is 3 % larger than
@@ -287,24 +294,28 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
     n = pts.shape[0]
     colors = _as_rgb(rgb, n)
     extra = _as_fields(fields, n)
-    cdt = "<f4" if pts.dtype == np.float32 else "<f8"
+    ct = np.dtype(dtype)
+    if ct not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise ValueError(f"dtype: expected float32 or float64, got {ct}")
+    cdt = "<f4" if ct == np.float32 else "<f8"
     parts: List[Tuple[str, str]] = [("x", cdt), ("y", cdt), ("z", cdt)]
     if colors is not None:
-        parts.append(("rgb", "<f4"))
+        parts.append(("rgb", "<u4" if data == "ascii" else "<f4"))
     for name, arr in extra.items():
         code = arr.dtype.newbyteorder("<").str if arr.dtype.kind != "b" else "|u1"
         parts.append((name, code))
-    dtype = np.dtype(parts)
-    rec = np.zeros(n, dtype=dtype)
+    rdt = np.dtype(parts)
+    rec = np.zeros(n, dtype=rdt)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     if colors is not None:
         c = colors.astype(np.uint32)
-        rec["rgb"] = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4").view("<f4")
+        packed = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4")
+        rec["rgb"] = packed if data == "ascii" else packed.view("<f4")
     for name, arr in extra.items():
         rec[name] = arr
     fnames, sizes, types = [], [], []
-    for name in dtype.names or ():
-        sub = dtype[name]
+    for name in rdt.names or ():
+        sub = rdt[name]
         fnames.append(name)
         sizes.append(str(sub.itemsize))
         types.append({"f": "F", "i": "I", "u": "U"}[sub.kind])
@@ -317,8 +328,7 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
         if data == "ascii":
             with open(tmp, "w", encoding="ascii", newline="\n") as text:
                 text.write(header.decode("ascii"))
-                _write_ascii_rows(text, [rec[name].view("<u4") if name == "rgb" else rec[name]
-                                         for name in dtype.names or ()])
+                _write_ascii_rows(text, [rec[name] for name in rec.dtype.names or ()])
             return
         with open(tmp, "wb") as out:
             out.write(header)
@@ -326,7 +336,7 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
                 out.write(rec.tobytes())
             else:
                 raw = b"".join(np.ascontiguousarray(rec[name]).tobytes()
-                               for name in dtype.names or ())
+                               for name in rdt.names or ())
                 comp = _lzf_literal(raw)
                 out.write(struct.pack("<II", len(comp), len(raw)))
                 out.write(comp)
