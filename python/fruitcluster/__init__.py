@@ -25,6 +25,7 @@ from .results import Clusters, Detection, FruitModels, Score, VoxelGrid
 if TYPE_CHECKING:
     # loaded lazily by __getattr__ below; imported here for the type checker only
     from .batching import run_batch as batch
+    from .detector import FruitDetector
     from .estimator import SubtractiveClustering
 
 
@@ -35,6 +36,10 @@ def __getattr__(name: str) -> object:
         from .estimator import SubtractiveClustering
 
         return SubtractiveClustering
+    if name == "FruitDetector":
+        from .detector import FruitDetector
+
+        return FruitDetector
     if name == "batch":
         from .batching import run_batch
 
@@ -45,6 +50,7 @@ def __getattr__(name: str) -> object:
 __all__ = [
     "Clusters",
     "Detection",
+    "FruitDetector",
     "FruitModels",
     "Score",
     "SubtractiveClustering",

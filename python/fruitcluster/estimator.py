@@ -37,7 +37,19 @@ except ImportError as exc:  # pragma: no cover - exercised only without scikit-l
 from . import _checks
 from .clustering import DEFAULT_T_MIN, subtractive_clustering
 
-__all__ = ["SubtractiveClustering"]
+__all__ = ["EXPECTED_FAILED_CHECKS", "SubtractiveClustering"]
+
+#: scikit-learn's generic checks that fail with the defaults, and why (pass it to
+#: ``check_estimator(SubtractiveClustering(), expected_failed_checks=EXPECTED_FAILED_CHECKS)``).
+#: Every check passes with a radius at the data's scale (``SubtractiveClustering(ra=1.0)``).
+EXPECTED_FAILED_CHECKS = {
+    "check_clustering": (
+        "ra defaults to 0.02, a sweet pepper's radius in metres (the estimator is for point "
+        "clouds in metres); the check clusters standardised blobs of unit scale, where a 0.02 "
+        "neighbourhood holds one sample and every sample becomes its own cluster. A "
+        "scale-free default (a fraction of the data's extent) would be wrong for the point "
+        "clouds this is for: a plant row's extent says nothing about a fruit's size."),
+}
 
 Radius = Union[float, Sequence[float]]
 
