@@ -35,18 +35,38 @@ Radius = Union[float, Sequence[float], npt.NDArray[np.floating[Any]]]
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
 
+def _has_buffer(value: Any) -> bool:
+    """True for objects that expose their memory (the buffer protocol: e.g. Open3D's
+    Vector3dVector, array.array), which NumPy can view without a copy."""
+    if isinstance(value, (str, bytes, bytearray)):
+        return False
+    try:
+        memoryview(value)
+    except TypeError:
+        return False
+    return True
+
+
 def _as_array(value: Any, name: str) -> np.ndarray:
+    """Anything array-like as an ndarray, viewing its memory where it allows (NumPy arrays,
+    ``__array__`` / ``__array_interface__`` objects, the buffer protocol such as Open3D's
+    ``Vector3dVector``, DLPack tensors); lists and tuples of rows are converted."""
     if isinstance(value, np.ndarray):
         return value
-    if isinstance(value, (list, tuple)) or hasattr(value, "__array__") or hasattr(value, "__array_interface__"):
-        try:
+    arr: Optional[np.ndarray] = None
+    try:
+        if isinstance(value, (list, tuple)) or hasattr(value, "__array__") \
+                or hasattr(value, "__array_interface__") or _has_buffer(value):
             arr = np.asarray(value)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"{name}: expected an (N, 3) numpy array, could not convert {type(value).__name__}: {exc}") from None
-        if arr.dtype.kind not in "biuf":
-            raise TypeError(f"{name}: expected an (N, 3) numeric array, got elements of dtype {arr.dtype}")
-        return arr
-    raise TypeError(f"{name}: expected an (N, 3) numpy array, got {type(value).__name__}")
+        elif hasattr(value, "__dlpack__"):
+            arr = np.from_dlpack(value)
+    except (TypeError, ValueError, RuntimeError, BufferError) as exc:
+        raise TypeError(f"{name}: expected an (N, 3) numpy array, could not convert {type(value).__name__}: {exc}") from None
+    if arr is None:
+        raise TypeError(f"{name}: expected an (N, 3) numpy array, got {type(value).__name__}")
+    if arr.dtype.kind not in "biuf":
+        raise TypeError(f"{name}: expected an (N, 3) numeric array, got elements of dtype {arr.dtype}")
+    return arr
 
 
 def points(xyz: Any, name: str = "xyz", *, allow_nonfinite: bool = False) -> np.ndarray:
