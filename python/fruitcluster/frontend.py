@@ -10,6 +10,7 @@ per-point result back to the caller's N input points.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +22,10 @@ from .clustering import red_minus_green_above, remove_outliers, voxel_downsample
 from .params import FrontEndParams
 
 __all__ = ["FrontEnd", "run_front_end"]
+
+#: What the front end decides is logged here (``logging.getLogger("fruitcluster")`` shows
+#: it): dropped NaN/inf points, skipped stages, stages that leave nothing.
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, repr=False)
@@ -106,6 +111,9 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
     n = pts.shape[0]
     col = _checks.colors(rgb, n=n)
     valid = np.isfinite(pts).all(axis=1) if drop else np.ones(n, dtype=bool)
+    if drop and not valid.all():
+        log.info("dropped %d of %d points with NaN/inf coordinates (drop_invalid=True)",
+                 n - int(np.count_nonzero(valid)), n)
     timings["validate"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -113,6 +121,10 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
     fruit_idx = np.flatnonzero(fruit_mask)
     fruit_pts = np.asarray(pts[fruit_idx], dtype=np.float64)
     timings["color_filter"] = time.perf_counter() - t0
+    log.debug("colour filter R - G > %g kept %d of %d points", params.delta, fruit_idx.size, n)
+    if n and not fruit_idx.size:
+        log.info("the colour filter (R - G > %g) kept no point of %d: nothing to detect "
+                 "(delta too high, or colours on another scale?)", params.delta, n)
 
     t0 = time.perf_counter()
     if params.voxel_size is not None:
@@ -120,13 +132,17 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
         cloud, inverse = grid.xyz, grid.inverse
     else:
         cloud, inverse = fruit_pts, np.arange(fruit_idx.size, dtype=np.int64)
+        log.debug("voxel down-sampling skipped (voxel_size=None)")
     timings["voxel"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     if params.alpha is not None:
         keep = remove_outliers(cloud, params.k, params.alpha, params.two_sided)
+        log.debug("outlier removal (k=%d, alpha=%g) kept %d of %d points", params.k, params.alpha,
+                  int(np.count_nonzero(keep)), cloud.shape[0])
     else:
         keep = np.ones(cloud.shape[0], dtype=bool)
+        log.debug("outlier removal skipped (alpha=None)")
     timings["outliers"] = time.perf_counter() - t0
     return FrontEnd(n=n, valid=valid, colors=col, fruit_mask=fruit_mask, fruit_idx=fruit_idx, cloud=cloud,
                     inverse=inverse, keep=keep, points=cloud[keep], voxelized=params.voxel_size is not None)

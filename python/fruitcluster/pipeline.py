@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any, Optional
 
@@ -13,6 +14,8 @@ from .params import DetectParams
 from .results import Detection, FruitModels
 
 __all__ = ["detect", "run_detect"]
+
+log = logging.getLogger(__name__)
 
 
 def detect(
@@ -101,6 +104,8 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams) -> Detection:
         fruits = FruitModels(centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
                              paper_centers=ref.paper_centers)
         timings["refine"] = time.perf_counter() - t0
+        log.debug("refinement: %d clusters -> %d fruit (the others merged into a fruit or "
+                  "rejected: not fruit-shaped or not red enough)", len(clusters), len(ref))
 
     counts = {**fe.counts(), "clusters": len(clusters), "detections": int(centers.shape[0])}
     return Detection(

@@ -107,7 +107,10 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
                     up: Optional[Union[str, np.ndarray]] = None,
                     forward: Optional[Union[str, np.ndarray]] = None, title: str = "",
                     max_points: int = 200_000, out: Optional[Union[str, "os.PathLike[str]"]]
-                    = None, dpi: int = 150, seed: int = 0) -> Any:
+                    = None, dpi: int = 150, seed: int = 0,
+                    figsize: Optional[Tuple[float, float]] = None,
+                    fontsize: Optional[float] = None,
+                    views: Tuple[str, ...] = ("front", "top"), legend: bool = True) -> Any:
     """Draw the front and top views of a scan with its detections.
 
     Args:
@@ -120,11 +123,19 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
         gt_centers: (F, 3) ground-truth fruit centres, drawn as hollow squares.
         up: the vertical direction (see :func:`view_basis`).
         forward: the viewing direction of the front view (see :func:`view_basis`).
-        title: figure title.
+        title: figure title ("" for none).
         max_points: at most this many points are drawn (a seeded random subset).
-        out: if given, save the figure there (PNG by extension, via the Agg canvas).
+        out: if given, save the figure there (PNG, PDF, SVG ... by extension, Agg canvas).
         dpi: resolution of the saved figure.
         seed: seed of the subset.
+        figsize: (width, height) of the figure in inches; default: 6 inches high, the width
+            following the views' aspect ratios.
+        fontsize: base font size in points (titles, labels, legend); default matplotlib's.
+        views: ``("front", "top")`` (default), ``("front",)`` or ``("top",)``.
+        legend: draw the legend under the views.
+
+    Ground truth is drawn above the detections (hollow blue squares, larger than the
+    crosses), so both stay visible where they coincide.
 
     Returns:
         The ``matplotlib.figure.Figure``.
@@ -146,27 +157,44 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
         pts, colours = pts[keep], colours[keep]
     basis = view_basis(pts, up, forward)
 
-    views: Tuple[Tuple[str, np.ndarray, np.ndarray, np.ndarray], ...] = (
-        ("front view", basis.horizontal, basis.vertical, basis.forward),
-        ("top view", basis.horizontal, basis.forward, -basis.vertical),
-    )
-    limits = [_frame(pts, ax_h, ax_v) for _, ax_h, ax_v, _ in views]
+    known = {"front": ("front view", basis.horizontal, basis.vertical, basis.forward),
+             "top": ("top view", basis.horizontal, basis.forward, -basis.vertical)}
+    if not views or any(v not in known for v in views):
+        raise ValueError(f"views: expected a tuple of 'front' and/or 'top', got {views!r}")
+    panels: Tuple[Tuple[str, np.ndarray, np.ndarray, np.ndarray], ...] = tuple(known[v] for v in views)
+    limits = [_frame(pts, ax_h, ax_v) for _, ax_h, ax_v, _ in panels]
     ratios = [max(0.3, min(3.0, (xl[1] - xl[0]) / (yl[1] - yl[0]))) for xl, yl in limits]
-    height = 6.0
-    fig = Figure(figsize=(min(18.0, 1.5 + height * sum(ratios)), height), layout="constrained")
-    FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(1, 2, width_ratios=ratios)
+    if figsize is None:
+        height = 6.0
+        figsize = (min(18.0, 1.5 + height * sum(ratios)), height)
+    elif len(figsize) != 2 or not all(np.isfinite(v) and v > 0 for v in figsize):
+        raise ValueError(f"figsize: expected (width, height) in inches, got {figsize!r}")
+    import matplotlib as mpl
+
+    style: Any = {"font.size": float(fontsize)} if fontsize is not None else {}
+    with mpl.rc_context(style):
+        fig = Figure(figsize=(float(figsize[0]), float(figsize[1])), layout="constrained")
+        FigureCanvasAgg(fig)
+        _draw(fig, panels, limits, ratios, pts, colours, centers, radii, refined_centers,
+              gt_centers, legend, Circle)
+        if title:
+            fig.suptitle(title)
+        if out is not None:
+            fig.savefig(os.fspath(out), dpi=dpi)
+    return fig
+
+
+def _draw(fig: Any, panels: Tuple[Tuple[str, np.ndarray, np.ndarray, np.ndarray], ...],
+          limits: Any, ratios: Any, pts: np.ndarray, colours: np.ndarray, centers: Any,
+          radii: Any, refined_centers: Any, gt_centers: Any, legend: bool, Circle: Any) -> None:
+    grid = fig.add_gridspec(1, len(panels), width_ratios=ratios)
     marker_size = float(np.clip(4e4 / max(pts.shape[0], 1), 0.3, 6.0))
-    for k, (name, ax_h, ax_v, ax_d) in enumerate(views):
+    for k, (name, ax_h, ax_v, ax_d) in enumerate(panels):
         ax = fig.add_subplot(grid[0, k])
         # far points first so the near ones are drawn on top (a painter's z-buffer)
         order = np.argsort(-(pts @ ax_d)) if pts.shape[0] else np.zeros(0, dtype=np.int64)
         ax.scatter(pts[order] @ ax_h, pts[order] @ ax_v, c=colours[order], s=marker_size,
                    linewidths=0, rasterized=True)
-        if gt_centers is not None and len(gt_centers):
-            g = np.asarray(gt_centers, dtype=np.float64)
-            ax.scatter(g @ ax_h, g @ ax_v, s=70, facecolors="none", edgecolors="tab:blue",
-                       marker="s", linewidths=1.2, label="ground truth")
         if centers is not None and len(centers):
             c = np.asarray(centers, dtype=np.float64)
             ax.scatter(c @ ax_h, c @ ax_v, s=40, c="white", marker="+", linewidths=2.2)
@@ -182,23 +210,23 @@ def plot_detections(xyz: np.ndarray, rgb: Optional[np.ndarray], centers: Optiona
                     if np.isfinite(rad) and rad > 0:
                         ax.add_patch(Circle((float(p @ ax_h), float(p @ ax_v)), float(rad),
                                             fill=False, edgecolor="yellow", linewidth=0.8))
+        if gt_centers is not None and len(gt_centers):
+            # drawn last and larger than the crosses: visible where a detection hits it
+            g = np.asarray(gt_centers, dtype=np.float64)
+            ax.scatter(g @ ax_h, g @ ax_v, s=110, facecolors="none", edgecolors="tab:blue",
+                       marker="s", linewidths=1.6, label="ground truth", zorder=5)
         ax.set_xlim(*limits[k][0])
         ax.set_ylim(*limits[k][1])
         ax.set_aspect("equal", adjustable="box")
         ax.set_title(name)
         ax.set_xlabel(f"horizontal {_axis_label(ax_h)} (m)")
-        ax.set_ylabel(f"{'vertical' if k == 0 else 'depth'} {_axis_label(ax_v)} (m)")
+        ax.set_ylabel(f"{'vertical' if name == 'front view' else 'depth'} {_axis_label(ax_v)} (m)")
         ax.set_facecolor("0.92")
-        if k == 0:
+        if k == 0 and legend:
             handles, labels = ax.get_legend_handles_labels()
             if handles:
                 fig.legend(handles, labels, loc="outside lower center", ncols=len(handles),
-                           fontsize=9, frameon=False)
-    if title:
-        fig.suptitle(title)
-    if out is not None:
-        fig.savefig(os.fspath(out), dpi=dpi)
-    return fig
+                           frameon=False)
 
 
 def _frame(pts: np.ndarray, ax_h: np.ndarray, ax_v: np.ndarray

@@ -37,6 +37,27 @@ def _describe(value: Any) -> str:
     return repr(value)
 
 
+def _html(obj: Any, title: str, body: str) -> str:
+    from html import escape
+
+    return (f"<div><strong>{escape(title)}</strong>"
+            f"<table style='border-collapse:collapse;font-size:90%'>{body}</table></div>")
+
+
+def _fruit_table(centers: np.ndarray, columns: dict[str, np.ndarray], limit: int = 10) -> str:
+    """The first ``limit`` fruits as HTML rows: index, x/y/z and the 1-D per-fruit columns."""
+    one_d = {k: v for k, v in columns.items() if v.ndim == 1 and v.shape[0] == centers.shape[0]}
+    head = "".join(f"<th>{h}</th>" for h in ["#", "x", "y", "z", *one_d])
+    rows = []
+    for i in range(min(limit, centers.shape[0])):
+        cells = [str(i)] + [f"{v:.4f}" for v in centers[i]]
+        cells += [f"{float(v[i]):.4g}" for v in one_d.values()]
+        rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    more = centers.shape[0] - limit
+    tail = f"<tr><td colspan='{4 + len(one_d)}'>... {more} more</td></tr>" if more > 0 else ""
+    return f"<tr>{head}</tr>" + "".join(rows) + tail
+
+
 def _short_repr(obj: Any, skip: tuple[str, ...] = ()) -> str:
     parts = [f"{f.name}={_describe(getattr(obj, f.name))}" for f in dataclasses.fields(obj)
              if f.repr and f.name not in skip]
@@ -65,6 +86,10 @@ class Clusters:
 
     def __repr__(self) -> str:
         return _short_repr(self)
+
+    def _repr_html_(self) -> str:
+        return _html(self, f"Clusters: {len(self)} centres",
+                     _fruit_table(self.centers, {"potential": self.potentials}))
 
 
 @dataclass(frozen=True, repr=False)
@@ -114,6 +139,10 @@ class FruitModels:
     def __repr__(self) -> str:
         return _short_repr(self)
 
+    def _repr_html_(self) -> str:
+        return _html(self, f"FruitModels: {len(self)} fruits (metres)",
+                     _fruit_table(self.centers, self.columns()))
+
     def columns(self) -> dict[str, np.ndarray]:
         """The per-fruit arrays that are set, field name -> array with K rows."""
         out: dict[str, np.ndarray] = {}
@@ -160,6 +189,21 @@ class Detection:
 
     def __repr__(self) -> str:
         return _short_repr(self, skip=("timings", "params"))
+
+    def _repr_html_(self) -> str:
+        """A notebook view: the first fruits (centre, fitted radius ...), the points left
+        after each stage and the seconds per stage."""
+        from html import escape
+
+        cols: dict[str, np.ndarray] = {"potential": np.asarray(self.potentials)}
+        if self.fruits is not None:
+            cols.update({k: v for k, v in self.fruits.columns().items() if k != "centers"})
+        counts = ", ".join(f"{escape(k)} {v}" for k, v in self.counts.items())
+        secs = sum(float(v) for v in self.timings.values())
+        return _html(self, f"Detection: {len(self)} fruits (metres)",
+                     _fruit_table(self.centers, cols)
+                     + f"<tr><td colspan='8' style='text-align:left'>points: {counts}; "
+                       f"{secs:.3f} s</td></tr>")
 
     @property
     def refined_centers(self) -> Optional[np.ndarray]:
@@ -210,6 +254,13 @@ class Score:
     n_detections: int = 0
     detection_fruit: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
     fruit_detection: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+
+    def _repr_html_(self) -> str:
+        d = self.as_dict()
+        body = "".join(f"<tr><th style='text-align:left'>{k}</th><td>{v:.4g}</td></tr>"
+                       if isinstance(v, float) else f"<tr><th style='text-align:left'>{k}</th><td>{v}</td></tr>"
+                       for k, v in d.items())
+        return _html(self, f"Score: F1 {self.f1:.3f}", body)
 
     def as_dict(self) -> dict[str, float]:
         """The counts and rates as a plain dict (no arrays), e.g. for JSON."""
