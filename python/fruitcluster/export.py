@@ -64,7 +64,7 @@ _SINGULAR = {"radii": "radius", "lengths": "length", "widths": "width", "volumes
 
 def versions() -> Dict[str, str]:
     """The versions a result was made with: fruitcluster, numpy, python."""
-    from . import __version__
+    from ._native import __version__
 
     return {"fruitcluster": str(__version__), "numpy": np.__version__,
             "python": platform.python_version()}

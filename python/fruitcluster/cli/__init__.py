@@ -30,7 +30,7 @@ __all__ = ["EXIT_CODES", "EXIT_INPUT", "EXIT_INTERRUPTED", "EXIT_MISSING_DEPENDE
 def _version_text() -> str:
     import numpy as np
 
-    from .. import __version__
+    from .._native import __version__
 
     return f"fruitcluster {__version__} (numpy {np.__version__}, python {sys.version.split()[0]})"
 
