@@ -253,3 +253,44 @@ def test_bag_to_csv_and_labelled_ply_in_one_command(plant: dict, tmp_path: Path,
     proc = run("detect", str(bag), "--topic", "/nope")
     assert proc.returncode == 1 and "/camera/depth/color/points" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_fruit_model_fields_fill_their_columns() -> None:
+    """Columns of a richer fruit model (lengths, widths, volumes, rms, axes) land in the
+    documented CSV columns and in the JSON, whatever fields the model has."""
+    from dataclasses import dataclass
+
+    from fruitcluster import export
+    from fruitcluster.scan import ScanResult
+
+    @dataclass
+    class Model:
+        centers: np.ndarray
+        radii: np.ndarray
+        lengths: np.ndarray
+        widths: np.ndarray
+        volumes: np.ndarray
+        rms: np.ndarray
+        axes: np.ndarray
+        n_points: np.ndarray
+
+        def columns(self) -> dict:
+            return dict(self.__dict__)
+
+    c = np.array([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
+    m = Model(centers=c, radii=np.array([0.04, 0.03]), lengths=np.array([0.1, 0.09]),
+              widths=np.array([0.07, 0.06]), volumes=np.array([2e-4, 1.5e-4]),
+              rms=np.array([0.001, 0.002]), axes=np.array([[0, 0, 1.0], [0, 1.0, 0]]),
+              n_points=np.array([120, 80]))
+    res = ScanResult(source="a.ply", centers=c, potentials=np.array([5.0, 4.0]), fruits=m,  # type: ignore[arg-type]
+                     frame_id="map", stamp=7)
+    r = rows(export.detections_csv([res]))
+    assert [float(x["length"]) for x in r] == [0.1, 0.09]
+    assert [float(x["volume"]) for x in r] == [2e-4, 1.5e-4]
+    assert [float(x["rms"]) for x in r] == [0.001, 0.002]
+    assert [x["axis_z"] for x in r] == ["1.000000", "0.000000"]
+    assert [x["frame_id"] for x in r] == ["map", "map"] and r[0]["stamp"] == "7"
+    d = export.scan_json(res)["detections"][0]
+    assert d["length"] == 0.1 and d["axis"] == [0.0, 0.0, 1.0] and d["refined_center"] == [0.1, 0.2, 0.3]
+    empty = ScanResult(source="b.ply", centers=np.zeros((0, 3)), potentials=np.zeros(0))
+    assert rows(export.scans_csv([res, empty]))[1]["n_detections"] == "0"

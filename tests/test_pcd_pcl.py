@@ -88,3 +88,40 @@ def test_pcl_style_ascii_with_float_type_still_reads(tmp_path: Path) -> None:
                     f"DATA ascii\n1 2 3 {(200 << 16) | (10 << 8) | 5}\n")
     np.testing.assert_array_equal(read_pcd(path).rgb, [[200, 10, 5]])
     assert re.search(r"TYPE F F F F", path.read_text())
+
+
+def test_binary_compressed_compresses(tmp_path: Path) -> None:
+    """binary_compressed is real LZF (the Rust core's codec): on a scan at a scanner's 1 mm
+    resolution it is well below binary (the synthetic scene's full-precision float noise does
+    not compress, for Open3D's liblzf either)."""
+    from fruitcluster.scenes import default_scene
+
+    scene = default_scene()
+    xyz = np.round(scene.xyz, 3)
+    plain, comp = tmp_path / "plain.pcd", tmp_path / "comp.pcd"
+    write_pcd(plain, xyz, scene.rgb, data="binary")
+    write_pcd(comp, xyz, scene.rgb, data="binary_compressed")
+    assert comp.stat().st_size < 0.7 * plain.stat().st_size
+    back = read_pcd(comp)
+    np.testing.assert_array_equal(back.xyz, xyz.astype(np.float32))
+    np.testing.assert_array_equal(back.rgb, scene.rgb)
+    empty = tmp_path / "empty.pcd"
+    write_pcd(empty, np.zeros((0, 3)), None, data="binary_compressed")
+    assert read_pcd(empty).xyz.shape == (0, 3)
+
+
+def test_compressed_size_is_open3ds(tmp_path: Path, o3d: Any) -> None:
+    """The same cloud compressed by Open3D (liblzf): ours is no more than 10 % larger."""
+    from fruitcluster.scenes import default_scene
+
+    scene = default_scene()
+    xyz = np.round(scene.xyz, 3)
+    ours, theirs = tmp_path / "ours.pcd", tmp_path / "theirs.pcd"
+    write_pcd(ours, xyz, scene.rgb, data="binary_compressed")
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(xyz.astype(np.float32).astype(np.float64))
+    pcd.colors = o3d.utility.Vector3dVector(scene.rgb / 255.0)
+    o3d.io.write_point_cloud(str(theirs), pcd, compressed=True)
+    assert ours.stat().st_size <= 1.1 * theirs.stat().st_size, (ours.stat().st_size,
+                                                               theirs.stat().st_size)
+    np.testing.assert_array_equal(read_pcd(theirs).rgb, scene.rgb)

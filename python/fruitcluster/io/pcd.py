@@ -282,10 +282,9 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
             in ascii files ``TYPE U`` with the integer written out, which PCL (its ``rgb`` field
             matches float32 or uint32) and Open3D (which takes an ascii ``F`` value as a float,
             not as bits) both read as the same colour.
-        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (valid LZF that
-            PCL reads, made of literal runs only: a pure-Python LZF matcher costs seconds per MB
-            and gains almost nothing on float coordinates, so the file is 3 % larger than
-            ``binary``).
+        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (each field's
+            values stored together, then LZF, the codec of liblzf that PCL uses, compressed by
+            the Rust core's ``lzf_compress``).
         fields: optional extra (N,) numeric fields.
     """
     if data not in ("ascii", "binary", "binary_compressed"):
@@ -337,7 +336,9 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
             else:
                 raw = b"".join(np.ascontiguousarray(rec[name]).tobytes()
                                for name in rdt.names or ())
-                comp = _lzf_literal(raw)
+                from .. import _native
+
+                comp = _native.lzf_compress(raw) if raw else b""
                 out.write(struct.pack("<II", len(comp), len(raw)))
                 out.write(comp)
 
