@@ -103,6 +103,7 @@ def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     scene = default_scene()
     save_scene(scene, d / "plant.ply")
     save_scene(scene, d / "scan.ply")
+    save_scene(scene, d / "row.ply")
     (d / "scans").mkdir()
     save_scene(scene, d / "scans" / "p1.ply")
     write_cloud(d / "scans" / "p2.pcd", scene.xyz, scene.rgb)

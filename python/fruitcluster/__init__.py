@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from .batching import run_batch as batch
     from .detector import FruitDetector
     from .estimator import SubtractiveClustering
+    from .tiling import TiledDetection, detect_file
 
 
 def __getattr__(name: str) -> object:
@@ -44,6 +45,10 @@ def __getattr__(name: str) -> object:
         from .batching import run_batch
 
         return run_batch
+    if name in ("detect_file", "TiledDetection"):
+        from . import tiling
+
+        return getattr(tiling, name)
     raise AttributeError(f"module 'fruitcluster' has no attribute {name!r}")
 
 
@@ -54,12 +59,14 @@ __all__ = [
     "FruitModels",
     "Score",
     "SubtractiveClustering",
+    "TiledDetection",
     "VoxelGrid",
     "__version__",
     "batch",
     "color_filter",
     "density",
     "detect",
+    "detect_file",
     "evaluate",
     "knn_mean_distance",
     "remove_outliers",

@@ -14,6 +14,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 from ..export import DETECTION_COLUMNS, SCAN_COLUMNS
 from ..params import DetectParams
 from ..scan import ScanError, ScanResult, scan_file
+from . import tiled
 from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, CliError,
                       _add_detect_options, _detect_params, _dump_json, _emit, _exit_text, _para,
                       detect_params, formats_text)
@@ -213,6 +214,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     from .. import export
 
     params = _params_of(args)
+    if tiled.requested(args):  # --max-memory: one scan of any size, in tiles
+        return tiled.run(args, params)
     if args.labels and Path(args.labels).suffix.lower() not in _LABEL_EXTENSIONS:
         raise CliError(f"--labels {args.labels}: the labelled cloud must be "
                        f"{' / '.join(_LABEL_EXTENSIONS)}", EXIT_USAGE)
@@ -305,5 +308,6 @@ def add_parser(sub: Any) -> None:
     r.add_argument("--topic", action="append", metavar="TOPIC",
                    help="the sensor_msgs/PointCloud2 topic to read from bags (repeatable; "
                         "default: every PointCloud2 topic); each message is one scan")
+    tiled.add_options(p)
     _add_detect_options(p)
     p.set_defaults(handler=_cmd_detect)
