@@ -54,22 +54,22 @@ def from_open3d(pcd: Any) -> PointCloud:
         if xyz.dtype not in (np.float32, np.float64):
             xyz = xyz.astype(np.float64)
         xyz = np.ascontiguousarray(xyz).copy()
-        rgb = _colours(_tensor_numpy(attrs["colors"])) if "colors" in attrs else None
-        fields: Dict[str, np.ndarray] = {}
+        trgb = _colours(_tensor_numpy(attrs["colors"])) if "colors" in attrs else None
+        tfields: Dict[str, np.ndarray] = {}
         for name in _attribute_names(attrs):
             if name in ("positions", "colors"):
                 continue
             arr = _tensor_numpy(attrs[name])
             if name == "normals" and arr.ndim == 2 and arr.shape[1] == 3:
-                fields.update(nx=arr[:, 0].copy(), ny=arr[:, 1].copy(), nz=arr[:, 2].copy())
+                tfields.update(nx=arr[:, 0].copy(), ny=arr[:, 1].copy(), nz=arr[:, 2].copy())
             elif arr.ndim == 1 or (arr.ndim == 2 and arr.shape[1] == 1):
-                fields[name] = arr.reshape(-1).copy()
-        return PointCloud(xyz=xyz, rgb=rgb, fields=fields)
+                tfields[name] = arr.reshape(-1).copy()
+        return PointCloud(xyz=xyz, rgb=trgb, fields=tfields)
     xyz = np.asarray(pcd.points, dtype=np.float64).reshape(-1, 3).copy()
     rgb: Optional[np.ndarray] = None
     if pcd.has_colors():
         rgb = _colours(np.asarray(pcd.colors, dtype=np.float64))
-    fields = {}
+    fields: Dict[str, np.ndarray] = {}
     if pcd.has_normals():
         normals = np.asarray(pcd.normals, dtype=np.float64).reshape(-1, 3)
         fields = {"nx": normals[:, 0].copy(), "ny": normals[:, 1].copy(),
