@@ -282,7 +282,7 @@ def test_cli_max_memory(row_ply: Path, in_memory: Any, tmp_path: Path) -> None:
     r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--max-memory", "1G", "--out",
                                     str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    rows = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    rows = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2, usecols=(0, 1, 2))  # x,y,z
     assert out.read_text().splitlines()[0].split(",")[:3] == ["x", "y", "z"]
     assert len(rows) == len(in_memory)
     assert _match(in_memory.centers, rows).max() <= 1e-5  # the CSV's 6 decimals
