@@ -162,8 +162,14 @@ def _env() -> dict:
 
 
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def _needs_the_test_extras() -> None:
+    """The snippets use the extras the test extra installs (ROS bags, LAS, Dask, plots)."""
+    for module in ("matplotlib", "rosbags", "laspy", "distributed", "sklearn"):
+        pytest.importorskip(module)
+
+
 def test_python_snippets_run(doc: Path, workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    pytest.importorskip("matplotlib")
+    _needs_the_test_extras()
     monkeypatch.chdir(workdir)
     monkeypatch.setenv("MPLBACKEND", "Agg")
     namespace: dict = {"__name__": "docs"}
@@ -190,6 +196,7 @@ def test_python_snippets_run(doc: Path, workdir: Path, monkeypatch: pytest.Monke
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
 def test_shell_snippets_run(doc: Path, workdir: Path) -> None:
+    _needs_the_test_extras()
     ran = 0
     for b in blocks(doc):
         if b.lang not in SHELL or b.skip is not None:
