@@ -19,7 +19,7 @@ import traceback
 from typing import Callable, NoReturn, Optional, Sequence
 
 from .. import _cancel
-from . import convert, detect, plot, scenes
+from . import convert, detect, plot, scenes, tune
 from ._common import (EXIT_CODES, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL,
                       EXIT_USAGE, CliError, _centers_csv, _exit_text)
 from .detect import FOLDER_EXTENSIONS, ScanResult
@@ -35,6 +35,14 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         text = " ".join(str(message).split())
         self.exit(EXIT_USAGE, f"{self.prog}: error: {text} (usage: {self.prog} --help)\n")
+
+
+def _version_text() -> str:
+    import numpy as np
+
+    from .._native import __version__
+
+    return f"fruitcluster {__version__} (numpy {np.__version__}, python {sys.version.split()[0]})"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,13 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
                "  fruitcluster detect scans/ --json --out all.json --progress\n"
                "  fruitcluster plot scan.ply --out fig.png\n"
                "  fruitcluster convert scan.pcd scan.ply\n"
+               "  fruitcluster detect run.bag --topic /camera/points --out fruit.csv --labels fruit.ply\n"
+               "  fruitcluster tune my_scans/ --out tuned.json\n"
                "  fruitcluster demo\n\n" + _exit_text(),
     )
     parser.add_argument("--debug", action="store_true",
                         help="show the Python traceback of an unexpected error (otherwise one line)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    for module in (detect, plot, convert, scenes):
+    parser.add_argument("--version", action="version", version=_version_text(),
+                        help="print the versions of fruitcluster and NumPy and exit")
+    for module in (detect, plot, convert, scenes, tune):
         module.add_parser(sub)
     return parser
 

@@ -533,11 +533,10 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
-    m.add_function(wrap_pyfunction!(set_cancelled, m)?)?;
-    m.add_function(wrap_pyfunction!(is_cancelled, m)?)?;
-
     m.add_class::<ClusterArrays>()?;
     m.add_class::<VoxelArrays>()?;
+    m.add_function(wrap_pyfunction!(set_cancelled, m)?)?;
+    m.add_function(wrap_pyfunction!(is_cancelled, m)?)?;
     m.add_function(wrap_pyfunction!(lzf_decompress, m)?)?;
     m.add_function(wrap_pyfunction!(lzf_compress, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
