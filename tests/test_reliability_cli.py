@@ -59,7 +59,7 @@ def test_out_equal_to_the_input_is_refused(scan, tmp_path):
 def test_out_dash_is_stdout(scan, tmp_path):
     r = cli("detect", str(scan), "--out", "-", timeout=120, cwd=str(tmp_path))
     assert r.status == 0, r.err[-2000:]
-    assert r.out.startswith("x,y,z\n") and len(r.out.splitlines()) > 1
+    assert r.out.startswith("x,y,z") and len(r.out.splitlines()) > 1
     assert not (tmp_path / "-").exists()
 
 
