@@ -161,13 +161,13 @@ def _env() -> dict:
 # ------------------------------------------------------------------------------ running
 
 
-@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
 def _needs_the_test_extras() -> None:
     """The snippets use the extras the test extra installs (ROS bags, LAS, Dask, plots)."""
     for module in ("matplotlib", "rosbags", "laspy", "distributed", "sklearn"):
         pytest.importorskip(module)
 
 
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
 def test_python_snippets_run(doc: Path, workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _needs_the_test_extras()
     monkeypatch.chdir(workdir)
