@@ -11,12 +11,13 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+from .. import _cancel
 from ..export import DETECTION_COLUMNS, SCAN_COLUMNS
 from ..params import DetectParams
 from ..scan import ScanError, ScanResult, scan_file
 from . import tiled
 from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL, EXIT_USAGE, CliError,
-                      _add_detect_options, _detect_params, _dump_json, _emit, _exit_text, _para,
+                      _add_detect_options, _detect_params, _dump_json, _emit, _exit_text, _para, check_out,
                       detect_params, formats_text)
 
 
@@ -135,7 +136,10 @@ def _run_many(files: Sequence[str], params: DetectParams, jobs: int, keep_going:
             if bar is not None:
                 bar.update(1)
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
+        # Ctrl-C (or a failure): the kernels in the worker threads stop at their next check
+        # (fruitcluster._cancel), so waiting for the threads is short
+        _cancel.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
         raise
     finally:
         if bar is not None:
@@ -220,6 +224,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         raise CliError(f"--labels {args.labels}: the labelled cloud must be "
                        f"{' / '.join(_LABEL_EXTENSIONS)}", EXIT_USAGE)
     files = _expand_inputs(args.inputs, args.recursive)
+    check_out(args.out, files)
     jobs = args.jobs if args.jobs is not None else min(4, os.cpu_count() or 1, len(files))
     show = args.progress if args.progress is not None else (len(files) > 1 and sys.stderr.isatty())
     results, errors = _run_many(files, params, jobs, args.keep_going, show,
@@ -275,7 +280,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("inputs", nargs="+", metavar="SCAN",
                    help="point-cloud file(s), folder(s) of them (from folders: "
                         f"{' '.join(FOLDER_EXTENSIONS)}) or ROS bags")
-    p.add_argument("--out", metavar="PATH", help="write here instead of stdout (atomically)")
+    p.add_argument("--out", metavar="PATH", help="write here instead of stdout (atomically; '-' is "
+                                                 "stdout; an input is refused)")
     p.add_argument("--json", action="store_true", help="JSON output instead of CSV")
     p.add_argument("--recursive", action="store_true", help="look into sub-folders too")
     p.add_argument("--jobs", "-j", type=int, default=None, metavar="N",

@@ -10,7 +10,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from ._common import (EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _add_detect_options, detect_params,
+from ._common import (EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _add_detect_options, detect_params, int_in,
                       _exit_text, _para)
 
 
@@ -149,7 +149,8 @@ def add_parser(sub: Any) -> None:
     q.add_argument("--gt", choices=["auto", "none", "require"], default="auto",
                    help="use the scan's ground truth if present (a scene's .gt.json, or NAME.gt.csv / "
                         ".gt.json in the format of fruitcluster.groundtruth) / never / must")
-    q.add_argument("--dpi", type=int, default=150, help="resolution of the image")
+    q.add_argument("--dpi", type=int_in(10, 1200), default=150,
+                   help="resolution of the image, 10..1200 (default 150)")
     q.add_argument("--title", default=None,
                    help="figure title ('' for none; default: file name, detections and score)")
     q.add_argument("--size", type=_size, default=None, metavar="W,H",
