@@ -91,6 +91,7 @@ class FruitDetector(BaseEstimator):  # type: ignore[misc]
                  refine: bool = _D["refine"], min_redness: float = _D["min_redness"],
                  r_min: float = _D["r_min"], r_max: float = _D["r_max"],
                  method: str = _D["method"], seed: int = _D["seed"],
+                 allow_large: bool = _D.get("allow_large", False),
                  tolerance: float = 0.01) -> None:
         self.delta = delta
         self.voxel_size = voxel_size
@@ -109,6 +110,7 @@ class FruitDetector(BaseEstimator):  # type: ignore[misc]
         self.r_max = r_max
         self.method = method
         self.seed = seed
+        self.allow_large = allow_large
         self.tolerance = tolerance
 
     def detect_params(self) -> dict[str, Any]:

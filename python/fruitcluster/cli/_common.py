@@ -249,7 +249,8 @@ def defaults_markdown() -> str:
     rows = ["| parameter | default | command-line option |", "|---|---|---|"]
     for name, value in detect_defaults().items():
         shown = "None (1.5 ra)" if name == "rb" and value is None else repr(value)
-        rows.append(f"| `{name}` | `{shown}` | `{_OPTION_OF.get(name, '')}` |")
+        option = f"`{_OPTION_OF[name]}`" if name in _OPTION_OF else "(Python only)"
+        rows.append(f"| `{name}` | `{shown}` | {option} |")
     return "\n".join(rows)
 
 
