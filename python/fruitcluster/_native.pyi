@@ -14,10 +14,14 @@ __all__ = [
     "exact_kernel",
     "fit_sphere",
     "inlier_mask",
+    "is_cancelled",
     "knn_mean_distance",
+    "lzf_compress",
+    "lzf_decompress",
     "num_threads",
     "refine",
     "remove_outliers",
+    "set_cancelled",
     "subtractive_clustering",
     "voxel_downsample",
 ]
@@ -104,3 +108,5 @@ def exact_kernel() -> str: ...
 def num_threads() -> int: ...
 def lzf_decompress(data: bytes, expected: int) -> bytes: ...
 def lzf_compress(data: bytes) -> bytes: ...
+def set_cancelled(value: bool) -> None: ...
+def is_cancelled() -> bool: ...

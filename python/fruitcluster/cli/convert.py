@@ -6,13 +6,14 @@ import argparse
 import sys
 from typing import Any
 
-from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, CliError, _exit_text, _para, formats_text
+from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, CliError, _exit_text, _para, check_out, formats_text
 
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
     from ..io import CloudReadError, read_cloud, write_cloud
 
+    check_out(args.target, [args.source], "TARGET")
     try:
         cloud = read_cloud(args.source)
     except CloudReadError as exc:
@@ -20,7 +21,10 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise CliError(f"cannot read {args.source}: {exc}", EXIT_MISSING_DEPENDENCY) from None
     try:
-        write_cloud(args.target, cloud.xyz, cloud.rgb, binary=not args.ascii)
+        import numpy as np
+
+        write_cloud(args.target, cloud.xyz, cloud.rgb, binary=not args.ascii,
+                    pcd_dtype=np.float64 if args.double else np.float32)
     except ImportError as exc:
         raise CliError(f"cannot write {args.target}: {exc}", EXIT_MISSING_DEPENDENCY) from None
     except (ValueError, TypeError) as exc:
@@ -47,4 +51,7 @@ def add_parser(sub: Any) -> None:
     c.add_argument("source", metavar="SOURCE", help="point-cloud file to read")
     c.add_argument("target", metavar="TARGET", help="point-cloud file to write (atomically)")
     c.add_argument("--ascii", action="store_true", help="ASCII PLY / PCD instead of binary")
+    c.add_argument("--double", action="store_true",
+                   help="PCD coordinates as float64 (F 8, exact) instead of float32 (F 4, what "
+                        "PCL's point types read)")
     c.set_defaults(handler=_cmd_convert)

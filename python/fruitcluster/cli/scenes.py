@@ -14,7 +14,7 @@ from ..evaluate import evaluate
 from ..pipeline import detect
 from ..report import METHODS, run_report, write_figure
 from ..scenes import VALIDATION_SEEDS, Scene, default_scene, load_scene, make_scene, save_scene
-from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, CliError, _centers_csv
+from ._common import EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _centers_csv, float_in, int_in
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -41,7 +41,12 @@ def _scenes_from_args(args: argparse.Namespace) -> tuple[list[Scene], list[str]]
                 raise CliError(f"cannot read scene {p}: {exc}") from None
             names.append(Path(p).name)
         return out, names
-    seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    try:
+        seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    except ValueError:
+        raise CliError(f"--seeds: expected comma-separated integers, got {args.seeds!r}", EXIT_USAGE) from None
+    if not seeds:
+        raise CliError("--seeds: expected at least one seed", EXIT_USAGE)
     return [make_scene(seed=s, frame=args.frame) for s in seeds], [f"seed {s}" for s in seeds]
 
 
@@ -54,7 +59,26 @@ def _detect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return kw
 
 
+def _is_saved_scene(path: str) -> bool:
+    """A scan saved by save_scene: a file whose ground truth is a scene .gt.json."""
+    from ..groundtruth import find_ground_truth
+
+    gt = find_ground_truth(path) if Path(path).is_file() else None
+    if gt is None or gt.suffix.lower() != ".json":
+        return False
+    try:
+        head = gt.read_text(encoding="utf-8")[:200]
+    except (OSError, UnicodeDecodeError):
+        return False
+    return "fruitcluster-scene-gt" in head
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.scenes and not all(_is_saved_scene(p) for p in args.scenes):
+        # scans with ground truth in the minimal format (fruitcluster.groundtruth)
+        from .tune import evaluate_labelled
+
+        return evaluate_labelled(args)
     scenes, names = _scenes_from_args(args)
     rep = run_report(scenes, _detect_kwargs(args), methods=[args.method], names=names)
     res = rep.results[args.method]
@@ -89,7 +113,10 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_scene(args: argparse.Namespace) -> int:
     sc = make_scene(seed=args.seed, n_plants=args.plants, frame=args.frame, resolution=args.resolution,
                     voxel_size=args.voxel_size, progress=args.progress)
-    ply, gt = save_scene(sc, args.out)
+    try:
+        ply, gt = save_scene(sc, args.out)
+    except OSError as exc:
+        raise CliError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     print(f"wrote {ply} ({len(sc)} points, {len(sc.fruits)} fruits, {len(sc.gt_centers)} targets) and {gt}",
           file=sys.stderr)
     return 0
@@ -118,10 +145,17 @@ def add_parser(subparsers: Any) -> None:
                                    "the fruit and score the detections with the paper's rule.")
     d.set_defaults(handler=_cmd_demo)
 
-    p = subparsers.add_parser("evaluate", help="detect on scenes with ground truth and print the score",
-                              description="Run detect() on scenes with ground truth and count with the "
-                                          "paper's rule (TP, FP, FN, rates over the fruits, precision/recall/F1).")
+    p = subparsers.add_parser("evaluate", help="detect on scans with ground truth and print the score",
+                              description="Run detect() on scans with ground truth and count with the "
+                                          "paper's rule (TP, FP, FN, rates over the fruits, precision/recall/F1). "
+                                          "SCANS may be saved synthetic scenes, or any scans (or folders of them) "
+                                          "with ground truth in the minimal format of fruitcluster.groundtruth: "
+                                          "NAME.gt.csv (x,y,z,radius) or NAME.gt.json beside the scan, a "
+                                          "ground_truth.csv with a scan column, or per-point fruit ids.")
     _common(p)
+    from .tune import add_ground_truth_options
+
+    add_ground_truth_options(p)
     p.add_argument("--method", choices=tuple(METHODS), default="refined",
                    help="refined (default), paper (as published) or ransac")
     p.set_defaults(handler=_cmd_evaluate)
@@ -137,9 +171,10 @@ def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser("scene", help="generate a synthetic scan and save it (PLY + .gt.json)",
                               description="Generate a seeded synthetic sweet-pepper scan with ground truth.")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--plants", type=int, default=1, help="plants in the row")
+    p.add_argument("--plants", type=int_in(1, 1000), default=1, help="plants in the row")
     p.add_argument("--frame", choices=("map", "camera"), default="map")
-    p.add_argument("--resolution", type=float, default=1.0, help="image size factor (1 = 640 x 480)")
+    p.add_argument("--resolution", type=float_in(0.05, 8.0), default=1.0,
+                   help="image size factor (1 = 640 x 480), 0.05..8")
     p.add_argument("--voxel-size", dest="voxel_size", type=float, default=0.004)
     p.add_argument("--progress", action="store_true")
     p.add_argument("--out", required=True, help="output PLY path")

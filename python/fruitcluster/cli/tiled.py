@@ -10,8 +10,8 @@ import sys
 from typing import Any, Dict
 
 from ..params import DetectParams
-from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _centers_csv,
-                      _dump_json, _emit, _jsonable)
+from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_USAGE, CliError, _dump_json,
+                      _emit, _jsonable)
 
 
 def _size(text: str) -> int:
@@ -89,15 +89,18 @@ def run(args: argparse.Namespace, params: DetectParams) -> int:
                        f"{args.tmpdir or 'the temporary directory'})", EXIT_INPUT) from None
     except RuntimeError as exc:  # a Dask worker died
         raise CliError(f"{path}: {exc}", EXIT_INPUT) from None
+    from .. import export
+
     scan = res.to_scan_result()
     if args.json:
         entry: Dict[str, Any] = scan.as_json()
         entry["peak_rss"] = dict(res.peak_rss)
         entry["tiles"] = res.tiles
         doc: Dict[str, Any] = {"format": "fruitcluster-detections/1", "units": "m",
+                               "versions": export.versions(),
                                "params": _jsonable(res.params), "scans": [_jsonable(entry)]}
         text = _dump_json(doc)
     else:
-        text = _centers_csv(scan.centers)
+        text = export.detections_csv([scan])  # the schema of the in-memory run
     _emit(text, args.out)
     return EXIT_OK

@@ -20,55 +20,24 @@ _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "V
              "POINTS", "DATA")
 
 
+#: The most one byte of LZF can expand to (a 3-byte back reference copies 264 bytes).
+_LZF_MAX_RATIO = 88
+
+
 def _lzf_decompress(src: bytes, expected: int) -> bytes:
     """Decompress LZF data (the codec of PCD ``binary_compressed``) into exactly ``expected``
-    bytes; raise ValueError on corrupt input."""
-    out = bytearray(expected)
-    ip, op, n = 0, 0, len(src)
-    while ip < n:
-        ctrl = src[ip]
-        ip += 1
-        if ctrl < 32:  # literal run of ctrl + 1 bytes
-            length = ctrl + 1
-            if ip + length > n or op + length > expected:
-                raise ValueError("corrupt LZF data (literal run past the end)")
-            out[op:op + length] = src[ip:ip + length]
-            ip += length
-            op += length
-        else:  # back reference
-            length = ctrl >> 5
-            if length == 7:
-                if ip >= n:
-                    raise ValueError("corrupt LZF data (truncated back reference)")
-                length += src[ip]
-                ip += 1
-            if ip >= n:
-                raise ValueError("corrupt LZF data (truncated back reference)")
-            ref = op - ((ctrl & 0x1F) << 8) - src[ip] - 1
-            ip += 1
-            length += 2
-            if ref < 0 or op + length > expected:
-                raise ValueError("corrupt LZF data (bad back reference)")
-            if ref + length <= op:
-                out[op:op + length] = out[ref:ref + length]
-            else:  # overlapping copy repeats the pattern
-                for k in range(length):
-                    out[op + k] = out[ref + k]
-            op += length
-    if op != expected:
-        raise ValueError(f"LZF data decompressed to {op} bytes, expected {expected}")
-    return bytes(out)
+    bytes with the native codec (bounded: ``expected`` is checked against what ``src`` can
+    expand to before anything is allocated); raise ValueError on corrupt input."""
+    from .. import _native
+
+    return _native.lzf_decompress(src, expected)
 
 
-def _lzf_literal(data: bytes) -> bytes:
-    """Encode ``data`` as LZF literal runs only (valid LZF that any decoder reads; no
-    compression, 1 byte overhead per 32)."""
-    parts = []
-    for start in range(0, len(data), 32):
-        chunk = data[start:start + 32]
-        parts.append(bytes([len(chunk) - 1]))
-        parts.append(chunk)
-    return b"".join(parts)
+def _lzf_compress(data: bytes) -> bytes:
+    """LZF-compress ``data`` with the native codec (liblzf's format, which PCL reads)."""
+    from .. import _native
+
+    return _native.lzf_compress(data)
 
 
 def read_pcd(path: PathLike) -> PointCloud:
@@ -134,6 +103,10 @@ def read_pcd(path: PathLike) -> PointCloud:
                                       f"bytes but only {len(body) - 8} follow (truncated?)")
                 if usize > 0 and csize == 0:
                     raise _fail(path, "binary_compressed PCD data is empty")
+                if usize > _LZF_MAX_RATIO * csize:
+                    raise _fail(path, f"binary_compressed PCD data claims {usize} bytes "
+                                      f"uncompressed from {csize} compressed bytes (LZF expands "
+                                      f"at most {_LZF_MAX_RATIO}x)")
                 raw = _lzf_decompress(body[8:8 + csize], usize) if usize else b""
                 rec = _pcd_columns_to_records(raw, dtype, npoints)
     except CloudReadError:
@@ -268,17 +241,23 @@ def _pcd_cloud(path: PathLike, rec: np.ndarray, names: List[str], counts: List[i
 
 
 def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary",
-              fields: Optional[Mapping[str, Any]] = None) -> None:
-    """Write a PCD v0.7 file.
+              fields: Optional[Mapping[str, Any]] = None, dtype: Any = np.float32) -> None:
+    """Write a PCD v0.7 file that PCL's point types (``PointXYZRGB``) and Open3D read.
 
     Args:
         path: destination; written atomically.
-        xyz: (N, 3) coordinates, metres; float32 input is stored as F4, anything else as F8.
-        rgb: optional (N, 3) colours, stored as PCL's packed float32 ``rgb`` field.
-        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (valid LZF that
-            PCL reads, made of literal runs only: a pure-Python LZF matcher costs seconds per MB
-            and gains almost nothing on float coordinates, so the file is 3 % larger than
-            ``binary``).
+        xyz: (N, 3) coordinates, metres.
+        dtype: the coordinates' type in the file: float32 (``F 4``, default: what PCL's point
+            types hold; float64 input is rounded to the nearest float32, about 0.06 µm at 1 m)
+            or float64 (``F 8``, exact, for tools that read any field type).
+        rgb: optional (N, 3) colours as PCL packs them, 0x00RRGGBB in a 32-bit ``rgb`` field:
+            ``TYPE F`` (the bits of that integer as a float32, what PCL writes) in binary files;
+            in ascii files ``TYPE U`` with the integer written out, which PCL (its ``rgb`` field
+            matches float32 or uint32) and Open3D (which takes an ascii ``F`` value as a float,
+            not as bits) both read as the same colour.
+        data: ``"ascii"``, ``"binary"`` (default) or ``"binary_compressed"`` (each field's
+            values stored together, then LZF, the codec of liblzf that PCL uses, compressed by
+            the Rust core's ``lzf_compress``).
         fields: optional extra (N,) numeric fields.
     """
     if data not in ("ascii", "binary", "binary_compressed"):
@@ -287,24 +266,28 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
     n = pts.shape[0]
     colors = _as_rgb(rgb, n)
     extra = _as_fields(fields, n)
-    cdt = "<f4" if pts.dtype == np.float32 else "<f8"
+    ct = np.dtype(dtype)
+    if ct not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise ValueError(f"dtype: expected float32 or float64, got {ct}")
+    cdt = "<f4" if ct == np.float32 else "<f8"
     parts: List[Tuple[str, str]] = [("x", cdt), ("y", cdt), ("z", cdt)]
     if colors is not None:
-        parts.append(("rgb", "<f4"))
+        parts.append(("rgb", "<u4" if data == "ascii" else "<f4"))
     for name, arr in extra.items():
         code = arr.dtype.newbyteorder("<").str if arr.dtype.kind != "b" else "|u1"
         parts.append((name, code))
-    dtype = np.dtype(parts)
-    rec = np.zeros(n, dtype=dtype)
+    rdt = np.dtype(parts)
+    rec = np.zeros(n, dtype=rdt)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     if colors is not None:
         c = colors.astype(np.uint32)
-        rec["rgb"] = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4").view("<f4")
+        packed = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4")
+        rec["rgb"] = packed if data == "ascii" else packed.view("<f4")
     for name, arr in extra.items():
         rec[name] = arr
     fnames, sizes, types = [], [], []
-    for name in dtype.names or ():
-        sub = dtype[name]
+    for name in rdt.names or ():
+        sub = rdt[name]
         fnames.append(name)
         sizes.append(str(sub.itemsize))
         types.append({"f": "F", "i": "I", "u": "U"}[sub.kind])
@@ -317,8 +300,7 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
         if data == "ascii":
             with open(tmp, "w", encoding="ascii", newline="\n") as text:
                 text.write(header.decode("ascii"))
-                _write_ascii_rows(text, [rec[name].view("<u4") if name == "rgb" else rec[name]
-                                         for name in dtype.names or ()])
+                _write_ascii_rows(text, [rec[name] for name in rec.dtype.names or ()])
             return
         with open(tmp, "wb") as out:
             out.write(header)
@@ -326,8 +308,8 @@ def write_pcd(path: PathLike, xyz: Any, rgb: Any = None, *, data: str = "binary"
                 out.write(rec.tobytes())
             else:
                 raw = b"".join(np.ascontiguousarray(rec[name]).tobytes()
-                               for name in dtype.names or ())
-                comp = _lzf_literal(raw)
+                               for name in rdt.names or ())
+                comp = _lzf_compress(raw) if raw else b""
                 out.write(struct.pack("<II", len(comp), len(raw)))
                 out.write(comp)
 
