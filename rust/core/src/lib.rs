@@ -14,6 +14,7 @@
 //! chunks of work, and returns [`Result`].
 
 pub mod density;
+pub mod ellipsoid;
 pub mod error;
 pub mod exact;
 pub mod grid;
@@ -27,11 +28,12 @@ pub mod subtractive;
 pub mod voxel;
 
 pub use density::density;
+pub use ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
 pub use error::{never, Error, Interrupt, Point, Result};
 pub use exact::{density_exact, Kernel, Precision};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, mean_std, remove_outliers};
-pub use refine::{refine, RefineParams, Refined};
+pub use refine::{refine, FruitModel, RefineParams, Refined};
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
 pub use subtractive::{subtractive_clustering, Clusters, Params};
 pub use voxel::{voxel_downsample, Voxels};

@@ -122,7 +122,7 @@ pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
         };
         c += Vector3::new(step[0], step[1], step[2]);
         radius += step[3];
-        if !(radius > 0.0) {
+        if radius.is_nan() || radius <= 0.0 {
             return BAD;
         }
         if step.amax() < 1e-5 {
@@ -189,8 +189,8 @@ mod tests {
         let fit = fit_sphere(&pts, &params());
         assert!(fit.ok);
         assert!((fit.radius - r).abs() < 1e-3, "{}", fit.radius);
-        for a in 0..3 {
-            assert!((fit.center[a] - c[a]).abs() < 1e-3, "{:?}", fit.center);
+        for (got, want) in fit.center.iter().zip(c) {
+            assert!((got - want).abs() < 1e-3, "{:?}", fit.center);
         }
         assert!(fit.inlier_fraction > 0.99);
     }

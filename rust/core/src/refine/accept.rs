@@ -1,0 +1,128 @@
+//! Stage 6: acceptance tests (size, shape, residual, share on the surface, flatness,
+//! redness) and the per-fruit report, strongest first.
+
+use super::{Ctx, Group, Refined};
+use crate::error::Point;
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+
+/// RMS distance of the points `idx` to their least-squares plane.
+fn plane_rms(p: &[Point], idx: &[usize]) -> f64 {
+    let n = idx.len().max(1) as f64;
+    let mut mean = [0.0; 3];
+    for &i in idx {
+        for a in 0..3 {
+            mean[a] += p[i][a];
+        }
+    }
+    let mean = mean.map(|s| s / n);
+    let mut cov = nalgebra::Matrix3::<f64>::zeros();
+    for &i in idx {
+        let q = nalgebra::Vector3::new(p[i][0] - mean[0], p[i][1] - mean[1], p[i][2] - mean[2]);
+        cov += q * q.transpose();
+    }
+    let low = (cov / n).symmetric_eigenvalues().min();
+    low.max(0.0).sqrt()
+}
+
+/// One accepted fruit.
+struct Det {
+    key: usize,
+    paper: Point,
+    potential: f64,
+    frac: f64,
+    red: f64,
+}
+
+/// Keeps the groups that are fruit and reports them, strongest (highest potential) first.
+/// `empty` is the result with no fruit.
+pub(super) fn accept(
+    ctx: &Ctx,
+    groups: &BTreeMap<usize, Group>,
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    empty: Refined,
+) -> Refined {
+    let prm = &ctx.prm;
+    let final_groups: Vec<(usize, &Group)> = groups.iter().map(|(&k, g)| (k, g)).collect();
+    let checked: Vec<Option<Det>> = final_groups
+        .par_iter()
+        .map(|&(key, g)| {
+            let fit = &g.fit;
+            if g.idx.len() < prm.min_points || !ctx.plausible(fit) {
+                return None;
+            }
+            let frac = ctx.share_on_surface(&g.idx, fit);
+            if frac < prm.accept_fraction || fit.rms > prm.accept_rms {
+                return None;
+            }
+            if prm.flat_ratio > 0.0 && plane_rms(ctx.p, &g.idx) < prm.flat_ratio * fit.rms {
+                return None; // a plane explains the points better than the body: not a fruit
+            }
+            let red = match redness {
+                Some(r) => g.idx.iter().map(|&i| r[i]).sum::<f64>() / g.idx.len() as f64,
+                None => f64::NAN,
+            };
+            if redness.is_some() && red < prm.min_redness {
+                return None;
+            }
+            let mut lead = g.ids[0];
+            for &id in &g.ids {
+                if potentials[id] > potentials[lead] {
+                    lead = id;
+                }
+            }
+            Some(Det {
+                key,
+                paper: centers[lead],
+                potential: potentials[lead],
+                frac,
+                red,
+            })
+        })
+        .collect();
+    let mut dets: Vec<Det> = checked.into_iter().flatten().collect();
+    // strongest first, like the clustering (stable: ties keep the key order)
+    dets.sort_by(|a, b| b.potential.total_cmp(&a.potential));
+    let mut out = empty;
+    for (det, d) in dets.iter().enumerate() {
+        let g = &groups[&d.key];
+        for &id in &g.ids {
+            out.group[id] = det as i64;
+        }
+        for &i in &g.idx {
+            out.labels[i] = det as i64;
+        }
+        let f = &g.fit;
+        out.centers.push(f.center);
+        out.radii.push(f.radius);
+        out.paper_centers.push(d.paper);
+        out.potentials.push(d.potential);
+        out.n_points.push(g.idx.len());
+        out.rms.push(f.rms);
+        out.inlier_fraction.push(d.frac);
+        if let Some(r) = out.redness.as_mut() {
+            r.push(d.red);
+        }
+        match &f.ell {
+            None => {
+                out.lengths.push(2.0 * f.radius);
+                out.widths.push(2.0 * f.radius);
+                out.axes.push([f64::NAN; 3]);
+                out.semi_axes.push([f.radius; 3]);
+                out.volumes
+                    .push(4.0 / 3.0 * std::f64::consts::PI * f.radius.powi(3));
+            }
+            Some(e) => {
+                let (len, wid) = e.length_width();
+                out.lengths.push(len);
+                out.widths.push(wid);
+                out.axes.push(e.rotation[0]);
+                out.semi_axes.push(e.axes);
+                out.volumes.push(e.volume());
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,474 @@
+//! Fruit-level refinement of subtractive-clustering centres: one detection per fruit.
+//!
+//! On voxel-down-sampled scans subtractive clustering puts several centres on one fruit and
+//! some on scattered fruit-coloured points. This turns the centres into fruits (the user-facing
+//! description, with every parameter, is `fruitcluster.refine.refine_detections`), testing
+//! groups of points against a fruit body ([`FruitModel`]: a sphere, or an ellipsoid with shape
+//! priors, [`crate::ellipsoid`]):
+//! 1. segments: each point goes to its nearest centre (up to `assign_radius`) — [`segments`];
+//! 2. greedy merging, best common body first, of touching segments that one body explains
+//!    — [`merge`];
+//! 3. re-assignment of points to the body they fit best, and re-fitting — [`segments`];
+//! 4. absorption of fragments lying mostly inside bigger bodies, smallest first — [`absorb`];
+//! 5. merging of bodies whose centres nearly coincide — [`merge`];
+//! 6. acceptance tests (size, shape, residual, share on the surface, flatness, redness) and
+//!    the per-fruit report — [`accept`].
+//!
+//! With the sphere model every step follows the NumPy implementation it replaced (kept as the
+//! test reference, tests/reference_refine.py) decision for decision, including orders and
+//! tie-breaks, but works on neighbourhoods instead of rescanning everything: a grid for
+//! nearest-centre queries, a heap for merges, and cached fragment tests invalidated only near
+//! a change. Independent fits run in parallel (rayon); the result does not depend on the
+//! thread count.
+
+mod absorb;
+mod accept;
+mod merge;
+mod segments;
+mod shape;
+
+pub use shape::FruitModel;
+
+use crate::error::{check_finite, check_positive, invalid, Error, Interrupt, Point, Result};
+use crate::grid::CellHasher;
+use shape::Fit;
+use std::collections::HashMap;
+use std::hash::BuildHasherDefault;
+
+type Cells<V> = HashMap<[i64; 3], V, BuildHasherDefault<CellHasher>>;
+
+/// The parameters of [`refine`] (lengths in metres); see `refine_detections` in Python.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineParams {
+    pub r_min: f64,
+    pub r_max: f64,
+    pub radius_prior: f64,
+    pub prior_weight: f64,
+    pub assign_radius: f64,
+    pub inlier_tol: f64,
+    pub merge_fraction: f64,
+    pub accept_fraction: f64,
+    pub min_points: usize,
+    pub reassign: usize,
+    pub adjacency_distance: f64,
+    pub duplicate_distance: f64,
+    pub merge_rms_ratio: f64,
+    pub absorb_fraction: f64,
+    pub accept_rms: f64,
+    pub min_redness: f64,
+    pub flat_ratio: f64,
+    pub merge_max_rms: f64,
+    /// The fruit body.
+    pub model: FruitModel,
+    /// Ellipsoid: largest main semi-axis (half the longest fruit).
+    pub max_axis: f64,
+    /// Ellipsoid: largest ratio of the main semi-axis to the equatorial ones (either way).
+    pub max_aspect: f64,
+    /// Ellipsoid: weight of the axial-symmetry prior.
+    pub symmetry_weight: f64,
+    /// Ellipsoid: weight of the size prior (toward radius_prior) on each semi-axis.
+    pub axis_prior_weight: f64,
+}
+
+impl Default for RefineParams {
+    fn default() -> Self {
+        RefineParams {
+            r_min: 0.015,
+            r_max: 0.075,
+            radius_prior: 0.04,
+            prior_weight: 0.02,
+            assign_radius: 0.06,
+            inlier_tol: 0.25,
+            merge_fraction: 0.8,
+            accept_fraction: 0.6,
+            min_points: 12,
+            reassign: 2,
+            adjacency_distance: 0.012,
+            duplicate_distance: 0.5,
+            merge_rms_ratio: 1.6,
+            absorb_fraction: 0.6,
+            accept_rms: 0.006,
+            min_redness: 0.0,
+            flat_ratio: 0.8,
+            merge_max_rms: 0.0045,
+            model: FruitModel::Sphere,
+            max_axis: 0.13,
+            max_aspect: 3.5,
+            symmetry_weight: 0.5,
+            axis_prior_weight: 0.005,
+        }
+    }
+}
+
+/// One entry per detected fruit (K), strongest first, plus the mapping of clusters and points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refined {
+    /// (K) fruit centres (of the sphere or ellipsoid), metres.
+    pub centers: Vec<Point>,
+    /// (K) the sphere's radius; for the ellipsoid its largest semi-axis, metres.
+    pub radii: Vec<f64>,
+    /// (K) the highest-potential cluster centre of each merged group.
+    pub paper_centers: Vec<Point>,
+    /// (K) its potential.
+    pub potentials: Vec<f64>,
+    /// (K) points of each fruit.
+    pub n_points: Vec<usize>,
+    /// (K) fit residual RMS, metres.
+    pub rms: Vec<f64>,
+    /// (K) share of the fruit's points on its surface.
+    pub inlier_fraction: Vec<f64>,
+    /// (C) the detection each input cluster went to, -1 for none.
+    pub group: Vec<i64>,
+    /// (M) the detection of each input point, -1 for none.
+    pub labels: Vec<i64>,
+    /// (K) mean R - G of each fruit's points, when redness was given.
+    pub redness: Option<Vec<f64>>,
+    /// (K) fruit length along the main axis (2 a0; the sphere's diameter), metres.
+    pub lengths: Vec<f64>,
+    /// (K) fruit width (the mean equatorial diameter a1 + a2; the sphere's diameter), metres.
+    pub widths: Vec<f64>,
+    /// (K) unit main-axis direction (NaN for the sphere, which has none).
+    pub axes: Vec<Point>,
+    /// (K) semi-axes (a0 along the main axis), metres.
+    pub semi_axes: Vec<[f64; 3]>,
+    /// (K) volume of the fitted body, cubic metres.
+    pub volumes: Vec<f64>,
+}
+
+/// A group of merged clusters: the cluster ids, its points and its body.
+#[derive(Debug, Clone)]
+struct Group {
+    ids: Vec<usize>,
+    idx: Vec<usize>,
+    fit: Fit,
+}
+
+/// The points and parameters every stage reads.
+struct Ctx<'a> {
+    p: &'a [Point],
+    prm: RefineParams,
+}
+
+/// The interrupt check, called every 64 steps of the merge, absorption and duplicate loops.
+struct Stop<'a> {
+    step: usize,
+    interrupt: Interrupt<'a>,
+}
+
+impl Stop<'_> {
+    fn tick(&mut self) -> Result<()> {
+        self.step += 1;
+        if self.step % 64 == 0 && (self.interrupt)() {
+            return Err(Error::Interrupted);
+        }
+        Ok(())
+    }
+}
+
+/// Euclidean distance, summed x, y, z in that order (as the NumPy reference does).
+#[inline]
+fn dist(a: &Point, b: &Point) -> f64 {
+    let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    (dx * dx + dy * dy + dz * dz).sqrt()
+}
+
+/// The argument checks of [`refine`].
+fn validate(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    prm: &RefineParams,
+) -> Result<()> {
+    check_finite(xyz, "xyz")?;
+    check_finite(centers, "centers")?;
+    if potentials.len() != centers.len() {
+        return Err(invalid(
+            "potentials",
+            format!(
+                "must have one value per centre ({}), got {}",
+                centers.len(),
+                potentials.len()
+            ),
+        ));
+    }
+    if let Some(r) = redness {
+        if r.len() != xyz.len() {
+            return Err(invalid(
+                "rgb",
+                format!(
+                    "must have one row per point ({}), got {}",
+                    xyz.len(),
+                    r.len()
+                ),
+            ));
+        }
+    }
+    for (name, v) in [
+        ("r_min", prm.r_min),
+        ("r_max", prm.r_max),
+        ("assign_radius", prm.assign_radius),
+        ("adjacency_distance", prm.adjacency_distance),
+        ("radius_prior", prm.radius_prior),
+        ("max_axis", prm.max_axis),
+    ] {
+        check_positive(v, name)?;
+    }
+    for (name, v) in [
+        ("inlier_tol", prm.inlier_tol),
+        ("duplicate_distance", prm.duplicate_distance),
+        ("prior_weight", prm.prior_weight),
+        ("symmetry_weight", prm.symmetry_weight),
+        ("axis_prior_weight", prm.axis_prior_weight),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(invalid(name, format!("must be finite and >= 0, got {v}")));
+        }
+    }
+    if !(prm.max_aspect.is_finite() && prm.max_aspect >= 1.0) {
+        return Err(invalid(
+            "max_aspect",
+            format!("must be finite and >= 1, got {}", prm.max_aspect),
+        ));
+    }
+    Ok(())
+}
+
+/// Refines cluster `centers` (C) with `potentials` (C) over the points `xyz` (M) they came
+/// from; `redness` (M), when given, is each point's R - G (0..255 scale). `interrupt` is
+/// checked between steps and every few dozen merges or absorptions.
+pub fn refine(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    prm: &RefineParams,
+    interrupt: Interrupt,
+) -> Result<Refined> {
+    validate(xyz, centers, potentials, redness, prm)?;
+    let (n_c, m) = (centers.len(), xyz.len());
+    let empty = Refined {
+        centers: vec![],
+        radii: vec![],
+        paper_centers: vec![],
+        potentials: vec![],
+        n_points: vec![],
+        rms: vec![],
+        inlier_fraction: vec![],
+        group: vec![-1; n_c],
+        labels: vec![-1; m],
+        redness: redness.map(|_| vec![]),
+        lengths: vec![],
+        widths: vec![],
+        axes: vec![],
+        semi_axes: vec![],
+        volumes: vec![],
+    };
+    if n_c == 0 || m == 0 {
+        return Ok(empty);
+    }
+    let ctx = Ctx { p: xyz, prm: *prm };
+    let mut stop = Stop { step: 0, interrupt };
+    let (seg, mut groups) = segments::segments(&ctx, centers);
+    merge::merge_touching(&ctx, &seg, n_c, &mut groups, &mut stop)?;
+    segments::reassign(&ctx, &mut groups, interrupt)?;
+    absorb::absorb_fragments(&ctx, &mut groups, &mut stop)?;
+    merge::merge_duplicates(&ctx, &mut groups, &mut stop)?;
+    Ok(accept::accept(
+        &ctx, &groups, centers, potentials, redness, empty,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::segments::nearest_site;
+    use super::*;
+    use crate::error::never;
+
+    /// Points on spheres (centre, radius), `n` per sphere, on a spiral.
+    fn spheres(list: &[(Point, f64)], n: usize) -> Vec<Point> {
+        let mut pts = Vec::new();
+        for (c, r) in list {
+            for i in 0..n {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let t = i as f64 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                pts.push([c[0] + r * s * t.cos(), c[1] + r * s * t.sin(), c[2] + r * z]);
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn several_centres_on_one_fruit_merge_into_one() {
+        let pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.3, 0.0, 0.0], 0.03)], 800);
+        // three centres on the first fruit, two on the second (points of the surfaces)
+        let centres = vec![pts[10], pts[400], pts[790], pts[805], pts[1500]];
+        let pot = vec![5.0, 4.0, 3.0, 2.0, 6.0];
+        let r = refine(&pts, &centres, &pot, None, &RefineParams::default(), &never).unwrap();
+        assert_eq!(r.centers.len(), 2);
+        // strongest first: the second fruit holds potential 6
+        assert!(
+            (r.radii[0] - 0.03).abs() < 1e-3 && (r.radii[1] - 0.04).abs() < 1e-3,
+            "{:?}",
+            r.radii
+        );
+        assert_eq!(r.group, vec![1, 1, 1, 0, 0]);
+        assert_eq!(r.paper_centers[1], pts[10]);
+        assert!(r.labels.iter().all(|&l| l >= 0));
+    }
+
+    #[test]
+    fn flat_patches_and_pale_fruit_are_rejected() {
+        let flat: Vec<Point> = (0..900)
+            .map(|i| [(i % 30) as f64 * 0.002, (i / 30) as f64 * 0.002, 0.0])
+            .collect();
+        let r = refine(
+            &flat,
+            &[flat[450]],
+            &[1.0],
+            None,
+            &RefineParams::default(),
+            &never,
+        )
+        .unwrap();
+        assert!(r.centers.is_empty() && r.group == vec![-1]);
+        let pts = spheres(&[([0.0, 0.0, 0.0], 0.04)], 500);
+        let pale = vec![10.0; pts.len()];
+        let prm = RefineParams {
+            min_redness: 60.0,
+            ..RefineParams::default()
+        };
+        assert!(refine(&pts, &[pts[3]], &[1.0], Some(&pale), &prm, &never)
+            .unwrap()
+            .centers
+            .is_empty());
+        let red = vec![90.0; pts.len()];
+        let r = refine(&pts, &[pts[3]], &[1.0], Some(&red), &prm, &never).unwrap();
+        assert_eq!(r.redness, Some(vec![90.0]));
+    }
+
+    #[test]
+    fn empty_and_bad_inputs() {
+        let r = refine(&[], &[], &[], None, &RefineParams::default(), &never).unwrap();
+        assert!(r.centers.is_empty());
+        assert!(refine(
+            &[[0.0; 3]],
+            &[[0.0; 3]],
+            &[],
+            None,
+            &RefineParams::default(),
+            &never
+        )
+        .is_err());
+        assert!(refine(
+            &[[f64::NAN; 3]],
+            &[[0.0; 3]],
+            &[1.0],
+            None,
+            &RefineParams::default(),
+            &never
+        )
+        .is_err());
+        let bad = RefineParams {
+            r_max: -1.0,
+            ..RefineParams::default()
+        };
+        assert!(refine(&[[0.0; 3]], &[[0.0; 3]], &[1.0], None, &bad, &never).is_err());
+    }
+
+    /// Points on a prolate spheroid (centre, half-length a, half-width b, unit main axis
+    /// along x), `n` on a spiral, with a few lobes (relative amplitude `lobe`).
+    fn spheroid(c: Point, a: f64, b: f64, n: usize, lobe: f64) -> Vec<Point> {
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let t = i as f64 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                let rr = 1.0 + lobe * (4.0 * t).cos();
+                [
+                    c[0] + a * z,
+                    c[1] + b * rr * s * t.cos(),
+                    c[2] + b * rr * s * t.sin(),
+                ]
+            })
+            .collect()
+    }
+
+    fn ellipsoid_prm() -> RefineParams {
+        RefineParams {
+            model: FruitModel::Ellipsoid,
+            ..RefineParams::default()
+        }
+    }
+
+    #[test]
+    fn a_long_fruit_is_one_ellipsoid_but_two_spheres() {
+        // 18 x 7 cm (lamuyo): bounding radius 9 cm, beyond the sphere's r_max
+        let pts = spheroid([0.2, 0.1, 1.5], 0.09, 0.035, 3000, 0.04);
+        let centres = vec![pts[100], pts[800], pts[1500], pts[2200], pts[2900]];
+        let pot = vec![5.0, 4.0, 3.0, 2.0, 1.0];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+        let c = r.centers[0];
+        assert!(dist(&c, &[0.2, 0.1, 1.5]) < 0.003, "{c:?}");
+        assert!((r.lengths[0] / 0.18 - 1.0).abs() < 0.05, "{:?}", r.lengths);
+        assert!((r.widths[0] / 0.07 - 1.0).abs() < 0.05, "{:?}", r.widths);
+        assert!(r.axes[0][0].abs() > 0.99, "{:?}", r.axes);
+        assert_eq!(r.group, vec![0; 5]);
+        let s = refine(&pts, &centres, &pot, None, &RefineParams::default(), &never).unwrap();
+        assert!(
+            s.centers.len() != 1,
+            "the sphere model cannot hold it: {s:?}"
+        );
+    }
+
+    #[test]
+    fn touching_fruits_stay_two_with_the_ellipsoid() {
+        // the hard counter-case: two 4 cm fruits touching end to end look like one long one
+        let pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.079, 0.0, 0.0], 0.04)], 1500);
+        let centres = vec![pts[200], pts[900], pts[1700], pts[2600]];
+        let pot = vec![4.0, 3.0, 2.0, 1.0];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 2, "{r:?}");
+        let mut xs: Vec<f64> = r.centers.iter().map(|c| c[0]).collect();
+        xs.sort_by(f64::total_cmp);
+        assert!(
+            xs[0].abs() < 0.003 && (xs[1] - 0.079).abs() < 0.003,
+            "{xs:?}"
+        );
+        // and side by side, with lobes
+        let mut pts = spheroid([0.0, 0.0, 0.0], 0.05, 0.04, 1500, 0.05);
+        pts.extend(spheroid([0.0, 0.081, 0.0], 0.05, 0.04, 1500, 0.05));
+        let centres = vec![pts[300], pts[1200], pts[1800], pts[2700]];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 2, "{r:?}");
+    }
+
+    #[test]
+    fn flat_patches_are_rejected_with_the_ellipsoid() {
+        let flat: Vec<Point> = (0..900)
+            .map(|i| [(i % 30) as f64 * 0.002, (i / 30) as f64 * 0.002, 0.0])
+            .collect();
+        let r = refine(&flat, &[flat[450]], &[1.0], None, &ellipsoid_prm(), &never).unwrap();
+        assert!(r.centers.is_empty() && r.group == vec![-1]);
+        let bad = RefineParams {
+            max_aspect: 0.5,
+            ..ellipsoid_prm()
+        };
+        assert!(refine(&flat, &[flat[450]], &[1.0], None, &bad, &never).is_err());
+    }
+
+    #[test]
+    fn nearest_site_breaks_ties_by_index() {
+        let sites = [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 5.0, 0.0]];
+        let got = nearest_site(
+            &[[0.0; 3], [0.0, 4.5, 0.0], [9.0, 9.0, 9.0]],
+            &sites,
+            2.0,
+            2.0,
+            |q, s| dist(q, &sites[s]),
+        );
+        assert_eq!(got, vec![0, 2, -1]);
+    }
+}

@@ -1,0 +1,211 @@
+//! Stages 1 and 3: segments (each point to its nearest cluster centre) and re-assignment
+//! (each point to the plausible fruit body it fits best, then re-fitting); the grid queries
+//! they share.
+
+use super::shape::{Fit, FAILED};
+use super::{dist, Cells, Ctx, Group};
+use crate::error::{Error, Interrupt, Point, Result};
+use rayon::prelude::*;
+use std::collections::{BTreeMap, BTreeSet};
+
+pub(super) fn cell_of(p: &Point, h: f64) -> [i64; 3] {
+    [
+        (p[0] / h).floor() as i64,
+        (p[1] / h).floor() as i64,
+        (p[2] / h).floor() as i64,
+    ]
+}
+
+/// For each point, the site with the smallest `metric(point, site)` among the sites within
+/// `reach` whose metric is at most `max_dist` (ties: the lowest site index); -1 for none.
+pub(super) fn nearest_site(
+    points: &[Point],
+    sites: &[Point],
+    reach: f64,
+    max_dist: f64,
+    metric: impl Fn(&Point, usize) -> f64 + Sync,
+) -> Vec<i64> {
+    let mut cells: Cells<Vec<usize>> = Cells::default();
+    for (s, c) in sites.iter().enumerate() {
+        cells.entry(cell_of(c, reach)).or_default().push(s);
+    }
+    points
+        .par_iter()
+        .map(|q| {
+            let c = cell_of(q, reach);
+            let mut best: Option<(f64, usize)> = None;
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
+                            continue;
+                        };
+                        for &s in list {
+                            let d = metric(q, s);
+                            if d <= max_dist
+                                && best.map_or(true, |(bd, bs)| d < bd || (d == bd && s < bs))
+                            {
+                                best = Some((d, s));
+                            }
+                        }
+                    }
+                }
+            }
+            best.map_or(-1, |(_, s)| s as i64)
+        })
+        .collect()
+}
+
+/// Pairs (a, b), a < b, of labels >= 0 with points in the same or touching cells of size h.
+pub(super) fn adjacent_pairs(points: &[Point], labels: &[i64], h: f64) -> BTreeSet<(usize, usize)> {
+    let mut cells: Cells<Vec<usize>> = Cells::default();
+    for (p, &l) in points.iter().zip(labels) {
+        if l >= 0 {
+            cells.entry(cell_of(p, h)).or_default().push(l as usize);
+        }
+    }
+    for v in cells.values_mut() {
+        v.sort_unstable();
+        v.dedup();
+    }
+    let mut pairs = BTreeSet::new();
+    for (c, la) in &cells {
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let Some(lb) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
+                        continue;
+                    };
+                    for &a in la {
+                        for &b in lb {
+                            if a < b {
+                                pairs.insert((a, b));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    pairs
+}
+
+/// Stage 1: each point to its nearest centre (up to `assign_radius`), one group per centre
+/// with points, fitted. Returns the segment of each point (-1: none) and the groups by key
+/// (the centre's index).
+pub(super) fn segments(ctx: &Ctx, centers: &[Point]) -> (Vec<i64>, BTreeMap<usize, Group>) {
+    let ar = ctx.prm.assign_radius;
+    let seg = nearest_site(ctx.p, centers, ar, ar, |q, s| dist(q, &centers[s]));
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); centers.len()];
+    for (i, &s) in seg.iter().enumerate() {
+        if s >= 0 {
+            members[s as usize].push(i);
+        }
+    }
+    let fits: Vec<Fit> = members
+        .par_iter()
+        .map(|idx| {
+            if idx.is_empty() {
+                FAILED
+            } else {
+                ctx.fit(idx, None, 0)
+            }
+        })
+        .collect();
+    let mut groups: BTreeMap<usize, Group> = BTreeMap::new();
+    for (cid, (idx, fit)) in members.into_iter().zip(fits).enumerate() {
+        if !idx.is_empty() {
+            groups.insert(
+                cid,
+                Group {
+                    ids: vec![cid],
+                    idx,
+                    fit,
+                },
+            );
+        }
+    }
+    (seg, groups)
+}
+
+/// Stage 3: `reassign` rounds of handing each point to the plausible body it lies closest
+/// to (within inlier_tol * r_max of its surface) and re-fitting; groups without a plausible
+/// body keep the points no body claimed.
+pub(super) fn reassign(
+    ctx: &Ctx,
+    groups: &mut BTreeMap<usize, Group>,
+    interrupt: Interrupt,
+) -> Result<()> {
+    let prm = &ctx.prm;
+    let tol = prm.inlier_tol;
+    for _ in 0..prm.reassign {
+        if interrupt() {
+            return Err(Error::Interrupted);
+        }
+        let keys: Vec<usize> = groups.keys().copied().collect();
+        let good: Vec<usize> = (0..keys.len())
+            .filter(|&g| ctx.plausible(&groups[&keys[g]].fit))
+            .collect();
+        if good.is_empty() {
+            break;
+        }
+        let fits: Vec<Fit> = good.iter().map(|&g| groups[&keys[g]].fit).collect();
+        let cen: Vec<Point> = fits.iter().map(|f| f.center).collect();
+        let near = nearest_site(
+            ctx.p,
+            &cen,
+            (1.0 + tol) * ctx.max_extent(),
+            tol * prm.r_max,
+            |q, s| ctx.surface_distance(q, &fits[s]),
+        );
+        let mut own: Vec<Vec<usize>> = vec![Vec::new(); good.len()];
+        for (i, &s) in near.iter().enumerate() {
+            if s >= 0 {
+                own[s as usize].push(i);
+            }
+        }
+        let mut slot_of = vec![usize::MAX; keys.len()];
+        for (s, &g) in good.iter().enumerate() {
+            slot_of[g] = s;
+        }
+        let old: Vec<(usize, Group)> = std::mem::take(groups).into_iter().collect();
+        let updated: Vec<(usize, Group)> = old
+            .into_par_iter()
+            .enumerate()
+            .map(|(gi, (k, g))| {
+                let s = slot_of[gi];
+                if s != usize::MAX && own[s].len() >= 4 {
+                    let fit = ctx.fit(&own[s], None, 0);
+                    return (
+                        k,
+                        Group {
+                            ids: g.ids,
+                            idx: own[s].clone(),
+                            fit,
+                        },
+                    );
+                }
+                // not a valid body: keep its points that no body claimed
+                let rest: Vec<usize> = g.idx.iter().copied().filter(|&i| near[i] < 0).collect();
+                let fit = if rest.len() >= 4 {
+                    ctx.fit(&rest, None, 0)
+                } else {
+                    FAILED
+                };
+                (
+                    k,
+                    Group {
+                        ids: g.ids,
+                        idx: rest,
+                        fit,
+                    },
+                )
+            })
+            .collect();
+        *groups = updated
+            .into_iter()
+            .filter(|(_, g)| !g.idx.is_empty())
+            .collect();
+    }
+    Ok(())
+}

@@ -1,0 +1,172 @@
+//! The fruit body a group of points is tested against: the sphere (the first refinement's
+//! model, kept bit for bit) or the ellipsoid of [`crate::ellipsoid`]. Every stage asks its
+//! questions through [`Ctx`]: fit a group, is the fit a plausible fruit, how far is a point
+//! from its surface, how deep inside it is a point.
+
+use super::{dist, Ctx};
+use crate::ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
+use crate::error::Point;
+use crate::sphere::{fit_sphere, SphereParams};
+
+/// Which body the refinement fits to each fruit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FruitModel {
+    /// One sphere per fruit, radius in [r_min, r_max].
+    Sphere,
+    /// One ellipsoid per fruit (centre, three semi-axes, orientation) with shape priors.
+    Ellipsoid,
+}
+
+/// A fitted fruit body.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Fit {
+    /// Centre, metres.
+    pub center: Point,
+    /// The sphere's radius; for an ellipsoid its largest semi-axis (the radius of the
+    /// smallest sphere about the centre that holds it).
+    pub radius: f64,
+    /// Robust residual RMS, metres.
+    pub rms: f64,
+    pub ok: bool,
+    /// The ellipsoid, for that model.
+    pub ell: Option<EllipsoidFit>,
+}
+
+pub(crate) const FAILED: Fit = Fit {
+    center: [f64::NAN; 3],
+    radius: f64::NAN,
+    rms: f64::INFINITY,
+    ok: false,
+    ell: None,
+};
+
+impl Ctx<'_> {
+    /// The fit of the points `idx` (in that order), FAILED unless ok. `init` (the group's
+    /// previous fit) seeds the sphere; the ellipsoid always starts afresh.
+    pub(crate) fn fit(&self, idx: &[usize], init: Option<&Fit>, max_points: usize) -> Fit {
+        let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
+        match self.prm.model {
+            FruitModel::Sphere => {
+                let params = SphereParams {
+                    radius_prior: self.prm.radius_prior,
+                    prior_weight: self.prm.prior_weight,
+                    tol: None,
+                    iterations: 12,
+                    huber: 0.003,
+                    init: init.filter(|f| f.ok).map(|f| (f.center, f.radius)),
+                    max_points,
+                };
+                let f = fit_sphere(&pts, &params);
+                if f.ok {
+                    Fit {
+                        center: f.center,
+                        radius: f.radius,
+                        rms: f.rms,
+                        ok: true,
+                        ell: None,
+                    }
+                } else {
+                    FAILED
+                }
+            }
+            FruitModel::Ellipsoid => {
+                let f = fit_ellipsoid(&pts, &self.ellipsoid_params(max_points));
+                if f.ok {
+                    Fit {
+                        center: f.center,
+                        radius: f.axes[0].max(f.axes[1]).max(f.axes[2]),
+                        rms: f.rms,
+                        ok: true,
+                        ell: Some(f),
+                    }
+                } else {
+                    FAILED
+                }
+            }
+        }
+    }
+
+    fn ellipsoid_params(&self, max_points: usize) -> EllipsoidParams {
+        EllipsoidParams {
+            axis_prior: self.prm.radius_prior,
+            prior_weight: self.prm.axis_prior_weight,
+            symmetry_weight: self.prm.symmetry_weight,
+            min_axis: self.prm.r_min,
+            max_axis: self.prm.max_axis,
+            max_aspect: self.prm.max_aspect,
+            max_points,
+            ..EllipsoidParams::default()
+        }
+    }
+
+    /// A fit of fruit size and shape: a sphere with radius in [r_min, r_max]; an ellipsoid
+    /// with every semi-axis >= r_min, equatorial ones <= r_max, the main one <= max_axis and
+    /// its aspect ratio (to the mean equatorial one, either way) <= max_aspect.
+    pub(crate) fn plausible(&self, f: &Fit) -> bool {
+        if !f.ok {
+            return false;
+        }
+        let p = &self.prm;
+        match f.ell {
+            None => p.r_min <= f.radius && f.radius <= p.r_max,
+            Some(e) => {
+                let [a0, a1, a2] = e.axes;
+                let eq = 0.5 * (a1 + a2);
+                a0.min(a1).min(a2) >= p.r_min
+                    && a1.max(a2) <= p.r_max
+                    && a0 <= p.max_axis
+                    && a0.max(eq) <= p.max_aspect * a0.min(eq)
+            }
+        }
+    }
+
+    /// Unsigned distance of `q` from the body's surface (radial for the ellipsoid).
+    #[inline]
+    pub(crate) fn surface_distance(&self, q: &Point, f: &Fit) -> f64 {
+        match &f.ell {
+            None => (dist(q, &f.center) - f.radius).abs(),
+            Some(e) => e.residual(q).0.abs(),
+        }
+    }
+
+    /// Whether `q` is on the body's surface: within inlier_tol times the surface's distance
+    /// from the centre (the sphere's radius; along q's ray for the ellipsoid).
+    #[inline]
+    pub(crate) fn on_surface(&self, q: &Point, f: &Fit) -> bool {
+        match &f.ell {
+            None => (dist(q, &f.center) - f.radius).abs() <= self.prm.inlier_tol * f.radius,
+            Some(e) => {
+                let (r, surf) = e.residual(q);
+                r.abs() <= self.prm.inlier_tol * surf
+            }
+        }
+    }
+
+    /// How deep `q` is in the body relative to its size: 1 on the surface (distance over the
+    /// radius for the sphere, the scaled norm for the ellipsoid).
+    #[inline]
+    pub(crate) fn depth(&self, q: &Point, f: &Fit) -> f64 {
+        match &f.ell {
+            None => dist(q, &f.center) / f.radius,
+            Some(e) => e.scaled(q).0,
+        }
+    }
+
+    /// The size two centres must come closer than (times duplicate_distance) to be one
+    /// fruit: the sphere's radius, the ellipsoid's mean equatorial semi-axis.
+    #[inline]
+    pub(crate) fn duplicate_radius(&self, f: &Fit) -> f64 {
+        match &f.ell {
+            None => f.radius,
+            Some(e) => 0.5 * (e.axes[1] + e.axes[2]),
+        }
+    }
+
+    /// The largest distance from a centre at which a body's surface can lie.
+    pub(crate) fn max_extent(&self) -> f64 {
+        match self.prm.model {
+            FruitModel::Sphere => self.prm.r_max,
+            FruitModel::Ellipsoid => self.prm.max_axis.max(self.prm.r_max),
+        }
+    }
+}
