@@ -49,7 +49,8 @@ def _refine_inputs(monkeypatch: pytest.MonkeyPatch, xyz: np.ndarray, rgb: np.nda
 def test_same_detections_as_numpy_on_scenes(monkeypatch: pytest.MonkeyPatch, seed: int, plants: int) -> None:
     s = scenes.make_scene(seed, n_plants=plants)
     a, k = _refine_inputs(monkeypatch, s.xyz, s.rgb)
-    got = fr.refine_detections(*a, **k)
+    k.pop("fruit_model")
+    got = fr.refine_detections(*a, fruit_model="sphere", **k)
     assert len(got) >= 10 * plants  # a real scene: many fruits, many merges and fragments
     assert_same(got, ref.refine_detections(*a, **k))
 
@@ -82,10 +83,10 @@ def _synthetic(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 def test_same_detections_as_numpy_on_synthetic_spheres(seed: int) -> None:
     xyz, rgb, centres, pot = _synthetic(seed)
     kw: dict[str, Any] = dict(centers=centres, potentials=pot, rgb=rgb, min_redness=40.0)
-    assert_same(fr.refine_detections(xyz, **kw), ref.refine_detections(xyz, **kw))
+    assert_same(fr.refine_detections(xyz, fruit_model="sphere", **kw), ref.refine_detections(xyz, **kw))
     # without colours, and with other thresholds
     kw = dict(centers=centres, potentials=pot, merge_fraction=0.6, absorb_fraction=0.4, reassign=1)
-    assert_same(fr.refine_detections(xyz, **kw), ref.refine_detections(xyz, **kw))
+    assert_same(fr.refine_detections(xyz, fruit_model="sphere", **kw), ref.refine_detections(xyz, **kw))
 
 
 def test_bad_arguments_raise_value_error() -> None:
@@ -102,3 +103,9 @@ def test_bad_arguments_raise_value_error() -> None:
         fr.refine_detections(xyz, centers=centres, r_min=0.0)
     with pytest.raises(ValueError, match="xyz"):
         fr.refine_detections(np.full((5, 3), np.nan), centers=centres)
+    with pytest.raises(ValueError, match="fruit_model"):
+        fr.refine_detections(xyz, centers=centres, fruit_model="cube")
+    with pytest.raises(ValueError, match="max_aspect"):
+        fr.refine_detections(xyz, centers=centres, max_aspect=0.5)
+    with pytest.raises(ValueError, match="max_axis"):
+        fr.refine_detections(xyz, centers=centres, max_axis=-1.0)

@@ -29,6 +29,28 @@ def fit_sphere(
     init: Optional[tuple[tuple[float, float, float], float]],
     max_points: int,
 ) -> tuple[tuple[float, float, float], float, float, float, int, bool]: ...
+def fit_ellipsoid(
+    xyz: _Points,
+    *,
+    axis_prior: float,
+    prior_weight: float,
+    symmetry_weight: float,
+    min_axis: float,
+    max_axis: float,
+    max_aspect: float,
+    huber: float,
+    iterations: int,
+    tol: Optional[float],
+    max_points: int,
+) -> tuple[
+    tuple[float, float, float],
+    tuple[float, float, float],
+    tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]],
+    float,
+    float,
+    int,
+    bool,
+]: ...
 def refine(
     xyz: _Points,
     centers: _Points,
@@ -53,6 +75,11 @@ def refine(
     min_redness: float,
     flat_ratio: float,
     merge_max_rms: float,
+    model: str,
+    max_axis: float,
+    max_aspect: float,
+    symmetry_weight: float,
+    axis_prior_weight: float,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],
@@ -64,6 +91,13 @@ def refine(
     npt.NDArray[np.int64],
     npt.NDArray[np.int64],
     Optional[npt.NDArray[np.float64]],
+    tuple[
+        npt.NDArray[np.float64],
+        npt.NDArray[np.float64],
+        npt.NDArray[np.float64],
+        npt.NDArray[np.float64],
+        npt.NDArray[np.float64],
+    ],
 ]: ...
 def exact_kernel() -> str: ...
 def num_threads() -> int: ...

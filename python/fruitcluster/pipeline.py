@@ -52,6 +52,14 @@ class Detection:
     radii: Optional[np.ndarray] = None
     n_points: Optional[np.ndarray] = None
     paper_centers: Optional[np.ndarray] = None
+    #: With ``refine=True``, the fruit model's description of each fruit (metres; see
+    #: :class:`fruitcluster.refine.Refined`): lengths (K,), widths (K,), axes (K, 3) unit main
+    #: axes, volumes (K,) cubic metres, rms (K,) fit residual RMS.
+    lengths: Optional[np.ndarray] = None
+    widths: Optional[np.ndarray] = None
+    axes: Optional[np.ndarray] = None
+    volumes: Optional[np.ndarray] = None
+    rms: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])
@@ -78,6 +86,7 @@ def detect(
     r_max: float = 0.075,
     method: str = "subtractive",
     seed: int = 0,
+    fruit_model: str = "ellipsoid",
 ) -> Detection:
     """Detects fruit in a coloured point cloud (metres, any frame: no axis is assumed up).
 
@@ -93,6 +102,9 @@ def detect(
     sphere centres, inside the fruit; ``paper_centers`` the paper's cluster centres), and groups
     that are not fruit-shaped (fitted radius outside [``r_min``, ``r_max``] metres, poor fit)
     or not red enough on average (mean R - G below ``min_redness``) are dropped.
+    ``fruit_model`` is the body fitted to each fruit: ``"ellipsoid"`` (centre, semi-axes,
+    orientation, with shape priors of real peppers; ``lengths``, ``widths``, ``axes``,
+    ``volumes`` per fruit) or ``"sphere"`` (the first refinement).
     ``refine=False`` is the paper's method as published. ``method="ransac"`` runs the RANSAC
     sphere-fitting baseline of the paper's Table 2 instead (:func:`fruitcluster.ransac.detect_ransac`,
     seeded by ``seed``).
@@ -174,10 +186,12 @@ def detect(
             cloud[keep], clusters, rgb=cloud_col[keep],
             min_redness=_checks.real(min_redness, "min_redness"),
             r_min=_checks.real(r_min, "r_min", positive=True), r_max=_checks.real(r_max, "r_max", positive=True),
+            fruit_model=fruit_model,
         )
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
         extra = dict(refined_centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
-                     paper_centers=ref.paper_centers)
+                     paper_centers=ref.paper_centers, lengths=ref.lengths, widths=ref.widths,
+                     axes=ref.axes, volumes=ref.volumes, rms=ref.rms)
         timings["refine"] = time.perf_counter() - t0
 
     inlier_mask = np.zeros(n, dtype=bool)
@@ -199,7 +213,7 @@ def detect(
     params: dict[str, Any] = dict(
         delta=delta, voxel_size=vs, k=kk, alpha=al, two_sided=two_sided, ra=ra, rb=rb,
         t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=bool(refine),
-        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method,
+        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method, fruit_model=fruit_model,
     )
     return Detection(
         centers=centers,

@@ -38,7 +38,11 @@ import numpy as np
 
 from . import _checks, _native
 
-__all__ = ["SphereFit", "Refined", "fit_sphere", "refine_detections"]
+__all__ = ["SphereFit", "EllipsoidFit", "Refined", "fit_sphere", "fit_ellipsoid", "refine_detections",
+           "FRUIT_MODELS"]
+
+#: The fruit bodies ``refine_detections`` can fit (``fruit_model``).
+FRUIT_MODELS = ("ellipsoid", "sphere")
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,75 @@ def fit_sphere(xyz: np.ndarray, *, radius_prior: float = 0.04, prior_weight: flo
 
 
 @dataclass(frozen=True)
+class EllipsoidFit:
+    """An ellipsoid fitted to n points (metres): ``center`` (3,), ``semi_axes`` (3,) with
+    ``semi_axes[0]`` along the main axis, ``rotation`` (3, 3) whose rows are the unit
+    directions of the semi-axes (row 0: the main axis), the robust RMS of the radial
+    residuals, the share of points within ``tol`` of the surface."""
+
+    center: np.ndarray
+    semi_axes: np.ndarray
+    rotation: np.ndarray
+    rms: float
+    inlier_fraction: float
+    n: int
+    ok: bool
+
+    @property
+    def axis(self) -> np.ndarray:
+        """(3,) unit main-axis direction."""
+        return self.rotation[0]
+
+    @property
+    def length(self) -> float:
+        """Length along the main axis, metres (2 * semi_axes[0])."""
+        return float(2 * self.semi_axes[0])
+
+    @property
+    def width(self) -> float:
+        """Mean equatorial diameter, metres (semi_axes[1] + semi_axes[2])."""
+        return float(self.semi_axes[1] + self.semi_axes[2])
+
+    @property
+    def volume(self) -> float:
+        """Volume, cubic metres."""
+        return float(4.0 / 3.0 * np.pi * np.prod(self.semi_axes))
+
+
+def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: float = 0.005,
+                  symmetry_weight: float = 0.5, min_axis: float = 0.015, max_axis: float = 0.13,
+                  max_aspect: float = 3.5, huber: float = 0.003, iterations: int = 40,
+                  tol: Optional[float] = None, max_points: int = 0) -> EllipsoidFit:
+    """Robust ellipsoid fit to points ``xyz`` (n, 3), metres (rust/core/src/ellipsoid.rs).
+
+    Levenberg-Marquardt on the Huber loss (threshold ``huber`` metres) of the radial residuals
+    ``|u| (1 - 1/|u / a|)`` (u: the point in the ellipsoid's frame, a: its semi-axes), plus
+    shape priors that keep partial caps well posed: every semi-axis pulled weakly toward
+    ``axis_prior`` (``prior_weight``), the two equatorial semi-axes pulled together
+    (``symmetry_weight``: a pepper is near axisymmetric about its main axis), and steep
+    penalties outside ``[min_axis, max_axis]`` and beyond ``max_aspect`` (main semi-axis
+    over the mean equatorial one, either way). Starts from the robust sphere fit. ``ok`` is
+    False for fewer than 10 points or a degenerate fit; ``inlier_fraction`` counts points
+    within ``tol`` of the surface (default a quarter of the surface's distance from the centre
+    along the point's ray).
+    """
+    p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    reals = {name: _checks.real(v, name, minimum=0.0) for name, v in dict(
+        prior_weight=prior_weight, symmetry_weight=symmetry_weight, huber=huber).items()}
+    for name, v in dict(axis_prior=axis_prior, min_axis=min_axis, max_axis=max_axis).items():
+        reals[name] = _checks.real(v, name, positive=True)
+    reals["max_aspect"] = _checks.real(max_aspect, "max_aspect", minimum=1.0)
+    center, axes, rot, rms, frac, n, ok = _native.fit_ellipsoid(
+        p, iterations=_checks.integer(iterations, "iterations", minimum=0),
+        tol=None if tol is None else _checks.real(tol, "tol", minimum=0.0),
+        max_points=_checks.integer(max_points, "max_points", minimum=0), **reals)
+    if not ok:
+        return EllipsoidFit(np.full(3, np.nan), np.full(3, np.nan), np.full((3, 3), np.nan),
+                            float("inf"), 0.0, 0, False)
+    return EllipsoidFit(np.array(center), np.array(axes), np.array(rot), rms, frac, n, True)
+
+
+@dataclass(frozen=True)
 class Refined:
     """One entry per detected fruit (K) plus the mapping of the input clusters and points.
 
@@ -92,6 +165,12 @@ class Refined:
     ``inlier_fraction`` (K,); ``group`` (C,) int64 the detection each input cluster was merged
     into (-1: rejected); ``labels`` (M,) int64 the detection of each input point (-1: none);
     ``redness`` (K,) mean R - G of each fruit's points (0..255 scale) when colours were given.
+
+    The fruit model's description of each fruit (metres): ``lengths`` (K,) along the main
+    axis, ``widths`` (K,) mean equatorial diameter, ``axes`` (K, 3) unit main-axis directions
+    (NaN with the sphere model, which has none), ``semi_axes`` (K, 3) (main first),
+    ``volumes`` (K,) cubic metres. With the ellipsoid model ``radii`` is the largest semi-axis
+    (the bounding radius about the centre); with the sphere model length = width = 2 radii.
     """
 
     centers: np.ndarray
@@ -104,6 +183,11 @@ class Refined:
     group: np.ndarray
     labels: np.ndarray
     redness: Optional[np.ndarray] = None
+    lengths: Optional[np.ndarray] = None
+    widths: Optional[np.ndarray] = None
+    axes: Optional[np.ndarray] = None
+    semi_axes: Optional[np.ndarray] = None
+    volumes: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])
@@ -117,7 +201,9 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                           duplicate_distance: float = 0.5, merge_rms_ratio: float = 1.6,
                       absorb_fraction: float = 0.6, accept_rms: float = 0.006,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
-                      flat_ratio: float = 0.8, merge_max_rms: float = 0.0045) -> Refined:
+                      flat_ratio: float = 0.8, merge_max_rms: float = 0.0045,
+                      fruit_model: str = "ellipsoid", max_axis: float = 0.13, max_aspect: float = 3.5,
+                      symmetry_weight: float = 0.5, axis_prior_weight: float = 0.005) -> Refined:
     """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
 
     Parameters
@@ -165,8 +251,19 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         least ``min_redness`` (brownish leaf patches pass a low colour threshold point by point
         but are far less red on average than a ripe fruit).
     duplicate_distance:
-        Two fitted spheres whose centres are closer than this times the smaller radius are one
-        fruit (e.g. two visible parts of a fruit split by a leaf).
+        Two fitted bodies whose centres are closer than this times the smaller radius (the
+        ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two visible parts of a fruit
+        split by a leaf).
+    fruit_model:
+        The body fitted to each fruit and used in every test above: ``"ellipsoid"`` (centre,
+        three semi-axes, orientation; :func:`fit_ellipsoid`) or ``"sphere"`` (the first
+        refinement, :func:`fit_sphere`). With the ellipsoid, "radius" in the tests above means
+        the surface's distance from the centre along each point's ray, ``r_min`` bounds every
+        semi-axis, ``r_max`` the equatorial ones, ``max_axis`` the main one.
+    max_axis, max_aspect, symmetry_weight, axis_prior_weight:
+        The ellipsoid's shape law: largest main semi-axis (metres), largest ratio of the main
+        semi-axis to the mean equatorial one (either way), and the weights of its symmetry and
+        size priors (see :func:`fit_ellipsoid`).
     """
     p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).reshape(-1, 3)
     if clusters is not None:
@@ -189,9 +286,14 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         accept_fraction=accept_fraction, adjacency_distance=adjacency_distance,
         duplicate_distance=duplicate_distance, merge_rms_ratio=merge_rms_ratio,
         absorb_fraction=absorb_fraction, accept_rms=accept_rms, min_redness=min_redness,
-        flat_ratio=flat_ratio, merge_max_rms=merge_max_rms).items()}
-    (cen, radii, paper, pot, n_points, rms, frac, group, labels, red) = _native.refine(
+        flat_ratio=flat_ratio, merge_max_rms=merge_max_rms, max_axis=max_axis, max_aspect=max_aspect,
+        symmetry_weight=symmetry_weight, axis_prior_weight=axis_prior_weight).items()}
+    if fruit_model not in FRUIT_MODELS:
+        raise ValueError(f"fruit_model must be one of {FRUIT_MODELS}, got {fruit_model!r}")
+    (cen, radii, paper, pot, n_points, rms, frac, group, labels, red,
+     (lengths, widths, axes, semi, volumes)) = _native.refine(
         p, centers, potentials, redness, min_points=_checks.integer(min_points, "min_points", minimum=0),
-        reassign=_checks.integer(reassign, "reassign", minimum=0), **reals)
+        reassign=_checks.integer(reassign, "reassign", minimum=0), model=fruit_model, **reals)
     return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
-                   rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red)
+                   rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red,
+                   lengths=lengths, widths=widths, axes=axes, semi_axes=semi, volumes=volumes)

@@ -208,26 +208,9 @@ impl Problem<'_> {
         }
     }
 
-    /// Total cost (Huber data term plus half the squared priors).
-    fn cost(&self, st: &State) -> f64 {
-        let k = self.prm.huber;
-        let rt = st.rot.matrix().transpose();
-        let a = st.l.map(f64::exp);
-        let mut total = 0.0;
-        for v in self.q {
-            let e = radial(&(rt * (v - st.c)), &a).0;
-            total += if e.abs() <= k {
-                0.5 * e * e
-            } else {
-                k * e.abs() - 0.5 * k * k
-            };
-        }
-        self.priors(&st.l, |r, _| total += 0.5 * r * r);
-        total
-    }
-
-    /// Gauss-Newton normal equations (IRLS Huber weights) at `st`.
-    fn normal(&self, st: &State) -> (Mat9, Vec9) {
+    /// Total cost (Huber data term plus half the squared priors) at `st` and the
+    /// Gauss-Newton normal equations there (IRLS Huber weights), in one pass over the points.
+    fn normal(&self, st: &State) -> (f64, Mat9, Vec9) {
         let k = self.prm.huber;
         let r = *st.rot.matrix();
         let rt = r.transpose();
@@ -235,16 +218,30 @@ impl Problem<'_> {
         let inv_a2 = a.map(|x| 1.0 / (x * x));
         let mut h = Mat9::zeros();
         let mut g = Vec9::zeros();
+        let mut cost = 0.0;
         for v in self.q {
             let u = rt * (v - st.c);
             let rho = u.norm();
             let qv = u.component_div(&a);
             let s = qv.norm();
             if !(rho > 1e-9 && s > 1e-9) {
+                // at the centre: the residual is minus the smallest semi-axis, no gradient
+                let e = a.min();
+                cost += if e <= k {
+                    0.5 * e * e
+                } else {
+                    k * e - 0.5 * k * k
+                };
                 continue;
             }
             let e = rho - rho / s;
-            let w = (k / e.abs().max(1e-12)).min(1.0);
+            let ae = e.abs();
+            cost += if ae <= k {
+                0.5 * e * e
+            } else {
+                k * ae - 0.5 * k * k
+            };
+            let w = (k / ae.max(1e-12)).min(1.0);
             let s3 = s * s * s;
             // de/du
             let gu = u * ((1.0 - 1.0 / s) / rho) + u.component_mul(&inv_a2) * (rho / s3);
@@ -260,11 +257,12 @@ impl Problem<'_> {
             g += j * (w * e);
         }
         self.priors(&st.l, |res, j| {
+            cost += 0.5 * res * res;
             h.syger(1.0, j, j, 1.0);
             g += j * res;
         });
         h.fill_upper_triangle_with_lower_triangle();
-        (h, g)
+        (cost, h, g)
     }
 
     fn step(&self, st: &State, d: &Vec9) -> State {
@@ -277,14 +275,13 @@ impl Problem<'_> {
     }
 
     /// Levenberg-Marquardt from `st`; the final state and its cost.
-    fn solve(&self, mut st: State) -> Option<(State, f64)> {
-        let mut cost = self.cost(&st);
+    fn solve(&self, mut st: State, iterations: usize) -> Option<(State, f64)> {
+        let (mut cost, mut h, mut g) = self.normal(&st);
         if !cost.is_finite() {
             return None;
         }
         let mut mu = 1e-3;
-        for _ in 0..self.prm.iterations {
-            let (h, g) = self.normal(&st);
+        for _ in 0..iterations {
             let mut improved = false;
             for _ in 0..8 {
                 let mut m = h;
@@ -296,12 +293,11 @@ impl Problem<'_> {
                     continue;
                 };
                 let cand = self.step(&st, &d);
-                let c2 = self.cost(&cand);
+                let (c2, h2, g2) = self.normal(&cand);
                 if c2.is_finite() && c2 <= cost {
-                    let small = d.amax() < 1e-6;
-                    let rel = (cost - c2) <= 1e-10 * cost.max(1e-30);
-                    st = cand;
-                    cost = c2;
+                    let small = d.amax() < 1e-5;
+                    let rel = (cost - c2) <= 1e-5 * cost.max(1e-30);
+                    (st, cost, h, g) = (cand, c2, h2, g2);
                     mu = (mu / 3.0).max(1e-9);
                     improved = !(small || rel);
                     break;
@@ -314,17 +310,6 @@ impl Problem<'_> {
         }
         Some((st, cost))
     }
-}
-
-/// Radial residual `e` of local point `u` on semi-axes `a`, and the scaled norm `s`.
-#[inline]
-fn radial(u: &Vector3<f64>, a: &Vector3<f64>) -> (f64, f64) {
-    let rho = u.norm();
-    let s = u.component_div(a).norm();
-    if s.is_nan() || s <= 1e-12 {
-        return (-a.min(), s);
-    }
-    (rho - rho / s, s)
 }
 
 /// A right-handed rotation whose first column is `main` (unit) and second near `second`.
@@ -399,29 +384,31 @@ pub fn fit_ellipsoid(points: &[Point], params: &EllipsoidParams) -> EllipsoidFit
         w_sym: scale_of(params.symmetry_weight),
         w_bound: scale_of(params.bound_weight),
     };
-    let mut starts: Vec<Rotation3<f64>> = Vec::new();
-    if let Some(f) = frame(ev(0), ev(1)) {
-        starts.push(f);
-    }
-    if lam(0) < 1.5 * lam(1) {
-        // a round patch: the main axis may point along its normal
-        if let Some(f) = frame(ev(2), ev(0)) {
-            starts.push(f);
-        }
-    }
-    let mut best: Option<(State, f64)> = None;
-    for rot in starts {
-        let st = State {
-            c: c0,
-            rot,
-            l: Vector3::repeat(r0.ln()),
-        };
-        if let Some((s, c)) = prob.solve(st) {
-            if best.as_ref().map_or(true, |(_, bc)| c < *bc) {
-                best = Some((s, c));
-            }
-        }
-    }
+    let start = |rot| State {
+        c: c0,
+        rot,
+        l: Vector3::repeat(r0.ln()),
+    };
+    let it = params.iterations;
+    let first = frame(ev(0), ev(1));
+    let best = if lam(0) < 1.5 * lam(1) {
+        // A round patch: the main axis may also point along its normal (a fruit seen
+        // end-on, or an oblate one). A few iterations from each start, then the better one
+        // to the end.
+        let second = frame(ev(2), ev(0));
+        let short = it.div_ceil(4);
+        let tries: Vec<(State, f64)> = [first, second]
+            .into_iter()
+            .flatten()
+            .filter_map(|f| prob.solve(start(f), short))
+            .collect();
+        tries
+            .into_iter()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .and_then(|(s, _)| prob.solve(s, it - short))
+    } else {
+        first.and_then(|f| prob.solve(start(f), it))
+    };
     let Some((st, _)) = best else {
         return BAD_ELLIPSOID;
     };

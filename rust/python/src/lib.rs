@@ -252,6 +252,62 @@ fn fit_sphere(
     Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
 }
 
+/// Robust ellipsoid fit: (center, semi-axes, rotation rows (main axis first), rms,
+/// inlier_fraction, n, ok).
+#[pyfunction]
+#[pyo3(signature = (xyz, *, axis_prior, prior_weight, symmetry_weight, min_axis, max_axis,
+    max_aspect, huber, iterations, tol, max_points))]
+#[allow(clippy::too_many_arguments)]
+fn fit_ellipsoid(
+    py: Python<'_>,
+    xyz: &Bound<'_, PyAny>,
+    axis_prior: f64,
+    prior_weight: f64,
+    symmetry_weight: f64,
+    min_axis: f64,
+    max_axis: f64,
+    max_aspect: f64,
+    huber: f64,
+    iterations: usize,
+    tol: Option<f64>,
+    max_points: usize,
+) -> PyResult<EllipsoidTuple> {
+    let pts = points(xyz, "xyz")?;
+    let params = fc::EllipsoidParams {
+        axis_prior,
+        prior_weight,
+        symmetry_weight,
+        min_axis,
+        max_axis,
+        max_aspect,
+        bound_weight: fc::EllipsoidParams::default().bound_weight,
+        huber,
+        iterations,
+        tol,
+        max_points,
+    };
+    let f = py.detach(|| fc::fit_ellipsoid(&pts, &params));
+    Ok((
+        f.center,
+        f.axes,
+        f.rotation,
+        f.rms,
+        f.inlier_fraction,
+        f.n,
+        f.ok,
+    ))
+}
+
+type EllipsoidTuple = ([f64; 3], [f64; 3], [[f64; 3]; 3], f64, f64, usize, bool);
+
+type ShapeArrays<'py> = (
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+);
+
 type RefineArrays<'py> = (
     Bound<'py, PyArray2<f64>>,
     Bound<'py, PyArray1<f64>>,
@@ -263,6 +319,7 @@ type RefineArrays<'py> = (
     Bound<'py, PyArray1<i64>>,
     Bound<'py, PyArray1<i64>>,
     Option<Bound<'py, PyArray1<f64>>>,
+    ShapeArrays<'py>,
 );
 
 fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, PyArray2<f64>>> {
@@ -274,11 +331,13 @@ fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, P
 }
 
 /// Fruit-level refinement: (centers (K, 3), radii, paper_centers (K, 3), potentials,
-/// n_points, rms, inlier_fraction, group (C,), labels (M,), redness or None).
+/// n_points, rms, inlier_fraction, group (C,), labels (M,), redness or None, (lengths,
+/// widths, axes (K, 3), semi_axes (K, 3), volumes)). `model`: "sphere" or "ellipsoid".
 #[pyfunction]
 #[pyo3(signature = (xyz, centers, potentials, redness, *, r_min, r_max, radius_prior, prior_weight,
     assign_radius, inlier_tol, merge_fraction, accept_fraction, min_points, reassign, adjacency_distance,
-    duplicate_distance, merge_rms_ratio, absorb_fraction, accept_rms, min_redness, flat_ratio, merge_max_rms))]
+    duplicate_distance, merge_rms_ratio, absorb_fraction, accept_rms, min_redness, flat_ratio, merge_max_rms,
+    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight))]
 #[allow(clippy::too_many_arguments)]
 fn refine<'py>(
     py: Python<'py>,
@@ -304,7 +363,21 @@ fn refine<'py>(
     min_redness: f64,
     flat_ratio: f64,
     merge_max_rms: f64,
+    model: &str,
+    max_axis: f64,
+    max_aspect: f64,
+    symmetry_weight: f64,
+    axis_prior_weight: f64,
 ) -> PyResult<RefineArrays<'py>> {
+    let model = match model {
+        "sphere" => fc::FruitModel::Sphere,
+        "ellipsoid" => fc::FruitModel::Ellipsoid,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "fruit_model must be 'sphere' or 'ellipsoid', got {other:?}"
+            )))
+        }
+    };
     let pts = points(xyz, "xyz")?;
     let cen = points(centers, "centers")?;
     let pot: Vec<f64> = potentials.as_array().iter().copied().collect();
@@ -328,6 +401,11 @@ fn refine<'py>(
         min_redness,
         flat_ratio,
         merge_max_rms,
+        model,
+        max_axis,
+        max_aspect,
+        symmetry_weight,
+        axis_prior_weight,
     };
     let r = detached(py, |stop| {
         fc::refine(&pts, &cen, &pot, red.as_deref(), &prm, stop)
@@ -343,6 +421,13 @@ fn refine<'py>(
         r.group.into_pyarray(py),
         r.labels.into_pyarray(py),
         r.redness.map(|v| v.into_pyarray(py)),
+        (
+            r.lengths.into_pyarray(py),
+            r.widths.into_pyarray(py),
+            point_array(py, r.axes)?,
+            point_array(py, r.semi_axes)?,
+            r.volumes.into_pyarray(py),
+        ),
     ))
 }
 
@@ -371,6 +456,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(subtractive_clustering, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
     m.add_function(wrap_pyfunction!(fit_sphere, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_ellipsoid, m)?)?;
     m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;

@@ -17,6 +17,9 @@ pub enum FruitModel {
     Ellipsoid,
 }
 
+/// At most this many points (evenly strided) go into an ellipsoid fit.
+const ELLIPSOID_POINTS: usize = 300;
+
 /// A fitted fruit body.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Fit {
@@ -94,7 +97,14 @@ impl Ctx<'_> {
             min_axis: self.prm.r_min,
             max_axis: self.prm.max_axis,
             max_aspect: self.prm.max_aspect,
-            max_points,
+            // an evenly strided subset is as good a description of a fruit's surface and
+            // bounds the cost of the iterative fit on big fruit
+            max_points: if max_points == 0 {
+                ELLIPSOID_POINTS
+            } else {
+                max_points.min(ELLIPSOID_POINTS)
+            },
+            iterations: 15,
             ..EllipsoidParams::default()
         }
     }
