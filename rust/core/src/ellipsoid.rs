@@ -146,9 +146,9 @@ impl EllipsoidFit {
         (rho - surf, surf)
     }
 
-    /// Length (2 a0) and width (a1 + a2, the mean equatorial diameter), metres.
+    /// Length (2 a0) and width (2 max(a1, a2), the largest equatorial diameter), metres.
     pub fn length_width(&self) -> (f64, f64) {
-        (2.0 * self.axes[0], self.axes[1] + self.axes[2])
+        (2.0 * self.axes[0], 2.0 * self.axes[1].max(self.axes[2]))
     }
 
     /// Volume, cubic metres.
