@@ -8,6 +8,9 @@ The two seed sets never overlap (``fruitcluster.scenes.TUNING_SEEDS`` = 100..111
     python scripts/tune.py tune-ransac     # the RANSAC baseline's threshold / min_inliers (tuning)
     python scripts/tune.py sweep           # docs/ACCURACY.md table: validation plants, defaults,
                                            # one-at-a-time sweep of delta, t_min, ra, + baseline, RANSAC
+    python scripts/tune.py tune-model      # the ellipsoid fruit model's shape law and merge limits,
+                                           # on the TUNING families x the first 4 family tuning seeds
+    python scripts/tune.py tune-length     # how the ellipsoid's fruit length is read (tuning families)
 
 Both print Markdown. ``--plants N`` uses the first N plants of the set (smaller, quicker runs).
 """
@@ -155,13 +158,104 @@ def sweep(plants: int) -> None:
         print(f"<!-- {label}: {time.perf_counter() - t:.1f} s -->", file=sys.stderr)
 
 
+def _model_detector(refine_kw: dict[str, Any]) -> Any:
+    """detect() with refine_detections' keyword arguments replaced by ``refine_kw``, returning
+    what the validation harness reads (centres, radii, fruits.lengths / widths)."""
+    import functools
+    import types
+
+    import fruitcluster.refine as fr
+
+    real = fr.refine_detections
+
+    def detector(xyz: np.ndarray, rgb: np.ndarray, **kw: Any) -> Any:
+        fr.refine_detections = functools.partial(real, **refine_kw)  # type: ignore[assignment]
+        try:
+            d = fc.detect(xyz, rgb, **kw)
+        finally:
+            fr.refine_detections = real  # type: ignore[assignment]
+        return types.SimpleNamespace(centers=d.centers, radii=d.radii,
+                                     fruits=types.SimpleNamespace(lengths=d.lengths, widths=d.widths))
+    return detector
+
+
+def tune_model(seeds: Sequence[int]) -> None:
+    """Grid over the ellipsoid's shape law and merge limits on the tuning families only
+    (fruitcluster.scenes.TUNING_FAMILIES x ``seeds`` from FAMILY_TUNING_SEEDS); best F1."""
+    from fruitcluster.scenes import FAMILY_TUNING_SEEDS
+    from fruitcluster.validation import run, total
+
+    assert all(s in FAMILY_TUNING_SEEDS for s in seeds), "tuning seeds only"
+    grids: list[dict[str, Any]] = []
+    grids += [dict(max_aspect=a, max_axis=m) for a in (3.5, 5.0, 7.0) for m in (0.13, 0.16)]
+    grids += [dict(max_aspect=5.0, max_axis=0.16, merge_rms_ratio=q, merge_max_rms=r, accept_rms=0.007)
+              for q in (1.6, 2.5) for r in (0.0045, 0.007)]
+    grids += [dict(max_aspect=5.0, max_axis=0.16, merge_max_rms=0.0055, accept_rms=0.007)]
+    print("| refine parameters (ellipsoid) | TPR % | FPR % | second % | group sep. % | F1 | worst family FPR % |")
+    print("|---|---|---|---|---|---|---|")
+    for kw in grids:
+        res = run(split="tuning", seeds=list(seeds), methods={"m": {}}, detector=_model_detector(kw))["m"]
+        r = total(res).row()
+        prec = r["tp"] / max(r["tp"] + r["fp"], 1)
+        f1 = 2 * prec * r["tpr"] / max(prec + r["tpr"], 1e-12)
+        worst = max(t.row()["fpr"] for t in res.values())
+        print(f"| {', '.join(f'{k}={v:g}' for k, v in kw.items())} | {100 * r['tpr']:.1f} | {100 * r['fpr']:.1f} | "
+              f"{100 * r['second']:.1f} | {100 * r['group_sep']:.1f} | {f1:.3f} | {100 * worst:.1f} |", flush=True)
+
+
+def tune_length(seeds: Sequence[int]) -> None:
+    """Median length error on > 50 % visible fruits of the tuning families for three ways of
+    reading the length off an ellipsoid fit: 2 a0, the points' extent along the main axis, and
+    per side the nearer of the two (the default)."""
+    import fruitcluster.refine as fr
+    from fruitcluster.scenes import FAMILY_TUNING_SEEDS, TUNING_FAMILIES
+    from fruitcluster.validation import cached_scene
+
+    assert all(s in FAMILY_TUNING_SEEDS for s in seeds), "tuning seeds only"
+    errs: dict[str, list[float]] = {"2 a0": [], "extent": [], "nearer per side (default)": []}
+    for fam in TUNING_FAMILIES:
+        for seed in seeds:
+            s = cached_scene(fam, seed)
+            seen: dict[str, Any] = {}
+            real = fr.refine_detections
+
+            def spy(*a: Any, **k: Any) -> Any:
+                seen["xyz"], seen["r"] = a[0], real(*a, **k)
+                return seen["r"]
+            fr.refine_detections = spy  # type: ignore[assignment]
+            try:
+                d = fc.detect(s.xyz, s.rgb)
+            finally:
+                fr.refine_detections = real  # type: ignore[assignment]
+            r, xyz = seen["r"], seen["xyz"]
+            f, g = s.fruits, np.flatnonzero(s.gt_mask())
+            sc = fc.evaluate(d.centers, f.centers[g], f.radii[g])
+            for j, k in enumerate(sc.fruit_detection):
+                fi = g[j]
+                if k < 0 or f.visible_fraction[fi] <= 0.5:
+                    continue
+                t = (xyz[r.labels == k] - r.centers[k]) @ r.axes[k]
+                a0, true = r.semi_axes[k][0], f.lengths[fi]
+                errs["2 a0"].append(abs(2 * a0 - true) / true)
+                errs["extent"].append(abs(t.max() - t.min() - true) / true)
+                errs["nearer per side (default)"].append(abs(min(a0, t.max()) + min(a0, -t.min()) - true) / true)
+    for k, v in errs.items():
+        print(f"| {k} | {100 * np.median(v):.1f} % | {len(v)} fruits |")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("tune", "tune-ransac", "sweep"))
+    ap.add_argument("what", choices=("tune", "tune-ransac", "sweep", "tune-model", "tune-length"))
+    ap.add_argument("--seeds", default="100,101,102,103",
+                    help="family tuning seeds for tune-model / tune-length")
     ap.add_argument("--plants", type=int, default=None, help="use the first N plants of the set")
     a = ap.parse_args(argv)
     if a.what == "tune":
         tune(a.plants or len(TUNING_SEEDS))
+    elif a.what == "tune-model":
+        tune_model([int(x) for x in a.seeds.split(",")])
+    elif a.what == "tune-length":
+        tune_length([int(x) for x in a.seeds.split(",")])
     elif a.what == "tune-ransac":
         tune_ransac(a.plants or 6)
     else:

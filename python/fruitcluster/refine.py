@@ -122,8 +122,8 @@ class EllipsoidFit:
 
 
 def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: float = 0.005,
-                  symmetry_weight: float = 0.5, min_axis: float = 0.015, max_axis: float = 0.13,
-                  max_aspect: float = 3.5, huber: float = 0.003, iterations: int = 40,
+                  symmetry_weight: float = 0.5, min_axis: float = 0.015, max_axis: float = 0.16,
+                  max_aspect: float = 5.0, huber: float = 0.003, iterations: int = 40,
                   tol: Optional[float] = None, max_points: int = 0) -> EllipsoidFit:
     """Robust ellipsoid fit to points ``xyz`` (n, 3), metres (rust/core/src/ellipsoid.rs).
 
@@ -199,10 +199,10 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       inlier_tol: float = 0.25, merge_fraction: float = 0.8, accept_fraction: float = 0.6,
                       min_points: int = 12, reassign: int = 2, adjacency_distance: float = 0.012,
                           duplicate_distance: float = 0.5, merge_rms_ratio: float = 1.6,
-                      absorb_fraction: float = 0.6, accept_rms: float = 0.006,
+                      absorb_fraction: float = 0.6, accept_rms: Optional[float] = None,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
-                      flat_ratio: float = 0.8, merge_max_rms: float = 0.0045,
-                      fruit_model: str = "ellipsoid", max_axis: float = 0.13, max_aspect: float = 3.5,
+                      flat_ratio: float = 0.8, merge_max_rms: Optional[float] = None,
+                      fruit_model: str = "ellipsoid", max_axis: float = 0.16, max_aspect: float = 5.0,
                       symmetry_weight: float = 0.5, axis_prior_weight: float = 0.005) -> Refined:
     """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
 
@@ -239,9 +239,11 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         A group with at least this share of its points inside a bigger group's sphere (radius
         times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying pixels) and joins it.
     accept_rms:
-        A final group's sphere-fit residual RMS must be at most this (metres).
+        A final group's fit residual RMS must be at most this (metres; default 6 mm with the
+        sphere, 7 mm with the ellipsoid).
     merge_max_rms:
-        No merge makes a group whose sphere-fit RMS exceeds this (metres).
+        No merge makes a group whose fit RMS exceeds this (metres; default 4.5 mm with the
+        sphere, 5.5 mm with the ellipsoid: chosen on the tuning families, docs/ACCURACY.md).
     flat_ratio:
         A final group is flat (a leaf, not a fruit) when the RMS distance of its points to
         their best plane is below ``flat_ratio`` times the sphere-fit RMS (0 disables).
@@ -280,6 +282,10 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         if col.shape != (m, 3):
             raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
+    if accept_rms is None:
+        accept_rms = 0.007 if fruit_model == "ellipsoid" else 0.006
+    if merge_max_rms is None:
+        merge_max_rms = 0.0055 if fruit_model == "ellipsoid" else 0.0045
     reals = {name: _checks.real(v, name) for name, v in dict(
         r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
         assign_radius=assign_radius, inlier_tol=inlier_tol, merge_fraction=merge_fraction,

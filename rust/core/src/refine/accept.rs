@@ -2,6 +2,7 @@
 //! redness) and the per-fruit report, strongest first.
 
 use super::{Ctx, Group, Refined};
+use crate::ellipsoid::EllipsoidFit;
 use crate::error::Point;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -23,6 +24,23 @@ fn plane_rms(p: &[Point], idx: &[usize]) -> f64 {
     }
     let low = (cov / n).symmetric_eigenvalues().min();
     low.max(0.0).sqrt()
+}
+
+/// The fruit's length along its main axis: on each side of the centre the ellipsoid's
+/// semi-axis, or the farthest point of the fruit on that side when that is nearer (a blocky
+/// or tapered fruit ends before the ellipsoid that fits its sides; chosen on the tuning
+/// families: median length error 16 % -> 7 %, docs/ACCURACY.md).
+fn observed_length(p: &[Point], idx: &[usize], e: &EllipsoidFit) -> f64 {
+    let ax = e.rotation[0];
+    let (mut lo, mut hi) = (0.0f64, 0.0f64);
+    for &i in idx {
+        let t = (p[i][0] - e.center[0]) * ax[0]
+            + (p[i][1] - e.center[1]) * ax[1]
+            + (p[i][2] - e.center[2]) * ax[2];
+        lo = lo.min(t);
+        hi = hi.max(t);
+    }
+    hi.min(e.axes[0]) + (-lo).min(e.axes[0])
 }
 
 /// One accepted fruit.
@@ -115,8 +133,8 @@ pub(super) fn accept(
                     .push(4.0 / 3.0 * std::f64::consts::PI * f.radius.powi(3));
             }
             Some(e) => {
-                let (len, wid) = e.length_width();
-                out.lengths.push(len);
+                let (_, wid) = e.length_width();
+                out.lengths.push(observed_length(ctx.p, &g.idx, e));
                 out.widths.push(wid);
                 out.axes.push(e.rotation[0]);
                 out.semi_axes.push(e.axes);

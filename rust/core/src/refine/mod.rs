@@ -92,8 +92,8 @@ impl Default for RefineParams {
             flat_ratio: 0.8,
             merge_max_rms: 0.0045,
             model: FruitModel::Sphere,
-            max_axis: 0.13,
-            max_aspect: 3.5,
+            max_axis: 0.16,
+            max_aspect: 5.0,
             symmetry_weight: 0.5,
             axis_prior_weight: 0.005,
         }
