@@ -11,6 +11,7 @@ The two seed sets never overlap (``fruitcluster.scenes.TUNING_SEEDS`` = 100..111
     python scripts/tune.py tune-model      # the ellipsoid fruit model's shape law and merge limits,
                                            # on the TUNING families x the first 4 family tuning seeds
     python scripts/tune.py tune-length     # how the ellipsoid's fruit length is read (tuning families)
+    python scripts/tune.py validate-model  # the per-family tables of docs/ACCURACY.md (validation split)
 
 Both print Markdown. ``--plants N`` uses the first N plants of the set (smaller, quicker runs).
 """
@@ -243,15 +244,28 @@ def tune_length(seeds: Sequence[int]) -> None:
         print(f"| {k} | {100 * np.median(v):.1f} % | {len(v)} fruits |")
 
 
+def validate_model(split: str) -> None:
+    """The docs/ACCURACY.md 'After' tables: the validation harness on ``split`` for detect()'s
+    defaults, refine=False, RANSAC and the sphere model, with the fruit sizes passed on."""
+    from fruitcluster.validation import METHODS, markdown, run
+
+    methods = {**METHODS, "sphere": {"fruit_model": "sphere"}}
+    print(markdown(run(split=split, methods=methods, detector=_model_detector({}))))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("tune", "tune-ransac", "sweep", "tune-model", "tune-length"))
+    ap.add_argument("what", choices=("tune", "tune-ransac", "sweep", "tune-model", "tune-length",
+                                     "validate-model"))
+    ap.add_argument("--split", default="validation", help="validate-model: the harness split")
     ap.add_argument("--seeds", default="100,101,102,103",
                     help="family tuning seeds for tune-model / tune-length")
     ap.add_argument("--plants", type=int, default=None, help="use the first N plants of the set")
     a = ap.parse_args(argv)
     if a.what == "tune":
         tune(a.plants or len(TUNING_SEEDS))
+    elif a.what == "validate-model":
+        validate_model(a.split)
     elif a.what == "tune-model":
         tune_model([int(x) for x in a.seeds.split(",")])
     elif a.what == "tune-length":
