@@ -160,10 +160,8 @@ def sweep(plants: int) -> None:
 
 
 def _model_detector(refine_kw: dict[str, Any]) -> Any:
-    """detect() with refine_detections' keyword arguments replaced by ``refine_kw``, returning
-    what the validation harness reads (centres, radii, fruits.lengths / widths)."""
+    """detect() with refine_detections' keyword arguments replaced by ``refine_kw``."""
     import functools
-    import types
 
     import fruitcluster.refine as fr
 
@@ -175,8 +173,7 @@ def _model_detector(refine_kw: dict[str, Any]) -> Any:
             d = fc.detect(xyz, rgb, **kw)
         finally:
             fr.refine_detections = real  # type: ignore[assignment]
-        return types.SimpleNamespace(centers=d.centers, radii=d.radii,
-                                     fruits=types.SimpleNamespace(lengths=d.lengths, widths=d.widths))
+        return d
     return detector
 
 
@@ -250,7 +247,7 @@ def validate_model(split: str) -> None:
     from fruitcluster.validation import METHODS, markdown, run
 
     methods = {**METHODS, "sphere": {"fruit_model": "sphere"}}
-    print(markdown(run(split=split, methods=methods, detector=_model_detector({}))))
+    print(markdown(run(split=split, methods=methods)))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -88,11 +88,11 @@ def test_detect_puts_the_fruit_model_on_the_detection() -> None:
     for model in ("ellipsoid", "sphere"):
         det = fc.detect(xyz, rgb, fruit_model=model)
         assert det.params["fruit_model"] == model
-        k = len(det)
-        assert k >= 1 and det.lengths.shape == (k,) and det.axes.shape == (k, 3)
-        assert det.widths.shape == det.volumes.shape == det.rms.shape == (k,)
+        k, fm = len(det), det.fruits
+        assert k >= 1 and fm is not None and fm.lengths.shape == (k,) and fm.axes.shape == (k, 3)
+        assert fm.widths.shape == fm.volumes.shape == fm.rms.shape == (k,)
     assert len(fc.detect(xyz, rgb)) == 2  # the default model: two fruits, one of them long
     with pytest.raises(ValueError, match="fruit_model"):
         fc.detect(xyz, rgb, fruit_model="box")
     paper = fc.detect(xyz, rgb, refine=False)  # the paper's method as published
-    assert paper.lengths is None and len(paper) >= 1
+    assert paper.fruits is None and len(paper) >= 1

@@ -8,16 +8,21 @@ used in a ``Pipeline``, cloned, grid-searched and pickled::
     model = SubtractiveClustering(ra=0.02).fit(fruit_xyz)      # (N, 3) metres
     model.cluster_centers_                                     # (K, 3)
 
-For 3-D data (point clouds) it calls :func:`fruitcluster.subtractive_clustering`, the Rust core.
-Data with fewer than three features is padded with zero columns, which changes no distance, and
-goes the same way. Data with more than three features (never a point cloud, but scikit-learn's
-generic checks use it) is clustered by a plain NumPy version of the same equations, exact
-(O(N^2) time, memory in row blocks), which is only meant for small inputs.
+For data with up to three features it calls the Rust core (``fruitcluster._native`` through
+:func:`fruitcluster.clustering.subtractive_clustering`: Eqs. 5-7, the truncated or exact density,
+the subtraction loop and the labels), the same code as :func:`fruitcluster.detect`. Data with
+fewer than three features is padded with zero columns (radius 1), which changes no distance.
+
+Data with more than three features (never a point cloud, but scikit-learn's generic checks use
+it) cannot go to the core: its kernels are written for 3-D points (``[f64; 3]`` coordinates and
+per-axis radii, Morton-ordered 3-D cells, 3-D kiddo trees, 3-lane SIMD tiles), so a d-dimensional
+point has no representation there. Those inputs are clustered by a plain NumPy version of the same
+equations: exact (O(N^2) time), its memory bounded by working in row blocks of at most
+``_BLOCK_ELEMENTS`` array elements (never an N x N array), and meant for small inputs only.
 """
 
 from __future__ import annotations
 
-import numbers
 from typing import Any, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -29,24 +34,21 @@ except ImportError as exc:  # pragma: no cover - exercised only without scikit-l
     raise ImportError("fruitcluster.SubtractiveClustering needs scikit-learn >= 1.6: "
                       "pip install 'fruitcluster[sklearn]'") from exc
 
+from . import _checks
+from .clustering import DEFAULT_T_MIN, subtractive_clustering
+
 __all__ = ["SubtractiveClustering"]
 
 Radius = Union[float, Sequence[float]]
 
-_BLOCK = 1024  # rows per block in the NumPy fallback
+#: Array elements (rows x columns x features) per block of the NumPy fallback: 2^22 float64
+#: values, 32 MB per temporary, whatever N.
+_BLOCK_ELEMENTS = 1 << 22
 
 
-def _per_axis(value: Radius, d: int, name: str) -> np.ndarray:
-    """A positive finite radius (scalar or one per feature) as a (d,) float64 array."""
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(d, float(arr))
-    if arr.shape != (d,):
-        raise ValueError(f"{name} must be a scalar or have one value per feature ({d}), "
-                         f"got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return arr
+def _rows_per_block(cols: int, d: int) -> int:
+    """Rows per block so that a (rows, cols, d) temporary holds at most _BLOCK_ELEMENTS values."""
+    return max(1, min(1024, _BLOCK_ELEMENTS // max(1, cols * d)))
 
 
 def _subtractive_numpy(x: np.ndarray, ra: np.ndarray, rb: np.ndarray, t_min: float, r: float,
@@ -58,13 +60,14 @@ def _subtractive_numpy(x: np.ndarray, ra: np.ndarray, rb: np.ndarray, t_min: flo
     n = x.shape[0]
     dens = np.zeros(n)
     ha = ra / 2.0
-    for start in range(0, n, _BLOCK):
-        block = x[start:start + _BLOCK]
+    step = _rows_per_block(n, x.shape[1])
+    for start in range(0, n, step):
+        block = x[start:start + step]
         diff = block[:, None, :] - x[None, :, :]
         terms = np.exp(-np.sum((diff / ha) ** 2, axis=2))
         if cutoff is not None:
             terms[np.sqrt(np.sum((diff / ra) ** 2, axis=2)) > cutoff] = 0.0
-        dens[start:start + _BLOCK] = terms.sum(axis=1)
+        dens[start:start + step] = terms.sum(axis=1)
     hb = rb / 2.0
     centers: list[int] = []
     potentials: list[float] = []
@@ -91,12 +94,13 @@ def _assign(x: np.ndarray, centers: np.ndarray, rb: np.ndarray) -> np.ndarray:
     labels = np.full(x.shape[0], -1, dtype=np.int64)
     if centers.shape[0] == 0:
         return labels
-    for start in range(0, x.shape[0], _BLOCK):
-        block = x[start:start + _BLOCK]
+    step = _rows_per_block(centers.shape[0], x.shape[1])
+    for start in range(0, x.shape[0], step):
+        block = x[start:start + step]
         d2 = np.sum(((block[:, None, :] - centers[None, :, :]) / rb) ** 2, axis=2)
         best = np.argmin(d2, axis=1)
         ok = d2[np.arange(block.shape[0]), best] <= 1.0
-        labels[start:start + _BLOCK] = np.where(ok, best, -1)
+        labels[start:start + step] = np.where(ok, best, -1)
     return labels
 
 
@@ -134,11 +138,9 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
         self.cutoff = cutoff
 
     def _radii(self, d: int) -> Tuple[np.ndarray, np.ndarray, float]:
-        ra = _per_axis(self.ra, d, "ra")
-        rb = _per_axis(self.rb, d, "rb") if self.rb is not None else 1.5 * ra
-        r = float(self.r) if self.r is not None else 2.0 * float(ra.max())
-        if not np.isfinite(r) or r <= 0:
-            raise ValueError(f"r must be positive and finite, got {self.r!r}")
+        ra = _checks.per_feature(self.ra, "ra", d)
+        rb = _checks.per_feature(self.rb, "rb", d) if self.rb is not None else 1.5 * ra
+        r = _checks.real(self.r, "r", positive=True) if self.r is not None else 2.0 * float(ra.max())
         return ra, rb, r
 
     def fit(self, X: Any, y: Any = None) -> "SubtractiveClustering":
@@ -146,12 +148,8 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
         x = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=1)
         n, d = x.shape
         ra, rb, r = self._radii(d)
-        if self.cutoff is not None and (not isinstance(self.cutoff, numbers.Real)
-                                        or not np.isfinite(self.cutoff) or self.cutoff <= 0):
-            raise ValueError(f"cutoff must be a positive number or None, got {self.cutoff!r}")
+        _checks.cutoff_value(self.cutoff)
         if d <= 3:
-            from . import subtractive_clustering
-
             pad = 3 - d
             x3 = np.hstack([x, np.zeros((n, pad), dtype=x.dtype)]) if pad else x
             ra3 = np.concatenate([ra, np.ones(pad)])
@@ -165,13 +163,7 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
             pot = np.asarray(res.potentials, dtype=np.float64)
             labels = np.asarray(res.labels, dtype=np.int64)
         else:
-            t_min = self.t_min
-            if t_min is None:
-                import inspect
-
-                from . import subtractive_clustering
-
-                t_min = inspect.signature(subtractive_clustering).parameters["t_min"].default
+            t_min = DEFAULT_T_MIN if self.t_min is None else self.t_min
             idx, pot = _subtractive_numpy(np.asarray(x, dtype=np.float64), ra, rb,
                                           float(t_min), r, self.cutoff)
             labels = _assign(np.asarray(x, dtype=np.float64), x[idx].astype(np.float64), rb)

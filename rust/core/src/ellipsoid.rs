@@ -21,7 +21,7 @@
 //! direction; for nearly round patches (a fruit seen end-on) a second start with the main
 //! axis along the patch normal is tried and the lower cost kept.
 
-use crate::error::Point;
+use crate::point::Point;
 use crate::sphere::{fit_sphere, SphereParams};
 use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
 

@@ -5,7 +5,7 @@
 //! residuals |p - c| - R with Huber weights and a soft prior pulling R toward a typical fruit
 //! radius, which keeps small caps of occluded fruit well posed.
 
-use crate::error::Point;
+use crate::point::Point;
 use nalgebra::{Matrix4, Vector3, Vector4};
 
 /// The parameters of [`fit_sphere`] (metres).
@@ -189,7 +189,7 @@ mod tests {
         let fit = fit_sphere(&pts, &params());
         assert!(fit.ok);
         assert!((fit.radius - r).abs() < 1e-3, "{}", fit.radius);
-        for (got, want) in fit.center.iter().zip(c) {
+        for (got, want) in fit.center.iter().zip(&c) {
             assert!((got - want).abs() < 1e-3, "{:?}", fit.center);
         }
         assert!(fit.inlier_fraction > 0.99);

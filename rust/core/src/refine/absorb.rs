@@ -3,7 +3,8 @@
 
 use super::shape::Fit;
 use super::{Ctx, Group, Stop};
-use crate::error::{Point, Result};
+use crate::error::Result;
+use crate::point::Point;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 /// Bounding box of the points `idx`.

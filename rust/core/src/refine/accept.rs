@@ -3,7 +3,7 @@
 
 use super::{Ctx, Group, Refined};
 use crate::ellipsoid::EllipsoidFit;
-use crate::error::Point;
+use crate::point::Point;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
 

@@ -5,7 +5,8 @@
 use super::segments::adjacent_pairs;
 use super::shape::Fit;
 use super::{dist, Ctx, Group, Stop};
-use crate::error::{Point, Result};
+use crate::error::Result;
+use crate::point::Point;
 use rayon::prelude::*;
 use std::cmp::{Ordering, Reverse};
 use std::collections::{BTreeMap, BTreeSet, BinaryHeap};
@@ -213,7 +214,7 @@ pub(super) fn merge_duplicates(
                 let (lo, hi) = (a.min(b), a.max(b));
                 let d = dist(&cen[lo], &cen[hi]);
                 if d <= dd * rad[lo].min(rad[hi])
-                    && best.map_or(true, |(bd, ba, bb)| {
+                    && best.is_none_or(|(bd, ba, bb)| {
                         (d, lo, hi).partial_cmp(&(bd, ba, bb)) == Some(Ordering::Less)
                     })
                 {

@@ -29,8 +29,11 @@ mod shape;
 
 pub use shape::FruitModel;
 
-use crate::error::{check_finite, check_positive, invalid, Error, Interrupt, Point, Result};
+use crate::check::{check_finite, check_positive};
+use crate::error::{invalid, Error, Result};
 use crate::grid::CellHasher;
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use shape::Fit;
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
@@ -158,7 +161,7 @@ struct Stop<'a> {
 impl Stop<'_> {
     fn tick(&mut self) -> Result<()> {
         self.step += 1;
-        if self.step % 64 == 0 && (self.interrupt)() {
+        if self.step.is_multiple_of(64) && (self.interrupt)() {
             return Err(Error::Interrupted);
         }
         Ok(())
@@ -283,7 +286,7 @@ pub fn refine(
 mod tests {
     use super::segments::nearest_site;
     use super::*;
-    use crate::error::never;
+    use crate::interrupt::never;
 
     /// Points on spheres (centre, radius), `n` per sphere, on a spiral.
     fn spheres(list: &[(Point, f64)], n: usize) -> Vec<Point> {

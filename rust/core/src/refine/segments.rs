@@ -4,7 +4,9 @@
 
 use super::shape::{Fit, FAILED};
 use super::{dist, Cells, Ctx, Group};
-use crate::error::{Error, Interrupt, Point, Result};
+use crate::error::{Error, Result};
+use crate::interrupt::Interrupt;
+use crate::point::Point;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -43,7 +45,7 @@ pub(super) fn nearest_site(
                         for &s in list {
                             let d = metric(q, s);
                             if d <= max_dist
-                                && best.map_or(true, |(bd, bs)| d < bd || (d == bd && s < bs))
+                                && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
                             {
                                 best = Some((d, s));
                             }

@@ -5,7 +5,7 @@
 
 use super::{dist, Ctx};
 use crate::ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
-use crate::error::Point;
+use crate::point::Point;
 use crate::sphere::{fit_sphere, SphereParams};
 
 /// Which body the refinement fits to each fruit.
