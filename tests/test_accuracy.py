@@ -55,11 +55,16 @@ def test_refine_merges_centres_on_one_fruit() -> None:
     pts = _cap(rng, c0, 0.045, 1500, np.radians(80))
     centers = _centres_on(pts, 0.03)
     assert len(centers) >= 4  # the paper's clustering would report several fruits here
-    ref = refine_detections(pts, centers=centers, potentials=np.ones(len(centers)))
+    # a spherical cap: the sphere model recovers it to 2 mm
+    ref = refine_detections(pts, centers=centers, potentials=np.ones(len(centers)), fruit_model="sphere")
     assert len(ref) == 1
     assert np.linalg.norm(ref.centers[0] - c0) < 0.002 and abs(ref.radii[0] - 0.045) < 0.002
     assert ref.n_points[0] > 0.95 * pts.shape[0]
     assert ref.paper_centers.shape == (1, 3) and np.all(ref.group >= 0)
+    # the ellipsoid (the default) also makes one fruit of it; a cap leaves it more freedom
+    ell = refine_detections(pts, centers=centers, potentials=np.ones(len(centers)))
+    assert len(ell) == 1 and np.linalg.norm(ell.centers[0] - c0) < 0.005
+    assert abs(ell.widths[0] - 0.09) < 0.01 and ell.n_points[0] > 0.95 * pts.shape[0]
 
 
 def test_refine_keeps_touching_fruits_apart() -> None:
