@@ -94,7 +94,8 @@ def test_detection_nests_the_fruit_model(scene: object) -> None:
     assert isinstance(det.fruits, FruitModels) and len(det.fruits) == len(det)
     assert det.radii is det.fruits.radii and det.refined_centers is det.fruits.centers
     assert det.paper_centers is det.fruits.paper_centers and det.n_points is det.fruits.n_points
-    assert set(det.fruits.columns()) == {"centers", "radii", "n_points", "paper_centers"}
+    assert set(det.fruits.columns()) == {"centers", "radii", "n_points", "paper_centers",
+                                         "lengths", "widths", "axes", "volumes", "rms"}
     plain = fc.detect(scene.xyz, scene.rgb, refine=False)  # type: ignore[attr-defined]
     assert plain.fruits is None and plain.radii is None and plain.paper_centers is None
     text = repr(det)
