@@ -40,6 +40,7 @@ def detect(
     method: str = "subtractive",
     seed: int = 0,
     allow_large: bool = False,
+    fruit_model: str = "ellipsoid",
 ) -> Detection:
     """Detects fruit in a coloured point cloud (metres, any frame: no axis is assumed up).
 
@@ -52,9 +53,12 @@ def detect(
     With ``refine=True`` (the default) the clusters are then turned into one detection per
     fruit by :func:`fruitcluster.refine.refine_detections`: centres lying on one fruit surface
     are merged, a robust sphere is fitted to each fruit's points (``centers`` are then the
-    sphere centres, inside the fruit; ``paper_centers`` the paper's cluster centres), and groups
+    fruit centres, inside the fruit; ``paper_centers`` the paper's cluster centres), and groups
     that are not fruit-shaped (fitted radius outside [``r_min``, ``r_max``] metres, poor fit)
     or not red enough on average (mean R - G below ``min_redness``) are dropped.
+    ``fruit_model`` is the body fitted to each fruit (``Detection.fruits``): ``"ellipsoid"``
+    (centre, semi-axes, orientation, with shape priors of real peppers; ``lengths``,
+    ``widths``, ``axes``, ``volumes``, ``rms`` per fruit) or ``"sphere"`` (the first refinement).
     ``refine=False`` is the paper's method as published. ``method="ransac"`` runs the RANSAC
     sphere-fitting baseline of the paper's Table 2 instead (:func:`fruitcluster.ransac.detect_ransac`,
     seeded by ``seed``).
@@ -86,7 +90,7 @@ def detect(
         delta=delta, voxel_size=voxel_size, k=k, alpha=alpha, two_sided=two_sided, ra=ra, rb=rb,
         t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=refine,
         min_redness=min_redness, r_min=r_min, r_max=r_max, method=method, seed=seed,
-        allow_large=allow_large)
+        allow_large=allow_large, fruit_model=fruit_model)
     return run_detect(xyz, rgb, params)
 
 
@@ -111,7 +115,8 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams) -> Detection:
         ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), **params.refinement.kwargs())
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
         fruits = FruitModels(centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
-                             paper_centers=ref.paper_centers)
+                             paper_centers=ref.paper_centers, lengths=ref.lengths, widths=ref.widths,
+                             axes=ref.axes, volumes=ref.volumes, rms=ref.rms)
         timings["refine"] = time.perf_counter() - t0
         log.debug("refinement: %d clusters -> %d fruit (the others merged into a fruit or "
                   "rejected: not fruit-shaped or not red enough)", len(clusters), len(ref))

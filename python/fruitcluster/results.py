@@ -126,12 +126,23 @@ class FruitModels:
         n_points: (K,) int64 points (voxels) that support each fruit's model.
         paper_centers: (K, 3) float64 the paper's subtractive cluster centre of each fruit (a
             point on its surface), metres; None when the method has no cluster centres (RANSAC).
+        lengths, widths: (K,) float64 fruit length along its main axis and largest width
+            across it, metres (the sphere: its diameter for both); None for RANSAC.
+        axes: (K, 3) float64 unit main-axis direction of each fruit (NaN rows for the sphere).
+        volumes: (K,) float64 volume of the fitted body, cubic metres.
+        rms: (K,) float64 robust residual RMS of the fit, metres.
+        With ``fruit_model="ellipsoid"`` (the default) ``radii`` is the largest semi-axis.
     """
 
     centers: np.ndarray
     radii: np.ndarray
     n_points: np.ndarray
     paper_centers: Optional[np.ndarray] = None
+    lengths: Optional[np.ndarray] = None
+    widths: Optional[np.ndarray] = None
+    axes: Optional[np.ndarray] = None
+    volumes: Optional[np.ndarray] = None
+    rms: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])

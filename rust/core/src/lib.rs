@@ -8,8 +8,8 @@
 //!   exact over all pairs;
 //! - [`subtractive_clustering`]: the clustering loop (Eqs. 6-7);
 //! - [`voxel_downsample`]: voxel-grid down-sampling;
-//! - [`fit_sphere`] and [`refine`]: the robust sphere fit and the fruit-level refinement
-//!   (one detection per fruit);
+//! - [`fit_sphere`], [`fit_ellipsoid`] and [`refine`]: the robust sphere and ellipsoid (the
+//!   fruit model) fits and the fruit-level refinement (one detection per fruit);
 //! - [`lzf`]: the LZF codec of PCD `binary_compressed` files (bounded decompression).
 //!
 //! Every entry point validates its arguments, takes an [`Interrupt`] check (called on the
@@ -18,6 +18,7 @@
 
 mod check;
 mod density;
+mod ellipsoid;
 mod error;
 mod exact;
 mod grid;
@@ -36,13 +37,14 @@ mod subtractive;
 mod voxel;
 
 pub use density::density;
+pub use ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
 pub use error::{Error, Result};
 pub use exact::Precision;
 pub use interrupt::{never, Interrupt};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, remove_outliers};
 pub use point::Point;
-pub use refine::{refine, RefineParams, Refined};
+pub use refine::{refine, FruitModel, RefineParams, Refined};
 pub use spatial::current_threads;
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
 pub use subtractive::{subtractive_clustering, Clusters, Params};
