@@ -61,8 +61,8 @@ def test_refine_merges_centres_on_one_fruit() -> None:
     assert np.linalg.norm(ref.centers[0] - c0) < 0.002 and abs(ref.radii[0] - 0.045) < 0.002
     assert ref.n_points[0] > 0.95 * pts.shape[0]
     assert ref.paper_centers.shape == (1, 3) and np.all(ref.group >= 0)
-    # the ellipsoid (the default) also makes one fruit of it; a cap leaves it more freedom
-    ell = refine_detections(pts, centers=centers, potentials=np.ones(len(centers)))
+    # the ellipsoid also makes one fruit of it; a cap leaves it more freedom
+    ell = refine_detections(pts, centers=centers, potentials=np.ones(len(centers)), fruit_model="ellipsoid")
     assert len(ell) == 1 and np.linalg.norm(ell.centers[0] - c0) < 0.005
     assert abs(ell.widths[0] - 0.09) < 0.01 and ell.n_points[0] > 0.95 * pts.shape[0]
 

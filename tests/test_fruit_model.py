@@ -67,7 +67,7 @@ def _two_fruits() -> tuple[np.ndarray, np.ndarray]:
 
 def test_refine_reports_the_fruit_model_per_fruit() -> None:
     xyz, pick = _two_fruits()
-    ell = fr.refine_detections(xyz, centers=xyz[pick])
+    ell = fr.refine_detections(xyz, centers=xyz[pick], fruit_model="ellipsoid")
     assert len(ell) == 2
     k = int(np.argmax(ell.lengths))
     assert abs(ell.lengths[k] - 0.16) < 0.01 and abs(ell.widths[k] - 0.07) < 0.007
@@ -91,7 +91,7 @@ def test_detect_puts_the_fruit_model_on_the_detection() -> None:
         k, fm = len(det), det.fruits
         assert k >= 1 and fm is not None and fm.lengths.shape == (k,) and fm.axes.shape == (k, 3)
         assert fm.widths.shape == fm.volumes.shape == fm.rms.shape == (k,)
-    assert len(fc.detect(xyz, rgb)) == 2  # the default model: two fruits, one of them long
+    assert len(fc.detect(xyz, rgb, fruit_model="ellipsoid")) == 2  # two fruits, one of them long
     with pytest.raises(ValueError, match="fruit_model"):
         fc.detect(xyz, rgb, fruit_model="box")
     paper = fc.detect(xyz, rgb, refine=False)  # the paper's method as published

@@ -112,7 +112,7 @@ class RefineParams:
     min_redness: float = 60.0
     r_min: float = 0.015
     r_max: float = 0.075
-    fruit_model: str = "ellipsoid"
+    fruit_model: str = "sphere"
 
     def __post_init__(self) -> None:
         if self.fruit_model not in ("ellipsoid", "sphere"):

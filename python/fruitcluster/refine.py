@@ -202,7 +202,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       absorb_fraction: float = 0.6, accept_rms: Optional[float] = None,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
                       flat_ratio: float = 0.8, merge_max_rms: Optional[float] = None,
-                      fruit_model: str = "ellipsoid", max_axis: float = 0.16, max_aspect: float = 5.0,
+                      fruit_model: str = "sphere", max_axis: float = 0.16, max_aspect: float = 5.0,
                       symmetry_weight: float = 0.5, axis_prior_weight: float = 0.005) -> Refined:
     """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
 
