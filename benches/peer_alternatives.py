@@ -201,16 +201,27 @@ def loop_flat_argmax(p: np.ndarray, D: np.ndarray, rb: float, t_min: float, r: f
     return np.asarray(idx, dtype=np.int64)
 
 
-def labels_nearest(p: np.ndarray, ci: np.ndarray, rb: float) -> np.ndarray:
-    """A cKDTree of the centres, query(k=1, distance_upper_bound=1) from every point (ties
-    and the boundary as the tree decides them, not the contract's formula)."""
+def labels_ball(p: np.ndarray, ci: np.ndarray, rb: float) -> np.ndarray:
+    """One batched ball query from the centres (workers=-1), the contract's formula on each
+    (centre, point) pair found, a lexsort keeping each point's nearest (ties to the earlier
+    centre): exact to the formula, slower than the peer's tree of centres."""
     from scipy.spatial import cKDTree
 
-    qb = p / rb
     labels = np.full(len(p), -1, dtype=np.int64)
-    dist, lab = cKDTree(qb[ci]).query(qb, k=1, distance_upper_bound=1.0 + 1e-12, workers=-1)
-    ok = dist <= 1.0
-    labels[ok] = lab[ok]
+    qb = p / rb
+    lists = cKDTree(qb).query_ball_point(qb[ci], 1.0 + 1e-9, workers=-1, return_sorted=False)
+    lens = np.fromiter(map(len, lists), np.int64, len(ci))
+    q = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(lens.sum()))
+    k = np.repeat(np.arange(len(ci)), lens)
+    u = (p[ci][k] - p[q]) / rb
+    e = (u * u).sum(axis=1)
+    ok = np.sqrt(e) <= 1.0
+    q, k, e = q[ok], k[ok], e[ok]
+    o = np.lexsort((k, e, q))
+    q, k = q[o], k[o]
+    first = np.ones(len(q), dtype=bool)
+    first[1:] = q[1:] != q[:-1]
+    labels[q[first]] = k[first]
     return labels
 
 
@@ -256,8 +267,8 @@ def main() -> None:
     for f in (loop_heap, loop_flat_argmax):
         assert np.array_equal(f(x, D, rb, prm["t_min"], prm["r"]), ci), f.__name__
     lab = peers.nearest_centre_labels(x, ci, rb)
-    print(f"   (labels from the tree of centres differ on "
-          f"{int((labels_nearest(x, ci, rb) != lab).sum())} points)")
+    print(f"   (labels by the contract's formula differ from the tree of centres' on "
+          f"{int((labels_ball(x, ci, rb) != lab).sum())} points)")
     print("voxel centroids")
     alternate({"np.unique(return_index/inverse/counts) + bincount [peer]":
                lambda: peers.numpy_voxel_downsample(fp, prm["voxel_size"]),
@@ -289,10 +300,10 @@ def main() -> None:
             lambda: loop_argmax_all(x, D, rb, prm["t_min"], prm["r"])
     alternate(loops, args.rounds)
     print("labels")
-    alternate({"ball query from the centres + the formula + lexsort [peer]":
+    alternate({"cKDTree of the centres, query(k=1) from every point [peer]":
                lambda: peers.nearest_centre_labels(x, ci, rb),
-               "cKDTree of the centres, query(k=1) from every point":
-               lambda: labels_nearest(x, ci, rb)}, args.rounds)
+               "ball query from the centres + the formula + lexsort":
+               lambda: labels_ball(x, ci, rb)}, args.rounds)
 
 
 if __name__ == "__main__":

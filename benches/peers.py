@@ -31,7 +31,8 @@ Notes on the individual peers:
   ``r`` of an accepted centre leave the candidate set when it is accepted (no discarded-
   candidate rounds), the next candidate comes from maintained block maxima, and each
   accepted centre touches only its neighbours. It returns fruitcluster's centres, potentials
-  (to the density's rounding) and labels.
+  (to the density's rounding) and labels (ties and the boundary at rounding level as the
+  tree of centres decides them).
 * The voxel peer averages each voxel relative to its first point, summed in index order, as
   fruitcluster does: its centroids are bit-identical, so the stages after it get equal input.
 """
@@ -39,7 +40,6 @@ Notes on the individual peers:
 from __future__ import annotations
 
 import importlib.util
-import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
@@ -287,14 +287,6 @@ class PeerClusters:
     labels: np.ndarray
 
 
-def _flatten(lists: Sequence[Sequence[int]]) -> tuple[np.ndarray, np.ndarray]:
-    """A list of index lists -> (concatenated int64 indices, int64 length of each list)."""
-    lens = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
-    flat = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64,
-                       count=int(lens.sum()))
-    return flat, lens
-
-
 def subtract_loop(p: np.ndarray, dens: np.ndarray, rb: Radius, t_min: float, r: float,
                   block: int = BLOCK) -> tuple[np.ndarray, np.ndarray]:
     """The loop of Eqs. 6-7 on densities ``dens``: (centre indices, potentials).
@@ -356,31 +348,22 @@ def subtract_loop(p: np.ndarray, dens: np.ndarray, rb: Radius, t_min: float, r: 
 
 
 def nearest_centre_labels(p: np.ndarray, centre_idx: np.ndarray, rb: Radius) -> np.ndarray:
-    """Per point the nearest accepted centre in the rb-normalised metric (ties to the
-    earlier centre), -1 beyond distance 1: one batched ball query from the centres
-    (``workers=-1``), the contract's formula on each (centre, point) pair found, and a
-    lexsort that keeps each point's smallest distance."""
+    """Per point the nearest accepted centre in the rb-normalised metric, -1 beyond
+    distance 1: a cKDTree of the centres (rb-normalised), ``query(k=1,
+    distance_upper_bound=1, workers=-1)`` from every point. Exact ties and distances within
+    rounding of 1 are decided by the tree's arithmetic, not the contract's formula (the
+    formula-exact variant, a batched ball query from the centres, gave the same labels on
+    the 1e6 scene and took 3.4x longer: benches/peer_alternatives.py)."""
     from scipy.spatial import cKDTree
 
-    n = len(p)
-    labels = np.full(n, -1, dtype=np.int64)
+    labels = np.full(len(p), -1, dtype=np.int64)
     if len(centre_idx) == 0:
         return labels
-    rb_v = _axes(rb)
-    qb = p / rb_v
-    lists = cKDTree(qb).query_ball_point(qb[centre_idx], 1.0 + 1e-9, workers=-1,
-                                         return_sorted=False)
-    q, lens = _flatten(lists)
-    k = np.repeat(np.arange(len(centre_idx)), lens)
-    u = (p[centre_idx][k] - p[q]) / rb_v
-    e = (u * u).sum(axis=1)
-    ok = np.sqrt(e) <= 1.0
-    q, k, e = q[ok], k[ok], e[ok]
-    o = np.lexsort((k, e, q))
-    q, k = q[o], k[o]
-    first = np.ones(len(q), dtype=bool)
-    first[1:] = q[1:] != q[:-1]
-    labels[q[first]] = k[first]
+    qb = p / _axes(rb)
+    dist, lab = cKDTree(qb[centre_idx]).query(qb, k=1, distance_upper_bound=1.0 + 1e-12,
+                                              workers=-1)
+    ok = dist <= 1.0
+    labels[ok] = lab[ok]
     return labels
 
 
