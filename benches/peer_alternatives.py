@@ -264,8 +264,8 @@ def main() -> None:
     assert np.array_equal(vox_argsort(fp, prm["voxel_size"]), vox)
     for f in (den_rows, den_sparse, den_ball, den_knn):
         assert np.allclose(f(x, ra), D, rtol=1e-12), f.__name__
-    for f in (loop_heap, loop_flat_argmax):
-        assert np.array_equal(f(x, D, rb, prm["t_min"], prm["r"]), ci), f.__name__
+    for loop in (loop_heap, loop_flat_argmax):
+        assert np.array_equal(loop(x, D, rb, prm["t_min"], prm["r"]), ci), loop.__name__
     lab = peers.nearest_centre_labels(x, ci, rb)
     print(f"   (labels by the contract's formula differ from the tree of centres' on "
           f"{int((labels_ball(x, ci, rb) != lab).sum())} points)")

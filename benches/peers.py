@@ -46,7 +46,7 @@ from typing import Optional, Sequence, Union
 
 import numpy as np
 
-Radius = Union[float, Sequence[float]]
+Radius = Union[float, Sequence[float], np.ndarray]
 
 #: Clamp of the exponent before np.exp. exp(-700) ~ 1e-304 is still a normal float64, far
 #: below anything that can change a density >= 1, and keeps NumPy's vectorised exp on its
