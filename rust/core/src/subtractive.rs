@@ -217,6 +217,29 @@ impl Buckets {
             ((t - w).floor() as i64, (t + w).floor() as i64)
         };
         let (x, y, z) = (range(0), range(1), range(2));
+        // A box of more cells than are occupied (r far beyond rb): the occupied cells in it.
+        let span = |(a, b): (i64, i64)| (b as f64 - a as f64 + 1.0).max(0.0);
+        if span(x) * span(y) * span(z) > self.cells.len() as f64 {
+            let inside = |k: &[i64; 3]| {
+                (x.0..=x.1).contains(&k[0])
+                    && (y.0..=y.1).contains(&k[1])
+                    && (z.0..=z.1).contains(&k[2])
+            };
+            // (sorted, so that the visiting order does not depend on the hash map's)
+            let mut hit: Vec<(usize, usize)> = self
+                .cells
+                .iter()
+                .filter(|(k, _)| inside(k))
+                .map(|(_, &r)| r)
+                .collect();
+            hit.sort_unstable();
+            for (s, e) in hit {
+                for &m in &self.members[s..e] {
+                    f(m as usize);
+                }
+            }
+            return;
+        }
         for i in x.0..=x.1 {
             for j in y.0..=y.1 {
                 for k in z.0..=z.1 {
@@ -484,6 +507,24 @@ mod tests {
             assert_eq!(got.center_indices, want.center_indices);
             assert_eq!(got.labels, want.labels);
         }
+    }
+
+    #[test]
+    fn radius_far_beyond_the_cells_matches_the_literal_loop() {
+        // r / rb ~ 1e4: the r box spans ~1e12 cells, far more than are occupied.
+        let pts = blobs(400, 3);
+        let params = Params {
+            ra: [2e-6; 3],
+            rb: [3e-6; 3],
+            t_min: 0.0,
+            r: 0.05,
+            cutoff: Some(1.0),
+            precision: Precision::Double,
+        };
+        let got = subtractive_clustering(&pts, &params, &never).unwrap();
+        let want = brute(&pts, &params);
+        assert_eq!(got.center_indices, want.center_indices);
+        assert_eq!(got.labels, want.labels);
     }
 
     #[test]
