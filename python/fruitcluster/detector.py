@@ -91,7 +91,7 @@ class FruitDetector(BaseEstimator):  # type: ignore[misc]
                  refine: bool = _D["refine"], min_redness: float = _D["min_redness"],
                  r_min: float = _D["r_min"], r_max: float = _D["r_max"],
                  method: str = _D["method"], seed: int = _D["seed"],
-                 allow_large: bool = _D.get("allow_large", False),
+                 allow_large: bool = _D["allow_large"], fruit_model: str = _D["fruit_model"],
                  tolerance: float = 0.01) -> None:
         self.delta = delta
         self.voxel_size = voxel_size
@@ -111,6 +111,7 @@ class FruitDetector(BaseEstimator):  # type: ignore[misc]
         self.method = method
         self.seed = seed
         self.allow_large = allow_large
+        self.fruit_model = fruit_model
         self.tolerance = tolerance
 
     def detect_params(self) -> dict[str, Any]:
