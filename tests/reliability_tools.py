@@ -35,6 +35,37 @@ class Run:
         return f"{state}, {self.seconds:.2f} s, peak RSS {self.peak_mb:.0f} MB"
 
 
+#: A small launcher between this (test-runner) process and the measured child. A child's
+#: ru_maxrss on Linux includes the resident size of the process it was forked from (the
+#: forked copy's high-water mark survives exec), so a child forked straight from a pytest
+#: process that has grown to 600 MB reports 600 MB whatever it uses. The launcher (python -S,
+#: a few MB) forks the real child, forwards SIGINT / SIGTERM to it, writes the child's own
+#: ru_maxrss (KiB) to the fd given as its first argument and exits as the child did.
+_LAUNCHER = """
+import os, signal, sys
+fd, args = int(sys.argv[1]), sys.argv[2:]
+pid = os.fork()
+if pid == 0:
+    os.close(fd)
+    os.execvp(args[0], args)
+def forward(sig, frame):
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+signal.signal(signal.SIGINT, forward)
+signal.signal(signal.SIGTERM, forward)
+_, st, ru = os.wait4(pid, 0)
+os.write(fd, str(ru.ru_maxrss).encode())
+os.close(fd)
+code = os.waitstatus_to_exitcode(st)
+if code < 0:
+    signal.signal(-code, signal.SIG_DFL)
+    os.kill(os.getpid(), -code)
+os._exit(code & 0xFF)
+"""
+
+
 def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = None,
         wait_for: Optional[str] = None, env: Optional[dict] = None,
         cwd: Optional[str] = None, limit_as: Optional[int] = None,
@@ -63,8 +94,13 @@ def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = 
 
     with tempfile.TemporaryFile("w+") as fo, tempfile.TemporaryFile("w+") as fe:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(list(args), stdout=fo, stderr=fe, env=full_env, cwd=cwd,
-                                preexec_fn=pre)
+        rfd, wfd = os.pipe()
+        try:
+            proc = subprocess.Popen([sys.executable, "-S", "-c", _LAUNCHER, str(wfd), *args],
+                                    stdout=fo, stderr=fe, env=full_env, cwd=cwd, preexec_fn=pre,
+                                    pass_fds=(wfd,), start_new_session=True)
+        finally:
+            os.close(wfd)
         start = t0
         if signal_after is not None:
             deadline = time.perf_counter() + 120
@@ -88,7 +124,7 @@ def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = 
                 status = os.waitstatus_to_exitcode(st)
                 break
             if time.perf_counter() - start > timeout:
-                proc.kill()
+                os.killpg(proc.pid, signal.SIGKILL)  # the launcher and the measured child
                 _, st, rusage = os.wait4(proc.pid, 0)
                 killed = True
                 break
@@ -98,7 +134,12 @@ def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = 
         fo.seek(0)
         fe.seek(0)
         out, err = fo.read(), fe.read()
-    peak = rusage.ru_maxrss / 1024.0 if rusage is not None else float("nan")
+    with os.fdopen(rfd, "rb") as report:
+        child_kb = report.read().decode() or None
+    if child_kb is not None:
+        peak = int(child_kb) / 1024.0
+    else:  # killed at the bound: the launcher's figure (an upper bound)
+        peak = rusage.ru_maxrss / 1024.0 if rusage is not None else float("nan")
     return Run(status=status, seconds=seconds, peak_mb=peak, out=out, err=err, killed=killed)
 
 

@@ -61,14 +61,17 @@ def density_pairs(pts: np.ndarray, h: Sequence[float], sample: int = 8192
                   ) -> Tuple[float, float]:
     """Estimated pair evaluations of the truncated density on cells of size ``h`` (metres per
     axis): every point against the points of its 3 x 3 x 3 cell block, from a fixed strided
-    sample of at most ``sample`` points scaled by (n / sample)^2. Returns (all pairs, the
-    pairs of the largest cell, which one thread computes)."""
+    sample of at most ``sample`` points scaled by (n / sample)^2. Duplicate points count once:
+    the core merges them into weights before the density (SortedCloud), so a cloud of
+    identical points is one pair, not n^2. Returns (all pairs, the pairs of the largest cell,
+    which one thread computes)."""
     n = pts.shape[0]
     if n < 2:
         return float(n), float(n)
     step = max(1, n // sample)
     s = np.asarray(pts[::step][:sample], dtype=np.float64)
     m = s.shape[0]
+    s = np.unique(s, axis=0)
     lo = s.min(axis=0)
     cells = np.floor((s - lo) / np.asarray(h, dtype=np.float64)).astype(np.int64)
     span = cells.max(axis=0) + 3
