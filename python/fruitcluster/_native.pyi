@@ -12,6 +12,7 @@ __all__ = [
     "__version__",
     "density",
     "exact_kernel",
+    "fit_ellipsoid",
     "fit_sphere",
     "inlier_mask",
     "is_cancelled",
