@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import IO, Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -40,6 +40,32 @@ def _lzf_compress(data: bytes) -> bytes:
     return _native.lzf_compress(data)
 
 
+def _pcd_header(path: PathLike, fh: IO[bytes]) -> Tuple[Dict[str, List[str]], int]:
+    """The PCD header lines (keyword -> values) read from ``fh`` up to and including DATA, and
+    the header's length in bytes; CloudReadError for a truncated, overlong, non-ASCII or
+    unknown-keyword header."""
+    header: Dict[str, List[str]] = {}
+    header_len = 0
+    while "DATA" not in header:
+        line = fh.readline(4096)
+        if not line:
+            raise _fail(path, "PCD header has no DATA line (truncated or not a PCD file)")
+        header_len += len(line)
+        if header_len > _MAX_HEADER:
+            raise _fail(path, "PCD header is too long (not a PCD file?)")
+        try:
+            text = line.decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise _fail(path, "PCD header is not ASCII text (not a PCD file?)") from None
+        if not text or text.startswith("#"):
+            continue
+        words = text.split()
+        if words[0] not in _PCD_KEYS:
+            raise _fail(path, f"unknown PCD header keyword {words[0]!r} (not a PCD file?)")
+        header[words[0]] = words[1:]
+    return header, header_len
+
+
 def read_pcd(path: PathLike) -> PointCloud:
     """Read a PCD file (``DATA ascii``, ``binary`` or ``binary_compressed``).
 
@@ -53,25 +79,7 @@ def read_pcd(path: PathLike) -> PointCloud:
     size = _file_size(path)
     try:
         with open(path, "rb") as fh:
-            header: Dict[str, List[str]] = {}
-            header_len = 0
-            while "DATA" not in header:
-                line = fh.readline(4096)
-                if not line:
-                    raise _fail(path, "PCD header has no DATA line (truncated or not a PCD file)")
-                header_len += len(line)
-                if header_len > _MAX_HEADER:
-                    raise _fail(path, "PCD header is too long (not a PCD file?)")
-                try:
-                    text = line.decode("ascii").strip()
-                except UnicodeDecodeError:
-                    raise _fail(path, "PCD header is not ASCII text (not a PCD file?)") from None
-                if not text or text.startswith("#"):
-                    continue
-                words = text.split()
-                if words[0] not in _PCD_KEYS:
-                    raise _fail(path, f"unknown PCD header keyword {words[0]!r} (not a PCD file?)")
-                header[words[0]] = words[1:]
+            header, header_len = _pcd_header(path, fh)
             body = fh.read() if header["DATA"][:1] != ["binary"] else None
             dtype, names, counts, npoints, data_kind = _pcd_layout(path, header)
             rec_size = dtype.itemsize

@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import IO, Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Iterator, List, Optional, Tuple
 
 import numpy as np
 
 from .. import _checks
-from ._base import _COLOR_NAMES, _MAX_HEADER, CloudReadError, _fail, _file_size
-from .pcd import _pcd_layout
+from ._base import _COLOR_NAMES, CloudReadError, _fail, _file_size
+from .pcd import _pcd_header, _pcd_layout
 from .ply import _ply_header
 
 __all__ = ["ScanSource", "Chunk", "open_source", "iter_chunks", "STREAMED"]
@@ -184,28 +184,6 @@ def _open_ply(path: str, size: int) -> ScanSource:
     return ScanSource(path=path, layout="records", n_points=vertex.count,
                       fmt=f"binary PLY ({fmt.split('_')[1]} endian)", offset=offset,
                       dtype=dtype.descr, colour_names=triple)
-
-
-def _pcd_header(path: str, fh: IO[bytes]) -> Tuple[Dict[str, List[str]], int]:
-    """The PCD header lines (keyword -> values) and the header's length in bytes."""
-    header: Dict[str, List[str]] = {}
-    header_len = 0
-    while "DATA" not in header:
-        line = fh.readline(4096)
-        if not line:
-            raise _fail(path, "PCD header has no DATA line (truncated or not a PCD file)")
-        header_len += len(line)
-        if header_len > _MAX_HEADER:
-            raise _fail(path, "PCD header is too long (not a PCD file?)")
-        try:
-            text = line.decode("ascii").strip()
-        except UnicodeDecodeError:
-            raise _fail(path, "PCD header is not ASCII text (not a PCD file?)") from None
-        if not text or text.startswith("#"):
-            continue
-        words = text.split()
-        header[words[0]] = words[1:]
-    return header, header_len
 
 
 def _open_pcd(path: str, size: int) -> ScanSource:
