@@ -164,8 +164,30 @@ class FruitModels:
         return out
 
 
+class FruitViews:
+    """The fruit model's per-fruit arrays as attributes of a result that holds one in
+    ``fruits`` (Detection, TiledDetection, ScanResult): each is None without a model."""
+
+    fruits: Optional[FruitModels]
+
+    @property
+    def refined_centers(self) -> Optional[np.ndarray]:
+        """(K, 3) fitted fruit centres (= ``centers`` when there is a fruit model), or None."""
+        return None if self.fruits is None else self.fruits.centers
+
+    @property
+    def radii(self) -> Optional[np.ndarray]:
+        """(K,) fitted fruit radii in metres, or None."""
+        return None if self.fruits is None else self.fruits.radii
+
+    @property
+    def paper_centers(self) -> Optional[np.ndarray]:
+        """(K, 3) the paper's cluster centre of each fruit (a surface point), or None."""
+        return None if self.fruits is None else self.fruits.paper_centers
+
+
 @dataclass(frozen=True, repr=False)
-class Detection:
+class Detection(FruitViews):
     """Result of :func:`fruitcluster.detect`. Per-point arrays are over the caller's input points.
 
     Attributes:
@@ -217,24 +239,9 @@ class Detection:
                        f"{secs:.3f} s</td></tr>")
 
     @property
-    def refined_centers(self) -> Optional[np.ndarray]:
-        """(K, 3) fitted fruit centres (= ``centers`` when there is a fruit model), or None."""
-        return None if self.fruits is None else self.fruits.centers
-
-    @property
-    def radii(self) -> Optional[np.ndarray]:
-        """(K,) fitted fruit radii in metres, or None."""
-        return None if self.fruits is None else self.fruits.radii
-
-    @property
     def n_points(self) -> Optional[np.ndarray]:
         """(K,) points supporting each fruit's model, or None."""
         return None if self.fruits is None else self.fruits.n_points
-
-    @property
-    def paper_centers(self) -> Optional[np.ndarray]:
-        """(K, 3) the paper's cluster centre of each fruit (a surface point), or None."""
-        return None if self.fruits is None else self.fruits.paper_centers
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import numpy as np
 from .io import CloudReadError, PointCloud, read_cloud
 from .params import DetectParams
 from .pipeline import run_detect
-from .results import FruitModels
+from .results import FruitModels, FruitViews
 
 __all__ = ["ScanError", "ScanResult", "bag_scan_name", "scan_arrays", "scan_bag", "scan_file"]
 
@@ -42,7 +42,7 @@ class ScanError(ValueError):
 
 
 @dataclass
-class ScanResult:
+class ScanResult(FruitViews):
     """What detection found in one input.
 
     Attributes:
@@ -92,21 +92,6 @@ class ScanResult:
         """The record of an input that could not be scanned (kept in the scans table)."""
         return ScanResult(source=source, centers=np.zeros((0, 3)), potentials=np.zeros(0),
                           error=" ".join(str(error).split()), scan=scan)
-
-    @property
-    def refined_centers(self) -> Optional[np.ndarray]:
-        """(K, 3) fitted fruit centres, or None."""
-        return None if self.fruits is None else self.fruits.centers
-
-    @property
-    def radii(self) -> Optional[np.ndarray]:
-        """(K,) fitted fruit radii in metres, or None."""
-        return None if self.fruits is None else self.fruits.radii
-
-    @property
-    def paper_centers(self) -> Optional[np.ndarray]:
-        """(K, 3) the paper's cluster centres, or None."""
-        return None if self.fruits is None else self.fruits.paper_centers
 
     def as_json(self) -> Dict[str, Any]:
         """The scan as plain JSON data (:func:`fruitcluster.export.scan_json`: lengths in

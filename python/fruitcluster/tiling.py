@@ -59,7 +59,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 import numpy as np
 
 from .params import DetectParams
-from .results import FruitModels
+from .results import FruitModels, FruitViews
 from .scan import ScanResult
 
 __all__ = [
@@ -174,7 +174,7 @@ def default_margin(**detect_params: Any) -> float:
 
 
 @dataclass(frozen=True)
-class TiledDetection:
+class TiledDetection(FruitViews):
     """Result of :func:`detect_file`: the detections of a whole scan (no per-point arrays).
 
     Attributes:
@@ -212,24 +212,9 @@ class TiledDetection:
         return int(self.centers.shape[0])
 
     @property
-    def refined_centers(self) -> Optional[np.ndarray]:
-        """(K, 3) fitted fruit centres, or None."""
-        return None if self.fruits is None else self.fruits.centers
-
-    @property
-    def radii(self) -> Optional[np.ndarray]:
-        """(K,) fitted fruit radii in metres, or None."""
-        return None if self.fruits is None else self.fruits.radii
-
-    @property
     def n_points(self) -> Optional[np.ndarray]:
         """(K,) voxels supporting each fruit's model, or None."""
         return None if self.fruits is None else self.fruits.n_points
-
-    @property
-    def paper_centers(self) -> Optional[np.ndarray]:
-        """(K, 3) the paper's cluster centre of each fruit, or None."""
-        return None if self.fruits is None else self.fruits.paper_centers
 
     def to_scan_result(self) -> ScanResult:
         """The same detections as a :class:`fruitcluster.scan.ScanResult` (what the command
