@@ -1,6 +1,7 @@
-"""The ellipsoid fruit model (rust/core/src/ellipsoid.rs) through Python: fit_ellipsoid on
-synthetic fruit against the shapes that made them, and the per-fruit description that
-refine_detections / detect report with each fruit model."""
+"""The fruit model (the tapered, bent ellipsoid of rust/core/src/ellipsoid/) through Python:
+fit_ellipsoid on synthetic fruit against the shapes that made them, its residual against a
+plain-NumPy reference of the body, and the per-fruit description that refine_detections /
+detect report with each fruit model."""
 
 from __future__ import annotations
 
@@ -43,7 +44,10 @@ def test_fit_ellipsoid_recovers_random_fruit(seed: int) -> None:
     if semi[0] > 1.2 * width:  # a round fruit has no main axis to recover
         assert abs(f.axis @ axis) / np.linalg.norm(axis) > 0.98
     np.testing.assert_allclose(f.rotation @ f.rotation.T, np.eye(3), atol=1e-9)
-    assert f.volume == pytest.approx(4 / 3 * np.pi * np.prod(f.semi_axes))
+    # an ellipsoid's fit stays (nearly) undeformed; the volume is the tapered body's
+    assert f.taper < 0.05 and np.linalg.norm(f.bend) < 0.05
+    assert f.volume == pytest.approx(np.pi * np.prod(f.semi_axes) * (4 / 3 + 4 * f.taper**2 / 15))
+    assert f.volume == pytest.approx(4 / 3 * np.pi * np.prod(f.semi_axes), rel=1e-3)
 
 
 def test_fit_ellipsoid_degenerate_and_bad_arguments() -> None:
@@ -53,6 +57,88 @@ def test_fit_ellipsoid_degenerate_and_bad_arguments() -> None:
         fr.fit_ellipsoid(np.zeros((20, 3)), max_aspect=0.5)
     with pytest.raises(ValueError, match="min_axis"):
         fr.fit_ellipsoid(np.zeros((20, 3)), min_axis=0.0)
+
+
+def _body(rng: np.random.Generator, c: np.ndarray, semi: np.ndarray, taper: float, bend: np.ndarray,
+          axis: np.ndarray, n: int, noise: float, view: np.ndarray | None = None) -> np.ndarray:
+    """Points on a tapered, bent ellipsoid (bend: end slopes along the two other rows of
+    _rotation(axis)), moved by noise along their local radius; the half facing -view."""
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    w = d * semi
+    zeta = w[:, 0] / semi[0]
+    local = np.column_stack([w[:, 0], bend[0] * w[:, 0] * zeta / 2 + (1 + taper * zeta) * w[:, 1],
+                             bend[1] * w[:, 0] * zeta / 2 + (1 + taper * zeta) * w[:, 2]])
+    off = local - np.column_stack([np.zeros(n), bend[0] * w[:, 0] * zeta / 2, bend[1] * w[:, 0] * zeta / 2])
+    local += off / np.linalg.norm(off, axis=1, keepdims=True) * rng.normal(0, noise, (n, 1))
+    p = c + local @ _rotation(axis)
+    if view is not None:  # the side facing the camera: the centreline-to-point direction against view
+        keep = (off @ _rotation(axis)) @ view < 0
+        p = p[keep]
+    return p
+
+
+def _reference_residual(f: fr.EllipsoidFit, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance of each point to the body's surface point on its undeformed ray, and
+    that surface point's distance from the centre (plain NumPy, from the definition)."""
+    u = (p - f.center) @ f.rotation.T
+    a0, a1, a2 = f.semi_axes
+    k = f.rotation[1:] @ f.bend  # end slopes along the two equatorial axes
+    z = u[:, 0]
+    offset = np.outer(z * z / (2 * a0), k)
+    fz = np.maximum(1 + f.taper * z / a0, 0.05)
+    w = (u[:, 1:] - offset) / fz[:, None]
+    s = np.sqrt((z / a0) ** 2 + (w[:, 0] / a1) ** 2 + (w[:, 1] / a2) ** 2)
+    zs = z / s
+    surf_pt = np.column_stack([zs, np.outer(zs * zs / (2 * a0), k) + (1 + f.taper * zs / a0)[:, None] * w / s[:, None]])
+    return np.sign(s - 1) * np.linalg.norm(u - surf_pt, axis=1), np.linalg.norm(surf_pt, axis=1)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fit_ellipsoid_recovers_bent_tapered_fruit(seed: int) -> None:
+    """Pointed and conical peppers, whole and half seen from one side, in any frame."""
+    rng = np.random.default_rng(100 + seed)
+    c = rng.uniform(-20, 20, 3)
+    length, width = rng.uniform(0.14, 0.22), rng.uniform(0.045, 0.065)
+    semi = np.array([length / 2, width / 2, width / 2])
+    taper = rng.uniform(0.3, 0.8)
+    phi = rng.uniform(0, 2 * np.pi)
+    bend = rng.uniform(0.15, 0.4) * np.array([np.cos(phi), np.sin(phi)])
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    truth_bend = _rotation(axis)[1:].T @ bend
+    for view in (None, np.cross(axis, rng.normal(size=3))):
+        p = _body(rng, c, semi, taper, bend, axis, 3000, 0.001, None if view is None else view / np.linalg.norm(view))
+        f = fr.fit_ellipsoid(p)
+        assert f.ok
+        assert np.linalg.norm(f.center - c) < 5e-3
+        assert f.axis @ axis > 0.98  # toward the wider end
+        assert abs(f.taper - taper) < 0.15
+        assert np.linalg.norm(f.bend - truth_bend) < 0.12
+        assert abs(f.length / length - 1) < 0.1
+        g = max(np.sqrt(1 - z * z) * (1 + taper * z) for z in np.linspace(-1, 1, 2001))
+        assert abs(f.width / (width * g) - 1) < 0.1
+        assert f.bend_angle == pytest.approx(np.degrees(np.arctan(np.linalg.norm(f.bend))))
+        assert f.arc_length >= f.length
+        # the residual the fit reports on is the reference's
+        e, surf = _reference_residual(f, p)
+        np.testing.assert_allclose(f.rms, np.sqrt(np.mean(np.minimum(e * e, 0.009**2))), rtol=1e-9)
+        assert f.inlier_fraction == pytest.approx(np.mean(np.abs(e) <= 0.25 * surf), abs=2 / len(p))
+        assert f.extent >= np.linalg.norm(p - f.center, axis=1)[np.abs(e) < 1e-4].max(initial=0.0)
+        # the plain ellipsoid explains it worse
+        plain = fr.fit_ellipsoid(p, max_taper=0.0, max_bend=0.0)
+        assert plain.taper == 0.0 and np.all(plain.bend == 0.0) and plain.rms > f.rms
+
+
+def test_fit_ellipsoid_deformation_arguments() -> None:
+    with pytest.raises(ValueError, match="max_taper"):
+        fr.fit_ellipsoid(np.zeros((20, 3)), max_taper=1.0)
+    with pytest.raises(ValueError, match="max_bend"):
+        fr.fit_ellipsoid(np.zeros((20, 3)), max_bend=-0.1)
+    with pytest.raises(ValueError, match="taper_weight"):
+        fr.fit_ellipsoid(np.zeros((20, 3)), taper_weight=float("nan"))
+    bad = fr.fit_ellipsoid(np.zeros((5, 3)))
+    assert not bad.ok and np.isnan(bad.taper) and np.all(np.isnan(bad.bend))
 
 
 def _two_fruits() -> tuple[np.ndarray, np.ndarray]:
@@ -73,8 +159,11 @@ def test_refine_reports_the_fruit_model_per_fruit() -> None:
     assert abs(ell.lengths[k] - 0.16) < 0.01 and abs(ell.widths[k] - 0.07) < 0.007
     assert abs(ell.axes[k] @ np.array([0.2, 0.1, 1.0])) / np.linalg.norm([0.2, 0.1, 1.0]) > 0.98
     assert np.allclose(np.linalg.norm(ell.axes, axis=1), 1.0)
-    np.testing.assert_allclose(ell.volumes, 4 / 3 * np.pi * np.prod(ell.semi_axes, axis=1))
-    np.testing.assert_allclose(ell.radii, ell.semi_axes.max(axis=1))
+    # the bodies are (nearly) undeformed ellipsoids: volume and bounding radius close to theirs
+    np.testing.assert_allclose(ell.volumes, 4 / 3 * np.pi * np.prod(ell.semi_axes, axis=1), rtol=2e-3)
+    assert np.all(ell.volumes >= 4 / 3 * np.pi * np.prod(ell.semi_axes, axis=1) * (1 - 1e-12))
+    assert np.all(ell.radii >= ell.semi_axes.max(axis=1) * (1 - 1e-12))
+    np.testing.assert_allclose(ell.radii, ell.semi_axes.max(axis=1), rtol=0.03)
     assert ell.rms.shape == (2,) and np.all(ell.rms < 0.002)
     sph = fr.refine_detections(xyz, centers=xyz[pick], fruit_model="sphere")
     np.testing.assert_allclose(sph.lengths, 2 * sph.radii)
@@ -96,3 +185,30 @@ def test_detect_puts_the_fruit_model_on_the_detection() -> None:
         fc.detect(xyz, rgb, fruit_model="box")
     paper = fc.detect(xyz, rgb, refine=False)  # the paper's method as published
     assert paper.fruits is None and len(paper) >= 1
+
+
+_THREADS_SCRIPT = r"""
+import hashlib
+import numpy as np
+import fruitcluster as fc
+from fruitcluster.scenes import make_family_scene
+s = make_family_scene("pointed/rgbd-multi", 100)
+d = fc.detect(s.xyz, s.rgb, fruit_model="ellipsoid")
+m = hashlib.sha256()
+for a in (d.centers, d.labels, d.fruits.lengths, d.fruits.widths, d.fruits.axes, d.fruits.volumes, d.radii):
+    m.update(np.ascontiguousarray(a).tobytes())
+print(len(d), m.hexdigest())
+"""
+
+
+@pytest.mark.timeout(600)
+def test_ellipsoid_detect_is_bit_identical_for_any_thread_count() -> None:
+    from conftest import run_python
+
+    out = []
+    for threads in (1, 2):
+        proc = run_python(_THREADS_SCRIPT, env={"RAYON_NUM_THREADS": str(threads)}, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        out.append(proc.stdout.strip().splitlines()[-1])
+    assert int(out[0].split()[0]) > 0
+    assert out[0] == out[1]

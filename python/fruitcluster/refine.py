@@ -31,7 +31,7 @@ replaced is kept as the test reference (tests/reference_refine.py).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import numpy as np
@@ -87,10 +87,21 @@ def fit_sphere(xyz: np.ndarray, *, radius_prior: float = 0.04, prior_weight: flo
 
 @dataclass(frozen=True)
 class EllipsoidFit:
-    """An ellipsoid fitted to n points (metres): ``center`` (3,), ``semi_axes`` (3,) with
-    ``semi_axes[0]`` along the main axis, ``rotation`` (3, 3) whose rows are the unit
-    directions of the semi-axes (row 0: the main axis), the robust RMS of the radial
-    residuals, the share of points within ``tol`` of the surface."""
+    """The fruit body fitted to n points (metres): an ellipsoid with a linear taper along its
+    main axis and a parabolic bend of that axis (see :func:`fit_ellipsoid`).
+
+    ``center`` (3,): the bent axis' midpoint (inside the fruit, half way along it);
+    ``semi_axes`` (3,): ``semi_axes[0]`` along the main axis, then the two equatorial ones at
+    the centre; ``rotation`` (3, 3): rows are the unit directions of the semi-axes (row 0:
+    the main axis at the centre, pointing to the wider end); ``rms``: robust RMS of the
+    residuals; ``inlier_fraction``: share of points within ``tol`` of the surface; ``taper``
+    (0 <= t < 1): the cross-section grows as ``1 + t z / semi_axes[0]`` along the main axis;
+    ``bend`` (3,): world vector of the bend, the slope of the bent axis at the fruit's ends
+    in the direction they lie toward (0: straight); ``length``: extent along the main axis
+    (``2 semi_axes[0]``); ``width``: the widest cross-section's largest diameter;
+    ``arc_length``: length along the bent axis; ``volume`` (cubic metres); ``extent``: the
+    largest distance of the surface from the centre.
+    """
 
     center: np.ndarray
     semi_axes: np.ndarray
@@ -99,59 +110,74 @@ class EllipsoidFit:
     inlier_fraction: float
     n: int
     ok: bool
+    taper: float = float("nan")
+    bend: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    length: float = float("nan")
+    width: float = float("nan")
+    arc_length: float = float("nan")
+    volume: float = float("nan")
+    extent: float = float("nan")
 
     @property
     def axis(self) -> np.ndarray:
-        """(3,) unit main-axis direction."""
+        """(3,) unit main-axis direction (toward the wider end)."""
         return self.rotation[0]
 
     @property
-    def length(self) -> float:
-        """Length along the main axis, metres (2 * semi_axes[0])."""
-        return float(2 * self.semi_axes[0])
-
-    @property
-    def width(self) -> float:
-        """Mean equatorial diameter, metres (semi_axes[1] + semi_axes[2])."""
-        return float(self.semi_axes[1] + self.semi_axes[2])
-
-    @property
-    def volume(self) -> float:
-        """Volume, cubic metres."""
-        return float(4.0 / 3.0 * np.pi * np.prod(self.semi_axes))
+    def bend_angle(self) -> float:
+        """Angle of the bent axis at the fruit's ends against the axis at its centre, degrees."""
+        return float(np.degrees(np.arctan(np.linalg.norm(self.bend))))
 
 
 def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: float = 0.005,
                   symmetry_weight: float = 0.5, min_axis: float = 0.015, max_axis: float = 0.16,
-                  max_aspect: float = 5.0, huber: float = 0.003, iterations: int = 40,
-                  tol: Optional[float] = None, max_points: int = 0) -> EllipsoidFit:
-    """Robust ellipsoid fit to points ``xyz`` (n, 3), metres (rust/core/src/ellipsoid.rs).
+                  max_aspect: float = 5.0, max_taper: float = 0.9, max_bend: float = 0.5,
+                  taper_weight: float = 0.003, bend_weight: float = 0.003, huber: float = 0.003,
+                  iterations: int = 40, tol: Optional[float] = None,
+                  max_points: int = 0) -> EllipsoidFit:
+    """Robust fit of the fruit body to points ``xyz`` (n, 3), metres (rust/core/src/ellipsoid/).
 
-    Levenberg-Marquardt on the Huber loss (threshold ``huber`` metres) of the radial residuals
-    ``|u| (1 - 1/|u / a|)`` (u: the point in the ellipsoid's frame, a: its semi-axes), plus
-    shape priors that keep partial caps well posed: every semi-axis pulled weakly toward
-    ``axis_prior`` (``prior_weight``), the two equatorial semi-axes pulled together
-    (``symmetry_weight``: a pepper is near axisymmetric about its main axis), and steep
-    penalties outside ``[min_axis, max_axis]`` and beyond ``max_aspect`` (main semi-axis
-    over the mean equatorial one, either way). Starts from the robust sphere fit. ``ok`` is
+    The body: an ellipsoid (centre, semi-axes ``a``, orientation) with the global deformations
+    of Barr (1984) as Solina & Bajcsy (1990) fit them, a linear taper along the main axis
+    (the cross-section scaled by ``1 + t z / a0``) and a parabolic bend of it (the sections
+    offset by ``k z^2 / (2 a0)`` in the equatorial plane, the direction found from the data).
+    A point's residual is its distance to the surface point on its undeformed ray (for
+    ``t = 0, k = 0`` the ellipsoid's radial residual ``|u| (1 - 1/|u / a|)``, u: the point in
+    the ellipsoid's frame). Levenberg-Marquardt on the Huber loss (threshold ``huber``
+    metres) of the residuals, plus shape priors that keep partial caps well posed: every
+    semi-axis pulled weakly toward ``axis_prior`` (``prior_weight``; a tenth of it on the main
+    one, whose length the side of a cap shows), the two equatorial
+    semi-axes pulled together (``symmetry_weight``: a pepper is near axisymmetric about its
+    main axis), the taper and the bend pulled toward 0 (``taper_weight``, ``bend_weight``),
+    and steep penalties outside ``[min_axis, max_axis]``, beyond ``max_aspect`` (main
+    semi-axis over the mean equatorial one, either way), beyond ``max_taper`` and beyond an
+    end slope of ``max_bend`` (0.5: 27 degrees). ``max_taper=0`` / ``max_bend=0`` fix that
+    deformation at 0 (both: the plain ellipsoid). Starts from the best of the robust sphere
+    fit, a quadric of the cap's height field and the points' principal spread. ``ok`` is
     False for fewer than 10 points or a degenerate fit; ``inlier_fraction`` counts points
-    within ``tol`` of the surface (default a quarter of the surface's distance from the centre
-    along the point's ray).
+    within ``tol`` of the surface (default a quarter of the surface point's distance from the
+    centre).
     """
     p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     reals = {name: _checks.real(v, name, minimum=0.0) for name, v in dict(
-        prior_weight=prior_weight, symmetry_weight=symmetry_weight, huber=huber).items()}
+        prior_weight=prior_weight, symmetry_weight=symmetry_weight, huber=huber,
+        taper_weight=taper_weight, bend_weight=bend_weight, max_bend=max_bend).items()}
     for name, v in dict(axis_prior=axis_prior, min_axis=min_axis, max_axis=max_axis).items():
         reals[name] = _checks.real(v, name, positive=True)
     reals["max_aspect"] = _checks.real(max_aspect, "max_aspect", minimum=1.0)
-    center, axes, rot, rms, frac, n, ok = _native.fit_ellipsoid(
-        p, iterations=_checks.integer(iterations, "iterations", minimum=0),
-        tol=None if tol is None else _checks.real(tol, "tol", minimum=0.0),
-        max_points=_checks.integer(max_points, "max_points", minimum=0), **reals)
+    reals["max_taper"] = _checks.real(max_taper, "max_taper", minimum=0.0)
+    if reals["max_taper"] > 0.99:
+        raise ValueError(f"max_taper: expected a number in [0, 0.99], got {reals['max_taper']}")
+    (center, axes, rot, taper, bend), (length, width, arc, volume, extent), (rms, frac, n, ok) = (
+        _native.fit_ellipsoid(
+            p, iterations=_checks.integer(iterations, "iterations", minimum=0),
+            tol=None if tol is None else _checks.real(tol, "tol", minimum=0.0),
+            max_points=_checks.integer(max_points, "max_points", minimum=0), **reals))
     if not ok:
         return EllipsoidFit(np.full(3, np.nan), np.full(3, np.nan), np.full((3, 3), np.nan),
                             float("inf"), 0.0, 0, False)
-    return EllipsoidFit(np.array(center), np.array(axes), np.array(rot), rms, frac, n, True)
+    return EllipsoidFit(np.array(center), np.array(axes), np.array(rot), rms, frac, n, True,
+                        taper, np.array(bend), length, width, arc, volume, extent)
 
 
 @dataclass(frozen=True)

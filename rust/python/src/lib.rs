@@ -370,11 +370,13 @@ fn fit_sphere(
     Ok((f.center, f.radius, f.rms, f.inlier_fraction, f.n, f.ok))
 }
 
-/// Robust ellipsoid fit: (center, semi-axes, rotation rows (main axis first), rms,
-/// inlier_fraction, n, ok).
+/// Robust fit of the tapered, bent ellipsoid: (center, semi-axes, rotation rows (main axis
+/// first, toward the wider end), taper, bend (world end-slope vector), length, width, arc
+/// length, volume, extent, rms, inlier_fraction, n, ok).
 #[pyfunction]
 #[pyo3(signature = (xyz, *, axis_prior, prior_weight, symmetry_weight, min_axis, max_axis,
-    max_aspect, huber, iterations, tol, max_points))]
+    max_aspect, max_taper, max_bend, taper_weight, bend_weight, huber, iterations, tol,
+    max_points))]
 #[allow(clippy::too_many_arguments)]
 fn fit_ellipsoid(
     py: Python<'_>,
@@ -385,6 +387,10 @@ fn fit_ellipsoid(
     min_axis: f64,
     max_axis: f64,
     max_aspect: f64,
+    max_taper: f64,
+    max_bend: f64,
+    taper_weight: f64,
+    bend_weight: f64,
     huber: f64,
     iterations: usize,
     tol: Option<f64>,
@@ -400,24 +406,31 @@ fn fit_ellipsoid(
         max_axis,
         max_aspect,
         bound_weight: fc::EllipsoidParams::default().bound_weight,
+        max_taper,
+        max_bend,
+        taper_weight,
+        bend_weight,
         huber,
         iterations,
         tol,
         max_points,
     };
     let f = py.detach(|| fc::fit_ellipsoid(pts, &params));
+    let (length, width) = f.length_width();
     Ok((
-        f.center,
-        f.axes,
-        f.rotation,
-        f.rms,
-        f.inlier_fraction,
-        f.n,
-        f.ok,
+        (f.center, f.axes, f.rotation, f.taper, f.bend_vector()),
+        (length, width, f.arc_length(), f.volume(), f.extent()),
+        (f.rms, f.inlier_fraction, f.n, f.ok),
     ))
 }
 
-type EllipsoidTuple = ([f64; 3], [f64; 3], [[f64; 3]; 3], f64, f64, usize, bool);
+/// (center, semi-axes, rotation, taper, bend), (length, width, arc length, volume, extent),
+/// (rms, inlier_fraction, n, ok).
+type EllipsoidTuple = (
+    ([f64; 3], [f64; 3], [[f64; 3]; 3], f64, [f64; 3]),
+    (f64, f64, f64, f64, f64),
+    (f64, f64, usize, bool),
+);
 
 type ShapeArrays<'py> = (
     Bound<'py, PyArray1<f64>>,

@@ -1,5 +1,6 @@
 //! The fruit body a group of points is tested against: the sphere (the first refinement's
-//! model, kept bit for bit) or the ellipsoid of [`crate::ellipsoid`]. Every stage asks its
+//! model, kept bit for bit) or the tapered, bent ellipsoid of [`crate::ellipsoid`]. Every
+//! stage asks its
 //! questions through [`Ctx`]: fit a group, is the fit a plausible fruit, how far is a point
 //! from its surface, how deep inside it is a point.
 
@@ -13,7 +14,8 @@ use crate::sphere::{fit_sphere, SphereParams};
 pub enum FruitModel {
     /// One sphere per fruit, radius in [r_min, r_max].
     Sphere,
-    /// One ellipsoid per fruit (centre, three semi-axes, orientation) with shape priors.
+    /// One ellipsoid per fruit (centre, three semi-axes, orientation) with a taper along
+    /// its main axis and a bend of it, with shape priors.
     Ellipsoid,
 }
 
@@ -25,8 +27,8 @@ const ELLIPSOID_POINTS: usize = 300;
 pub(crate) struct Fit {
     /// Centre, metres.
     pub center: Point,
-    /// The sphere's radius; for an ellipsoid its largest semi-axis (the radius of the
-    /// smallest sphere about the centre that holds it).
+    /// The sphere's radius; for the ellipsoid the radius of the smallest sphere about the
+    /// centre that holds it (its largest semi-axis when neither tapered nor bent).
     pub radius: f64,
     /// Robust residual RMS, metres.
     pub rms: f64,
@@ -77,7 +79,7 @@ impl Ctx<'_> {
                 if f.ok {
                     Fit {
                         center: f.center,
-                        radius: f.axes[0].max(f.axes[1]).max(f.axes[2]),
+                        radius: f.extent(),
                         rms: f.rms,
                         ok: true,
                         ell: Some(f),
@@ -176,7 +178,10 @@ impl Ctx<'_> {
     pub(crate) fn max_extent(&self) -> f64 {
         match self.prm.model {
             FruitModel::Sphere => self.prm.r_max,
-            FruitModel::Ellipsoid => self.prm.max_axis.max(self.prm.r_max),
+            FruitModel::Ellipsoid => self
+                .ellipsoid_params(0)
+                .extent_bound(self.prm.max_axis, self.prm.r_max)
+                .max(self.prm.r_max),
         }
     }
 }

@@ -1,0 +1,399 @@
+//! Robust fit of the fruit body: an ellipsoid with a linear taper along its main axis and a
+//! parabolic bend of that axis (the global deformations of Barr 1984, as Solina & Bajcsy,
+//! PAMI 12(2) 1990, fit them to range data), the fruit model of the refinement. A pepper is
+//! an elongated, roughly axisymmetric body, often narrowing toward the blossom end (the
+//! "triangular" / "narrowly triangular" / "horn-shaped" longitudinal sections of UPOV
+//! TG/76/8) and often curved; one sphere of bounded radius cannot explain it, and an
+//! ellipsoid cannot follow a bent or tapered one (it splits it in two and gets its axes
+//! wrong).
+//!
+//! Model: centre `c`, orientation `R` (columns: the fruit's main axis, then two equatorial
+//! axes), semi-axes `a = (a0, a1, a2)` (a0 along the main axis), taper `t` and bend
+//! `k = (k1, k2)`; the geometry and the residual are in [`model`]. The centre is the bent
+//! axis' midpoint (inside the fruit, half way along it); with `t = 0, k = 0` the body is the
+//! plain ellipsoid and the residual its radial one, `|u| (1 - 1/|u / a|)`.
+//!
+//! The fit minimises the Huber loss of the residuals (iteratively reweighted) plus shape
+//! priors, by Levenberg-Marquardt ([`solve`]):
+//! - a weak pull of every semi-axis toward a typical fruit radius (as the sphere fit's radius
+//!   prior; a tenth of the weight on the main one, whose length a cap's side shows), which
+//!   keeps small caps well posed;
+//! - axial symmetry: the two equatorial semi-axes pulled together (a pepper's cross-section is
+//!   near round), so a cap seen from one side still has a depth;
+//! - hinges (zero inside the plausible range, steep outside) on each semi-axis' range, on
+//!   the main axis' aspect ratio to the equatorial ones, on the taper (`|t| <= max_taper`)
+//!   and on the bend (end slope `|k| <= max_bend`);
+//! - weak pulls of the taper and the bend toward 0, so that a cap that does not show them
+//!   stays an ellipsoid.
+//!
+//! The start is the robust sphere fit's centre with the main axis along the points'
+//! principal direction, the main semi-axis from the spread along it; for nearly round
+//! patches (a fruit seen end-on) a second start with the main axis along the patch normal is
+//! tried and the lower cost kept. The reported frame is turned so that the main axis points
+//! to the wider end (`taper >= 0`: the stalk end of a tapered pepper).
+
+mod model;
+mod solve;
+mod start;
+#[cfg(test)]
+mod tests;
+
+use crate::point::Point;
+use crate::sphere::{fit_sphere, SphereParams};
+use model::Shape;
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use solve::{Problem, State};
+use start::Starts;
+
+/// The parameters of [`fit_ellipsoid`] (metres).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EllipsoidParams {
+    /// Typical fruit semi-axis the weak size prior pulls toward.
+    pub axis_prior: f64,
+    /// Weight of the size prior relative to the data (times the number of points).
+    pub prior_weight: f64,
+    /// Weight of the axial-symmetry prior (equatorial semi-axes equal).
+    pub symmetry_weight: f64,
+    /// Plausible semi-axis range (hinge priors outside it).
+    pub min_axis: f64,
+    pub max_axis: f64,
+    /// Largest plausible ratio of the main semi-axis to the equatorial ones (and its inverse).
+    pub max_aspect: f64,
+    /// Weight of the range, aspect, taper and bend hinges.
+    pub bound_weight: f64,
+    /// Largest plausible taper `|t|` (cross-section `1 - t` to `1 + t` of the centre's from
+    /// end to end); 0: no taper (the parameter is fixed at 0).
+    pub max_taper: f64,
+    /// Largest plausible bend: the slope of the bent axis at the fruit's ends against the
+    /// axis at its centre (`tan` of the angle); 0: no bend.
+    pub max_bend: f64,
+    /// Weight of the pull of the taper toward 0.
+    pub taper_weight: f64,
+    /// Weight of the pull of the bend toward 0.
+    pub bend_weight: f64,
+    /// Huber threshold on the residuals.
+    pub huber: f64,
+    /// Levenberg-Marquardt iterations at most.
+    pub iterations: usize,
+    /// Residual up to which a point counts as on the surface; `None`: a quarter of the
+    /// surface's distance from the centre along the point's ray.
+    pub tol: Option<f64>,
+    /// Fit an evenly strided subset of at most this many points (0: all).
+    pub max_points: usize,
+}
+
+impl Default for EllipsoidParams {
+    /// The taper and bend bounds: the cultivar shapes of docs/ACCURACY.md (after UPOV TG/76/8
+    /// and seed catalogues): pointed (Palermo / Ramiro-like) fruit keep 8-30 % of their
+    /// width at the blossom end, which a linear taper `t = (1 - tau) / (1 + tau)` meets for
+    /// `t` up to 0.85 (0.9 allowed); curved fruit end with slopes up to 0.45 (24 deg; 0.5,
+    /// 27 deg allowed).
+    fn default() -> Self {
+        EllipsoidParams {
+            axis_prior: 0.04,
+            prior_weight: 0.005,
+            symmetry_weight: 0.5,
+            min_axis: 0.012,
+            max_axis: 0.16,
+            max_aspect: 5.0,
+            bound_weight: 10.0,
+            max_taper: 0.9,
+            max_bend: 0.5,
+            taper_weight: 0.003,
+            bend_weight: 0.003,
+            huber: 0.003,
+            iterations: 40,
+            tol: None,
+            max_points: 0,
+        }
+    }
+}
+
+/// A fitted fruit body (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EllipsoidFit {
+    /// Centre (the bent axis' midpoint, inside the fruit), metres.
+    pub center: Point,
+    /// Semi-axes, metres: `axes[0]` along the main axis, then the two equatorial ones (at
+    /// the centre; the taper widens one end and narrows the other).
+    pub axes: [f64; 3],
+    /// Orientation: `rotation[k]` is the unit direction of semi-axis k; `rotation[0]` (the
+    /// main axis at the centre) points to the wider end.
+    pub rotation: [[f64; 3]; 3],
+    /// Taper `t` in [0, 1): the cross-section grows as `1 + t z / a0` along the main axis.
+    pub taper: f64,
+    /// Bend: the slope of the bent axis at its ends along `rotation[1]` and `rotation[2]`
+    /// (the ends lie toward `bend`, the centreline offset is `bend z^2 / (2 a0)`).
+    pub bend: [f64; 2],
+    /// Robust RMS of the residuals (each capped at 3 huber), metres.
+    pub rms: f64,
+    /// Share of the points within `tol` of the surface.
+    pub inlier_fraction: f64,
+    /// Points used.
+    pub n: usize,
+    /// False for fewer than 10 points or a degenerate fit.
+    pub ok: bool,
+}
+
+/// The failed fit.
+pub const BAD_ELLIPSOID: EllipsoidFit = EllipsoidFit {
+    center: [f64::NAN; 3],
+    axes: [f64::NAN; 3],
+    rotation: [[f64::NAN; 3]; 3],
+    taper: f64::NAN,
+    bend: [f64::NAN; 2],
+    rms: f64::INFINITY,
+    inlier_fraction: 0.0,
+    n: 0,
+    ok: false,
+};
+
+impl EllipsoidFit {
+    /// Local coordinates of `p`.
+    #[inline]
+    fn local(&self, p: &Point) -> [f64; 3] {
+        let d = [
+            p[0] - self.center[0],
+            p[1] - self.center[1],
+            p[2] - self.center[2],
+        ];
+        let r = &self.rotation;
+        [
+            r[0][0] * d[0] + r[0][1] * d[1] + r[0][2] * d[2],
+            r[1][0] * d[0] + r[1][1] * d[1] + r[1][2] * d[2],
+            r[2][0] * d[0] + r[2][1] * d[1] + r[2][2] * d[2],
+        ]
+    }
+
+    #[inline]
+    fn shape(&self) -> Shape {
+        Shape {
+            a: self.axes,
+            t: self.taper,
+            k: self.bend,
+        }
+    }
+
+    /// The scaled norm `s` of `p` (1 on the surface, < 1 inside: `|w / a|` of the point
+    /// mapped back to the undeformed ellipsoid) and its distance `|u|` from the centre.
+    #[inline]
+    pub fn scaled(&self, p: &Point) -> (f64, f64) {
+        let u = self.local(p);
+        let rho = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+        match model::residual(&u, &self.shape()) {
+            Some((_, _, s)) => (s, rho),
+            None => (0.0, rho),
+        }
+    }
+
+    /// Signed residual of `p` (metres, > 0 outside: its distance to the surface point on its
+    /// undeformed ray, the radial distance for the plain ellipsoid) and that surface point's
+    /// distance from the centre.
+    #[inline]
+    pub fn residual(&self, p: &Point) -> (f64, f64) {
+        match model::residual(&self.local(p), &self.shape()) {
+            Some((e, surf, _)) => (e, surf),
+            None => {
+                let a = self.axes[0].min(self.axes[1]).min(self.axes[2]);
+                (-a, a)
+            }
+        }
+    }
+
+    /// Coordinate of `p` along the main axis (metres from the centre, > 0 toward the wider
+    /// end): the fruit's extent along its axis is that of its points' coordinates.
+    #[inline]
+    pub fn axial(&self, p: &Point) -> f64 {
+        self.local(p)[0]
+    }
+
+    /// Length (2 a0, the extent along the main axis) and width (the widest cross-section's
+    /// largest diameter, `2 max(a1, a2)` times the taper's widest profile), metres.
+    pub fn length_width(&self) -> (f64, f64) {
+        let (g, _) = model::widest(self.taper);
+        (2.0 * self.axes[0], 2.0 * self.axes[1].max(self.axes[2]) * g)
+    }
+
+    /// Length along the bent main axis (arc length of the centreline), metres.
+    pub fn arc_length(&self) -> f64 {
+        model::arc_length(self.axes[0], self.bend[0].hypot(self.bend[1]))
+    }
+
+    /// The bend as a world vector: the end slope along the direction the ends lie in.
+    pub fn bend_vector(&self) -> [f64; 3] {
+        let (r, k) = (&self.rotation, &self.bend);
+        std::array::from_fn(|i| k[0] * r[1][i] + k[1] * r[2][i])
+    }
+
+    /// Volume, cubic metres.
+    pub fn volume(&self) -> f64 {
+        model::volume(&self.axes, self.taper)
+    }
+
+    /// The largest distance of the body's surface from its centre (the radius of the
+    /// smallest sphere about the centre that holds it, to within 1 %), metres.
+    pub fn extent(&self) -> f64 {
+        model::extent(&self.shape())
+    }
+}
+
+impl EllipsoidParams {
+    /// The largest distance from its centre at which the surface of a body with main
+    /// semi-axis <= `main`, equatorial ones <= `equatorial` and deformations within these
+    /// parameters' bounds can lie, metres.
+    pub fn extent_bound(&self, main: f64, equatorial: f64) -> f64 {
+        model::extent(&Shape {
+            a: [main, equatorial, equatorial],
+            t: self.max_taper.max(0.0),
+            k: [self.max_bend.max(0.0), 0.0],
+        })
+    }
+}
+
+/// A right-handed rotation whose first column is `main` (unit) and second near `second`.
+fn frame(main: Vector3<f64>, second: Vector3<f64>) -> Option<Rotation3<f64>> {
+    let x = main.try_normalize(1e-12)?;
+    let y = (second - x * x.dot(&second)).try_normalize(1e-12)?;
+    let z = x.cross(&y);
+    Some(Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[
+        x, y, z,
+    ])))
+}
+
+/// Fits the deformed ellipsoid to `points` (metres); see the module docs.
+pub fn fit_ellipsoid(points: &[Point], params: &EllipsoidParams) -> EllipsoidFit {
+    let stride = if params.max_points > 0 && points.len() > params.max_points {
+        points.len().div_ceil(params.max_points)
+    } else {
+        1
+    };
+    let sub: Vec<Point> = points.iter().step_by(stride).copied().collect();
+    let n = sub.len();
+    if n < 10 || !sub.iter().flatten().all(|x| x.is_finite()) {
+        return BAD_ELLIPSOID;
+    }
+    let mean = sub
+        .iter()
+        .fold(Vector3::zeros(), |a, v| a + Vector3::new(v[0], v[1], v[2]))
+        / n as f64;
+    let q: Vec<Vector3<f64>> = sub
+        .iter()
+        .map(|v| Vector3::new(v[0], v[1], v[2]) - mean)
+        .collect();
+    let mut cov = Matrix3::<f64>::zeros();
+    for v in &q {
+        cov += v * v.transpose();
+    }
+    cov /= n as f64;
+    let eig = cov.symmetric_eigen();
+    if !eig.eigenvalues.iter().all(|x| x.is_finite()) || eig.eigenvalues.max() <= 0.0 {
+        return BAD_ELLIPSOID;
+    }
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&i, &j| eig.eigenvalues[j].total_cmp(&eig.eigenvalues[i]));
+    let ev = |k: usize| eig.eigenvectors.column(order[k]).into_owned();
+    let lam = |k: usize| eig.eigenvalues[order[k]].max(0.0);
+
+    let sphere = fit_sphere(
+        &sub,
+        &SphereParams {
+            radius_prior: params.axis_prior,
+            prior_weight: params.prior_weight,
+            tol: None,
+            iterations: 12,
+            huber: params.huber,
+            init: None,
+            max_points: 0,
+        },
+    );
+    if !sphere.ok {
+        return BAD_ELLIPSOID;
+    }
+    let scale_of = |w: f64| (w * n as f64).max(0.0).sqrt() * params.axis_prior;
+    let prob = Problem {
+        q: &q,
+        prm: params,
+        w_size: scale_of(params.prior_weight),
+        w_sym: scale_of(params.symmetry_weight),
+        w_bound: scale_of(params.bound_weight),
+        w_taper: scale_of(params.taper_weight),
+        w_bend: scale_of(params.bend_weight),
+    };
+    let it = params.iterations;
+    let e = [ev(0), ev(1), ev(2)];
+    let starts = Starts::new(&q, &e, [lam(0), lam(1), lam(2)], &sphere, mean, params);
+    let first = frame(e[0], e[1]);
+    let best = if lam(0) < 1.5 * lam(1) {
+        // A round patch: the main axis may also point along its normal (a fruit seen
+        // end-on, or an oblate one). A few iterations from each start, then the better one
+        // to the end.
+        let second = frame(e[2], e[0]);
+        let short = it.div_ceil(4);
+        let tries: Vec<(State, f64)> = [first, second]
+            .into_iter()
+            .flatten()
+            .filter_map(|f| prob.solve(starts.best(&prob, f), short))
+            .collect();
+        tries
+            .into_iter()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .and_then(|(s, _)| prob.solve(s, it - short))
+    } else {
+        first.and_then(|f| prob.solve(starts.best(&prob, f), it))
+    };
+    let Some((st, _)) = best else {
+        return BAD_ELLIPSOID;
+    };
+    finish(&st, mean, &sub, params)
+}
+
+/// The fit from the final state: world frame, the main axis turned toward the wider end,
+/// RMS and inlier share on `sub`.
+fn finish(st: &State, mean: Vector3<f64>, sub: &[Point], params: &EllipsoidParams) -> EllipsoidFit {
+    let a = st.l.map(f64::exp);
+    let m = st.rot.matrix();
+    let col = |k: usize| [m[(0, k)], m[(1, k)], m[(2, k)]];
+    let (mut r0, mut r1, r2) = (col(0), col(1), col(2));
+    let (mut t, mut k) = (st.t, st.k);
+    if t < 0.0 {
+        // half a turn about the second equatorial axis: z -> -z, x -> -x
+        r0 = r0.map(|x| -x);
+        r1 = r1.map(|x| -x);
+        t = -t;
+        k[0] = -k[0];
+    }
+    let centre = st.c + mean;
+    let mut fit = EllipsoidFit {
+        center: [centre.x, centre.y, centre.z],
+        axes: a,
+        rotation: [r0, r1, r2],
+        taper: t,
+        bend: k,
+        rms: f64::INFINITY,
+        inlier_fraction: 0.0,
+        n: sub.len(),
+        ok: false,
+    };
+    let cap = (3.0 * params.huber).powi(2);
+    let mut sq = 0.0;
+    let mut on = 0usize;
+    for p in sub {
+        let (e, surf) = fit.residual(p);
+        sq += (e * e).min(cap);
+        if e.abs() <= params.tol.unwrap_or(0.25 * surf) {
+            on += 1;
+        }
+    }
+    let n = sub.len() as f64;
+    fit.rms = (sq / n).sqrt();
+    fit.inlier_fraction = on as f64 / n;
+    fit.ok = fit.center.iter().all(|x| x.is_finite())
+        && fit.axes.iter().all(|x| x.is_finite() && *x > 0.0)
+        && fit.taper.is_finite()
+        && fit.bend.iter().all(|x| x.is_finite())
+        && fit.rms.is_finite();
+    if !fit.ok {
+        return BAD_ELLIPSOID;
+    }
+    fit
+}
