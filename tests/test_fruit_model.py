@@ -113,7 +113,7 @@ def test_fit_ellipsoid_recovers_bent_tapered_fruit(seed: int) -> None:
         assert f.ok
         assert np.linalg.norm(f.center - c) < 5e-3
         assert f.axis @ axis > 0.98  # toward the wider end
-        assert abs(f.taper - taper) < 0.15
+        assert abs(f.taper - taper) < 0.2  # the prior pulls a strong taper down a little
         assert np.linalg.norm(f.bend - truth_bend) < 0.12
         assert abs(f.length / length - 1) < 0.1
         g = max(np.sqrt(1 - z * z) * (1 + taper * z) for z in np.linspace(-1, 1, 2001))

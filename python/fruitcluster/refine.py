@@ -132,7 +132,7 @@ class EllipsoidFit:
 def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: float = 0.005,
                   symmetry_weight: float = 0.5, min_axis: float = 0.015, max_axis: float = 0.16,
                   max_aspect: float = 5.0, max_taper: float = 0.9, max_bend: float = 0.5,
-                  taper_weight: float = 0.003, bend_weight: float = 0.003, huber: float = 0.003,
+                  taper_weight: float = 0.004, bend_weight: float = 0.003, huber: float = 0.003,
                   iterations: int = 40, tol: Optional[float] = None,
                   max_points: int = 0) -> EllipsoidFit:
     """Robust fit of the fruit body to points ``xyz`` (n, 3), metres (rust/core/src/ellipsoid/).

@@ -26,11 +26,16 @@
 //! - weak pulls of the taper and the bend toward 0, so that a cap that does not show them
 //!   stays an ellipsoid.
 //!
-//! The start is the robust sphere fit's centre with the main axis along the points'
-//! principal direction, the main semi-axis from the spread along it; for nearly round
-//! patches (a fruit seen end-on) a second start with the main axis along the patch normal is
-//! tried and the lower cost kept. The reported frame is turned so that the main axis points
-//! to the wider end (`taper >= 0`: the stalk end of a tapered pepper).
+//! The start is the cheapest of closed-form estimates ([`start`]: the robust sphere fit, a
+//! quadric of the cap's height field, the points' principal spread), with the main axis
+//! along the points' principal direction; for nearly round patches (a fruit seen end-on) a
+//! second start with the main axis along the patch normal is tried and the lower cost kept.
+//! Speed: the iterations that move far run on an evenly strided subset of at most 100
+//! points, three more polish the result on all of them; the turn about the main axis is not a
+//! parameter (for a near-round cross-section it is one flat direction with a turn of the
+//! bend, along which steps ran back and forth), candidate steps are judged on the cost alone
+//! and the damping follows Nielsen's rule. The reported frame is turned so that the main
+//! axis points to the wider end (`taper >= 0`: the stalk end of a tapered pepper).
 
 mod model;
 mod solve;
@@ -67,7 +72,9 @@ pub struct EllipsoidParams {
     /// Largest plausible bend: the slope of the bent axis at the fruit's ends against the
     /// axis at its centre (`tan` of the angle); 0: no bend.
     pub max_bend: f64,
-    /// Weight of the pull of the taper toward 0.
+    /// Weight of the pull of the taper toward 0 (the default 0.004 is a compromise: a
+    /// sphere's cap keeps its centre within 5 mm, a strong taper of 0.75 is fitted as about
+    /// 0.6).
     pub taper_weight: f64,
     /// Weight of the pull of the bend toward 0.
     pub bend_weight: f64,
@@ -99,7 +106,7 @@ impl Default for EllipsoidParams {
             bound_weight: 10.0,
             max_taper: 0.9,
             max_bend: 0.5,
-            taper_weight: 0.003,
+            taper_weight: 0.004,
             bend_weight: 0.003,
             huber: 0.003,
             iterations: 40,
@@ -250,6 +257,17 @@ impl EllipsoidParams {
     }
 }
 
+/// Points of the coarse stage of a fit, at most (a fit of fewer than 1.5 times as many has
+/// none).
+const COARSE: usize = 100;
+/// Levenberg-Marquardt iterations on all the points after the coarse stage, at most.
+const POLISH: usize = 3;
+/// Relative decrease of the cost that ends the coarse stage, and the fit.
+const REL_COARSE: f64 = 1e-3;
+const REL: f64 = 1e-4;
+/// The first damping (relative to the normal equations' diagonal).
+const MU0: f64 = 1e-3;
+
 /// A right-handed rotation whose first column is `main` (unit) and second near `second`.
 fn frame(main: Vector3<f64>, second: Vector3<f64>) -> Option<Rotation3<f64>> {
     let x = main.try_normalize(1e-12)?;
@@ -294,13 +312,21 @@ pub fn fit_ellipsoid(points: &[Point], params: &EllipsoidParams) -> EllipsoidFit
     let ev = |k: usize| eig.eigenvectors.column(order[k]).into_owned();
     let lam = |k: usize| eig.eigenvalues[order[k]].max(0.0);
 
+    // Coarse to fine: the iterations that move far run on an evenly strided third (at most
+    // COARSE points), a few polish the result on all of them.
+    let stride = if 2 * n >= 3 * COARSE {
+        n.div_ceil(COARSE)
+    } else {
+        1
+    };
+    let qc: Vec<Vector3<f64>> = q.iter().step_by(stride).copied().collect();
     let sphere = fit_sphere(
-        &sub,
+        &sub.iter().step_by(stride).copied().collect::<Vec<Point>>(),
         &SphereParams {
             radius_prior: params.axis_prior,
             prior_weight: params.prior_weight,
             tol: None,
-            iterations: 12,
+            iterations: 8,
             huber: params.huber,
             init: None,
             max_points: 0,
@@ -309,41 +335,39 @@ pub fn fit_ellipsoid(points: &[Point], params: &EllipsoidParams) -> EllipsoidFit
     if !sphere.ok {
         return BAD_ELLIPSOID;
     }
-    let scale_of = |w: f64| (w * n as f64).max(0.0).sqrt() * params.axis_prior;
-    let prob = Problem {
-        q: &q,
-        prm: params,
-        w_size: scale_of(params.prior_weight),
-        w_sym: scale_of(params.symmetry_weight),
-        w_bound: scale_of(params.bound_weight),
-        w_taper: scale_of(params.taper_weight),
-        w_bend: scale_of(params.bend_weight),
-    };
+    let coarse = Problem::new(&qc, params);
     let it = params.iterations;
     let e = [ev(0), ev(1), ev(2)];
-    let starts = Starts::new(&q, &e, [lam(0), lam(1), lam(2)], &sphere, mean, params);
+    let starts = Starts::new(&qc, &e, [lam(0), lam(1), lam(2)], &sphere, mean, params);
     let first = frame(e[0], e[1]);
+    let rel = if stride > 1 { REL_COARSE } else { REL };
     let best = if lam(0) < 1.5 * lam(1) {
         // A round patch: the main axis may also point along its normal (a fruit seen
         // end-on, or an oblate one). A few iterations from each start, then the better one
         // to the end.
         let second = frame(e[2], e[0]);
         let short = it.div_ceil(4);
-        let tries: Vec<(State, f64)> = [first, second]
+        let tries: Vec<(State, f64, f64)> = [first, second]
             .into_iter()
             .flatten()
-            .filter_map(|f| prob.solve(starts.best(&prob, f), short))
+            .filter_map(|f| coarse.solve(starts.best(&coarse, f), short, rel, MU0))
             .collect();
         tries
             .into_iter()
             .min_by(|a, b| a.1.total_cmp(&b.1))
-            .and_then(|(s, _)| prob.solve(s, it - short))
+            .and_then(|(s, _, mu)| coarse.solve(s, it - short, rel, mu))
     } else {
-        first.and_then(|f| prob.solve(starts.best(&prob, f), it))
+        first.and_then(|f| coarse.solve(starts.best(&coarse, f), it, rel, MU0))
     };
-    let Some((st, _)) = best else {
+    let Some((mut st, _, mu)) = best else {
         return BAD_ELLIPSOID;
     };
+    if stride > 1 {
+        match Problem::new(&q, params).solve(st, POLISH.min(it), REL, mu.min(MU0)) {
+            Some((s, _, _)) => st = s,
+            None => return BAD_ELLIPSOID,
+        }
+    }
     finish(&st, mean, &sub, params)
 }
 

@@ -33,12 +33,6 @@
 /// Smallest taper factor `f(z)` used in the inverse map (points beyond a sharp tip).
 const F_MIN: f64 = 0.05;
 
-/// Index of each variable in the gradient of [`residual_grad`].
-pub(super) const DZ: usize = 0;
-pub(super) const DL: usize = 3; // log semi-axes l0, l1, l2
-pub(super) const DT: usize = 6; // taper
-pub(super) const DK: usize = 7; // bend kx, ky
-
 /// The deformed body's shape (not its pose).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Shape {
@@ -82,91 +76,98 @@ pub(super) fn residual(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64)> {
 }
 
 /// [`residual`]'s `e` and `s`, and the gradient of `e` with respect to
-/// `(z, x, y, ln a0, ln a1, ln a2, t, kx, ky)` into `grad`.
+/// `(z, x, y, ln a0, ln a1, ln a2, t, kx, ky)` into `grad`: the forward pass of
+/// [`residual`], then its adjoints in reverse order (one scalar output: a reverse sweep costs
+/// about as much as the forward one, against nine tangents for forward differentiation).
 #[inline]
 pub(super) fn residual_grad(u: &[f64; 3], sh: &Shape, grad: &mut [f64; 9]) -> Option<(f64, f64)> {
-    type D = [f64; 9];
-    #[inline(always)]
-    fn lin(a: f64, x: &D, b: f64, y: &D) -> D {
-        std::array::from_fn(|i| a * x[i] + b * y[i])
-    }
     let [a0, a1, a2] = sh.a;
-    let inv_a0 = 1.0 / a0;
+    let [k1, k2] = sh.k;
+    let t = sh.t;
+    // forward
     let z = u[0];
+    let inv_a0 = 1.0 / a0;
     let zeta = z * inv_a0;
-    let mut dzeta = [0.0; 9];
-    dzeta[DZ] = inv_a0;
-    dzeta[DL] = -zeta;
-    // the bend's offset k z^2 / (2 a0) = k cz
     let cz = 0.5 * z * zeta;
-    let mut dcz = [0.0; 9];
-    dcz[DZ] = zeta;
-    dcz[DL] = -cz;
-    let f_raw = 1.0 + sh.t * zeta;
-    let (f, df) = if f_raw > F_MIN {
-        let mut df = lin(sh.t, &dzeta, 0.0, &dzeta);
-        df[DT] += zeta;
-        (f_raw, df)
-    } else {
-        (F_MIN, [0.0; 9])
-    };
+    let f_raw = 1.0 + t * zeta;
+    let clamped = f_raw <= F_MIN;
+    let f = if clamped { F_MIN } else { f_raw };
     let inv_f = 1.0 / f;
-    let mut w = [0.0; 2];
-    let mut dw = [[0.0; 9]; 2];
-    for i in 0..2 {
-        // h = x_i - k_i cz, w = h / f
-        let h = u[1 + i] - sh.k[i] * cz;
-        let mut dh = lin(-sh.k[i], &dcz, 0.0, &dcz);
-        dh[1 + i] += 1.0;
-        dh[DK + i] -= cz;
-        w[i] = h * inv_f;
-        dw[i] = lin(inv_f, &dh, -w[i] * inv_f, &df);
-    }
-    let r = [w[0] / a1, w[1] / a2];
-    let s2 = zeta * zeta + r[0] * r[0] + r[1] * r[1];
-    let s = s2.sqrt();
+    let h1 = u[1] - k1 * cz;
+    let h2 = u[2] - k2 * cz;
+    let w1 = h1 * inv_f;
+    let w2 = h2 * inv_f;
+    let (r1, r2) = (w1 / a1, w2 / a2);
+    let s = (zeta * zeta + r1 * r1 + r2 * r2).sqrt();
     if s.is_nan() || s <= 1e-12 {
         return None;
     }
-    // ds = (zeta dzeta + sum r_i dr_i) / s,  dr_i = dw_i / a_i - r_i dl_i
-    let mut ds = lin(zeta / s, &dzeta, 0.0, &dzeta);
-    for i in 0..2 {
-        let ai = sh.a[1 + i];
-        for (v, d) in ds.iter_mut().zip(dw[i].iter()) {
-            *v += r[i] / (s * ai) * d;
-        }
-        ds[DL + 1 + i] -= r[i] * r[i] / s;
-    }
     let sig = 1.0 / s;
-    let dsig = lin(-sig * sig, &ds, 0.0, &ds);
     let g = 1.0 + sig;
-    // kk = 1 + t zeta g
-    let kk = 1.0 + sh.t * zeta * g;
-    let mut dkk = lin(sh.t * g, &dzeta, sh.t * zeta, &dsig);
-    dkk[DT] += zeta * g;
-    let mut m = [z, 0.0, 0.0];
-    let mut dm = [[0.0; 9]; 3];
-    dm[0][DZ] = 1.0;
-    for i in 0..2 {
-        // m_i = k_i cz g + w_i kk
-        m[1 + i] = sh.k[i] * cz * g + w[i] * kk;
-        let mut d = lin(sh.k[i] * g, &dcz, sh.k[i] * cz, &dsig);
-        d[DK + i] += cz * g;
-        for j in 0..9 {
-            d[j] += kk * dw[i][j] + w[i] * dkk[j];
-        }
-        dm[1 + i] = d;
-    }
-    let mm = (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt();
+    let kk = 1.0 + t * zeta * g;
+    let m1 = k1 * cz * g + w1 * kk;
+    let m2 = k2 * cz * g + w2 * kk;
+    let mm = (z * z + m1 * m1 + m2 * m2).sqrt();
     if mm.is_nan() || mm <= 1e-15 {
         return None;
     }
     let e = (1.0 - sig) * mm;
-    let fac = (1.0 - sig) / mm;
-    for j in 0..9 {
-        grad[j] = -mm * dsig[j] + fac * (m[0] * dm[0][j] + m[1] * dm[1][j] + m[2] * dm[2][j]);
+    if !e.is_finite() {
+        return None;
     }
-    e.is_finite().then_some((e, s))
+    // reverse: e = (1 - sig) mm
+    let mm_b = 1.0 - sig;
+    let mut sig_b = -mm;
+    let q = mm_b / mm;
+    let mut z_b = q * z;
+    let (m1_b, m2_b) = (q * m1, q * m2);
+    // m_i = k_i cz g + w_i kk
+    let mut k1_b = m1_b * cz * g;
+    let mut k2_b = m2_b * cz * g;
+    let mut cz_b = (m1_b * k1 + m2_b * k2) * g;
+    let mut g_b = (m1_b * k1 + m2_b * k2) * cz;
+    let mut w1_b = m1_b * kk;
+    let mut w2_b = m2_b * kk;
+    let kk_b = m1_b * w1 + m2_b * w2;
+    // kk = 1 + t zeta g
+    let mut t_b = kk_b * zeta * g;
+    let mut zeta_b = kk_b * t * g;
+    g_b += kk_b * t * zeta;
+    // g = 1 + sig, sig = 1 / s
+    sig_b += g_b;
+    let s_b = -sig_b * sig * sig;
+    // s = |(zeta, r1, r2)|
+    let ss = s_b * sig;
+    zeta_b += ss * zeta;
+    let (r1_b, r2_b) = (ss * r1, ss * r2);
+    // r_i = w_i / a_i
+    w1_b += r1_b / a1;
+    w2_b += r2_b / a2;
+    let l1_b = -r1_b * r1;
+    let l2_b = -r2_b * r2;
+    // w_i = h_i / f
+    let h1_b = w1_b * inv_f;
+    let h2_b = w2_b * inv_f;
+    let f_b = -(w1_b * w1 + w2_b * w2) * inv_f;
+    // h_i = x_i - k_i cz
+    let x1_b = h1_b;
+    let x2_b = h2_b;
+    k1_b -= h1_b * cz;
+    k2_b -= h2_b * cz;
+    cz_b -= h1_b * k1 + h2_b * k2;
+    // f = 1 + t zeta
+    if !clamped {
+        t_b += f_b * zeta;
+        zeta_b += f_b * t;
+    }
+    // cz = z zeta / 2
+    z_b += 0.5 * cz_b * zeta;
+    zeta_b += 0.5 * cz_b * z;
+    // zeta = z / a0
+    z_b += zeta_b * inv_a0;
+    let l0_b = -zeta_b * zeta;
+    *grad = [z_b, x1_b, x2_b, l0_b, l1_b, l2_b, t_b, k1_b, k2_b];
+    Some((e, s))
 }
 
 /// Largest relative cross-section of the tapered profile, `max over |zeta| <= 1 of

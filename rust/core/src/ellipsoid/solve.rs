@@ -1,6 +1,6 @@
 //! Levenberg-Marquardt on the Huber loss of the residuals plus the shape priors, over 12
-//! parameters: centre (3), a rotation increment (3, applied on the right), log semi-axes (3),
-//! taper (1), bend (2). The normal equations are accumulated in one pass over the points
+//! parameters: centre (3), a rotation increment (3, applied on the right; the turn about the
+//! main axis held at 0), log semi-axes (3), taper (1), bend (2). The normal equations are accumulated in one pass over the points
 //! (analytic Jacobian, [`super::model::residual_grad`]); candidate steps are judged on the
 //! cost alone (a cheaper pass), and the normal equations are rebuilt only at accepted steps
 //! that do not end the fit.
@@ -10,9 +10,11 @@ use super::EllipsoidParams;
 use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
 
 pub(super) const NP: usize = 12;
+
 type Mat = SMatrix<f64, NP, NP>;
 type Vec12 = SVector<f64, NP>;
 
+const W0: usize = 3; // turn about the main axis
 const L: usize = 6; // log semi-axes
 const T: usize = 9; // taper
 const K: usize = 10; // bend
@@ -21,6 +23,8 @@ const K: usize = 10; // bend
 /// toward `axis_prior` shortened long fruit (tuning families: length error 6.9 -> 5.8 %,
 /// FPR 7.4 -> 4.5 %).
 const MAIN_SIZE: f64 = 0.316;
+/// Smallest Marquardt scale of a parameter, relative to the largest of its group.
+const FLOOR: f64 = 1e-2;
 
 /// Fit state: centre (in centred coordinates), orientation, log semi-axes, taper, bend.
 #[derive(Clone, Copy, Debug)]
@@ -63,7 +67,22 @@ fn huber(e: f64, k: f64) -> f64 {
     }
 }
 
-impl Problem<'_> {
+impl<'a> Problem<'a> {
+    /// The problem of the points `q` (centred): each prior's scale `sqrt(weight * n)
+    /// axis_prior`, so that the priors weigh the same against the data for any `n`.
+    pub fn new(q: &'a [Vector3<f64>], prm: &'a EllipsoidParams) -> Problem<'a> {
+        let scale_of = |w: f64| (w * q.len() as f64).max(0.0).sqrt() * prm.axis_prior;
+        Problem {
+            q,
+            prm,
+            w_size: scale_of(prm.prior_weight),
+            w_sym: scale_of(prm.symmetry_weight),
+            w_bound: scale_of(prm.bound_weight),
+            w_taper: scale_of(prm.taper_weight),
+            w_bend: scale_of(prm.bend_weight),
+        }
+    }
+
     fn taper_free(&self) -> bool {
         self.prm.max_taper > 0.0
     }
@@ -184,9 +203,8 @@ impl Problem<'_> {
             let we = w * e;
             for a in 0..NP {
                 let wa = w * j[a];
-                let row = &mut h[a];
-                for b in 0..=a {
-                    row[b] += wa * j[b];
+                for (hb, jb) in h[a].iter_mut().zip(j.iter()) {
+                    *hb += wa * jb;
                 }
                 g[a] += we * j[a];
             }
@@ -209,6 +227,17 @@ impl Problem<'_> {
                 hm[(b, a)] = h[a][b];
             }
         }
+        // (the data term filled every entry; the priors only the lower triangle)
+        // the turn about the main axis is fixed (the frame's equatorial axes stay those of
+        // the start): for a near-round cross-section it and a turn of the bend's
+        // components are one flat direction, along which the steps ran back and forth
+        // without changing the cost; the bend's two components still point it anywhere
+        for b in 0..NP {
+            hm[(W0, b)] = 0.0;
+            hm[(b, W0)] = 0.0;
+        }
+        hm[(W0, W0)] = 1.0;
+        g[W0] = 0.0;
         // fixed deformations: identity rows, no step
         if !self.taper_free() {
             hm[(T, T)] = 1.0;
@@ -244,47 +273,68 @@ impl Problem<'_> {
         }
     }
 
-    /// Levenberg-Marquardt from `st`, at most `iterations` accepted steps; the final state
-    /// and its cost. Stops early once a step moves the centre by less than `1e-5` m and the
-    /// other parameters by less than `1e-4`, or lowers the cost by less than `1e-5` of it.
-    pub fn solve(&self, mut st: State, iterations: usize) -> Option<(State, f64)> {
+    /// Levenberg-Marquardt from `st`, at most `iterations` accepted steps, damping `mu0`
+    /// (relative to the diagonal) to begin with; the final state, its cost and the last
+    /// damping. Nielsen's damping update on the ratio of the actual to the predicted
+    /// decrease. Stops once a step moves the centre by less than `1e-5` m and the other
+    /// parameters by less than `1e-4`, or lowers the cost by less than `rel` of it.
+    pub fn solve(
+        &self,
+        mut st: State,
+        iterations: usize,
+        rel: f64,
+        mu0: f64,
+    ) -> Option<(State, f64, f64)> {
         let (mut cost, mut h, mut g) = self.normal(&st);
         if !cost.is_finite() {
             return None;
         }
-        let mut mu = 1e-3;
+        let mut mu = mu0;
+        let mut nu = 2.0;
         for _ in 0..iterations {
+            // Marquardt's scaling with a floor per group (centre; the others, all in square
+            // metres): a direction the data hardly see (the turn about the axis of a round
+            // cross-section) is damped like the rest instead of taking huge, useless steps
+            let floor_c = FLOOR * (0..3).map(|t| h[(t, t)]).fold(0.0, f64::max);
+            let floor_o = FLOOR * (3..NP).map(|t| h[(t, t)]).fold(0.0, f64::max);
             let mut accepted = None;
             for _ in 0..8 {
                 let mut m = h;
                 for t in 0..NP {
-                    m[(t, t)] += mu * h[(t, t)].max(1e-12) + 1e-15;
+                    let fl = if t < 3 { floor_c } else { floor_o };
+                    m[(t, t)] += mu * h[(t, t)].max(fl).max(1e-12) + 1e-15;
                 }
                 let Some(d) = m.cholesky().map(|c| c.solve(&(-g))) else {
-                    mu *= 10.0;
+                    mu *= nu;
+                    nu *= 2.0;
                     continue;
                 };
                 let cand = Self::step(&st, &d);
                 let c2 = self.cost(&cand);
+                let pred = -(g.dot(&d) + 0.5 * d.dot(&(h * d)));
                 if c2.is_finite() && c2 <= cost {
+                    let rho = if pred > 0.0 { (cost - c2) / pred } else { 0.0 };
+                    mu *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
+                    mu = mu.max(1e-9);
+                    nu = 2.0;
                     accepted = Some((cand, c2, d));
-                    mu = (mu / 3.0).max(1e-9);
                     break;
                 }
-                mu *= 4.0;
+                mu *= nu;
+                nu *= 2.0;
             }
             let Some((cand, c2, d)) = accepted else {
                 break;
             };
             let small = d.fixed_rows::<3>(0).amax() < 1e-5 && d.fixed_rows::<9>(3).amax() < 1e-4;
-            let rel = (cost - c2) <= 1e-5 * cost.max(1e-30);
+            let done = (cost - c2) <= rel * cost.max(1e-30);
             st = cand;
             cost = c2;
-            if small || rel {
+            if small || done {
                 break;
             }
             (_, h, g) = self.normal(&st);
         }
-        Some((st, cost))
+        Some((st, cost, mu))
     }
 }
