@@ -67,13 +67,15 @@ os._exit(code & 0xFF)
 
 
 def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = None,
-        wait_for: Optional[str] = None, env: Optional[dict] = None,
+        wait_for: Optional[str] = None, group: bool = False, env: Optional[dict] = None,
         cwd: Optional[str] = None, limit_as: Optional[int] = None,
         limit_fsize: Optional[int] = None) -> Run:
     """Run ``args``; optionally send SIGINT ``signal_after`` seconds after the start (or after
     ``wait_for`` appears on stderr/stdout), then wait at most ``timeout`` seconds (counted from
     the signal when one is sent) and kill. ``seconds`` is measured from the signal when one is
-    sent, else from the start."""
+    sent, else from the start. ``group=True`` sends SIGINT to the child's whole process group,
+    as Ctrl-C in a terminal does (its worker processes get it too; the launcher forwards its
+    own copy, so the child sees two)."""
     full_env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(HERE)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
     if env:
@@ -113,7 +115,10 @@ def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = 
                     time.sleep(0.05)
             time.sleep(signal_after)
             if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
+                if group:
+                    os.killpg(proc.pid, signal.SIGINT)
+                else:
+                    proc.send_signal(signal.SIGINT)
             start = time.perf_counter()
         killed = False
         status: Optional[int] = None

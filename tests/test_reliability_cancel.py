@@ -75,16 +75,23 @@ print("FINISHED")
 
 
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("processes", [False, True], ids=["threads", "processes"])
-def test_ctrl_c_stops_a_dask_batch(processes):
+@pytest.mark.parametrize("processes,group", [(False, False), (True, False), (True, True)],
+                         ids=["threads", "processes", "processes-terminal"])
+def test_ctrl_c_stops_a_dask_batch(processes, group):
+    """Before: 5.1 s from SIGINT to exit on worker processes (the Nanny waited 4 s for the
+    worker busy in a kernel, then killed it). Now the workers' kernels are cancelled too and
+    the cluster closes at once. ``processes-terminal`` is Ctrl-C as a terminal sends it, to the
+    whole process group: the worker processes leave it to the batch (no traceback of theirs)."""
     pytest.importorskip("distributed")
     cluster = f'{{"n_workers": 1, "threads_per_worker": 2, "processes": {processes}}}'
     r = python(BATCH.replace("{CLUSTER}", cluster), signal_after=6.0, wait_for="STARTED",
-               timeout=BOUND + 10)
-    print(f"\nbatch ({'processes' if processes else 'threads'}): SIGINT -> {r.line()}")
+               group=group, timeout=BOUND + 10)
+    kind = ("processes" if processes else "threads") + (", process group" if group else "")
+    print(f"\nbatch ({kind}): SIGINT -> {r.line()}")
     assert not r.killed, f"still running {BOUND + 10} s after SIGINT"
     assert "FINISHED" not in r.out
     assert r.status == 130, r.err[-3000:]
+    assert "Traceback" not in r.err, r.err[-3000:]
 
 
 # ------------------------------------------------------------------------ the _cancel API
@@ -135,3 +142,31 @@ def test_sigint_cancels_scope_restores_the_handler():
         assert not _cancel.cancelled()
     assert signal.getsignal(signal.SIGINT) is before
     assert not _cancel.cancelled()
+
+
+def test_a_repeated_ctrl_c_does_not_break_off_the_cleanup():
+    """A second SIGINT (pressed twice, or one reaching the process group and a forwarding
+    parent) while the first one's cleanup runs only cancels again: the cleanup completes."""
+    import os
+    import signal
+
+    from fruitcluster import _cancel
+
+    cleaned = []
+    with pytest.raises(KeyboardInterrupt):
+        with _cancel.sigint_cancels():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)  # the handler runs here, at the latest
+            finally:
+                os.kill(os.getpid(), signal.SIGINT)  # inside the cleanup
+                time.sleep(0.2)
+                assert _cancel.cancelled()
+                cleaned.append(True)
+    assert cleaned == [True]
+    assert not _cancel.cancelled()
+    # a new scope raises on its first Ctrl-C again
+    with pytest.raises(KeyboardInterrupt):
+        with _cancel.sigint_cancels():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)

@@ -20,7 +20,9 @@ together:
 The state is a flag in the native module (an atomic the kernels read without the GIL), mirrored
 here; there is one per process, as there is one SIGINT per process. A Dask worker process has
 its own: cancelling a batch cancels its futures (:func:`cancel_dask`), which stops the tasks that
-have not started and lets the scheduler drop the running ones' results.
+have not started and lets the scheduler drop the running ones' results; on a cluster made for
+the run it also cancels every worker process, so that their running kernels stop too and the
+cluster closes at once.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from typing import Any, Iterable, Iterator, Optional
 from . import _native
 
 __all__ = ["Cancelled", "EXIT_INTERRUPTED", "cancel", "cancelled", "check", "reset",
-           "sigint_cancels", "cancel_dask"]
+           "sigint_cancels", "cancel_dask", "WORKER_PRELOAD", "dask_setup"]
 
 #: The exit status of a command stopped by Ctrl-C (128 + SIGINT), as shells report it.
 EXIT_INTERRUPTED = 130
@@ -70,18 +72,28 @@ def check() -> None:
         raise Cancelled("interrupted")
 
 
+_raised = False  # KeyboardInterrupt raised by _on_sigint in the current scope
+
+
 def _on_sigint(signum: int, frame: Any) -> None:
+    # Only the first Ctrl-C raises: later ones (pressed twice, or one reaching both a process
+    # group and a forwarding parent) would otherwise land inside the cleanup that the first
+    # one started (cancelling tasks, closing a cluster) and break it off half-way.
+    global _raised
     cancel()
-    raise KeyboardInterrupt
+    if not _raised:
+        _raised = True
+        raise KeyboardInterrupt
 
 
 @contextlib.contextmanager
 def sigint_cancels() -> Iterator[None]:
     """While inside, Ctrl-C (SIGINT) calls :func:`cancel` and raises :class:`KeyboardInterrupt`
-    in the main thread. Outside the main thread it only resets on exit (signals cannot be
-    handled there). Nested uses are fine; the outermost exit restores the previous handler and
-    calls :func:`reset`."""
-    global _scopes
+    in the main thread (once: a repeated Ctrl-C only cancels again, so that it cannot break off
+    the cleanup the first one started). Outside the main thread it only resets on exit (signals
+    cannot be handled there). Nested uses are fine; the outermost exit restores the previous
+    handler and calls :func:`reset`."""
+    global _scopes, _raised
     main = threading.current_thread() is threading.main_thread()
     previous: Optional[Any] = None
     if main:
@@ -97,16 +109,44 @@ def sigint_cancels() -> Iterator[None]:
             _scopes -= 1
             last = _scopes == 0
         if last:
+            _raised = False
             reset()
 
 
-def cancel_dask(client: Any, futures: Iterable[Any]) -> None:
+def cancel_dask(client: Any, futures: Iterable[Any], *, workers: bool = False) -> None:
     """Cancel Dask futures (pending ones never start; running ones' results are dropped),
-    ignoring a client that is already closing."""
+    ignoring a client that is already closing.
+
+    With ``workers=True`` every worker process of the client's cluster is also marked cancelled
+    (:func:`cancel` run on each), so a kernel running there stops at its next check and the
+    worker can close at once instead of finishing the task (a Nanny waits 4 s for a busy worker
+    before it kills it). This leaves those workers cancelled for good: only for a cluster made
+    for the run and closed right after, never for a shared one."""
     items = list(futures)
-    if not items:
-        return
-    try:
-        client.cancel(items, force=True)
-    except Exception:  # a closed or closing client: nothing left to cancel
-        pass
+    if items:
+        try:
+            client.cancel(items, force=True)
+        except Exception:  # a closed or closing client: nothing left to cancel
+            pass
+    if workers:
+        try:
+            client.run(cancel)
+        except Exception:  # a worker that went away or a closing client
+            pass
+
+
+#: The Dask worker preload (``LocalCluster(preload=[WORKER_PRELOAD])``) of the clusters that
+#: fruitcluster makes: see :func:`dask_setup`.
+WORKER_PRELOAD = __name__
+
+
+def dask_setup(worker: Any) -> None:
+    """Dask's preload hook, run in each worker as it starts: a worker *process* ignores SIGINT.
+
+    Ctrl-C in a terminal reaches the whole foreground process group, the worker processes of a
+    local cluster included; left alone, each would die with a KeyboardInterrupt traceback (and
+    its Nanny start another). The process that made the cluster handles Ctrl-C once for all:
+    it cancels the tasks and the workers' kernels (:func:`cancel_dask`) and closes the cluster.
+    A worker thread (``processes=False``) shares that process's handler and is left alone."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

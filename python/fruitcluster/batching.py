@@ -21,6 +21,7 @@ scans) and one table of scans (a row per input), each a ``dict`` of equal-length
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -98,7 +99,17 @@ def _lost_scan(item: Input, index: int, exc: BaseException) -> str:
 
 def _detect_one(index: int, item: Input, params: DetectParams, errors: str) -> Dict[str, Any]:
     """Scan one input (a path or an (xyz, rgb) pair) with :mod:`fruitcluster.scan`; return
-    plain arrays."""
+    plain arrays. A task whose kernels were cancelled (:func:`_cancel.cancel_dask`) returns
+    ``{"interrupted": True}``: a KeyboardInterrupt raised out of it would go through Dask's task
+    runner and take the worker's event loop down with a traceback (and an error would be
+    logged); the batch turns it back into KeyboardInterrupt."""
+    try:
+        return _scan_one(index, item, params, errors)
+    except KeyboardInterrupt:
+        return {"interrupted": True}
+
+
+def _scan_one(index: int, item: Input, params: DetectParams, errors: str) -> Dict[str, Any]:
     source = f"array[{index}]" if isinstance(item, tuple) else os.fspath(item)
     row: Dict[str, Any] = {"scan": index, "source": source, "n_points": 0, "n_fruit_points": 0,
                            "n_inliers": 0, "n_detections": 0, "seconds": 0.0, "error": "",
@@ -123,6 +134,13 @@ def _detect_one(index: int, item: Input, params: DetectParams, errors: str) -> D
                refined=(np.asarray(refined, dtype=np.float64) if refined is not None
                         else np.full((k, 3), np.nan)),
                radii=(np.asarray(radii, dtype=np.float64) if radii is not None else np.full(k, np.nan)))
+    return row
+
+
+def _interrupted(row: Dict[str, Any]) -> Dict[str, Any]:
+    """``row`` of a task, or KeyboardInterrupt when the task was cancelled."""
+    if row.get("interrupted"):
+        raise KeyboardInterrupt("interrupted")
     return row
 
 
@@ -176,7 +194,9 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
             of memory) is, after the scheduler's retries (``distributed.scheduler.allowed-failures``),
             recorded as an error naming it, every other result kept; with ``"raise"`` it raises
             RuntimeError naming it. Ctrl-C cancels the tasks, closes the cluster and raises
-            KeyboardInterrupt.
+            KeyboardInterrupt; on the embedded cluster the kernels running in its workers
+            stop too (and its worker processes leave Ctrl-C to this process), so this takes
+            well under a second plus a kernel's interrupt check.
         progress: show a tqdm progress bar while tasks finish.
         **detect_params: passed to :func:`fruitcluster.detect` (``delta``, ``ra``, ``t_min``...);
             checked before any task starts (:class:`fruitcluster.params.DetectParams`).
@@ -209,8 +229,13 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
     own_client = False
     if scheduler is None:
         kwargs: Dict[str, Any] = {"n_workers": max(1, min(4, os.cpu_count() or 1)),
-                                  "threads_per_worker": 1, "dashboard_address": None}
+                                  "threads_per_worker": 1, "dashboard_address": None,
+                                  "silence_logs": logging.ERROR}
         kwargs.update(cluster_kwargs or {})
+        # its worker processes leave Ctrl-C to this one (see _cancel.dask_setup)
+        preload = kwargs.get("preload") or []
+        preload = [preload] if isinstance(preload, str) else list(preload)
+        kwargs["preload"] = preload + [_cancel.WORKER_PRELOAD]
         cluster = LocalCluster(**kwargs)
         client = Client(cluster)
         own_client = True
@@ -241,7 +266,7 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
                 for fut in as_completed(futures):
                     i = index[fut.key]
                     try:
-                        row = fut.result()
+                        row = _interrupted(fut.result())
                     except (ImportError, ValueError, TypeError, KeyboardInterrupt):
                         raise  # the scan's own error (errors="raise"), as detect gives it
                     except Exception:  # KilledWorker: the scan, or a neighbour, killed its worker
@@ -259,7 +284,7 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
                 fut = client.submit(_detect_one, i, items[i], resolved, errors, pure=False)
                 futures.append(fut)
                 try:
-                    rows[i] = fut.result()
+                    rows[i] = _interrupted(fut.result())
                 except (ImportError, ValueError, TypeError, KeyboardInterrupt):
                     raise
                 except Exception as exc:
@@ -270,7 +295,9 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
                     rows[i]["error"] = message
         except BaseException:
             _cancel.cancel()
-            _cancel.cancel_dask(client, futures)
+            # on the cluster made for this call, the kernels running in its worker processes
+            # stop too, so that it closes at once (a busy worker holds its Nanny 4 s)
+            _cancel.cancel_dask(client, futures, workers=cluster is not None)
             raise
         finally:
             if own_client:
