@@ -130,3 +130,19 @@ def test_scene_verb_still_writes_a_readable_scene(tmp_path):
 
     sc = load_scene(tmp_path / "s.ply")
     assert sc.xyz.shape[0] > 0 and np.isfinite(sc.xyz).all()
+
+
+def test_a_work_guard_refusal_is_one_line_and_allow_large_reaches_detect(scan, tmp_path):
+    """The work guards (issue 16, "Work guards") on the command line: the refusal is one line
+    naming the parameter and the way out, ``--allow-large``, which reaches detect()."""
+    r = cli("detect", str(scan), "--k", "1000000", "--voxel-size", "none",
+            "--out", str(tmp_path / "x.csv"), timeout=120)
+    line = _one_line_error(r, "k:", "--allow-large")
+    assert "allow_large=True" not in line, line
+    assert not (tmp_path / "x.csv").exists()
+    out = tmp_path / "ok.json"
+    r = cli("detect", str(scan), "--allow-large", "--json", "--out", str(out), timeout=120)
+    assert r.status == 0, r.err[-2000:]
+    import json
+
+    assert json.loads(out.read_text())["params"]["allow_large"] is True

@@ -2,7 +2,8 @@
 
 * Super-quadratic paths are refused before they start, with a ValueError naming the parameter
   and stating the cost, unless ``allow_large=True`` (finding 7): ``knn_mean_distance(x, k=N)``
-  on 3e4 points ran > 300 s; ``density(x, ra=1e3)`` put every point in one cell.
+  on 3e4 points ran > 300 s; ``density(x, ra=1e3)`` put every point in one cell; a subtraction
+  loop that must place more centres than the limit allows (``r`` tiny in a filled volume).
 * Extreme finite input is an error naming the argument, not garbage (finding 8): coordinates
   whose differences overflow, radii that underflow, integers that overflow, ``r_min > r_max``;
   every message is one line under 200 characters; a scan in millimetres is warned about.
@@ -79,6 +80,63 @@ def test_density_guard_leaves_ordinary_scans_alone():
         # a coarse radius on a small cloud is cheap however few the cells
         assert fc.density(xyz[:2000], ra=1e3).shape == (2000,)
         assert fc.density(xyz[:3000], ra=1e3, allow_large=True).min() >= 1.0
+
+
+# The subtraction loop: each accepted centre updates the points within SUBTRACT_REACH rb of it,
+# and every centre drives its neighbours' density to <= 0, so the centres a cloud carries are
+# set by the space it fills (and r), not by its number of points: the loop is linear in N,
+# but with a constant of ~1600 updates per point in a filled volume when r is tiny.
+
+def _filled_cube(n: int, density: float = 2.4e7) -> np.ndarray:
+    """n uniform points filling a cube at ``density`` points per m^3 (0.5 m for 3e6)."""
+    return np.random.default_rng(7).random((n, 3)) * (n / density) ** (1 / 3)
+
+
+def test_subtraction_loop_over_more_centres_than_the_limit_refused():
+    xyz = _filled_cube(3_000_000)
+    with pytest.raises(ValueError) as e:
+        fc.subtractive_clustering(xyz, ra=0.015, r=1e-6, t_min=0.0)
+    msg = _cost_refusal(e, "r")
+    print("\n" + msg)
+    assert "centres" in msg, msg
+    # the default r on the same cloud is an ordinary run (~3e8 updates): not refused
+    from fruitcluster import _guards
+
+    _guards.check_subtraction(xyz, [0.015] * 3, [0.0225] * 3, 0.15, 0.04, 1.0, False)
+    cost, centres, visited = _guards.subtraction_cost(xyz, [0.015] * 3, [0.0225] * 3, 0.15,
+                                                      0.04, 1.0)
+    assert cost < _guards.SUBTRACT_LIMIT / 2, (cost, centres, visited)
+
+
+@pytest.mark.parametrize("shape", ["cube", "plane"])
+@pytest.mark.parametrize("r,t_min", [(1e-6, 0.0), (0.04, 0.15)])
+def test_centres_estimate_is_near_the_loops_own_count(shape, r, t_min):
+    """The estimate the guard multiplies by the work per centre: the clustering run on a few
+    windows of the cloud at its full density, scaled to the whole."""
+    from fruitcluster import _guards
+
+    rng = np.random.default_rng(8)
+    if shape == "cube":
+        xyz = rng.random((50_000, 3)) * 0.3
+    else:
+        xyz = np.c_[rng.random((100_000, 2)) * 0.5, 0.001 * rng.random(100_000)]
+    got = len(fc.subtractive_clustering(xyz, ra=0.015, r=r, t_min=t_min).centers)
+    est = _guards.centres_per_point(xyz, [0.015] * 3, [0.0225] * 3, t_min, r, 1.0) * len(xyz)
+    print(f"\n{shape}, r={r}: {got} centres, estimated {est:.0f}")
+    assert got / 2 <= est <= 2 * got, (got, est)
+
+
+def test_subtraction_guard_leaves_ordinary_scans_alone():
+    xyz = blob_cloud(5, 60_000)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # every point a centre would still be cheap here: no estimate, no refusal
+        assert fc.subtractive_clustering(xyz, r=1e-6, t_min=0.0).centers.shape[1] == 3
+    # allow_large skips the estimate altogether
+    from fruitcluster import _guards
+
+    _guards.check_subtraction(_filled_cube(3_000_000), [0.015] * 3, [0.0225] * 3, 0.0, 1e-6,
+                              1.0, True)
 
 
 def test_tiny_voxels_refused_in_one_short_line():

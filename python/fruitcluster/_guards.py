@@ -3,7 +3,9 @@ a scan's scale does not look like metres (the range checks of single values are 
 
 Each guard refuses with a one-line ``ValueError`` that names the parameter to change and states
 the cost, unless the caller passes ``allow_large=True`` (the estimate is then skipped). The
-estimates are cheap: O(1) for the k-NN, a fixed sample of at most 8192 points for the density.
+estimates are cheap: O(1) for the k-NN, a fixed sample of at most 8192 points for the density,
+and for the subtraction loop (only when its worst case, every point a centre, is beyond the
+limit) the clustering of three windows of 4096 points, found by a pass over one coordinate.
 """
 
 from __future__ import annotations
@@ -22,15 +24,29 @@ KNN_COST_LIMIT = 2.0e10
 #: truncated density may take without ``allow_large=True``: 1e7 fruit points with ~1000
 #: neighbours each is 1e10.
 DENSITY_PAIR_LIMIT = 2.0e10
+#: Point updates of the subtraction loop (see :func:`subtraction_cost`) allowed without
+#: ``allow_large=True``: ~2 min at _SUBTRACT_RATE. detect() on the 1e6-point benchmark row
+#: needs < 2e8 even with r = 1e-6; 3e6 points filling a 0.5 m cube with r = 1e-6 are ~6e9
+#: (5e5 points at the same density, 8e8 estimated: a 55 s loop).
+SUBTRACT_LIMIT = 2.0e9
 #: Above this many voxels along an axis, voxel keys lose exactness (21 bits per axis).
 MAX_VOXELS_PER_AXIS = 2.0e6
 #: Pair or neighbour evaluations per second, used only to put a time in the messages
 #: (measured on the 2-core development machine; a rough guide).
 _RATE = 2.0e8
+#: Point updates of the subtraction loop per second (each visited point: a distance, an exp,
+#: the candidate tree's update); measured on the same machine under load, 1-4e7.
+_SUBTRACT_RATE = 1.5e7
+#: sqrt(ln(1e12) / 4): the rb-normalised reach of a subtraction (terms below 1e-12 D_cl are
+#: skipped; rust/core/src/subtractive.rs, SUBTRACT_REACH).
+SUBTRACT_REACH = 2.6284018
+#: Points in each window of :func:`centres_per_point` and the number of windows.
+_WINDOW_POINTS = 4096
+_WINDOWS = 3
 
 
-def _seconds(cost: float) -> str:
-    s = cost / _RATE
+def _seconds(cost: float, rate: float = _RATE) -> str:
+    s = cost / rate
     if s < 120:
         return f"~{s:.0f} s"
     if s < 7200:
@@ -113,6 +129,91 @@ def check_density(pts: np.ndarray, ra: Sequence[float], cutoff: Optional[float],
         r = ra[0] if len(set(ra)) == 1 else tuple(ra)
         raise ValueError(f"{name}: {r} m puts {pts.shape[0]} points in few cells: ~{pairs:.1e} "
                          f"pair evaluations ({_seconds(pairs)}); use a smaller {name} or pass "
+                         "allow_large=True")
+
+
+def _window(pts: np.ndarray, seed: np.ndarray, sample: np.ndarray, m: int) -> np.ndarray:
+    """The ``m`` points of ``pts`` nearest ``seed`` (Chebyshev distance): a compact window at
+    the cloud's full density. The box that should hold them is sized on ``sample`` (a strided
+    sample of ``pts``); the points in it are found on the first axis, then on the others among
+    those; the nearest ``m`` kept."""
+    n, ns = pts.shape[0], sample.shape[0]
+    dist = np.sort(np.max(np.abs(sample - seed), axis=1))
+    # the box whose share of the sample is ~2 m / n of it holds ~2 m points (at least m)
+    j = min(ns - 1, max(1, int(np.ceil(2.0 * m * ns / n))))
+    while True:
+        half = float(dist[j])
+        idx = np.flatnonzero(np.abs(pts[:, 0] - seed[0]) <= half)
+        near = np.asarray(pts[idx], dtype=np.float64)
+        near = near[np.max(np.abs(near - seed), axis=1) <= half]
+        if near.shape[0] >= m or j >= ns - 1:
+            break
+        j = min(ns - 1, 2 * j)
+    if near.shape[0] > m:
+        keep = np.argpartition(np.max(np.abs(near - seed), axis=1), m - 1)[:m]
+        near = near[keep]
+    return np.ascontiguousarray(near)
+
+
+def centres_per_point(pts: np.ndarray, ra: Sequence[float], rb: Sequence[float], t_min: float,
+                      r: float, cutoff: Optional[float]) -> float:
+    """Estimated accepted centres per point of the subtractive clustering of ``pts``.
+
+    Every accepted centre drives the density of the points near it to <= 0 (those whose
+    density is at most D_cl exp(-4 (d / rb)^2), and every point within ``r``), so the centres
+    a cloud carries depend on the space it covers at its density, not on how many points it
+    has: a 0.5 m x 0.5 m plane carries ~1400 of them at rb = 0.0225 m and r = 1e-6 m whether it
+    holds 5e4 or 2e5 points, a cube ~1 per (0.7 rb)^3. This runs the clustering itself on a few
+    compact windows of the cloud at its full density (_WINDOWS of _WINDOW_POINTS points around
+    seeds spread over it) and returns their centres per point; a window is a part
+    of the cloud, so the figure carries over to the whole."""
+    n = pts.shape[0]
+    m = min(n, _WINDOW_POINTS)
+    if m == n:
+        sub = _native.subtractive_clustering(np.ascontiguousarray(pts, dtype=np.float64),
+                                             list(ra), list(rb), t_min, r, cutoff)
+        return len(sub.center_indices) / n
+    step = max(1, n // 8192)
+    sample = np.asarray(pts[::step][:8192], dtype=np.float64)
+    rates = []
+    for w in range(_WINDOWS):
+        seed = sample[(2 * w + 1) * sample.shape[0] // (2 * _WINDOWS)]
+        near = _window(pts, seed, sample, m)
+        sub = _native.subtractive_clustering(near, list(ra), list(rb), t_min, r, cutoff)
+        rates.append(len(sub.center_indices) / near.shape[0])
+    return float(np.mean(rates))
+
+
+def subtraction_cost(pts: np.ndarray, ra: Sequence[float], rb: Sequence[float], t_min: float,
+                     r: float, cutoff: Optional[float]) -> Tuple[float, float, float]:
+    """Estimated point updates of the subtraction loop: each accepted centre visits the
+    points of the 3 x 3 x 3 cells of SUBTRACT_REACH rb around it (its subtraction; its label
+    pass visits fewer). Returns (updates, centres, points visited per centre). The loop is
+    linear in N for a given geometry, but with a constant that reaches ~1600 in a filled
+    volume with a tiny ``r`` (centres ~(0.7 rb)^3 apart, each visiting (7.9 rb)^3)."""
+    n = pts.shape[0]
+    total, _ = density_pairs(pts, [SUBTRACT_REACH * b for b in rb])
+    visited = total / max(1, n)
+    # the loop can accept at most n centres: below the limit even then, no estimate needed
+    if total <= SUBTRACT_LIMIT:
+        return total, float(n), visited
+    centres = min(float(n), centres_per_point(pts, ra, rb, t_min, r, cutoff) * n)
+    return centres * visited, centres, visited
+
+
+def check_subtraction(pts: np.ndarray, ra: Sequence[float], rb: Sequence[float], t_min: float,
+                      r: float, cutoff: Optional[float], allow_large: bool,
+                      name: str = "r") -> None:
+    """Refuse a subtractive clustering whose loop (the centres the cloud carries at ``r``,
+    ``rb`` and ``t_min``, times the points each one updates) exceeds SUBTRACT_LIMIT."""
+    n = pts.shape[0]
+    if allow_large or float(n) * n <= SUBTRACT_LIMIT:
+        return  # (n centres each updating all n points are within the limit)
+    cost, centres, visited = subtraction_cost(pts, ra, rb, t_min, r, cutoff)
+    if cost > SUBTRACT_LIMIT:
+        raise ValueError(f"{name}: {r:g} m lets {n} points carry ~{centres:.0f} centres, each "
+                         f"updating ~{visited:.0f} points: ~{cost:.1e} updates "
+                         f"({_seconds(cost, _SUBTRACT_RATE)}); use a larger {name} or pass "
                          "allow_large=True")
 
 

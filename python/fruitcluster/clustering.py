@@ -165,6 +165,7 @@ def subtractive_clustering(
     if c is None:
         _exact_allowed(pts.shape[0], _checks.flag(allow_large_exact, "allow_large_exact"))
     _guards.check_density(pts, ra3, c, _checks.flag(allow_large, "allow_large"))
+    _guards.check_subtraction(pts, ra3, rb3, tm, rr, c, _checks.flag(allow_large, "allow_large"))
     res = _native.subtractive_clustering(pts, ra3, rb3, tm, rr, c)
     idx = np.asarray(res.center_indices)
     centers = np.asarray(pts[idx], dtype=np.float64).reshape(-1, 3)

@@ -172,6 +172,8 @@ def _detect_params(args: argparse.Namespace) -> Dict[str, Any]:
         params["drop_invalid"] = True
     if getattr(args, "no_refine", False):
         params["refine"] = False
+    if getattr(args, "allow_large", False):
+        params["allow_large"] = True
     return params
 
 
@@ -239,7 +241,8 @@ _OPTION_OF = {"delta": "--delta", "voxel_size": "--voxel-size", "k": "--k", "alp
               "t_min": "--t-min", "r": "--r", "cutoff": "--cutoff",
               "drop_invalid": "--drop-invalid (sets True)", "refine": "--no-refine (sets False)",
               "min_redness": "--min-redness", "r_min": "--r-min", "r_max": "--r-max",
-              "method": "--method", "seed": "--seed"}
+              "method": "--method", "seed": "--seed",
+              "allow_large": "--allow-large (sets True)"}
 
 
 def defaults_markdown() -> str:
@@ -297,6 +300,10 @@ def _add_detect_options(p: argparse.ArgumentParser) -> None:
                    help="subtractive clustering (the paper's method, default) or the RANSAC "
                         "sphere-fitting baseline")
     g.add_argument("--seed", type=int, default=s, help="seed of the RANSAC baseline")
+    g.add_argument("--allow-large", dest="allow_large", action="store_true",
+                   help="run parameters whose estimated cost is far beyond ordinary use (a huge "
+                        "--k, an --ra that puts the scan in a few cells, an --r that lets it "
+                        "carry very many centres) instead of refusing them")
 
 
 def formats_text() -> str:

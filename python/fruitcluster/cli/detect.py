@@ -24,8 +24,9 @@ from ._common import (EXIT_INPUT, EXIT_MISSING_DEPENDENCY, EXIT_OK, EXIT_PARTIAL
 def _cli_error(exc: ScanError) -> CliError:
     if exc.missing_dependency:
         return CliError(str(exc), EXIT_MISSING_DEPENDENCY)
-    hint = " (on the command line: --drop-invalid)" if "drop_invalid" in str(exc) else ""
-    return CliError(f"{exc}{hint}")
+    text = str(exc).replace("pass allow_large=True", "pass --allow-large")
+    hint = " (on the command line: --drop-invalid)" if "drop_invalid" in text else ""
+    return CliError(f"{text}{hint}")
 
 
 def _detect_file(path: str, params: DetectParams, keep_labels: bool = False) -> ScanResult:
