@@ -84,6 +84,7 @@ def read_pcd(path: PathLike) -> PointCloud:
             dtype, names, counts, npoints, data_kind = _pcd_layout(path, header)
             rec_size = dtype.itemsize
             remaining = size - header_len
+            rec: Any  # records, or a mapping of field -> column (binary_compressed)
             if data_kind == "ascii":
                 assert body is not None
                 if npoints * 2 * len(names) > remaining + 1:
@@ -116,7 +117,8 @@ def read_pcd(path: PathLike) -> PointCloud:
                                       f"uncompressed from {csize} compressed bytes (LZF expands "
                                       f"at most {_LZF_MAX_RATIO}x)")
                 raw = _lzf_decompress(body[8:8 + csize], usize) if usize else b""
-                rec = _pcd_columns_to_records(raw, dtype, npoints)
+                del body
+                rec = _pcd_columns(raw, dtype, npoints)
     except CloudReadError:
         raise
     except MemoryError:
@@ -125,7 +127,8 @@ def read_pcd(path: PathLike) -> PointCloud:
         raise _fail(path, exc.strerror or str(exc)) from None
     except ValueError as exc:
         raise _fail(path, f"malformed PCD data ({exc})") from None
-    return _pcd_cloud(path, rec, names, counts)
+    return _pcd_cloud(path, rec, rec.shape[0] if isinstance(rec, np.ndarray) else npoints,
+                      names, counts)
 
 
 def _pcd_layout(path: PathLike, header: Mapping[str, List[str]]
@@ -212,22 +215,24 @@ def _packed_from_text(vals: np.ndarray) -> np.ndarray:
     return vals.astype(np.float32)
 
 
-def _pcd_columns_to_records(raw: bytes, dtype: np.dtype, npoints: int) -> np.ndarray:
-    """binary_compressed stores each field's values contiguously: re-interleave them."""
-    rec = np.zeros(npoints, dtype=dtype)
+def _pcd_columns(raw: bytes, dtype: np.dtype, npoints: int) -> Dict[str, np.ndarray]:
+    """binary_compressed stores each field's values contiguously: each field as a read-only
+    view of its part of ``raw`` (no re-interleaved copy of the records)."""
+    columns: Dict[str, np.ndarray] = {}
     offset = 0
     for name in dtype.names or ():
         sub = dtype[name]
-        nbytes = npoints * sub.itemsize
-        rec[name] = np.frombuffer(raw, dtype=sub.base, count=npoints * max(1, sub.itemsize
-                                  // sub.base.itemsize), offset=offset).reshape(rec[name].shape)
-        offset += nbytes
-    return rec
+        count = npoints * max(1, sub.itemsize // sub.base.itemsize)
+        col = np.frombuffer(raw, dtype=sub.base, count=count, offset=offset)
+        columns[name] = col.reshape((npoints,) + sub.shape)
+        offset += npoints * sub.itemsize
+    return columns
 
 
-def _pcd_cloud(path: PathLike, rec: np.ndarray, names: List[str], counts: List[int]
+def _pcd_cloud(path: PathLike, rec: Any, n: int, names: List[str], counts: List[int]
                ) -> PointCloud:
-    n = rec.shape[0]
+    """The cloud of ``rec``: a structured array of ``n`` records or a mapping of field name to
+    an (n, ...) column (binary_compressed)."""
     xyz = np.empty((n, 3), dtype=np.float64)
     for j, c in enumerate(("x", "y", "z")):
         if rec[c].ndim != 1:
@@ -237,9 +242,10 @@ def _pcd_cloud(path: PathLike, rec: np.ndarray, names: List[str], counts: List[i
     rgb: Optional[np.ndarray] = None
     packed = next((p for p in ("rgb", "rgba") if p in names), None)
     if packed is not None and rec[packed].ndim == 1 and rec[packed].dtype.itemsize == 4:
-        bits = np.ascontiguousarray(rec[packed]).view(np.uint32).astype(np.uint32)
-        rgb = np.stack([(bits >> 16) & 0xFF, (bits >> 8) & 0xFF, bits & 0xFF],
-                       axis=1).astype(np.uint8)
+        bits = np.ascontiguousarray(rec[packed]).view(np.uint32)
+        rgb = np.empty((n, 3), dtype=np.uint8)
+        for j, shift in enumerate((16, 8, 0)):  # one (n,) temporary at a time
+            rgb[:, j] = (bits >> shift) & 0xFF
         used.add(packed)
     else:
         rgb = _named_colors(path, names, rec, used)
