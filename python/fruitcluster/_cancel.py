@@ -122,16 +122,16 @@ def cancel_dask(client: Any, futures: Iterable[Any], *, workers: bool = False) -
     worker can close at once instead of finishing the task (a Nanny waits 4 s for a busy worker
     before it kills it). This leaves those workers cancelled for good: only for a cluster made
     for the run and closed right after, never for a shared one."""
+    if workers:  # first: the running kernels stop while the futures are being cancelled
+        try:
+            client.run(cancel)
+        except Exception:  # a worker that went away or a closing client
+            pass
     items = list(futures)
     if items:
         try:
             client.cancel(items, force=True)
         except Exception:  # a closed or closing client: nothing left to cancel
-            pass
-    if workers:
-        try:
-            client.run(cancel)
-        except Exception:  # a worker that went away or a closing client
             pass
 
 
