@@ -104,36 +104,45 @@ def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = 
         finally:
             os.close(wfd)
         start = t0
+        done = None  # (status word, rusage) once the launcher has been reaped
+
+        def finished() -> bool:
+            # (not proc.poll(): it would reap the launcher and lose its rusage)
+            nonlocal done
+            if done is None:
+                pid, st, ru = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    done = (st, ru)
+            return done is not None
+
         if signal_after is not None:
             deadline = time.perf_counter() + 120
             if wait_for is not None:
-                while time.perf_counter() < deadline and proc.poll() is None:
+                while time.perf_counter() < deadline and not finished():
                     fe.seek(0)
                     fo.seek(0)
                     if wait_for in fe.read() or wait_for in fo.read():
                         break
                     time.sleep(0.05)
             time.sleep(signal_after)
-            if proc.poll() is None:
+            if not finished():
                 if group:
                     os.killpg(proc.pid, signal.SIGINT)
                 else:
                     proc.send_signal(signal.SIGINT)
             start = time.perf_counter()
         killed = False
-        status: Optional[int] = None
-        rusage = None
-        while True:
-            pid, st, rusage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                status = os.waitstatus_to_exitcode(st)
-                break
+        while not finished():
             if time.perf_counter() - start > timeout:
                 os.killpg(proc.pid, signal.SIGKILL)  # the launcher and the measured child
-                _, st, rusage = os.wait4(proc.pid, 0)
+                _, st, ru = os.wait4(proc.pid, 0)
+                done = (st, ru)
                 killed = True
                 break
             time.sleep(0.01)
+        assert done is not None
+        st, rusage = done
+        status: Optional[int] = None if killed else os.waitstatus_to_exitcode(st)
         seconds = time.perf_counter() - start
         proc.returncode = status if status is not None else -9
         fo.seek(0)
