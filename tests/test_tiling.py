@@ -15,6 +15,7 @@ import pytest
 
 import fruitcluster
 from fruitcluster import tiling
+from fruitcluster.tiling import budget, plan, read, tile
 from fruitcluster.io import read_cloud, write_las, write_pcd, write_ply
 from fruitcluster.scenes import make_scene
 
@@ -43,7 +44,7 @@ def in_memory(row_ply: Path) -> Any:
 def _roomy(extra_mib: int = 1024) -> str:
     """A budget of ``extra_mib`` above what this (test) process already holds: the fixed-cost
     check counts the process's resident memory, which other tests in the run have grown."""
-    return f"{(tiling._rss_now() >> 20) + extra_mib}M"
+    return f"{(budget._rss_now() >> 20) + extra_mib}M"
 
 
 #: Small enough for several tiles on the row, large enough for its densest tile (the
@@ -215,35 +216,35 @@ def test_every_point_goes_to_the_tiles_within_the_margin(tmp_path: Path) -> None
                           rng.uniform([-1, -1, -1], [6, 1, 1], (3000, 3))])
     rgb = np.tile(np.array([[200, 30, 30]], np.uint8), (len(xyz), 1))
     fruit = tmp_path / "fruit.bin"
-    rec = np.empty(len(xyz), dtype=tiling._FRUIT_DTYPE)
+    rec = np.empty(len(xyz), dtype=read._FRUIT_DTYPE)
     rec["xyz"], rec["a"], rec["b"] = xyz, rgb, rgb
     rec.tofile(fruit)
-    lat = tiling._Lattice(0.004, (0, 2))
+    lat = plan._Lattice(0.004, (0, 2))
     keys = lat.keys(xyz)
     kmin = (int(keys[:, 0].min()), int(keys[:, 1].min()))
     g = (30, 20)
     n = tuple(int((keys[:, j].max() - kmin[j]) // g[j] + 1) for j in range(2))
-    grid = tiling._Grid(lat, kmin, g, n)
+    grid = plan._Grid(lat, kmin, g, n)
     m = 40
-    cells, counts, total = tiling._histogram_part(str(fruit), len(xyz), grid, False, 40.0, 1000)
+    cells, counts, total = read._histogram_part(str(fruit), len(xyz), grid, False, 40.0, 1000)
     hist = np.zeros(n[0] * n[1], np.int64)
     hist[cells] = counts
     assert total == len(xyz) == hist.sum()
-    rects, largest = tiling._plan_tiles(hist, grid, m, 1500)
+    rects, largest = plan._plan_tiles(hist, grid, m, 1500)
     assert len(rects) > 10 and largest <= 1500
-    tiles = tiling._tiles_from_cells(rects, grid, m)
-    written = tiling._bucket_part(str(fruit), len(xyz), 0, grid, tiles, False, 40.0, 777,
+    tiles = plan._tiles_from_cells(rects, grid, m)
+    written = read._bucket_part(str(fruit), len(xyz), 0, grid, tiles, False, 40.0, 777,
                                   str(tmp_path))
     owners = np.zeros(len(xyz), np.int64)
     for t, core in enumerate(tiles.core):
-        inside = tiling._in_core(tuple(int(v) for v in core), keys)
+        inside = plan._in_core(tuple(int(v) for v in core), keys)
         owners += inside
         ext = tiles.ext[t]
         want = ((keys[:, 0] >= ext[0]) & (keys[:, 0] < ext[1]) & (keys[:, 1] >= ext[2])
                 & (keys[:, 1] < ext[3]))
-        path = Path(tiling._tile_file(str(tmp_path), t, 0))
-        got = np.fromfile(path, dtype=tiling._TILE_DTYPE) if path.exists() else \
-            np.zeros(0, tiling._TILE_DTYPE)
+        path = Path(read._tile_file(str(tmp_path), t, 0))
+        got = np.fromfile(path, dtype=read._TILE_DTYPE) if path.exists() else \
+            np.zeros(0, read._TILE_DTYPE)
         assert written[t] == len(got) == want.sum()
         np.testing.assert_array_equal(got["xyz"], xyz[want])  # file order kept
     np.testing.assert_array_equal(owners, 1)
@@ -255,14 +256,14 @@ def test_outlier_statistics_combine_exactly() -> None:
     parts = np.split(d, [17, 1000, 1001, 6000])
     stats = []
     for p in parts:
-        s = tiling._KnnStats(owned=len(p), mean=float(p.mean()),
+        s = tile._KnnStats(owned=len(p), mean=float(p.mean()),
                              m2=float(((p - p.mean()) ** 2).sum()), dmin=float(p.min()),
                              dmax=float(p.max()))
         stats.append(s)
-    mu, sigma = tiling._combine(stats)
+    mu, sigma = tile._combine(stats)
     assert abs(mu - d.mean()) <= 1e-15 * d.mean() * 10
     assert abs(sigma - d.std()) <= 1e-12 * d.std()
-    assert tiling._combine([tiling._KnnStats(owned=3, mean=0.5, m2=0.0, dmin=0.5,
+    assert tile._combine([tile._KnnStats(owned=3, mean=0.5, m2=0.0, dmin=0.5,
                                              dmax=0.5)]) == (0.5, 0.0)
 
 
