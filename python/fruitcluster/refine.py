@@ -31,15 +31,15 @@ replaced is kept as the test reference (tests/reference_refine.py).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Any, Optional
 
 import numpy as np
 
 from . import _checks, _native
 
-__all__ = ["SphereFit", "EllipsoidFit", "Refined", "fit_sphere", "fit_ellipsoid", "refine_detections",
-           "FRUIT_MODELS"]
+__all__ = ["SphereFit", "EllipsoidFit", "Refined", "RefineOptions", "fit_sphere", "fit_ellipsoid",
+           "refine_detections", "FRUIT_MODELS"]
 
 #: The fruit bodies ``refine_detections`` can fit (``fruit_model``).
 FRUIT_MODELS = ("ellipsoid", "sphere")
@@ -193,18 +193,116 @@ class Refined:
         return int(self.centers.shape[0])
 
 
+@dataclass(frozen=True)
+class RefineOptions:
+    """Every setting of :func:`refine_detections` (lengths in metres), checked when made (a bad
+    value raises ``ValueError`` or ``TypeError`` naming it). :func:`fruitcluster.detect` sets
+    ``min_redness``, ``r_min``, ``r_max`` and ``fruit_model`` (its
+    :class:`fruitcluster.params.RefineParams`); the others keep these defaults.
+
+    Attributes:
+        r_min, r_max: plausible fruit radii; groups whose sphere falls outside are rejected, and
+            merges are only made when the common sphere is inside.
+        radius_prior, prior_weight: the soft radius prior of the sphere fit (metres, relative
+            weight).
+        assign_radius: points farther than this from every centre belong to no segment.
+        inlier_tol: a point is on a sphere when its residual is at most ``inlier_tol * radius``.
+        merge_fraction: two segments merge when at least this share of *each* lies on their
+            common sphere.
+        accept_fraction: a final group needs at least this share of its points on its sphere.
+        min_points: a final group needs at least this many points.
+        reassign: rounds of handing points to their best-fitting fruit sphere and re-fitting.
+        adjacency_distance: segments are merge candidates when their points come this close.
+        duplicate_distance: two fitted bodies whose centres are closer than this times the
+            smaller radius (the ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two
+            visible parts of a fruit split by a leaf).
+        merge_rms_ratio: ... and when the common sphere's residual RMS is at most this times
+            the worse of the two segments' own RMS (at least 1.5 mm).
+        absorb_fraction: a group with at least this share of its points inside a bigger group's
+            sphere (radius times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying
+            pixels) and joins it.
+        accept_rms: a final group's fit residual RMS must be at most this (None: 6 mm with the
+            sphere, 7 mm with the ellipsoid).
+        min_redness: with colours, a final group's mean R - G (0..255 scale) must be at least
+            this (brownish leaf patches pass a low colour threshold point by point but are far
+            less red on average than a ripe fruit).
+        flat_ratio: a final group is flat (a leaf, not a fruit) when the RMS distance of its
+            points to their best plane is below ``flat_ratio`` times the sphere-fit RMS (0
+            disables).
+        merge_max_rms: no merge makes a group whose fit RMS exceeds this (None: 4.5 mm with the
+            sphere, 5.5 mm with the ellipsoid: chosen on the tuning families, docs/ACCURACY.md).
+        fruit_model: the body fitted to each fruit and used in every test above:
+            ``"ellipsoid"`` (centre, three semi-axes, orientation; :func:`fit_ellipsoid`) or
+            ``"sphere"`` (the first refinement, :func:`fit_sphere`). With the ellipsoid,
+            "radius" in the tests above means the surface's distance from the centre along
+            each point's ray, ``r_min`` bounds every semi-axis, ``r_max`` the equatorial ones,
+            ``max_axis`` the main one.
+        max_axis, max_aspect, symmetry_weight, axis_prior_weight: the ellipsoid's shape law:
+            largest main semi-axis (metres), largest ratio of the main semi-axis to the mean
+            equatorial one (either way), and the weights of its symmetry and size priors (see
+            :func:`fit_ellipsoid`).
+    """
+
+    r_min: float = 0.015
+    r_max: float = 0.075
+    radius_prior: float = 0.04
+    prior_weight: float = 0.02
+    assign_radius: float = 0.06
+    inlier_tol: float = 0.25
+    merge_fraction: float = 0.8
+    accept_fraction: float = 0.6
+    min_points: int = 12
+    reassign: int = 2
+    adjacency_distance: float = 0.012
+    duplicate_distance: float = 0.5
+    merge_rms_ratio: float = 1.6
+    absorb_fraction: float = 0.6
+    accept_rms: Optional[float] = None
+    min_redness: float = 0.0
+    flat_ratio: float = 0.8
+    merge_max_rms: Optional[float] = None
+    fruit_model: str = "sphere"
+    max_axis: float = 0.16
+    max_aspect: float = 5.0
+    symmetry_weight: float = 0.5
+    axis_prior_weight: float = 0.005
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in _INTEGERS:
+                object.__setattr__(self, f.name, _checks.integer(v, f.name, minimum=0))
+            elif f.name != "fruit_model" and v is not None:
+                object.__setattr__(self, f.name, _checks.real(v, f.name))
+        if self.fruit_model not in FRUIT_MODELS:
+            raise ValueError(f"fruit_model must be one of {FRUIT_MODELS}, got {self.fruit_model!r}")
+
+    @property
+    def max_extent(self) -> float:
+        """The largest distance from a fitted centre at which a body's surface can lie (metres):
+        ``r_max`` for the sphere, the larger of ``max_axis`` and ``r_max`` for the ellipsoid
+        (as rust/core/src/refine/shape.rs bounds its queries)."""
+        return self.r_max if self.fruit_model == "sphere" else max(self.max_axis, self.r_max)
+
+    def native(self) -> dict[str, Any]:
+        """The keyword arguments of ``_native.refine`` (defaults of None resolved by model)."""
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        model = kw.pop("fruit_model")
+        if kw["accept_rms"] is None:
+            kw["accept_rms"] = 0.007 if model == "ellipsoid" else 0.006
+        if kw["merge_max_rms"] is None:
+            kw["merge_max_rms"] = 0.0055 if model == "ellipsoid" else 0.0045
+        return {**kw, "model": model}
+
+
+#: The settings of RefineOptions that are counts (the others are real numbers or the model).
+_INTEGERS = ("min_points", "reassign")
+
+
 def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optional[np.ndarray] = None,
-                      potentials: Optional[np.ndarray] = None, r_min: float = 0.015, r_max: float = 0.075,
-                      radius_prior: float = 0.04, prior_weight: float = 0.02, assign_radius: float = 0.06,
-                      inlier_tol: float = 0.25, merge_fraction: float = 0.8, accept_fraction: float = 0.6,
-                      min_points: int = 12, reassign: int = 2, adjacency_distance: float = 0.012,
-                          duplicate_distance: float = 0.5, merge_rms_ratio: float = 1.6,
-                      absorb_fraction: float = 0.6, accept_rms: Optional[float] = None,
-                      rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
-                      flat_ratio: float = 0.8, merge_max_rms: Optional[float] = None,
-                      fruit_model: str = "sphere", max_axis: float = 0.16, max_aspect: float = 5.0,
-                      symmetry_weight: float = 0.5, axis_prior_weight: float = 0.005) -> Refined:
-    """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
+                      potentials: Optional[np.ndarray] = None, rgb: Optional[np.ndarray] = None,
+                      options: Optional[RefineOptions] = None, **settings: Any) -> Refined:
+    """Merge cluster centres into fruits and fit a body to each (see the module docstring).
 
     Parameters
     ----------
@@ -213,60 +311,24 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     clusters:
         A ``Clusters`` result (``centers`` (C, 3), ``potentials`` (C,)); or pass ``centers`` and
         ``potentials`` directly.
-    r_min, r_max:
-        Plausible fruit radii, metres; groups whose sphere falls outside are rejected, and
-        merges are only made when the common sphere is inside.
-    radius_prior, prior_weight:
-        The soft radius prior of the sphere fit (metres, relative weight).
-    assign_radius:
-        Points farther than this from every centre (metres) belong to no segment.
-    inlier_tol:
-        A point is on a sphere when its residual is at most ``inlier_tol * radius``.
-    merge_fraction:
-        Two segments merge when at least this share of *each* lies on their common sphere.
-    accept_fraction:
-        A final group needs at least this share of its points on its sphere.
-    min_points:
-        A final group needs at least this many points.
-    reassign:
-        Rounds of handing points to their best-fitting fruit sphere and re-fitting.
-    adjacency_distance:
-        Segments are merge candidates when their points come this close (metres).
-    merge_rms_ratio:
-        ... and when the common sphere's residual RMS is at most this times the worse of the two
-        segments' own RMS (at least 1.5 mm).
-    absorb_fraction:
-        A group with at least this share of its points inside a bigger group's sphere (radius
-        times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying pixels) and joins it.
-    accept_rms:
-        A final group's fit residual RMS must be at most this (metres; default 6 mm with the
-        sphere, 7 mm with the ellipsoid).
-    merge_max_rms:
-        No merge makes a group whose fit RMS exceeds this (metres; default 4.5 mm with the
-        sphere, 5.5 mm with the ellipsoid: chosen on the tuning families, docs/ACCURACY.md).
-    flat_ratio:
-        A final group is flat (a leaf, not a fruit) when the RMS distance of its points to
-        their best plane is below ``flat_ratio`` times the sphere-fit RMS (0 disables).
-    rgb, min_redness:
-        Optional (M, 3) colours of the points on the 0..255 scale (any dtype; not rescaled);
-        a final group's mean R - G must be at
-        least ``min_redness`` (brownish leaf patches pass a low colour threshold point by point
-        but are far less red on average than a ripe fruit).
-    duplicate_distance:
-        Two fitted bodies whose centres are closer than this times the smaller radius (the
-        ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two visible parts of a fruit
-        split by a leaf).
-    fruit_model:
-        The body fitted to each fruit and used in every test above: ``"ellipsoid"`` (centre,
-        three semi-axes, orientation; :func:`fit_ellipsoid`) or ``"sphere"`` (the first
-        refinement, :func:`fit_sphere`). With the ellipsoid, "radius" in the tests above means
-        the surface's distance from the centre along each point's ray, ``r_min`` bounds every
-        semi-axis, ``r_max`` the equatorial ones, ``max_axis`` the main one.
-    max_axis, max_aspect, symmetry_weight, axis_prior_weight:
-        The ellipsoid's shape law: largest main semi-axis (metres), largest ratio of the main
-        semi-axis to the mean equatorial one (either way), and the weights of its symmetry and
-        size priors (see :func:`fit_ellipsoid`).
+    rgb:
+        Optional (M, 3) colours of the points on the 0..255 scale (any dtype; not rescaled),
+        for the ``min_redness`` test.
+    options:
+        The settings (:class:`RefineOptions`; default: its defaults).
+    **settings:
+        Single settings by name (``fruit_model="ellipsoid"``, ``r_max=0.08``, ...: the fields
+        of :class:`RefineOptions`), replacing those of ``options``; another name raises
+        ``TypeError``.
     """
+    unknown = sorted(set(settings) - _OPTION_NAMES)
+    if unknown:
+        raise TypeError(f"refine_detections() got an unexpected keyword argument {unknown[0]!r}")
+    opts = options if options is not None else RefineOptions()
+    if not isinstance(opts, RefineOptions):
+        raise TypeError(f"options: expected a RefineOptions, got {type(opts).__name__}")
+    if settings:
+        opts = replace(opts, **settings)
     p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).reshape(-1, 3)
     if clusters is not None:
         centers = np.asarray(clusters.centers, np.float64)
@@ -282,24 +344,11 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         if col.shape != (m, 3):
             raise ValueError(f"rgb: expected shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
-    if accept_rms is None:
-        accept_rms = 0.007 if fruit_model == "ellipsoid" else 0.006
-    if merge_max_rms is None:
-        merge_max_rms = 0.0055 if fruit_model == "ellipsoid" else 0.0045
-    reals = {name: _checks.real(v, name) for name, v in dict(
-        r_min=r_min, r_max=r_max, radius_prior=radius_prior, prior_weight=prior_weight,
-        assign_radius=assign_radius, inlier_tol=inlier_tol, merge_fraction=merge_fraction,
-        accept_fraction=accept_fraction, adjacency_distance=adjacency_distance,
-        duplicate_distance=duplicate_distance, merge_rms_ratio=merge_rms_ratio,
-        absorb_fraction=absorb_fraction, accept_rms=accept_rms, min_redness=min_redness,
-        flat_ratio=flat_ratio, merge_max_rms=merge_max_rms, max_axis=max_axis, max_aspect=max_aspect,
-        symmetry_weight=symmetry_weight, axis_prior_weight=axis_prior_weight).items()}
-    if fruit_model not in FRUIT_MODELS:
-        raise ValueError(f"fruit_model must be one of {FRUIT_MODELS}, got {fruit_model!r}")
     (cen, radii, paper, pot, n_points, rms, frac, group, labels, red,
-     (lengths, widths, axes, semi, volumes)) = _native.refine(
-        p, centers, potentials, redness, min_points=_checks.integer(min_points, "min_points", minimum=0),
-        reassign=_checks.integer(reassign, "reassign", minimum=0), model=fruit_model, **reals)
+     (lengths, widths, axes, semi, volumes)) = _native.refine(p, centers, potentials, redness, **opts.native())
     return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
                    rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red,
                    lengths=lengths, widths=widths, axes=axes, semi_axes=semi, volumes=volumes)
+
+
+_OPTION_NAMES = frozenset(f.name for f in fields(RefineOptions))
