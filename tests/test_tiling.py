@@ -1,7 +1,9 @@
 """Tiled detection of scans larger than memory (fruitcluster.tiling, issue 14).
 
 The tiled run must find what the in-memory run finds: the scenes here are small rows forced
-into many tiles with a tiny ``tile_points``, so that tile edges cut through fruits.
+into many tiles with a tiny ``tile_points``, so that tile edges cut through fruits. The tests
+name their fruit model: the sphere ones (``SPHERE``) whatever detect()'s default, and the
+ellipsoid ones (long fruit on tile edges included) at the end.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import fruitcluster
 from fruitcluster import tiling
 from fruitcluster.tiling import budget, plan, read, tile
 from fruitcluster.io import read_cloud, write_las, write_pcd, write_ply
+from fruitcluster.params import DetectParams
 from fruitcluster.scenes import make_scene
 
 from conftest import cli_cmd
@@ -38,6 +41,15 @@ def row_ply(row: Any, tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def in_memory(row_ply: Path) -> Any:
     cloud = read_cloud(row_ply)
+    return fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **SPHERE)
+
+
+@pytest.fixture(scope="module")
+def in_memory_default(row_ply: Path, in_memory: Any) -> Any:
+    """The in-memory run at detect()'s defaults (what the command line runs)."""
+    if DetectParams().refinement.fruit_model == "sphere":
+        return in_memory
+    cloud = read_cloud(row_ply)
     return fruitcluster.detect(cloud.xyz, cloud.require_rgb())
 
 
@@ -46,6 +58,9 @@ def _roomy(extra_mib: int = 1024) -> str:
     check counts the process's resident memory, which other tests in the run have grown."""
     return f"{(budget._rss_now() >> 20) + extra_mib}M"
 
+
+#: The sphere fruit model, named in the tests written for it.
+SPHERE = {"fruit_model": "sphere"}
 
 #: Small enough for several tiles on the row, large enough for its densest tile (the
 #: smallest tile is a 0.71 m square: a cell and the 0.31 m default overlap on each side).
@@ -86,7 +101,7 @@ def _edge_fruits(tiled: Any, ref: Any) -> int:
 def test_tiled_equals_in_memory_with_fruits_on_tile_edges(row_ply: Path, in_memory: Any,
                                                           tmp_path: Path) -> None:
     tiled = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS,
-                               progress=False, tmpdir=str(tmp_path))
+                               progress=False, tmpdir=str(tmp_path), **SPHERE)
     assert tiled.counts["tiles"] >= 5
     assert _edge_fruits(tiled, in_memory) >= 5  # the test exercises fruits cut by tile edges
     _assert_same(tiled, in_memory)
@@ -99,7 +114,7 @@ def test_tiled_equals_in_memory_with_fruits_on_tile_edges(row_ply: Path, in_memo
 
 
 def test_one_tile_equals_in_memory(row_ply: Path, in_memory: Any) -> None:
-    tiled = tiling.detect_file(row_ply, max_memory=_roomy(), progress=False)
+    tiled = tiling.detect_file(row_ply, max_memory=_roomy(), progress=False, **SPHERE)
     assert tiled.counts["tiles"] == 1
     _assert_same(tiled, in_memory, tol=0.0)
     np.testing.assert_array_equal(tiled.potentials, np.sort(in_memory.potentials)[::-1])
@@ -110,10 +125,11 @@ def test_tiling_axes_follow_the_extents(row: Any, in_memory: Any, tmp_path: Path
     perm = [2, 0, 1]  # new x = old z (up), new y = old x (along the row), new z = old y
     p = tmp_path / "turned.ply"
     write_ply(p, row.xyz[:, perm].astype(np.float32), row.rgb)
-    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
+                               **SPHERE)
     assert sorted(tiled.params["axes"]) == [0, 1]
     cloud = read_cloud(p)
-    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **SPHERE)
     _assert_same(tiled, ref)
     # the same fruits as in the row's own frame (the voxels' order differs, so not every bit)
     assert abs(len(ref) - len(in_memory)) <= 1
@@ -132,8 +148,9 @@ def test_big_endian_ply_and_float_colours(row: Any, in_memory: Any, tmp_path: Pa
     p = tmp_path / "big.ply"
     PlyData([PlyElement.describe(v, "vertex")], byte_order=">").write(str(p))
     cloud = read_cloud(p)
-    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
-    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **SPHERE)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
+                               **SPHERE)
     _assert_same(tiled, ref)
     assert len(ref) == len(in_memory)
 
@@ -144,9 +161,9 @@ def test_las_laz_and_pcd(row: Any, tmp_path: Path) -> None:
         p = tmp_path / name
         write(p, row.xyz, row.rgb)
         cloud = read_cloud(p)
-        ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
+        ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **SPHERE)
         tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
-                                   parts=3)
+                                   parts=3, **SPHERE)
         _assert_same(tiled, ref)
 
 
@@ -154,8 +171,9 @@ def test_ascii_ply_in_memory_when_it_fits(row: Any, tmp_path: Path) -> None:
     p = tmp_path / "ascii.ply"
     write_ply(p, row.xyz[:30000], row.rgb[:30000], binary=False)
     cloud = read_cloud(p)
-    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
-    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **SPHERE)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
+                               **SPHERE)
     assert len(tiled) == len(ref)
     assert _match(ref.centers, tiled.centers).max() <= 1e-6 if len(ref) else True
     budget = _roomy(256)
@@ -175,9 +193,9 @@ def test_parts_and_drop_invalid(row: Any, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="drop_invalid"):
         tiling.detect_file(p, max_memory=_roomy(), progress=False, tmpdir=str(tmp_path / "t"))
     assert list((tmp_path / "t").iterdir()) == []  # removed on errors too
-    ref = fruitcluster.detect(xyz, row.rgb, drop_invalid=True)
+    ref = fruitcluster.detect(xyz, row.rgb, drop_invalid=True, **SPHERE)
     tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
-                               parts=4, drop_invalid=True)
+                               parts=4, drop_invalid=True, **SPHERE)
     _assert_same(tiled, ref)
     assert tiled.counts["valid"] == len(xyz) - 3
 
@@ -186,9 +204,9 @@ def test_detect_parameters_pass_through(row_ply: Path) -> None:
     cloud = read_cloud(row_ply)
     for params in ({"refine": False}, {"voxel_size": None, "alpha": None},
                    {"delta": 30.0, "ra": 0.02, "two_sided": False}):
-        ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **params)
+        ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **params, **SPHERE)
         tiled = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS,
-                                   progress=False, **params)
+                                   progress=False, **params, **SPHERE)
         _assert_same(tiled, ref)
     with pytest.raises(TypeError, match="colour_space"):
         tiling.detect_file(row_ply, max_memory=_roomy(), colour_space="hsv")
@@ -286,7 +304,8 @@ def test_budget_too_small(row_ply: Path, tmp_path: Path) -> None:
         tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=50, progress=False)
 
 
-def test_cli_max_memory(row_ply: Path, in_memory: Any, tmp_path: Path) -> None:
+def test_cli_max_memory(row_ply: Path, in_memory_default: Any, tmp_path: Path) -> None:
+    in_memory = in_memory_default
     out = tmp_path / "c.csv"
     r = subprocess.run(cli_cmd() + ["detect", str(row_ply), "--max-memory", "1G", "--out",
                                     str(out)], capture_output=True, text=True, timeout=300)
@@ -329,9 +348,10 @@ def test_cli_max_memory_too_small(row_ply: Path, tmp_path: Path) -> None:
 @pytest.mark.timeout(300)
 def test_two_workers_equal_one_process(row_ply: Path, in_memory: Any) -> None:
     pytest.importorskip("distributed")
-    one = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False)
+    one = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
+                             **SPHERE)
     two = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
-                             workers=2)
+                             workers=2, **SPHERE)
     np.testing.assert_array_equal(two.centers, one.centers)
     np.testing.assert_array_equal(two.potentials, one.potentials)
     np.testing.assert_array_equal(two.radii, one.radii)
@@ -349,6 +369,90 @@ def test_existing_cluster_by_address(row_ply: Path, in_memory: Any) -> None:
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                       dashboard_address=None) as cl:
         res = tiling.detect_file(row_ply, max_memory=_roomy(), client=cl.scheduler_address,
-                                 tile_points=TILE_POINTS, progress=False)
+                                 tile_points=TILE_POINTS, progress=False, **SPHERE)
     assert res.params["workers"] == 1
     _assert_same(res, in_memory)
+
+
+# ------------------------------------------------------------------------------ the ellipsoid
+
+ELLIPSOID = {"fruit_model": "ellipsoid"}
+
+
+def _assert_same_fruits(tiled: Any, ref: Any) -> None:
+    """Every fruit-model column of the tiled run equals the in-memory one, fruit by fruit."""
+    assert tiled.fruits is not None and ref.fruits is not None
+    a = np.lexsort(tiled.centers.T[::-1])
+    b = np.lexsort(ref.centers.T[::-1])
+    got, want = tiled.fruits.columns(), ref.fruits.columns()
+    assert sorted(got) == sorted(want)
+    for name in want:
+        np.testing.assert_allclose(np.asarray(got[name])[a], np.asarray(want[name])[b],
+                                   rtol=0, atol=1e-9, equal_nan=True, err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def in_memory_ellipsoid(row_ply: Path) -> Any:
+    cloud = read_cloud(row_ply)
+    return fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **ELLIPSOID)
+
+
+def test_ellipsoid_tiled_equals_in_memory_with_fruits_on_tile_edges(
+        row_ply: Path, in_memory_ellipsoid: Any, tmp_path: Path) -> None:
+    ref = in_memory_ellipsoid
+    tiled = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS,
+                               progress=False, tmpdir=str(tmp_path), **ELLIPSOID)
+    assert tiled.params["margin"] == tiling.default_margin(**ELLIPSOID)
+    assert tiled.counts["tiles"] >= 5
+    assert _edge_fruits(tiled, ref) >= 5  # fruits whose body crosses a core boundary
+    _assert_same(tiled, ref)
+    _assert_same_fruits(tiled, ref)
+    for name in ("fruit", "voxels", "inliers", "detections"):
+        assert tiled.counts[name] == ref.counts[name], name
+    assert tiled.counts["edge_fruits"] == 0
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ellipsoid_long_fruit_on_tile_edges(tmp_path: Path) -> None:
+    """Pointed peppers (Ramiro / Palermo-like, up to ~24 cm here) in a greenhouse frame (rows
+    at a yaw, tens of metres from the origin): fruits longer than any sphere the refinement
+    accepts (2 r_max) lie across tile edges, and every one comes out as in memory."""
+    from fruitcluster.scenes.families import make_family_scene
+
+    scene = make_family_scene("pointed/rgbd-multi", 1, 2)
+    p = tmp_path / "pointed.ply"
+    write_ply(p, scene.xyz, scene.rgb)
+    cloud = read_cloud(p)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **ELLIPSOID)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
+                               **ELLIPSOID)
+    assert tiled.counts["tiles"] >= 4
+    axes = tiled.params["axes"]
+    cuts = [{c for t in tiled.tiles for c in t["core"][2 * j:2 * j + 2] if c is not None}
+            for j in range(2)]
+    long_cut = sum(1 for c, length in zip(ref.centers, ref.fruits.lengths)
+                   if length > 2 * DetectParams().refinement.r_max
+                   and any(abs(c[axes[j]] - x) < length / 2 for j in range(2) for x in cuts[j]))
+    assert long_cut >= 3
+    _assert_same(tiled, ref)
+    _assert_same_fruits(tiled, ref)
+    assert tiled.counts["edge_fruits"] == 0
+
+
+def test_margin_follows_the_fruit_body(row_ply: Path) -> None:
+    """The default overlap holds the body's largest extent (the ellipsoid's max_axis, the
+    sphere's r_max) with the refinement's reach; a smaller one is reported, fruit by fruit."""
+    from fruitcluster.refine import RefineOptions
+
+    sphere, ell = tiling.default_margin(**SPHERE), tiling.default_margin(**ELLIPSOID)
+    reach = sphere - tiling.DEFAULT_FRUIT_SIZE  # the clustering reach (the floor holds the sphere)
+    for opts, got in ((RefineOptions(fruit_model="sphere"), sphere),
+                      (RefineOptions(fruit_model="ellipsoid"), ell)):
+        body = (1 + opts.inlier_tol) * opts.max_extent + opts.assign_radius
+        assert got == pytest.approx(max(tiling.DEFAULT_FRUIT_SIZE, body) + reach)
+    assert RefineOptions(fruit_model="ellipsoid").max_extent > RefineOptions().r_max
+    assert tiling.default_margin(refine=False, **ELLIPSOID) == sphere  # no body without refine
+    small = tiling.detect_file(row_ply, max_memory=_roomy(), tile_points=TILE_POINTS,
+                               progress=False, margin=0.12, **SPHERE)
+    assert small.params["margin"] == 0.12 and small.counts["tiles"] >= 2
+    assert 0 < small.counts["edge_fruits"] <= len(small)

@@ -41,8 +41,9 @@ def add_options(p: argparse.ArgumentParser) -> None:
                    help="where the temporary tile files go (default: the system's temporary "
                         "directory); removed at the end")
     g.add_argument("--margin", type=float, default=None, metavar="M",
-                   help="overlap of the tiles on each side in metres (default: 0.25, the longest "
-                        "fruit, plus the clustering reach: 0.31 at the default parameters)")
+                   help="overlap of the tiles on each side in metres (default: the fruit body's "
+                        "reach, at least 0.25, plus the clustering reach: 0.31 with the sphere, "
+                        "0.32 with the ellipsoid)")
 
 
 def requested(args: argparse.Namespace) -> bool:

@@ -27,8 +27,11 @@ paths and point ranges, reads its part of the files itself and returns small sum
 
 A voxel in a tile's core has every neighbour within ``margin`` in the tile, so its k-NN
 distance, density and subtraction terms are those of the in-memory run; ``margin`` (default
-:data:`DEFAULT_FRUIT_SIZE` plus the clustering reach, see :func:`default_margin`) covers the
-largest fruit, so the points of every fruit whose centre lies in a core are in that tile.
+:func:`default_margin`: the fruit body's largest extent, the sphere's ``r_max`` or the
+ellipsoid's ``max_axis``, grown by the refinement's re-assignment and segment reach, at least
+:data:`DEFAULT_FRUIT_SIZE`, plus the clustering reach) covers the largest fruit, so every point
+that decides a fruit whose fitted centre lies in a core is in that tile (``edge_fruits`` counts
+the fruits for which a smaller, user-given margin does not guarantee it).
 
 Memory: a tile costs about :data:`BYTES_PER_TILE_POINT` bytes per fruit point in it (overlap
 included) at its peak; a process holds about :data:`BASE_ALLOWANCE` before any tile. A budget too

@@ -19,7 +19,7 @@ from ..scan import ScanResult
 from .budget import (BYTES_PER_TILE_POINT, MIN_TILE_POINTS, MemoryBudgetError, _mib, _size_text,
                      parse_size)
 from .merge import merge_tiles
-from .plan import (_BIG, _MAX_CELLS, DEFAULT_FRUIT_SIZE, _Grid, _Lattice, _plan_tiles, _reach,
+from .plan import (_BIG, _MAX_CELLS, _fruit_reach, _Grid, _Lattice, _margin, _plan_tiles,
                    _tiles_from_cells)
 from .read import (_MAX_PARTS, _PART_POINTS, _bucket_part, _histogram_part, _PartStats, _read_part,
                    _tile_file, _voxel_file)
@@ -40,8 +40,8 @@ class TiledDetection(FruitViews):
         fruits: the per-fruit model (:class:`fruitcluster.results.FruitModels`: fitted centres,
             radii, supporting voxels, the paper's centres) when the pipeline refines, else None.
         counts: points after each stage over the whole scan (``input``, ``valid``, ``fruit``,
-            ``voxels``, ``inliers``, ``detections``), the number of ``tiles``, and
-            ``far_voxels`` (see :func:`detect_file`).
+            ``voxels``, ``inliers``, ``detections``), the number of ``tiles``,
+            ``far_voxels`` and ``edge_fruits`` (see :func:`detect_file`).
         timings: seconds per step (``read``, ``plan``, ``bucket``, ``knn``, ``detect``, ``total``).
         params: the detect() parameters used (resolved), plus ``max_memory`` (bytes),
             ``margin`` (m), ``axes`` (the two tiling axes), ``workers`` (0: this process) and
@@ -110,8 +110,14 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
             ``max_memory``); needs the ``batch`` extra.
         progress: show tqdm progress bars on stderr (reading, and per tile).
         margin: the tiles' overlap on each side (metres); default :func:`default_margin`
-            (the largest fruit, 0.25 m, plus the clustering reach). Fruits longer than
-            ``margin`` minus the reach may be reported twice or cut near tile edges.
+            (the fruit body's largest extent with the refinement's reach, at least 0.25 m,
+            plus the clustering reach: 0.31 m with the sphere, 0.32 m with the ellipsoid).
+            With a smaller one, fruits near tile edges may differ from the in-memory run:
+            ``counts["edge_fruits"]`` counts the reported fruits whose own reach (1 +
+            ``inlier_tol`` times their bounding radius, plus the assignment and clustering
+            reach) crosses the points their tile holds (none at the default margin).
+            ``counts["far_voxels"]``: voxels whose Eq. 2 distance times k exceeds the margin
+            (their distance is an upper bound of the in-memory one: far outliers).
         tile_points: at most this many points per tile (default: what the budget allows);
             a small value forces many tiles (tests).
         tmpdir: where the temporary directory is made (default: the system's temp dir).
@@ -137,7 +143,7 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
     params = _check_params(detect_params)
     from .. import _checks
 
-    mg = DEFAULT_FRUIT_SIZE + _reach(params) if margin is None else \
+    mg = _margin(params) if margin is None else \
         _checks.real(margin, "margin", positive=True)
     if workers is not None and client is not None:
         raise ValueError("give either workers (a local Dask cluster) or client, not both")
@@ -174,7 +180,8 @@ def detect_file(path: "str | os.PathLike[str]", *, max_memory: Union[str, int],
               "voxels": sum(s.owned for s in knn_stats),
               "inliers": sum(int(r["inliers"]) for r in run.det_rows),
               "detections": int(centers.shape[0]), "tiles": len(run.tiles_info),
-              "far_voxels": sum(s.far for s in knn_stats)}
+              "far_voxels": sum(s.far for s in knn_stats),
+              "edge_fruits": sum(int(r["edge_fruits"]) for r in run.det_rows)}
     used = params.as_dict()
     used.update(max_memory=budget_total, margin=mg, axes=list(run.axes), workers=runner.workers,
                 tile_points=cap)
@@ -353,7 +360,7 @@ def _detect_tiles(run: _Run, scan: _Scan, cap: int, tile_points: Optional[int]) 
         if prts:
             c = tiles.core[ti]
             tasks.append(_TileTask(ti, prts, (int(c[0]), int(c[1]), int(c[2]), int(c[3])),
-                                   lattice, _voxel_file(run.tmp, ti)))
+                                   lattice, _voxel_file(run.tmp, ti), margin_keys))
     run.timings["bucket"] = time.perf_counter() - t0
 
     # 4. k-NN per tile, global mu and sigma
@@ -371,8 +378,9 @@ def _detect_tiles(run: _Run, scan: _Scan, cap: int, tile_points: Optional[int]) 
     t0 = time.perf_counter()
     p2 = run.params.replace(voxel_size=None, alpha=None, drop_invalid=False)
     n_vox = sum(st.owned for st in knn_stats)
+    reach = _fruit_reach(run.params)
     run.det_rows = run.map(_tile_detect, [
-        (t, rule, alpha is not None and st.voxels <= kk and n_vox > st.voxels, p2)
+        (t, rule, alpha is not None and st.voxels <= kk and n_vox > st.voxels, p2, reach)
         for t, st in zip(tasks, knn_stats)], "tiles: detect")
     run.timings["detect"] = time.perf_counter() - t0
     for t, st, row in zip(tasks, knn_stats, run.det_rows):

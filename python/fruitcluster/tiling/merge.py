@@ -11,20 +11,48 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..results import Detection, FruitModels
-from .plan import _in_core, _Lattice
+from .plan import _BIG, _in_core, _Lattice
 
 
-def _owned(det: Detection, core: Tuple[int, int, int, int], lattice: _Lattice, inliers: int
-           ) -> Dict[str, Any]:
+def _owned(det: Detection, core: Tuple[int, int, int, int], lattice: _Lattice, inliers: int,
+           margin_keys: int = 0, reach: Optional[Tuple[float, float]] = None) -> Dict[str, Any]:
     """The detections of one tile whose centre lies in its ``core`` (keys on ``lattice``), as
     a row of plain arrays (what a task returns): ``centers``, ``potentials``, ``fruits`` (the
-    fruit-model columns, None without refinement) and the tile's owned ``inliers``."""
+    fruit-model columns, None without refinement), the tile's owned ``inliers`` and
+    ``edge_fruits``.
+
+    ``edge_fruits`` counts the owned fruits that may differ from the in-memory run: with
+    ``reach = (a, b)``, a fruit of bounding radius R is decided by points up to a R + b from
+    its centre (see :func:`fruitcluster.tiling.plan._body_reach`), and the tile holds the
+    points within ``margin_keys`` of its core only. None at the default margin, which holds
+    the largest body (a fruit's R is at most the body's largest extent).
+    """
     centers = np.asarray(det.centers, dtype=np.float64).reshape(-1, 3)
     mine = _in_core(core, lattice.keys(centers))
     fruits = None if det.fruits is None else \
         {name: np.asarray(v)[mine] for name, v in det.fruits.columns().items()}
+    edge = 0
+    if reach is not None and fruits is not None:
+        edge = int(np.count_nonzero(_edge_distance(centers[mine], core, lattice, margin_keys)
+                                    < reach[0] * fruits["radii"] + reach[1]))
     return {"inliers": inliers, "centers": centers[mine],
-            "potentials": np.asarray(det.potentials, dtype=np.float64)[mine], "fruits": fruits}
+            "potentials": np.asarray(det.potentials, dtype=np.float64)[mine], "fruits": fruits,
+            "edge_fruits": edge}
+
+
+def _edge_distance(centers: np.ndarray, core: Tuple[int, int, int, int], lattice: _Lattice,
+                   margin_keys: int) -> np.ndarray:
+    """(n,) distance (metres, on the tiling axes) from each centre to the outer edge of the
+    points its tile holds (its core grown by ``margin_keys``; inf where the tile is unbounded)."""
+    u, v = lattice.axes
+    out = np.full(centers.shape[0], np.inf)
+    for axis, lo, hi in ((u, core[0], core[1]), (v, core[2], core[3])):
+        x = centers[:, axis]
+        if abs(lo) < _BIG:
+            out = np.minimum(out, x - (lo - margin_keys) * lattice.unit)
+        if abs(hi) < _BIG:
+            out = np.minimum(out, (hi + margin_keys) * lattice.unit - x)
+    return out
 
 
 def merge_tiles(rows: Sequence[Dict[str, Any]], refine: bool

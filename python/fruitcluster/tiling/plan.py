@@ -15,13 +15,15 @@ from typing import Any, List, Optional, Tuple
 import numpy as np
 
 from ..params import DetectParams
+from ..refine import RefineOptions
 from .budget import BYTES_PER_TILE_POINT, MemoryBudgetError, _mib
 
 __all__ = ["DEFAULT_FRUIT_SIZE", "default_margin"]
 
 
-#: Length (metres) of the largest fruit a tile's overlap must hold whole: elongated sweet
-#: peppers are up to 25 cm long.
+#: The smallest overlap (metres) before the clustering reach: the length of the largest fruit
+#: (elongated sweet peppers are up to 25 cm long). The fruit body can ask for more (see
+#: :func:`default_margin`).
 DEFAULT_FRUIT_SIZE = 0.25
 
 #: At most this many histogram cells per tiling axis.
@@ -29,6 +31,12 @@ _MAX_CELLS = 512
 
 #: A big key standing for "unbounded" at the outer edges of the outer tiles.
 _BIG = 1 << 62
+
+
+def _refine_options(params: DetectParams) -> RefineOptions:
+    """Every setting of the refinement detect() runs with ``params`` (its own keywords over
+    :class:`fruitcluster.refine.RefineOptions`' defaults)."""
+    return RefineOptions(**params.refinement.kwargs())
 
 
 def _reach(params: DetectParams) -> float:
@@ -40,13 +48,49 @@ def _reach(params: DetectParams) -> float:
     rb = float(np.max(np.asarray(cp.rb, dtype=np.float64)))
     dens = ra * (cp.cutoff if cp.cutoff is not None else 10.0)
     sub = rb / 2.0 * math.sqrt(-math.log(1e-12))
-    return float(max(dens, sub, cp.r, 0.06))
+    return float(max(dens, sub, cp.r, _refine_options(params).assign_radius))
+
+
+def _body_reach(opts: RefineOptions, extent: float) -> float:
+    """How far (metres) from a fruit's fitted centre the points that decide it can lie, for a
+    body reaching ``extent`` from its centre: the re-assignment hands a point to a body within
+    (1 + ``inlier_tol``) of its extent, and the point's segment came from a cluster centre
+    within ``assign_radius`` of it."""
+    return (1.0 + opts.inlier_tol) * extent + opts.assign_radius
+
+
+def _fruit_reach(params: DetectParams) -> Optional[Tuple[float, float]]:
+    """(a, b): a fruit of bounding radius R (metres) is decided by the points within a R + b of
+    its fitted centre (:func:`_body_reach` plus the clustering reach); None without refinement."""
+    if not params.refine:
+        return None
+    opts = _refine_options(params)
+    return 1.0 + opts.inlier_tol, opts.assign_radius + _reach(params)
+
+
+def _margin(params: DetectParams) -> float:
+    """The default overlap of :func:`default_margin` for resolved parameters."""
+    body = DEFAULT_FRUIT_SIZE
+    if params.refine:
+        opts = _refine_options(params)
+        body = max(body, _body_reach(opts, opts.max_extent))
+    return body + _reach(params)
 
 
 def default_margin(**detect_params: Any) -> float:
-    """The default tile overlap (metres): :data:`DEFAULT_FRUIT_SIZE` plus the clustering reach
-    of the given :func:`fruitcluster.detect` parameters (0.31 m at the defaults)."""
-    return DEFAULT_FRUIT_SIZE + _reach(DetectParams.from_kwargs(**detect_params))
+    """The default tile overlap (metres) for the given :func:`fruitcluster.detect` parameters:
+    the fruit's reach plus the clustering reach.
+
+    A fruit is kept by the tile whose core holds its fitted centre, so the tile must hold every
+    point that decides it. With refinement, those lie within (1 + ``inlier_tol``) times the
+    body's largest extent of the centre (:attr:`fruitcluster.refine.RefineOptions.max_extent`:
+    ``r_max`` for the sphere, ``max_axis`` for the ellipsoid), plus the ``assign_radius`` of the
+    segments that bring them; at least :data:`DEFAULT_FRUIT_SIZE`. On top of that the
+    clustering reach (density cutoff, subtraction radius, minimum centre distance, assignment
+    radius), which makes the centres near those points the in-memory run's. 0.31 m with the
+    sphere at the defaults (the 0.25 m floor holds), 0.32 m with the ellipsoid (its 16 cm
+    main semi-axis: 1.25 x 0.16 + 0.06 = 0.26 m)."""
+    return _margin(DetectParams.from_kwargs(**detect_params))
 
 
 @dataclass(frozen=True)

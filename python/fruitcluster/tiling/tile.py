@@ -32,6 +32,7 @@ class _TileTask:
     core: Tuple[int, int, int, int]
     lattice: _Lattice
     voxel_file: str
+    margin_keys: int                      # the tile holds the keys [core - m, core + m)
 
     @property
     def n_points(self) -> int:
@@ -138,10 +139,12 @@ def _combine(stats: Sequence[_KnnStats]) -> Tuple[float, float]:
 
 
 def _tile_detect(task: _TileTask, rule: Optional[Tuple[float, float, bool]], alone: bool,
-                 params: DetectParams) -> Dict[str, Any]:
+                 params: DetectParams, reach: Optional[Tuple[float, float]] = None
+                 ) -> Dict[str, Any]:
     """Task 5: the Eq. 4 rule with the global mu and sigma; detect() on the inlier voxels
     (``params`` has no voxel grid and no outlier removal: that was done); keep the detections
-    whose centre lies in the tile's core.
+    whose centre lies in the tile's core (:func:`fruitcluster.tiling.merge._owned`; ``reach``
+    counts those too close to the tile's outer edge).
 
     ``alone``: the tile holds at most k voxels while the whole cloud holds more, so its k-NN
     ran with fewer neighbours than the in-memory one: its voxels have no other voxel within the
@@ -167,4 +170,4 @@ def _tile_detect(task: _TileTask, rule: Optional[Tuple[float, float, bool]], alo
     rgb = np.clip(vox["rgb"][keep] / 255.0, 0.0, 1.0)
     del vox, keep
     det = run_detect(xyz, rgb, params)
-    return _owned(det, task.core, task.lattice, inliers)
+    return _owned(det, task.core, task.lattice, inliers, task.margin_keys, reach)
