@@ -14,17 +14,20 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
 from .evaluate import Score, evaluate
+from .params import ClusteringParams, DetectParams
 from .scenes import Scene
 
-__all__ = ["PlantRow", "MethodResult", "Report", "run_report", "write_figure", "METHODS"]
+__all__ = ["PlantRow", "MethodResult", "Report", "run_report", "method_params", "write_figure",
+           "METHODS"]
 
-#: name -> extra detect() keywords ("paper" = as published: no refinement, the paper's ra,
-#: a colour threshold in its recommended 20-50 range)
+#: name -> the detect() keywords the method sets over the report's shared parameters ("paper" =
+#: as published: no refinement, the paper's ra, a colour threshold in its recommended 20-50
+#: range); see :func:`method_params`
 METHODS: dict[str, dict[str, Any]] = {
     "refined": {},
     "paper": {"refine": False, "ra": 0.02, "delta": 30.0, "t_min": 0.15},
@@ -53,7 +56,7 @@ class MethodResult:
 
     method: str
     rows: tuple[PlantRow, ...]
-    params: dict[str, Any]
+    params: DetectParams  # what detect() ran with (resolved)
 
     @property
     def total(self) -> Score:
@@ -131,7 +134,8 @@ class Report:
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for m, res in self.results.items():
-            out[m] = {"total": res.total.as_dict(), "median_error_m": res.median_error, "params": res.params,
+            out[m] = {"total": res.total.as_dict(), "median_error_m": res.median_error,
+                      "params": res.params.as_dict(),
                       "plants": [{k: (list(v) if isinstance(v, tuple) else v) for k, v in r.__dict__.items()}
                                  for r in res.rows]}
         return out
@@ -151,38 +155,67 @@ def _plant_row(name: str, scene: Scene, centers: np.ndarray, seconds: float) -> 
                     center_errors=errs, seconds=seconds)
 
 
-def run_report(scenes: Sequence[Scene], params: Optional[dict[str, Any]] = None, *,
-               methods: Sequence[str] = ("refined", "paper", "ransac"),
+def _shared(params: Union[DetectParams, Mapping[str, Any], None]) -> DetectParams:
+    if isinstance(params, DetectParams):
+        return params
+    if params is None:
+        return DetectParams()
+    if isinstance(params, Mapping):
+        return DetectParams.from_kwargs(**params)
+    raise TypeError(f"params: expected DetectParams or a mapping of detect() keywords, "
+                    f"got {type(params).__name__}")
+
+
+def method_params(params: Union[DetectParams, Mapping[str, Any], None], method: str) -> DetectParams:
+    """What ``method`` (a key of :data:`METHODS`) runs with: the report's shared ``params``
+    (:class:`fruitcluster.params.DetectParams`; a mapping of detect() keywords or None is made
+    into one) with the method's own keywords over them. An ``rb`` resolved from ``ra`` (1.5
+    ``ra``, detect()'s rule) follows the method's ``ra``."""
+    if method not in METHODS:
+        raise ValueError(f"methods: expected one of {', '.join(METHODS)}, got {method!r}")
+    shared = _shared(params)
+    kw = shared.as_dict()
+    own = METHODS[method]
+    if "ra" in own and "rb" not in own and ClusteringParams(ra=shared.clustering.ra).rb == kw["rb"]:
+        kw["rb"] = None
+    kw.update(own)
+    return DetectParams.from_kwargs(**kw)
+
+
+def run_report(scenes: Sequence[Scene], params: Union[DetectParams, Mapping[str, Any], None] = None,
+               *, methods: Sequence[str] = ("refined", "paper", "ransac"),
                names: Optional[Sequence[str]] = None) -> Report:
-    """Run ``detect(**params, **METHODS[m])`` for each method on each scene and count.
+    """Run detect() with :func:`method_params` ``(params, m)`` for each method ``m`` on each
+    scene and count.
 
-    ``params`` are detect() keywords shared by all methods (e.g. ``delta``); ``names`` label
-    the plants (default: "seed S").
+    ``params`` are the detect() settings shared by all methods
+    (:class:`fruitcluster.params.DetectParams`, e.g. ``DetectParams.from_kwargs(delta=35.0)``;
+    a mapping of detect() keywords is accepted too; None: detect()'s defaults); ``names``
+    label the plants (default: "seed S").
     """
-    from .pipeline import detect
+    from .pipeline import run_detect
 
-    params = dict(params or {})
+    shared = _shared(params)
     names = list(names) if names is not None else [f"seed {s.params.get('seed', i)}" for i, s in enumerate(scenes)]
     rep = Report(scene_names=names)
     for m in methods:
-        if m not in METHODS:
-            raise ValueError(f"methods: expected one of {', '.join(METHODS)}, got {m!r}")
-        kw = {**params, **METHODS[m]}
+        mp = method_params(shared, m)
         rows = []
         for name, sc in zip(names, scenes):
             t = time.perf_counter()
-            det = detect(sc.xyz, sc.rgb, **kw)
+            det = run_detect(sc.xyz, sc.rgb, mp)
             rows.append(_plant_row(name, sc, det.centers, time.perf_counter() - t))
-        rep.results[m] = MethodResult(method=m, rows=tuple(rows), params=kw)
+        rep.results[m] = MethodResult(method=m, rows=tuple(rows), params=mp)
     return rep
 
 
-def write_figure(scene: Scene, path: str, **detect_params: Any) -> None:
-    """Front and top views of ``scene`` with its detections and ground truth (needs matplotlib)."""
-    from .pipeline import detect
+def write_figure(scene: Scene, path: str, params: Optional[DetectParams] = None) -> None:
+    """Front and top views of ``scene`` with its detections (detect() with ``params``, default
+    its defaults) and ground truth (needs matplotlib)."""
+    from .pipeline import run_detect
     from .plotting import plot_detections
 
-    det = detect(scene.xyz, scene.rgb, **detect_params)
+    det = run_detect(scene.xyz, scene.rgb, params if params is not None else DetectParams())
     s = evaluate(det.centers, scene.gt_centers, scene.gt_radii)
     cams = scene.cameras
     forward = cams[:, :3, 2].mean(axis=0) if cams.size else None

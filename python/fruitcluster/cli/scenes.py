@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ..evaluate import evaluate
+from ..params import DetectParams
 from ..pipeline import detect
 from ..report import METHODS, run_report, write_figure
 from ..scenes import VALIDATION_SEEDS, Scene, default_scene, load_scene, make_scene, save_scene
@@ -50,13 +51,15 @@ def _scenes_from_args(args: argparse.Namespace) -> tuple[list[Scene], list[str]]
     return [make_scene(seed=s, frame=args.frame) for s in seeds], [f"seed {s}" for s in seeds]
 
 
-def _detect_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+def _detect_params(args: argparse.Namespace) -> DetectParams:
+    """detect()'s parameters with the options given on the command line (a bad value raises
+    ValueError naming it, before any scene is made)."""
     kw: dict[str, Any] = {}
     for name in ("delta", "t_min", "ra", "voxel_size", "min_redness"):
         v = getattr(args, name, None)
         if v is not None:
             kw[name] = v
-    return kw
+    return DetectParams.from_kwargs(**kw)
 
 
 def _is_saved_scene(path: str) -> bool:
@@ -79,8 +82,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from .tune import evaluate_labelled
 
         return evaluate_labelled(args)
+    params = _detect_params(args)
     scenes, names = _scenes_from_args(args)
-    rep = run_report(scenes, _detect_kwargs(args), methods=[args.method], names=names)
+    rep = run_report(scenes, params, methods=[args.method], names=names)
     res = rep.results[args.method]
     if args.json:
         print(json.dumps(rep.to_json(), indent=2, default=float))
@@ -95,9 +99,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    params = _detect_params(args)
     scenes, names = _scenes_from_args(args)
     methods = [m for m in ("refined", "paper", "ransac") if m not in (args.skip or [])]
-    rep = run_report(scenes, _detect_kwargs(args), methods=methods, names=names)
+    rep = run_report(scenes, params, methods=methods, names=names)
     print(json.dumps(rep.to_json(), indent=2, default=float) if args.json else rep.to_markdown())
     if args.figure:
         try:
@@ -105,7 +110,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         except ImportError:
             raise CliError("--figure needs matplotlib: pip install 'fruitcluster[plot]'",
                            EXIT_MISSING_DEPENDENCY) from None
-        write_figure(scenes[0], args.figure, **_detect_kwargs(args))
+        write_figure(scenes[0], args.figure, params)
         print(f"wrote {args.figure}", file=sys.stderr)
     return 0
 
