@@ -456,3 +456,21 @@ def test_margin_follows_the_fruit_body(row_ply: Path) -> None:
                                progress=False, margin=0.12, **SPHERE)
     assert small.params["margin"] == 0.12 and small.counts["tiles"] >= 2
     assert 0 < small.counts["edge_fruits"] <= len(small)
+
+
+def test_ellipsoid_tiles_in_a_camera_frame(row: Any, tmp_path: Path) -> None:
+    """The row turned into a camera-like frame (z depth, y down): other tiling axes, the same
+    equality. (Across the two frames the in-memory ellipsoid runs themselves differ by a few
+    fruits, 68 vs 71 on this row: the voxels' order changes the fits; that is detect()'s, not
+    the tiling's, so only each frame's own in-memory run is compared.)"""
+    perm = [2, 0, 1]
+    p = tmp_path / "turned.ply"
+    write_ply(p, row.xyz[:, perm].astype(np.float32), row.rgb)
+    cloud = read_cloud(p)
+    ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb(), **ELLIPSOID)
+    tiled = tiling.detect_file(p, max_memory=_roomy(), tile_points=TILE_POINTS, progress=False,
+                               **ELLIPSOID)
+    assert sorted(tiled.params["axes"]) == [0, 1] and tiled.counts["tiles"] >= 5
+    assert _edge_fruits(tiled, ref) >= 5
+    _assert_same(tiled, ref)
+    _assert_same_fruits(tiled, ref)

@@ -89,7 +89,12 @@ def default_margin(**detect_params: Any) -> float:
     clustering reach (density cutoff, subtraction radius, minimum centre distance, assignment
     radius), which makes the centres near those points the in-memory run's. 0.31 m with the
     sphere at the defaults (the 0.25 m floor holds), 0.32 m with the ellipsoid (its 16 cm
-    main semi-axis: 1.25 x 0.16 + 0.06 = 0.26 m)."""
+    main semi-axis: 1.25 x 0.16 + 0.06 = 0.26 m).
+
+    This covers one fruit and the segments that bring its points, not chains of touching
+    fruits (a neighbour's body competing for a fruit's points could itself be cut at the
+    tile's edge); measured, the influence is far shorter: on a 3-plant row of pointed peppers
+    (up to 24 cm) tiled and in-memory ellipsoid runs were identical down to a 0.18 m margin."""
     return _margin(DetectParams.from_kwargs(**detect_params))
 
 
