@@ -17,7 +17,7 @@ import pytest
 
 import fruitcluster
 from fruitcluster import tiling
-from fruitcluster.tiling import budget, plan, read, tile
+from fruitcluster.tiling import budget, merge, plan, read, tile
 from fruitcluster.io import read_cloud, write_las, write_pcd, write_ply
 from fruitcluster.params import DetectParams
 from fruitcluster.scenes import make_scene
@@ -474,3 +474,21 @@ def test_ellipsoid_tiles_in_a_camera_frame(row: Any, tmp_path: Path) -> None:
     assert _edge_fruits(tiled, ref) >= 5
     _assert_same(tiled, ref)
     _assert_same_fruits(tiled, ref)
+
+
+def test_edge_distance_against_brute_force() -> None:
+    """merge._edge_distance: the distance on the tiling axes from a centre to the outer edge of
+    the points its tile holds (core grown by the margin; unbounded outer tiles: inf)."""
+    rng = np.random.default_rng(8)
+    lat = plan._Lattice(0.004, (0, 2))
+    big = plan._BIG
+    centres = rng.uniform(-1.0, 1.0, (500, 3))
+    for core in ((-50, 60, -big, 40), (-big, big, -big, big), (0, 100, -30, big)):
+        got = merge._edge_distance(centres, core, lat, 10)
+        want = np.full(len(centres), np.inf)
+        for (lo, hi), axis in zip(((core[0], core[1]), (core[2], core[3])), lat.axes):
+            for key, sign in ((lo, 1.0), (hi, -1.0)):
+                if abs(key) < big:
+                    edge = (key - 10 if sign > 0 else key + 10) * 0.004
+                    want = np.minimum(want, sign * (centres[:, axis] - edge))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)

@@ -16,8 +16,8 @@ import numpy as np
 from ..params import DetectParams
 from ..results import FruitModels, FruitViews
 from ..scan import ScanResult
-from .budget import (BYTES_PER_TILE_POINT, MIN_TILE_POINTS, MemoryBudgetError, _mib, _size_text,
-                     parse_size)
+from .budget import (BYTES_PER_TILE_POINT, MIN_TILE_POINTS, _Budget, MemoryBudgetError, _mib,
+                     _size_text, parse_size)
 from .merge import merge_tiles
 from .plan import (_BIG, _MAX_CELLS, _fruit_reach, _Grid, _Lattice, _margin, _plan_tiles,
                    _tiles_from_cells)
@@ -244,7 +244,7 @@ class _Scan:
         return sum(s.fruit for s in self.stats)
 
 
-def _check_budget(budget: Any, src: Any) -> None:
+def _check_budget(budget: _Budget, src: Any) -> None:
     """The fixed costs: refuse a budget that cannot hold the smallest useful tile, or a scan
     that must be read whole and does not fit."""
     if budget.tile_points() < MIN_TILE_POINTS:
