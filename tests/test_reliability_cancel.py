@@ -170,3 +170,19 @@ def test_a_repeated_ctrl_c_does_not_break_off_the_cleanup():
         with _cancel.sigint_cancels():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(1.0)
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("group", [False, True], ids=["main", "process-group"])
+def test_ctrl_c_stops_a_tiled_run_on_worker_processes(tmp_path, group):
+    """Before: 4.7 s from SIGINT to exit with ``--workers 1`` (the tile kernel ran on in its
+    worker, whose Nanny waited 4 s). Now the tiled runner cancels the workers' kernels of the
+    cluster it made, and the workers leave a terminal's Ctrl-C to it (no traceback)."""
+    pytest.importorskip("distributed")
+    scan = _slow_scan(tmp_path / "slow.ply")
+    out = tmp_path / "out.csv"
+    r = cli("detect", str(scan), "--max-memory", "512M", "--workers", "1", "--cutoff", "none",
+            "--voxel-size", "none", "--no-refine", "--out", str(out), signal_after=10.0,
+            group=group, timeout=BOUND + 10)
+    _interrupted(r, "tiled detect --workers 1" + (", process group" if group else ""))
+    assert not out.exists(), "an output file was written"

@@ -14,7 +14,11 @@ import os
 import sys
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+from .. import _cancel
 from .budget import BASE_ALLOWANCE, _Budget, _mib, _rss_now, peak_rss
+
+#: What a task on a worker returns when its kernels were cancelled (see :func:`_task`).
+_INTERRUPTED = "fruitcluster.tiling: interrupted"
 
 
 def _warm() -> int:
@@ -22,6 +26,17 @@ def _warm() -> int:
     from .. import _native, clustering, pipeline, refine  # noqa: F401
 
     return _rss_now()
+
+
+def _task(fn: Callable[..., Any], *args: Any) -> Any:
+    """A task on a Dask worker: ``fn(*args)``, or :data:`_INTERRUPTED` when its kernels were
+    cancelled (:func:`fruitcluster._cancel.cancel_dask`). A KeyboardInterrupt raised out of a
+    task would go through Dask's task runner and take the worker's event loop down with a
+    traceback; the runner turns the marker back into KeyboardInterrupt."""
+    try:
+        return fn(*args)
+    except KeyboardInterrupt:
+        return _INTERRUPTED
 
 
 class _Runner:
@@ -80,7 +95,8 @@ class _DaskRunner(_Runner):
             with dask.config.set(config):
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                             memory_limit=budget, dashboard_address=None,
-                                            silence_logs=logging.ERROR)
+                                            silence_logs=logging.ERROR,
+                                            preload=[_cancel.WORKER_PRELOAD])
             self.client = Client(self.cluster)
             self.own_client = True
             self.description = f"a local Dask cluster of {n} worker processes"
@@ -115,7 +131,7 @@ class _DaskRunner(_Runner):
             weights: Optional[Sequence[int]] = None) -> List[Any]:
         from distributed import as_completed
 
-        futures = [self.client.submit(fn, *a, pure=False) for a in args]
+        futures = [self.client.submit(_task, fn, *a, pure=False) for a in args]
         index = {f.key: i for i, f in enumerate(futures)}
         out: List[Any] = [None] * len(futures)
         try:
@@ -129,10 +145,14 @@ class _DaskRunner(_Runner):
                     raise RuntimeError(
                         f"a Dask worker died running {fn.__name__.lstrip('_')} (over its memory "
                         f"limit of {_mib(self.budget.total)}, or killed): {exc}") from None
+                if isinstance(out[i], str) and out[i] == _INTERRUPTED:
+                    raise KeyboardInterrupt("interrupted")
                 if bar is not None:
                     bar.update(1 if weights is None else weights[i])
         except BaseException:
-            self.client.cancel(futures)
+            # the kernels of a cluster made for the run are cancelled too (it is closed next);
+            # a shared cluster's workers are left as they are
+            _cancel.cancel_dask(self.client, futures, workers=self.cluster is not None)
             raise
         return out
 
