@@ -85,7 +85,7 @@ def test_lower_dimensional_data_is_padded() -> None:
 def test_params_clone_pickle_and_pipeline() -> None:
     model = SubtractiveClustering(ra=(0.02, 0.02, 0.03), t_min=0.2)
     assert model.get_params() == {"ra": (0.02, 0.02, 0.03), "rb": None, "t_min": 0.2,
-                                  "r": None, "cutoff": 1.0}
+                                  "r": None, "cutoff": 1.0, "allow_large": False}
     model.set_params(r=0.05)
     assert clone(model).get_params()["r"] == 0.05
     x = _blobs(4)

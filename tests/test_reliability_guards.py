@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 import sys
+import time
 import warnings
 
 import numpy as np
@@ -278,3 +279,26 @@ def test_estimator_with_five_features_never_builds_n_by_n():
     assert not r.killed
     assert r.status == 0 and r.out.startswith("OK"), r.err[-2000:]
     assert r.peak_mb < 600
+
+
+def test_estimator_with_five_features_refuses_quadratic_work_past_its_guard():
+    """Finding 10, the cost half: 1e5 samples x 5 features would run the exact NumPy fallback
+    for ~30 min (2e4 x 5: 75 s); past 2e9 pair x feature evaluations it is refused at once
+    with the cost and the way out, and ``allow_large=True`` is a parameter like the others."""
+    pytest.importorskip("sklearn")
+    from sklearn.base import clone
+
+    from fruitcluster import SubtractiveClustering
+    from fruitcluster._guards import NUMPY_PAIR_LIMIT
+
+    x = np.random.default_rng(0).random((100_000, 5))
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"^X: 100000 samples of 5 features .*allow_large=True$") as e:
+        SubtractiveClustering(ra=0.5).fit(x)
+    print(f"\nestimator 1e5 x 5: refused in {time.perf_counter() - t0:.2f} s: {e.value}")
+    assert len(str(e.value)) < 200
+    assert 100_000 ** 2 * 5 > NUMPY_PAIR_LIMIT >= 15_000 ** 2 * 5  # the 1.5e4 x 5 test still runs
+    model = clone(SubtractiveClustering(allow_large=True))
+    assert model.get_params()["allow_large"] is True
+    small = SubtractiveClustering(ra=0.5).fit(x[:300])  # under the guard: clustered as before
+    assert small.n_clusters_ >= 1

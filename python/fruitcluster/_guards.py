@@ -29,6 +29,12 @@ DENSITY_PAIR_LIMIT = 2.0e10
 #: needs < 2e8 even with r = 1e-6; 3e6 points filling a 0.5 m cube with r = 1e-6 are ~6e9
 #: (5e5 points at the same density, 8e8 estimated: a 55 s loop).
 SUBTRACT_LIMIT = 2.0e9
+#: Pair x feature evaluations the NumPy fallback of the estimator (data with more than three
+#: features, exact O(N^2 d)) may take without ``allow_large=True``: 2e4 samples of 5 features
+#: are 2e9 (~75 s measured on the development machine under load).
+NUMPY_PAIR_LIMIT = 2.0e9
+#: Its rate, for the message (the same measurement).
+_NUMPY_RATE = 2.7e7
 #: Above this many voxels along an axis, voxel keys lose exactness (21 bits per axis).
 MAX_VOXELS_PER_AXIS = 2.0e6
 #: Pair or neighbour evaluations per second, used only to put a time in the messages
@@ -252,3 +258,15 @@ def warn_if_not_metres(pts: np.ndarray, expected_spacing: float, stacklevel: int
         warnings.warn(f"xyz: the points are {spacing:.3g} units apart over {spread:.3g} units; "
                       "this looks like millimetres (fruitcluster expects metres: divide by 1000)",
                       ScaleWarning, stacklevel=stacklevel)
+
+
+def check_numpy_clustering(n: int, d: int, allow_large: bool) -> None:
+    """Refuse the estimator's exact NumPy fallback (more than three features: every pair of
+    samples in the density, and each centre against every sample) past NUMPY_PAIR_LIMIT."""
+    cost = float(n) * n * d
+    if allow_large or cost <= NUMPY_PAIR_LIMIT:
+        return
+    raise ValueError(f"X: {n} samples of {d} features cluster exactly in NumPy (no 3-D core "
+                     f"path): ~{cost:.1e} pair x feature evaluations "
+                     f"({_seconds(cost, _NUMPY_RATE)}); use fewer samples or features, or pass "
+                     "allow_large=True")

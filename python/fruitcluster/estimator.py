@@ -18,7 +18,9 @@ it) cannot go to the core: its kernels are written for 3-D points (``[f64; 3]`` 
 per-axis radii, Morton-ordered 3-D cells, 3-D kiddo trees, 3-lane SIMD tiles), so a d-dimensional
 point has no representation there. Those inputs are clustered by a plain NumPy version of the same
 equations: exact (O(N^2) time), its memory bounded by working in row blocks of at most
-``_BLOCK_ELEMENTS`` array elements (never an N x N array), and meant for small inputs only.
+``_BLOCK_ELEMENTS`` array elements (never an N x N array), and meant for small inputs only:
+past ``_guards.NUMPY_PAIR_LIMIT`` pair x feature evaluations (2e4 samples of 5 features) it
+refuses with a ValueError stating the cost, unless ``allow_large=True``.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without scikit-l
     raise ImportError("fruitcluster.SubtractiveClustering needs scikit-learn >= 1.6: "
                       "pip install 'fruitcluster[sklearn]'") from exc
 
-from . import _checks
+from . import _checks, _guards
 from .clustering import DEFAULT_T_MIN, subtractive_clustering
 
 __all__ = ["EXPECTED_FAILED_CHECKS", "SubtractiveClustering"]
@@ -129,6 +131,9 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
         r: a candidate within this Euclidean distance of an accepted centre is discarded;
             None = 2 * ra (the largest value when ``ra`` is per feature).
         cutoff: density truncation in ra-normalised distance (None = exact, all pairs).
+        allow_large: run work past the cost guards (the k-NN / density / subtraction guards of
+            :func:`fruitcluster.subtractive_clustering`, and the exact NumPy path of data with
+            more than three features, refused past 2e9 pair x feature evaluations).
 
     Attributes:
         cluster_centers_: (K, n_features) float64, each one a sample of the fitted data.
@@ -142,12 +147,13 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
 
     def __init__(self, ra: Radius = 0.02, rb: Optional[Radius] = None,
                  t_min: Optional[float] = None, r: Optional[float] = None,
-                 cutoff: Optional[float] = 1.0) -> None:
+                 cutoff: Optional[float] = 1.0, allow_large: bool = False) -> None:
         self.ra = ra
         self.rb = rb
         self.t_min = t_min
         self.r = r
         self.cutoff = cutoff
+        self.allow_large = allow_large
 
     def _radii(self, d: int) -> Tuple[np.ndarray, np.ndarray, float]:
         ra = _checks.per_feature(self.ra, "ra", d)
@@ -161,13 +167,14 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
         n, d = x.shape
         ra, rb, r = self._radii(d)
         _checks.cutoff_value(self.cutoff)
+        allow_large = _checks.flag(self.allow_large, "allow_large")
         if d <= 3:
             pad = 3 - d
             x3 = np.hstack([x, np.zeros((n, pad), dtype=x.dtype)]) if pad else x
             ra3 = np.concatenate([ra, np.ones(pad)])
             rb3 = np.concatenate([rb, np.ones(pad)])
             kwargs: dict[str, Any] = {"ra": tuple(ra3), "rb": tuple(rb3), "r": r,
-                                      "cutoff": self.cutoff}
+                                      "cutoff": self.cutoff, "allow_large": allow_large}
             if self.t_min is not None:
                 kwargs["t_min"] = float(self.t_min)
             res = subtractive_clustering(x3, **kwargs)
@@ -176,6 +183,7 @@ class SubtractiveClustering(ClusterMixin, BaseEstimator):  # type: ignore[misc]
             labels = np.asarray(res.labels, dtype=np.int64)
         else:
             t_min = DEFAULT_T_MIN if self.t_min is None else self.t_min
+            _guards.check_numpy_clustering(n, d, allow_large)
             idx, pot = _subtractive_numpy(np.asarray(x, dtype=np.float64), ra, rb,
                                           float(t_min), r, self.cutoff)
             labels = _assign(np.asarray(x, dtype=np.float64), x[idx].astype(np.float64), rb)
