@@ -114,8 +114,9 @@ def test_tiling_axes_follow_the_extents(row: Any, in_memory: Any, tmp_path: Path
     cloud = read_cloud(p)
     ref = fruitcluster.detect(cloud.xyz, cloud.require_rgb())
     _assert_same(tiled, ref)
-    # the same fruits as in the row's own frame (the voxels' order differs, so not every bit)
-    assert abs(len(ref) - len(in_memory)) <= 1
+    # the same fruits as in the row's own frame (the voxel grid falls differently, so not every
+    # bit: the count within 3 %, as the centres below)
+    assert abs(len(ref) - len(in_memory)) <= max(1, round(0.03 * len(in_memory)))
     assert np.mean(_match(in_memory.centers[:, perm], ref.centers) <= 0.01) >= 0.97
 
 

@@ -107,12 +107,12 @@ class RefineParams:
     """The keywords of :func:`fruitcluster.refine.refine_detections` that :func:`fruitcluster.detect`
     sets: the mean R - G a fruit needs (``min_redness``, 0..255 scale) and the plausible fitted
     radii [``r_min``, ``r_max``] (metres), and the body fitted to each fruit (``fruit_model``:
-    "ellipsoid" or "sphere"). The defaults are detect()'s."""
+    "ellipsoid", the default, or "sphere"). The defaults are detect()'s."""
 
     min_redness: float = 60.0
     r_min: float = 0.015
     r_max: float = 0.075
-    fruit_model: str = "sphere"
+    fruit_model: str = "ellipsoid"
 
     def __post_init__(self) -> None:
         if self.fruit_model not in ("ellipsoid", "sphere"):

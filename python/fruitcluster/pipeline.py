@@ -40,7 +40,7 @@ def detect(
     method: str = "subtractive",
     seed: int = 0,
     allow_large: bool = False,
-    fruit_model: str = "sphere",
+    fruit_model: str = "ellipsoid",
 ) -> Detection:
     """Detects fruit in a coloured point cloud (metres, any frame: no axis is assumed up).
 
@@ -56,13 +56,12 @@ def detect(
     fruit centres, inside the fruit; ``paper_centers`` the paper's cluster centres), and groups
     that are not fruit-shaped (fitted radius outside [``r_min``, ``r_max``] metres, poor fit)
     or not red enough on average (mean R - G below ``min_redness``) are dropped.
-    ``fruit_model`` is the body fitted to each fruit (``Detection.fruits``): ``"sphere"``
-    (the default, the first refinement; lengths and widths are the diameter) or
-    ``"ellipsoid"`` (centre, semi-axes, orientation, with shape priors of real peppers;
-    ``lengths``, ``widths``, ``axes``, ``volumes``, ``rms`` per fruit). The ellipsoid cuts the
-    second detections on long fruit (docs/ACCURACY.md) but is not the default yet: its fits
-    make detect() about 4x slower at 1e6 points, and tiled runs (``detect_file``) do not yet
-    reproduce its in-memory counts as closely as the sphere's.
+    ``fruit_model`` is the body fitted to each fruit (``Detection.fruits``): ``"ellipsoid"``
+    (the default: centre, semi-axes, orientation, with shape priors of real peppers;
+    ``lengths``, ``widths``, ``axes``, ``volumes``, ``rms`` per fruit; the segments are first
+    merged with spheres, the ellipsoid then decides between the sphere-sized groups) or
+    ``"sphere"`` (the first refinement; lengths and widths are the diameter). The ellipsoid
+    cuts the second detections on long fruit (docs/ACCURACY.md).
     ``refine=False`` is the paper's method as published. ``method="ransac"`` runs the RANSAC
     sphere-fitting baseline of the paper's Table 2 instead (:func:`fruitcluster.ransac.detect_ransac`,
     seeded by ``seed``).

@@ -202,7 +202,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       absorb_fraction: float = 0.6, accept_rms: Optional[float] = None,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
                       flat_ratio: float = 0.8, merge_max_rms: Optional[float] = None,
-                      fruit_model: str = "sphere", max_axis: float = 0.16, max_aspect: float = 5.0,
+                      fruit_model: str = "ellipsoid", max_axis: float = 0.16, max_aspect: float = 5.0,
                       symmetry_weight: float = 0.5, axis_prior_weight: float = 0.005) -> Refined:
     """Merge cluster centres into fruits and fit a sphere to each (see the module docstring).
 
@@ -257,9 +257,10 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two visible parts of a fruit
         split by a leaf).
     fruit_model:
-        The body fitted to each fruit and used in every test above: ``"ellipsoid"`` (centre,
-        three semi-axes, orientation; :func:`fit_ellipsoid`) or ``"sphere"`` (the first
-        refinement, :func:`fit_sphere`). With the ellipsoid, "radius" in the tests above means
+        The body fitted to each fruit and used in every test above: ``"ellipsoid"`` (the
+        default: centre, three semi-axes, orientation; :func:`fit_ellipsoid`; the segments are
+        first merged with spheres, then the ellipsoid decides between those groups) or
+        ``"sphere"`` (the first refinement, :func:`fit_sphere`). With the ellipsoid, "radius" in the tests above means
         the surface's distance from the centre along each point's ray, ``r_min`` bounds every
         semi-axis, ``r_max`` the equatorial ones, ``max_axis`` the main one.
     max_axis, max_aspect, symmetry_weight, axis_prior_weight:

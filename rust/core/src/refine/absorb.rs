@@ -122,7 +122,7 @@ pub(super) fn absorb_fragments(
                 }
             }
             ga.idx.extend(take);
-            ga.fit = ctx.fit(&ga.idx, Some(&ga.fit), 0);
+            ga.fit = ctx.fit(&ga.idx, Some(&ga.fit), ctx.fit_points);
             changed.push((ga.fit.center, ga.fit.radius, ctx.plausible(&ga.fit)));
             boxes.insert(ka, bbox(ctx.p, &ga.idx));
             pending.insert((ga.idx.len(), ka));

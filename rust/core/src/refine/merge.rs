@@ -2,7 +2,6 @@
 //! common fit first, a heap of candidates re-tested only around a merge), and merging of
 //! bodies whose centres nearly coincide.
 
-use super::segments::adjacent_pairs;
 use super::shape::Fit;
 use super::{dist, Ctx, Group, Stop};
 use crate::error::Result;
@@ -56,7 +55,7 @@ impl Ctx<'_> {
     /// and at most merge_max_rms.
     fn try_merge(&self, a: &Group, b: &Group) -> Option<Fit> {
         let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
-        let fit = self.fit(&union, None, 400);
+        let fit = self.fit(&union, None, self.merge_points);
         if !self.plausible(&fit) {
             return None;
         }
@@ -84,19 +83,19 @@ impl Ctx<'_> {
     }
 }
 
-/// Stage 2: touching segments (points within adjacency_distance) merge while one body
-/// explains both, best common fit first; after a merge only the new group's pairs are
+/// Stage 2: touching groups (keys, `touching`: pairs whose points come within
+/// adjacency_distance) merge while one body explains both, best common fit first; after a merge only the new group's pairs are
 /// re-tested (older candidates of the two groups go stale by version).
 pub(super) fn merge_touching(
     ctx: &Ctx,
-    seg: &[i64],
+    touching: &BTreeSet<(usize, usize)>,
     n_c: usize,
     groups: &mut BTreeMap<usize, Group>,
     stop: &mut Stop,
 ) -> Result<()> {
     let mut adjacency: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); n_c];
-    for (a, b) in adjacent_pairs(ctx.p, seg, ctx.prm.adjacency_distance) {
-        if groups.contains_key(&a) && groups.contains_key(&b) {
+    for &(a, b) in touching {
+        if a != b && groups.contains_key(&a) && groups.contains_key(&b) {
             adjacency[a].insert(b);
             adjacency[b].insert(a);
         }
@@ -228,7 +227,7 @@ pub(super) fn merge_duplicates(
         let Some(ga) = groups.get_mut(&ka) else { break };
         ga.ids.extend(gb.ids);
         ga.idx.extend(gb.idx);
-        ga.fit = ctx.fit(&ga.idx, None, 0);
+        ga.fit = ctx.fit(&ga.idx, None, ctx.fit_points);
     }
     Ok(())
 }

@@ -7,7 +7,8 @@
 //! priors, [`crate::ellipsoid`]):
 //! 1. segments: each point goes to its nearest centre (up to `assign_radius`) — [`segments`];
 //! 2. greedy merging, best common body first, of touching segments that one body explains
-//!    — [`merge`];
+//!    — [`merge`]; with the ellipsoid in two passes: spheres first (cheap fits; the parts
+//!    of a fruit within one sphere's reach), then ellipsoids between the groups they left;
 //! 3. re-assignment of points to the body they fit best, and re-fitting — [`segments`];
 //! 4. absorption of fragments lying mostly inside bigger bodies, smallest first — [`absorb`];
 //! 5. merging of bodies whose centres nearly coincide — [`merge`];
@@ -35,7 +36,7 @@ use crate::grid::CellHasher;
 use crate::interrupt::Interrupt;
 use crate::point::Point;
 use shape::Fit;
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 use std::hash::BuildHasherDefault;
 
 type Cells<V> = HashMap<[i64; 3], V, BuildHasherDefault<CellHasher>>;
@@ -90,11 +91,11 @@ impl Default for RefineParams {
             duplicate_distance: 0.5,
             merge_rms_ratio: 1.6,
             absorb_fraction: 0.6,
-            accept_rms: 0.006,
+            accept_rms: 0.007,
             min_redness: 0.0,
             flat_ratio: 0.8,
-            merge_max_rms: 0.0045,
-            model: FruitModel::Sphere,
+            merge_max_rms: 0.0055,
+            model: FruitModel::Ellipsoid,
             max_axis: 0.16,
             max_aspect: 5.0,
             symmetry_weight: 0.5,
@@ -150,6 +151,10 @@ struct Group {
 struct Ctx<'a> {
     p: &'a [Point],
     prm: RefineParams,
+    /// At most this many points (evenly strided) in the fit of a merge candidate.
+    merge_points: usize,
+    /// ... and in every other fit (0: the body's own bound, all points for the sphere).
+    fit_points: usize,
 }
 
 /// The interrupt check, called every 64 steps of the merge, absorption and duplicate loops.
@@ -270,10 +275,63 @@ pub fn refine(
     if n_c == 0 || m == 0 {
         return Ok(empty);
     }
-    let ctx = Ctx { p: xyz, prm: *prm };
+    let ctx = match prm.model {
+        // the first refinement's bounds, kept for its bits
+        FruitModel::Sphere => Ctx {
+            p: xyz,
+            prm: *prm,
+            merge_points: 400,
+            fit_points: 0,
+        },
+        FruitModel::Ellipsoid => Ctx {
+            p: xyz,
+            prm: *prm,
+            merge_points: 150,
+            fit_points: 150,
+        },
+    };
     let mut stop = Stop { step: 0, interrupt };
-    let (seg, mut groups) = segments::segments(&ctx, centers);
-    merge::merge_touching(&ctx, &seg, n_c, &mut groups, &mut stop)?;
+    let mut groups = match prm.model {
+        FruitModel::Sphere => {
+            let (seg, mut groups) = segments::segments(&ctx, centers);
+            let touching = segments::adjacent_pairs(xyz, &seg, prm.adjacency_distance);
+            merge::merge_touching(&ctx, &touching, n_c, &mut groups, &mut stop)?;
+            groups
+        }
+        FruitModel::Ellipsoid => {
+            // Spheres first: the segments and the merges one sphere explains (the parts of a
+            // fruit within a sphere's reach) cost a few sphere fits each; the ellipsoid then
+            // decides between the sphere-sized groups only, a tenth as many.
+            let sphere = Ctx {
+                p: xyz,
+                prm: RefineParams {
+                    model: FruitModel::Sphere,
+                    ..*prm
+                },
+                merge_points: 200,
+                fit_points: 0,
+            };
+            let (seg, mut groups) = segments::segments(&sphere, centers);
+            let touching = segments::adjacent_pairs(xyz, &seg, prm.adjacency_distance);
+            merge::merge_touching(&sphere, &touching, n_c, &mut groups, &mut stop)?;
+            // the groups touch where their segments touch (no point moved)
+            let mut key_of = vec![usize::MAX; n_c];
+            for (&k, g) in &groups {
+                for &id in &g.ids {
+                    key_of[id] = k;
+                }
+            }
+            let touching: BTreeSet<(usize, usize)> = touching
+                .iter()
+                .map(|&(a, b)| (key_of[a], key_of[b]))
+                .filter(|&(a, b)| a != b && a != usize::MAX && b != usize::MAX)
+                .map(|(a, b)| (a.min(b), a.max(b)))
+                .collect();
+            segments::refit(&ctx, &mut groups);
+            merge::merge_touching(&ctx, &touching, n_c, &mut groups, &mut stop)?;
+            groups
+        }
+    };
     segments::reassign(&ctx, &mut groups, interrupt)?;
     absorb::absorb_fragments(&ctx, &mut groups, &mut stop)?;
     merge::merge_duplicates(&ctx, &mut groups, &mut stop)?;
@@ -398,6 +456,16 @@ mod tests {
             .collect()
     }
 
+    /// The first refinement's model and limits.
+    fn sphere_prm() -> RefineParams {
+        RefineParams {
+            model: FruitModel::Sphere,
+            merge_max_rms: 0.0045,
+            accept_rms: 0.006,
+            ..RefineParams::default()
+        }
+    }
+
     fn ellipsoid_prm() -> RefineParams {
         RefineParams {
             model: FruitModel::Ellipsoid,
@@ -419,7 +487,7 @@ mod tests {
         assert!((r.widths[0] / 0.07 - 1.0).abs() < 0.05, "{:?}", r.widths);
         assert!(r.axes[0][0].abs() > 0.99, "{:?}", r.axes);
         assert_eq!(r.group, vec![0; 5]);
-        let s = refine(&pts, &centres, &pot, None, &RefineParams::default(), &never).unwrap();
+        let s = refine(&pts, &centres, &pot, None, &sphere_prm(), &never).unwrap();
         assert!(
             s.centers.len() != 1,
             "the sphere model cannot hold it: {s:?}"

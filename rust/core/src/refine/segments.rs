@@ -27,6 +27,20 @@ pub(super) fn nearest_site(
     max_dist: f64,
     metric: impl Fn(&Point, usize) -> f64 + Sync,
 ) -> Vec<i64> {
+    nearest_site_bounded(points, sites, reach, max_dist, metric, |_, _| 0.0)
+}
+
+/// [`nearest_site`] with `bound(point, site)`, a lower bound of the metric that is cheaper to
+/// compute: a site whose bound exceeds `max_dist` or the best metric so far is skipped
+/// without evaluating the metric (the result is the same).
+pub(super) fn nearest_site_bounded(
+    points: &[Point],
+    sites: &[Point],
+    reach: f64,
+    max_dist: f64,
+    metric: impl Fn(&Point, usize) -> f64 + Sync,
+    bound: impl Fn(&Point, usize) -> f64 + Sync,
+) -> Vec<i64> {
     let mut cells: Cells<Vec<usize>> = Cells::default();
     for (s, c) in sites.iter().enumerate() {
         cells.entry(cell_of(c, reach)).or_default().push(s);
@@ -43,6 +57,10 @@ pub(super) fn nearest_site(
                             continue;
                         };
                         for &s in list {
+                            let lb = bound(q, s);
+                            if lb > max_dist || best.is_some_and(|(bd, _)| lb > bd) {
+                                continue;
+                            }
                             let d = metric(q, s);
                             if d <= max_dist
                                 && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
@@ -110,7 +128,7 @@ pub(super) fn segments(ctx: &Ctx, centers: &[Point]) -> (Vec<i64>, BTreeMap<usiz
             if idx.is_empty() {
                 FAILED
             } else {
-                ctx.fit(idx, None, 0)
+                ctx.fit(idx, None, ctx.fit_points)
             }
         })
         .collect();
@@ -128,6 +146,17 @@ pub(super) fn segments(ctx: &Ctx, centers: &[Point]) -> (Vec<i64>, BTreeMap<usiz
         }
     }
     (seg, groups)
+}
+
+/// Every group's body fitted afresh (in parallel), from all its points.
+pub(super) fn refit(ctx: &Ctx, groups: &mut BTreeMap<usize, Group>) {
+    let fits: Vec<Fit> = groups
+        .par_iter()
+        .map(|(_, g)| ctx.fit(&g.idx, None, ctx.fit_points))
+        .collect();
+    for (g, f) in groups.values_mut().zip(fits) {
+        g.fit = f;
+    }
 }
 
 /// Stage 3: `reassign` rounds of handing each point to the plausible body it lies closest
@@ -153,12 +182,28 @@ pub(super) fn reassign(
         }
         let fits: Vec<Fit> = good.iter().map(|&g| groups[&keys[g]].fit).collect();
         let cen: Vec<Point> = fits.iter().map(|f| f.center).collect();
-        let near = nearest_site(
+        // the surface lies between the smallest and the largest semi-axis from the centre
+        let span: Vec<(f64, f64)> = fits
+            .iter()
+            .map(|f| match &f.ell {
+                None => (f.radius, f.radius),
+                Some(e) => (
+                    e.axes[0].min(e.axes[1]).min(e.axes[2]),
+                    e.axes[0].max(e.axes[1]).max(e.axes[2]),
+                ),
+            })
+            .collect();
+        let near = nearest_site_bounded(
             ctx.p,
             &cen,
             (1.0 + tol) * ctx.max_extent(),
             tol * prm.r_max,
             |q, s| ctx.surface_distance(q, &fits[s]),
+            |q, s| {
+                let rho = dist(q, &cen[s]);
+                // a hair of slack for rounding: a low bound only costs the exact metric
+                ((rho - span[s].1).max(span[s].0 - rho) - 1e-9 * (1.0 + rho)).max(0.0)
+            },
         );
         let mut own: Vec<Vec<usize>> = vec![Vec::new(); good.len()];
         for (i, &s) in near.iter().enumerate() {
@@ -177,7 +222,12 @@ pub(super) fn reassign(
             .map(|(gi, (k, g))| {
                 let s = slot_of[gi];
                 if s != usize::MAX && own[s].len() >= 4 {
-                    let fit = ctx.fit(&own[s], None, 0);
+                    // the same points in the same order give the same fit
+                    let fit = if own[s] == g.idx {
+                        g.fit
+                    } else {
+                        ctx.fit(&own[s], None, ctx.fit_points)
+                    };
                     return (
                         k,
                         Group {
@@ -190,7 +240,7 @@ pub(super) fn reassign(
                 // not a valid body: keep its points that no body claimed
                 let rest: Vec<usize> = g.idx.iter().copied().filter(|&i| near[i] < 0).collect();
                 let fit = if rest.len() >= 4 {
-                    ctx.fit(&rest, None, 0)
+                    ctx.fit(&rest, None, ctx.fit_points)
                 } else {
                     FAILED
                 };
