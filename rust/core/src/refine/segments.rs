@@ -45,35 +45,54 @@ pub(super) fn nearest_site_bounded(
     for (s, c) in sites.iter().enumerate() {
         cells.entry(cell_of(c, reach)).or_default().push(s);
     }
-    points
+    // the points by cell: the sites of a cell's 3x3x3 block are gathered once for all of them
+    let mut by_cell: Cells<Vec<usize>> = Cells::default();
+    for (i, q) in points.iter().enumerate() {
+        by_cell.entry(cell_of(q, reach)).or_default().push(i);
+    }
+    let mut keys: Vec<[i64; 3]> = by_cell.keys().copied().collect();
+    keys.sort_unstable();
+    let found: Vec<Vec<(usize, i64)>> = keys
         .par_iter()
-        .map(|q| {
-            let c = cell_of(q, reach);
-            let mut best: Option<(f64, usize)> = None;
+        .map(|c| {
+            let mut near: Vec<usize> = Vec::new();
             for dx in -1..=1 {
                 for dy in -1..=1 {
                     for dz in -1..=1 {
-                        let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
-                            continue;
-                        };
-                        for &s in list {
-                            let lb = bound(q, s);
-                            if lb > max_dist || best.is_some_and(|(bd, _)| lb > bd) {
-                                continue;
-                            }
-                            let d = metric(q, s);
-                            if d <= max_dist
-                                && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
-                            {
-                                best = Some((d, s));
-                            }
+                        if let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                            near.extend_from_slice(list);
                         }
                     }
                 }
             }
-            best.map_or(-1, |(_, s)| s as i64)
+            let members = by_cell.get(c).map_or(&[][..], |v| v.as_slice());
+            members
+                .iter()
+                .map(|&i| {
+                    let q = &points[i];
+                    let mut best: Option<(f64, usize)> = None;
+                    for &s in &near {
+                        let lb = bound(q, s);
+                        if lb > max_dist || best.is_some_and(|(bd, _)| lb > bd) {
+                            continue;
+                        }
+                        let d = metric(q, s);
+                        if d <= max_dist
+                            && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
+                        {
+                            best = Some((d, s));
+                        }
+                    }
+                    (i, best.map_or(-1, |(_, s)| s as i64))
+                })
+                .collect()
         })
-        .collect()
+        .collect();
+    let mut out = vec![-1i64; points.len()];
+    for (i, l) in found.into_iter().flatten() {
+        out[i] = l;
+    }
+    out
 }
 
 /// Pairs (a, b), a < b, of labels >= 0 with points in the same or touching cells of size h.
