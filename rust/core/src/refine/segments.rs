@@ -201,17 +201,6 @@ pub(super) fn reassign(
         }
         let fits: Vec<Fit> = good.iter().map(|&g| groups[&keys[g]].fit).collect();
         let cen: Vec<Point> = fits.iter().map(|f| f.center).collect();
-        // the surface lies between the smallest and the largest semi-axis from the centre
-        let span: Vec<(f64, f64)> = fits
-            .iter()
-            .map(|f| match &f.ell {
-                None => (f.radius, f.radius),
-                Some(e) => (
-                    e.axes[0].min(e.axes[1]).min(e.axes[2]),
-                    e.axes[0].max(e.axes[1]).max(e.axes[2]),
-                ),
-            })
-            .collect();
         let near = nearest_site_bounded(
             ctx.p,
             &cen,
@@ -219,9 +208,11 @@ pub(super) fn reassign(
             tol * prm.r_max,
             |q, s| ctx.surface_distance(q, &fits[s]),
             |q, s| {
-                let rho = dist(q, &cen[s]);
-                // a hair of slack for rounding: a low bound only costs the exact metric
-                ((rho - span[s].1).max(span[s].0 - rho) - 1e-9 * (1.0 + rho)).max(0.0)
+                // the body's surface lies within `radius` (the smallest sphere about the centre
+                // that holds it) of its centre and a point's residual is its distance to a
+                // surface point, so it is at least the point's distance beyond that sphere;
+                // 5 % of slack for the deformed body's extent (an upper bound within 1 %)
+                (dist(q, &cen[s]) - 1.05 * fits[s].radius).max(0.0)
             },
         );
         let mut own: Vec<Vec<usize>> = vec![Vec::new(); good.len()];
