@@ -66,10 +66,13 @@ def test_options_are_checked_when_made() -> None:
 
 
 def test_defaults_and_extent() -> None:
-    o = fr.RefineOptions()
+    assert fr.RefineOptions().fruit_model == "ellipsoid"
+    o = fr.RefineOptions(fruit_model="sphere")
     assert o.native()["accept_rms"] == 0.006 and o.native()["merge_max_rms"] == 0.0045
+    assert o.native()["reassign"] == 2
     e = fr.RefineOptions(fruit_model="ellipsoid")
     assert e.native()["accept_rms"] == 0.007 and e.native()["merge_max_rms"] == 0.0055
+    assert e.native()["reassign"] == 1 and fr.RefineOptions(reassign=3).native()["reassign"] == 3
     assert e.native()["model"] == "ellipsoid" and "fruit_model" not in e.native()
     assert o.max_extent == o.r_max and e.max_extent == max(e.max_axis, e.r_max)
     # every setting is a keyword of the native refinement

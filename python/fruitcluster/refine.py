@@ -211,7 +211,9 @@ class RefineOptions:
             common sphere.
         accept_fraction: a final group needs at least this share of its points on its sphere.
         min_points: a final group needs at least this many points.
-        reassign: rounds of handing points to their best-fitting fruit sphere and re-fitting.
+        reassign: rounds of handing points to their best-fitting fruit body and re-fitting
+            (None: 2 with the sphere, 1 with the ellipsoid, whose second round changed nothing
+            on the tuning families but cost a tenth of its time: docs/ACCURACY.md).
         adjacency_distance: segments are merge candidates when their points come this close.
         duplicate_distance: two fitted bodies whose centres are closer than this times the
             smaller radius (the ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two
@@ -254,7 +256,7 @@ class RefineOptions:
     merge_fraction: float = 0.8
     accept_fraction: float = 0.6
     min_points: int = 12
-    reassign: int = 2
+    reassign: Optional[int] = None
     adjacency_distance: float = 0.012
     duplicate_distance: float = 0.5
     merge_rms_ratio: float = 1.6
@@ -272,7 +274,7 @@ class RefineOptions:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in _INTEGERS:
+            if f.name in _INTEGERS and v is not None:
                 object.__setattr__(self, f.name, _checks.integer(v, f.name, minimum=0))
             elif f.name != "fruit_model" and v is not None:
                 object.__setattr__(self, f.name, _checks.real(v, f.name))
@@ -294,6 +296,8 @@ class RefineOptions:
             kw["accept_rms"] = 0.007 if model == "ellipsoid" else 0.006
         if kw["merge_max_rms"] is None:
             kw["merge_max_rms"] = 0.0055 if model == "ellipsoid" else 0.0045
+        if kw["reassign"] is None:
+            kw["reassign"] = 1 if model == "ellipsoid" else 2
         return {**kw, "model": model}
 
 

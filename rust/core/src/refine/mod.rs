@@ -327,7 +327,10 @@ pub fn refine(
                 .filter(|&(a, b)| a != b && a != usize::MAX && b != usize::MAX)
                 .map(|(a, b)| (a.min(b), a.max(b)))
                 .collect();
-            segments::refit(&ctx, &mut groups);
+            // the groups keep their sphere fits until they merge or are re-assigned: the
+            // ellipsoid test of a pair compares the common body's RMS with theirs (a sphere's,
+            // no lower than the ellipsoid's; on the tuning families the same scores as with
+            // ellipsoid refits, with a third fewer ellipsoid fits)
             merge::merge_touching(&ctx, &touching, n_c, &mut groups, &mut stop)?;
             groups
         }

@@ -167,17 +167,6 @@ pub(super) fn segments(ctx: &Ctx, centers: &[Point]) -> (Vec<i64>, BTreeMap<usiz
     (seg, groups)
 }
 
-/// Every group's body fitted afresh (in parallel), from all its points.
-pub(super) fn refit(ctx: &Ctx, groups: &mut BTreeMap<usize, Group>) {
-    let fits: Vec<Fit> = groups
-        .par_iter()
-        .map(|(_, g)| ctx.fit(&g.idx, None, ctx.fit_points))
-        .collect();
-    for (g, f) in groups.values_mut().zip(fits) {
-        g.fit = f;
-    }
-}
-
 /// Stage 3: `reassign` rounds of handing each point to the plausible body it lies closest
 /// to (within inlier_tol * r_max of its surface) and re-fitting; groups without a plausible
 /// body keep the points no body claimed.
