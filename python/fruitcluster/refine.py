@@ -234,7 +234,8 @@ class RefineOptions:
         assign_radius: points farther than this from every centre belong to no segment.
         inlier_tol: a point is on a sphere when its residual is at most ``inlier_tol * radius``.
         merge_fraction: two segments merge when at least this share of *each* lies on their
-            common sphere.
+            common body (None: 0.8 with the sphere, 0.9 with the ellipsoid: chosen on the
+            tuning families, docs/ACCURACY.md).
         accept_fraction: a final group needs at least this share of its points on its sphere.
         min_points: a final group needs at least this many points.
         reassign: rounds of handing points to their best-fitting fruit body and re-fitting
@@ -244,8 +245,11 @@ class RefineOptions:
         duplicate_distance: two fitted bodies whose centres are closer than this times the
             smaller radius (the ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two
             visible parts of a fruit split by a leaf).
-        merge_rms_ratio: ... and when the common sphere's residual RMS is at most this times
-            the worse of the two segments' own RMS (at least 1.5 mm).
+        merge_rms_ratio: ... and when the common body's residual RMS is at most this times
+            the worse of the two groups' own RMS (at least 1.5 mm; with the ellipsoid the groups
+            keep their sphere fits until they merge, so one body must explain the pair about
+            as well as two spheres do). None: 1.6 with the sphere, 1.2 with the ellipsoid
+            (chosen on the tuning families and the legacy tuning plants, docs/ACCURACY.md).
         absorb_fraction: a group with at least this share of its points inside a bigger group's
             sphere (radius times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying
             pixels) and joins it.
@@ -257,8 +261,9 @@ class RefineOptions:
         flat_ratio: a final group is flat (a leaf, not a fruit) when the RMS distance of its
             points to their best plane is below ``flat_ratio`` times the sphere-fit RMS (0
             disables).
-        merge_max_rms: no merge makes a group whose fit RMS exceeds this (None: 4.5 mm with the
-            sphere, 5.5 mm with the ellipsoid: chosen on the tuning families, docs/ACCURACY.md).
+        merge_max_rms: no merge makes a group whose fit RMS exceeds this (None: 4.5 mm, for
+            the sphere and the deformed ellipsoid alike: chosen on the tuning families,
+            docs/ACCURACY.md).
         fruit_model: the body fitted to each fruit and used in every test above:
             ``"ellipsoid"`` (the default: centre, three semi-axes, orientation;
             :func:`fit_ellipsoid`; the segments are first merged with spheres, then the
@@ -279,13 +284,13 @@ class RefineOptions:
     prior_weight: float = 0.02
     assign_radius: float = 0.06
     inlier_tol: float = 0.25
-    merge_fraction: float = 0.8
+    merge_fraction: Optional[float] = None
     accept_fraction: float = 0.6
     min_points: int = 12
     reassign: Optional[int] = None
     adjacency_distance: float = 0.012
     duplicate_distance: float = 0.5
-    merge_rms_ratio: float = 1.6
+    merge_rms_ratio: Optional[float] = None
     absorb_fraction: float = 0.6
     accept_rms: Optional[float] = None
     min_redness: float = 0.0
@@ -321,7 +326,11 @@ class RefineOptions:
         if kw["accept_rms"] is None:
             kw["accept_rms"] = 0.007 if model == "ellipsoid" else 0.006
         if kw["merge_max_rms"] is None:
-            kw["merge_max_rms"] = 0.0055 if model == "ellipsoid" else 0.0045
+            kw["merge_max_rms"] = 0.0045
+        if kw["merge_rms_ratio"] is None:
+            kw["merge_rms_ratio"] = 1.2 if model == "ellipsoid" else 1.6
+        if kw["merge_fraction"] is None:
+            kw["merge_fraction"] = 0.9 if model == "ellipsoid" else 0.8
         if kw["reassign"] is None:
             kw["reassign"] = 1 if model == "ellipsoid" else 2
         return {**kw, "model": model}
