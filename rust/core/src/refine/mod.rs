@@ -104,6 +104,10 @@ impl Default for RefineParams {
     }
 }
 
+/// The sphere refinement's merge_fraction, merge_rms_ratio and merge_max_rms, which the
+/// ellipsoid refinement's sphere pass uses.
+const SPHERE_MERGE: (f64, f64, f64) = (0.8, 1.6, 0.0045);
+
 /// One entry per detected fruit (K), strongest first, plus the mapping of clusters and points.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refined {
@@ -304,8 +308,13 @@ pub fn refine(
             // decides between the sphere-sized groups only, a tenth as many.
             let sphere = Ctx {
                 p: xyz,
+                // with the sphere refinement's own merge limits (chosen for it on the tuning
+                // plants): they keep touching fruit apart, the ellipsoid pass joins the parts
                 prm: RefineParams {
                     model: FruitModel::Sphere,
+                    merge_fraction: SPHERE_MERGE.0,
+                    merge_rms_ratio: SPHERE_MERGE.1,
+                    merge_max_rms: SPHERE_MERGE.2,
                     ..*prm
                 },
                 merge_points: 200,
