@@ -11,6 +11,8 @@ The two seed sets never overlap (``fruitcluster.scenes.TUNING_SEEDS`` = 100..111
     python scripts/tune.py tune-model      # the ellipsoid fruit model's shape law and merge limits,
                                            # on the TUNING families x the first 4 family tuning seeds
     python scripts/tune.py tune-length     # how the ellipsoid's fruit length is read (tuning families)
+    python scripts/tune.py tune-merge      # the ellipsoid refinement's merge limits (tuning families
+                                           # and the legacy tuning plants)
     python scripts/tune.py validate-model  # the per-family tables of docs/ACCURACY.md (validation split)
 
 Both print Markdown. ``--plants N`` uses the first N plants of the set (smaller, quicker runs).
@@ -241,6 +243,36 @@ def tune_length(seeds: Sequence[int]) -> None:
         print(f"| {k} | {100 * np.median(v):.1f} % | {len(v)} fruits |")
 
 
+#: The merge limits tune-merge compares (merge_max_rms, merge_fraction, merge_rms_ratio).
+MERGE_GRID = [(0.0055, 0.8, 1.6), (0.0045, 0.8, 1.6), (0.0045, 0.9, 1.6), (0.0045, 0.95, 1.6),
+              (0.004, 0.9, 1.6), (0.0035, 0.9, 1.6), (0.0045, 0.9, 1.0), (0.0045, 0.9, 1.2),
+              (0.0045, 0.9, 1.35)]
+
+
+def tune_merge(plants: int) -> None:
+    """The ellipsoid refinement's merge limits on the tuning split: every family tuning plant
+    (fruitcluster.scenes.family_seeds("tuning")) and the first ``plants`` legacy tuning plants
+    (TUNING_SEEDS); the default is the best F1 of both sets' totals together."""
+    from fruitcluster.validation import run, total
+
+    legacy = scenes_for(TUNING_SEEDS[:plants])
+    print("| merge_max_rms, merge_fraction, merge_rms_ratio | TPR % | FPR % | second % | group sep. % "
+          "| legacy TP / FP / FN | F1 (both) |")
+    print("|---|---|---|---|---|---|---|")
+    for mr, mf, rr in MERGE_GRID:
+        kw = dict(merge_max_rms=mr, merge_fraction=mf, merge_rms_ratio=rr)
+        det = _model_detector(kw)
+        r = total(run(split="tuning", methods={"m": {}}, detector=det)["m"]).row()
+        t = Tally()
+        for s in legacy:
+            t.add(det(s.xyz, s.rgb).centers, s)
+        tp, fp = r["tp"] + t.tp, r["fp"] + t.fp
+        fn = r["fn"] + t.fn
+        print(f"| {1000 * mr:g} mm, {mf:g}, {rr:g} | {100 * r['tpr']:.1f} | {100 * r['fpr']:.1f} | "
+              f"{100 * r['second']:.1f} | {100 * r['group_sep']:.1f} | {t.tp} / {t.fp} / {t.fn} | "
+              f"{2 * tp / max(2 * tp + fp + fn, 1):.3f} |", flush=True)
+
+
 def validate_model(split: str) -> None:
     """The docs/ACCURACY.md 'After' tables: the validation harness on ``split`` for detect()'s
     defaults, refine=False, RANSAC and the sphere model, with the fruit sizes passed on."""
@@ -253,7 +285,7 @@ def validate_model(split: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=("tune", "tune-ransac", "sweep", "tune-model", "tune-length",
-                                     "validate-model"))
+                                     "tune-merge", "validate-model"))
     ap.add_argument("--split", default="validation", help="validate-model: the harness split")
     ap.add_argument("--seeds", default="100,101,102,103",
                     help="family tuning seeds for tune-model / tune-length")
@@ -267,6 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         tune_model([int(x) for x in a.seeds.split(",")])
     elif a.what == "tune-length":
         tune_length([int(x) for x in a.seeds.split(",")])
+    elif a.what == "tune-merge":
+        tune_merge(a.plants or len(TUNING_SEEDS))
     elif a.what == "tune-ransac":
         tune_ransac(a.plants or 6)
     else:

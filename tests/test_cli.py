@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -231,7 +232,15 @@ def test_other_formats(scans: dict[str, Any], tmp_path: Path) -> None:
         fruitcluster.io.write_cloud(path, cloud.xyz, cloud.rgb)
         proc = run("detect", str(path))
         assert proc.returncode == 0, proc.stderr
-        assert xyz_columns(proc.stdout) == xyz_columns(reference)
+        if ext != "pcd":
+            assert xyz_columns(proc.stdout) == xyz_columns(reference)
+            continue
+        # PCD stores float32 coordinates (points move by up to ~6e-8 m): the same fruits, the
+        # centres of the iteratively fitted bodies within a millimetre
+        got, want = (np.loadtxt(io.StringIO(xyz_columns(t)), delimiter=",", skiprows=1, ndmin=2)
+                     for t in (proc.stdout, reference))
+        assert got.shape == want.shape
+        np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), atol=1e-3)
 
 
 # --------------------------------------------------------------------------- usage
