@@ -27,35 +27,72 @@ pub(super) fn nearest_site(
     max_dist: f64,
     metric: impl Fn(&Point, usize) -> f64 + Sync,
 ) -> Vec<i64> {
+    nearest_site_bounded(points, sites, reach, max_dist, metric, |_, _| 0.0)
+}
+
+/// [`nearest_site`] with `bound(point, site)`, a lower bound of the metric that is cheaper to
+/// compute: a site whose bound exceeds `max_dist` or the best metric so far is skipped
+/// without evaluating the metric (the result is the same).
+pub(super) fn nearest_site_bounded(
+    points: &[Point],
+    sites: &[Point],
+    reach: f64,
+    max_dist: f64,
+    metric: impl Fn(&Point, usize) -> f64 + Sync,
+    bound: impl Fn(&Point, usize) -> f64 + Sync,
+) -> Vec<i64> {
     let mut cells: Cells<Vec<usize>> = Cells::default();
     for (s, c) in sites.iter().enumerate() {
         cells.entry(cell_of(c, reach)).or_default().push(s);
     }
-    points
+    // the points by cell: the sites of a cell's 3x3x3 block are gathered once for all of them
+    let mut by_cell: Cells<Vec<usize>> = Cells::default();
+    for (i, q) in points.iter().enumerate() {
+        by_cell.entry(cell_of(q, reach)).or_default().push(i);
+    }
+    let mut keys: Vec<[i64; 3]> = by_cell.keys().copied().collect();
+    keys.sort_unstable();
+    let found: Vec<Vec<(usize, i64)>> = keys
         .par_iter()
-        .map(|q| {
-            let c = cell_of(q, reach);
-            let mut best: Option<(f64, usize)> = None;
+        .map(|c| {
+            let mut near: Vec<usize> = Vec::new();
             for dx in -1..=1 {
                 for dy in -1..=1 {
                     for dz in -1..=1 {
-                        let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
-                            continue;
-                        };
-                        for &s in list {
-                            let d = metric(q, s);
-                            if d <= max_dist
-                                && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
-                            {
-                                best = Some((d, s));
-                            }
+                        if let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                            near.extend_from_slice(list);
                         }
                     }
                 }
             }
-            best.map_or(-1, |(_, s)| s as i64)
+            let members = by_cell.get(c).map_or(&[][..], |v| v.as_slice());
+            members
+                .iter()
+                .map(|&i| {
+                    let q = &points[i];
+                    let mut best: Option<(f64, usize)> = None;
+                    for &s in &near {
+                        let lb = bound(q, s);
+                        if lb > max_dist || best.is_some_and(|(bd, _)| lb > bd) {
+                            continue;
+                        }
+                        let d = metric(q, s);
+                        if d <= max_dist
+                            && best.is_none_or(|(bd, bs)| d < bd || (d == bd && s < bs))
+                        {
+                            best = Some((d, s));
+                        }
+                    }
+                    (i, best.map_or(-1, |(_, s)| s as i64))
+                })
+                .collect()
         })
-        .collect()
+        .collect();
+    let mut out = vec![-1i64; points.len()];
+    for (i, l) in found.into_iter().flatten() {
+        out[i] = l;
+    }
+    out
 }
 
 /// Pairs (a, b), a < b, of labels >= 0 with points in the same or touching cells of size h.
@@ -110,7 +147,7 @@ pub(super) fn segments(ctx: &Ctx, centers: &[Point]) -> (Vec<i64>, BTreeMap<usiz
             if idx.is_empty() {
                 FAILED
             } else {
-                ctx.fit(idx, None, 0)
+                ctx.fit(idx, None, ctx.fit_points)
             }
         })
         .collect();
@@ -153,12 +190,19 @@ pub(super) fn reassign(
         }
         let fits: Vec<Fit> = good.iter().map(|&g| groups[&keys[g]].fit).collect();
         let cen: Vec<Point> = fits.iter().map(|f| f.center).collect();
-        let near = nearest_site(
+        let near = nearest_site_bounded(
             ctx.p,
             &cen,
             (1.0 + tol) * ctx.max_extent(),
             tol * prm.r_max,
             |q, s| ctx.surface_distance(q, &fits[s]),
+            |q, s| {
+                // the body's surface lies within `radius` (the smallest sphere about the centre
+                // that holds it) of its centre and a point's residual is its distance to a
+                // surface point, so it is at least the point's distance beyond that sphere;
+                // 5 % of slack for the deformed body's extent (an upper bound within 1 %)
+                (dist(q, &cen[s]) - 1.05 * fits[s].radius).max(0.0)
+            },
         );
         let mut own: Vec<Vec<usize>> = vec![Vec::new(); good.len()];
         for (i, &s) in near.iter().enumerate() {
@@ -177,7 +221,12 @@ pub(super) fn reassign(
             .map(|(gi, (k, g))| {
                 let s = slot_of[gi];
                 if s != usize::MAX && own[s].len() >= 4 {
-                    let fit = ctx.fit(&own[s], None, 0);
+                    // the same points in the same order give the same fit
+                    let fit = if own[s] == g.idx {
+                        g.fit
+                    } else {
+                        ctx.fit(&own[s], None, ctx.fit_points)
+                    };
                     return (
                         k,
                         Group {
@@ -190,7 +239,7 @@ pub(super) fn reassign(
                 // not a valid body: keep its points that no body claimed
                 let rest: Vec<usize> = g.idx.iter().copied().filter(|&i| near[i] < 0).collect();
                 let fit = if rest.len() >= 4 {
-                    ctx.fit(&rest, None, 0)
+                    ctx.fit(&rest, None, ctx.fit_points)
                 } else {
                     FAILED
                 };
