@@ -30,6 +30,8 @@ from typing import Any, Optional, Union
 import numpy as np
 import numpy.typing as npt
 
+from . import _native
+
 Radius = Union[float, Sequence[float], npt.NDArray[np.floating[Any]]]
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
@@ -85,18 +87,28 @@ def points(xyz: Any, name: str = "xyz", *, allow_nonfinite: bool = False) -> np.
             arr = arr.astype(np.float64)
         else:
             raise ValueError(f"{name}: expected dtype float32 or float64, got {arr.dtype} (convert with .astype(np.float64))")
-    # The whole-array test first: the per-row one costs ~5x more and only names the rows.
-    if not allow_nonfinite and arr.size and not np.isfinite(arr).all():
+    if allow_nonfinite or not arr.size:
+        return arr
+    # One native pass: the NaN/inf rows and the bounding box (NumPy's per-axis max/min over
+    # (N, 3) rows cost ~30 ms each at 1e6 points, the pass ~2 ms).
+    nonfinite, lo, hi = _native.extent(arr)
+    if nonfinite:
         finite = np.isfinite(arr).all(axis=1)
-        if not finite.all():
-            bad = np.flatnonzero(~finite)
-            raise ValueError(
-                f"{name}: expected finite coordinates, got NaN or inf in {bad.size} of {arr.shape[0]} rows "
-                f"(first: row {bad[0]} = {arr[bad[0]].tolist()}); pass drop_invalid=True to detect() to drop them"
-            )
-    if not allow_nonfinite:
-        spread(arr, name)
+        bad = np.flatnonzero(~finite)
+        raise ValueError(
+            f"{name}: expected finite coordinates, got NaN or inf in {bad.size} of {arr.shape[0]} rows "
+            f"(first: row {bad[0]} = {arr[bad[0]].tolist()}); pass drop_invalid=True to detect() to drop them"
+        )
+    _check_spread(arr.shape[0], lo, hi, name)
     return arr
+
+
+def finite_rows(pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: the rows of checked (N, 3) float coordinates without NaN/inf (one native
+    pass when every row is finite, the usual case)."""
+    if pts.size and _native.extent(pts)[0] == 0:
+        return np.ones(pts.shape[0], dtype=bool)
+    return np.asarray(np.isfinite(pts).all(axis=1))
 
 
 def colors(rgb: Any, name: str = "rgb", *, n: Optional[int] = None) -> np.ndarray:
@@ -239,9 +251,26 @@ def spread(pts: np.ndarray, name: str = "xyz") -> float:
     ValueError naming ``name`` when their differences overflow (above MAX_SPREAD)."""
     if pts.shape[0] < 2:
         return 0.0
+    if pts.dtype in _FLOATS and pts.ndim == 2 and pts.shape[1] == 3:
+        _, lo, hi = _native.extent(pts)
+        return _check_spread(pts.shape[0], lo, hi, name)
     with np.errstate(over="ignore", invalid="ignore"):
         ext = pts.max(axis=0).astype(np.float64) - pts.min(axis=0)
     widest = float(np.max(ext)) if ext.size else 0.0
+    return _widest_ok(widest, name)
+
+
+def _check_spread(n: int, lo: Sequence[float], hi: Sequence[float], name: str) -> float:
+    """:func:`spread` from the per-axis minimum and maximum of ``n`` finite points."""
+    if n < 2:
+        return 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        widest = float(np.max(np.subtract(hi, lo, dtype=np.float64)))
+    return _widest_ok(widest, name)
+
+
+def _widest_ok(widest: float, name: str) -> float:
+    """``widest`` (metres), refused when it exceeds MAX_SPREAD (or is NaN)."""
     if not (widest <= MAX_SPREAD):
         raise ValueError(f"{name}: coordinates span {widest:.3g} (at most {MAX_SPREAD:.0e}): their "
                          "squared differences overflow; use metres")

@@ -113,7 +113,7 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
     pts = _checks.points(xyz, allow_nonfinite=drop)
     n = pts.shape[0]
     col = _checks.colors(rgb, n=n)
-    valid = np.isfinite(pts).all(axis=1) if drop else np.ones(n, dtype=bool)
+    valid = _checks.finite_rows(pts) if drop else np.ones(n, dtype=bool)
     if drop and not valid.all():
         log.info("dropped %d of %d points with NaN/inf coordinates (drop_invalid=True)",
                  n - int(np.count_nonzero(valid)), n)

@@ -36,6 +36,7 @@ mod sphere;
 mod subtractive;
 mod voxel;
 
+pub use check::{extent, Extent};
 pub use density::density;
 pub use ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
 pub use error::{Error, Result};

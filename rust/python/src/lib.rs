@@ -231,6 +231,16 @@ fn remove_outliers<'py>(
     Ok(mask.into_pyarray(py))
 }
 
+/// One pass over (N, 3) coordinates: (rows with NaN/inf, per-axis minimum and maximum of the
+/// finite rows).
+#[pyfunction]
+fn extent(py: Python<'_>, xyz: &Bound<'_, PyAny>) -> PyResult<(usize, [f64; 3], [f64; 3])> {
+    let pts = points(xyz, "xyz")?;
+    let pts = pts.rows()?;
+    let e = py.detach(|| pooled(|| fc::extent(pts)))?;
+    Ok((e.nonfinite, e.min, e.max))
+}
+
 /// Inlier mask (Eq. 4) of given distances.
 #[pyfunction]
 fn inlier_mask<'py>(
@@ -612,6 +622,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(knn_mean_distance, m)?)?;
     m.add_function(wrap_pyfunction!(remove_outliers, m)?)?;
     m.add_function(wrap_pyfunction!(inlier_mask, m)?)?;
+    m.add_function(wrap_pyfunction!(extent, m)?)?;
     m.add_function(wrap_pyfunction!(density, m)?)?;
     m.add_function(wrap_pyfunction!(subtractive_clustering, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
