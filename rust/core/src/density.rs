@@ -67,13 +67,15 @@ pub(crate) fn truncated_density(
     cloud.map_in_original_order(interrupt, |p| {
         let centre = &cloud.points()[p];
         let mut sum = 0.0;
+        let mut met = 1;
         for q in cloud.within(&cloud.scaled()[p], gather) {
             let d2 = normalised_sq(centre, &cloud.points()[q], &ra);
             if d2.sqrt() <= cutoff {
                 sum += cloud.weights()[q] * (-4.0 * d2).exp();
             }
+            met += 1;
         }
-        sum
+        (sum, met)
     })
 }
 

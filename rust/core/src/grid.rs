@@ -7,7 +7,7 @@
 //! compiler vectorises.
 
 use crate::error::{Error, Result};
-use crate::interrupt::Interrupt;
+use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa, Kernel};
 use crate::lane::exp_neg;
 use crate::point::Point;
@@ -169,26 +169,33 @@ struct Scratch {
     ranges: Vec<(usize, usize)>,
     /// The current cell's rows, axis by axis.
     rows: [Vec<f64>; 3],
+    /// Pair terms since the task last polled the interrupt.
+    ticks: usize,
 }
 
 /// Runs `per_cell` over every occupied cell in parallel (chunks of cells between interrupt
-/// checks) and writes each cell's values to its members' sorted positions.
+/// checks; inside a cell the kernels poll it every few thousand pair terms, so that one huge
+/// cell stops too) and writes each cell's values to its members' sorted positions.
 fn over_cells<F>(grid: &Grid, n: usize, interrupt: Interrupt, per_cell: F) -> Result<Vec<f64>>
 where
-    F: Fn(usize, &mut Scratch) -> Vec<f64> + Sync,
+    F: Fn(usize, &mut Scratch, &Poll) -> Vec<f64> + Sync,
 {
     let mut out = vec![0.0; n];
     let ncells = grid.cells.len();
+    let poll = Poll::new(interrupt);
     let mut start = 0;
     while start < ncells {
-        if interrupt() {
+        if poll.check() {
             return Err(Error::Interrupted);
         }
         let end = (start + CELL_CHUNK).min(ncells);
         let values: Vec<Vec<f64>> = (start..end)
             .into_par_iter()
-            .map_init(Scratch::default, |s, c| per_cell(c, s))
+            .map_init(Scratch::default, |s, c| per_cell(c, s, &poll))
             .collect();
+        if poll.stopped() {
+            return Err(Error::Interrupted);
+        }
         for (c, vals) in (start..end).zip(values) {
             for (&q, v) in grid.members_of(c).iter().zip(vals) {
                 out[q] = v;
@@ -223,11 +230,17 @@ fn density_rows_exact<const FMA: bool>(
     cutoff: f64,
     s: &Scratch,
     m: usize,
+    poll: &Poll,
+    ticks: &mut usize,
 ) -> Vec<f64> {
     let [rx, ry, rz] = &s.rows;
     let mut acc = vec![0.0f64; rx.len()];
     for &(start, end) in &s.ranges {
         for j in start..end {
+            if poll.tick(ticks, rx.len()) {
+                // Stopped: the caller discards every cell's values.
+                return acc;
+            }
             let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
             for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
                 let dx = (x - qx) / ra[0];
@@ -256,6 +269,8 @@ fn density_rows_fast<const FMA: bool>(
     band: [f64; 2],
     s: &Scratch,
     m: usize,
+    poll: &Poll,
+    ticks: &mut usize,
 ) -> Option<Vec<f64>> {
     let [rx, ry, rz] = &s.rows;
     let mut acc = vec![0.0f64; rx.len()];
@@ -266,6 +281,10 @@ fn density_rows_fast<const FMA: bool>(
     // vectorises it over i; each row's sum runs over j in a fixed order.
     for &(start, end) in &s.ranges {
         for j in start..end {
+            if poll.tick(ticks, rx.len()) {
+                // Stopped: the caller discards every cell's values (and must not retry).
+                return Some(acc);
+            }
             let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
             for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
                 let dx = (x - qx) * inv[0];
@@ -293,6 +312,7 @@ fn density_rows<const FMA: bool>(
     ra: [f64; 3],
     cutoff: f64,
     s: &mut Scratch,
+    poll: &Poll,
 ) -> Vec<f64> {
     grid.block(cell, &mut s.ranges);
     let m = load_rows(cloud, grid, cell, s);
@@ -301,10 +321,13 @@ fn density_rows<const FMA: bool>(
     let band = [c2 * (1.0 - 1e-12), c2 * (1.0 + 1e-12)];
     // (the relative-error argument needs normal numbers: extreme radii take the exact path)
     let fast_ok = c2.is_normal() && c2 < 1e300 && inv.iter().all(|v| v.is_normal() && *v < 1e100);
-    fast_ok
-        .then(|| density_rows_fast::<FMA>(grid, inv, band, s, m))
+    let mut ticks = std::mem::take(&mut s.ticks);
+    let sums = fast_ok
+        .then(|| density_rows_fast::<FMA>(grid, inv, band, s, m, poll, &mut ticks))
         .flatten()
-        .unwrap_or_else(|| density_rows_exact::<FMA>(grid, ra, cutoff, s, m))
+        .unwrap_or_else(|| density_rows_exact::<FMA>(grid, ra, cutoff, s, m, poll, &mut ticks));
+    s.ticks = ticks;
+    sums
 }
 
 /// [`density_rows`] of one cell as a [`Kernel`] for the dispatch.
@@ -315,6 +338,7 @@ struct CellDensity<'a> {
     ra: [f64; 3],
     cutoff: f64,
     scratch: &'a mut Scratch,
+    poll: &'a Poll<'a>,
 }
 
 impl Kernel for CellDensity<'_> {
@@ -328,6 +352,7 @@ impl Kernel for CellDensity<'_> {
             self.ra,
             self.cutoff,
             self.scratch,
+            self.poll,
         )
     }
 }
@@ -357,7 +382,7 @@ pub(crate) fn grid_density_with(
         &grid,
         cloud.len(),
         interrupt,
-        |cell, scratch| {
+        |cell, scratch, poll| {
             isa::run(
                 level,
                 CellDensity {
@@ -367,6 +392,7 @@ pub(crate) fn grid_density_with(
                     ra,
                     cutoff,
                     scratch,
+                    poll,
                 },
             )
         },
@@ -494,6 +520,22 @@ mod tests {
                 assert!((g - w).abs() <= 1e-13 * w, "{level:?}: {g} vs {w}");
             }
         }
+    }
+
+    /// A check that says stop from its second call on: a kernel that checks only between
+    /// chunks of cells runs a single huge cell to the end.
+    fn second_call_stops() -> impl Fn() -> bool + Sync {
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        move || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 1
+    }
+
+    #[test]
+    fn interrupt_is_polled_inside_one_huge_cell() {
+        let pts = cloud(3000, 5);
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        let stop = second_call_stops();
+        let got = grid_density(&cloud, [1e3; 3], 1.0, &stop).expect("a grid of one cell");
+        assert_eq!(got, Err(Error::Interrupted));
     }
 
     #[test]

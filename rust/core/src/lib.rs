@@ -12,8 +12,9 @@
 //!   fruit model) fits and the fruit-level refinement (one detection per fruit);
 //! - [`lzf`]: the LZF codec of PCD `binary_compressed` files (bounded decompression).
 //!
-//! Every entry point validates its arguments, takes an [`Interrupt`] check (called on the
-//! calling thread between chunks of work) where it runs long, and returns [`Result`]. The
+//! Every entry point validates its arguments, takes an [`Interrupt`] check (called between
+//! chunks of work and, every few thousand units of work, from inside the parallel loops)
+//! where it runs long, and returns [`Result`]. The
 //! SIMD kernels are compiled per instruction-set level and picked at run time ([`isa`]).
 
 mod check;

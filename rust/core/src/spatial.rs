@@ -5,7 +5,7 @@
 //! returned in the caller's order.
 
 use crate::error::{Error, Result};
-use crate::interrupt::Interrupt;
+use crate::interrupt::{Interrupt, Poll};
 use crate::point::Point;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
@@ -289,22 +289,36 @@ impl SortedCloud {
     }
 
     /// Runs `f` for every sorted position in parallel, in chunks with an interrupt check
-    /// between them, and returns the values in the caller's (original) order.
+    /// between them, and returns the values in the caller's (original) order. `f` returns a
+    /// value and the units of work it took (e.g. the candidates it met): each task polls the
+    /// interrupt every [`POLL_WORK`](crate::interrupt::POLL_WORK) units, so that a chunk of
+    /// very long items stops too.
     pub(crate) fn map_in_original_order<T, F>(&self, interrupt: Interrupt, f: F) -> Result<Vec<T>>
     where
         T: Send + Sync + Copy + Default,
-        F: Fn(usize) -> T + Sync,
+        F: Fn(usize) -> (T, usize) + Sync,
     {
         let mut sorted = vec![T::default(); self.len()];
+        let poll = Poll::new(interrupt);
         for (c, chunk) in sorted.chunks_mut(CHUNK).enumerate() {
-            if interrupt() {
+            if poll.check() {
                 return Err(Error::Interrupted);
             }
             let start = c * CHUNK;
-            chunk
-                .par_iter_mut()
-                .enumerate()
-                .for_each(|(i, out)| *out = f(start + i));
+            chunk.par_iter_mut().enumerate().for_each_init(
+                || 0usize,
+                |ticks, (i, out)| {
+                    if poll.stopped() {
+                        return;
+                    }
+                    let (value, work) = f(start + i);
+                    *out = value;
+                    poll.tick(ticks, work);
+                },
+            );
+            if poll.stopped() {
+                return Err(Error::Interrupted);
+            }
         }
         Ok(self.to_original(&sorted))
     }

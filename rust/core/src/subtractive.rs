@@ -11,7 +11,7 @@ use crate::density::cloud_density;
 use crate::error::{invalid, Error, Result};
 use crate::exact::Precision;
 use crate::grid::CellHasher;
-use crate::interrupt::Interrupt;
+use crate::interrupt::{Interrupt, Poll};
 use crate::point::Point;
 use crate::spatial::{bounds, euclidean_sq, normalised_sq, SortedCloud};
 use rayon::prelude::*;
@@ -299,8 +299,12 @@ pub fn subtractive_clustering(
     let mut centres: Vec<usize> = Vec::new(); // sorted positions
     let mut potentials: Vec<f64> = Vec::new();
     let mut changed: Vec<(usize, f64)> = Vec::new();
+    // Polled by work (the points each subtraction touches), not by centre: with a radius
+    // that puts the cloud in a few cells one subtraction touches every point.
+    let poll = Poll::new(interrupt);
+    let mut ticks = 0usize;
     loop {
-        if centres.len() % 64 == 63 && interrupt() {
+        if poll.tick(&mut ticks, 1) {
             return Err(Error::Interrupted);
         }
         let c = heap.top();
@@ -337,6 +341,7 @@ pub fn subtractive_clustering(
                 }
             });
         }
+        ticks += changed.len();
         heap.set_many(&mut changed);
     }
 
@@ -345,8 +350,12 @@ pub fn subtractive_clustering(
     let mut best = vec![f64::INFINITY; cloud.len()];
     let mut sorted_labels = vec![-1i64; cloud.len()];
     for (k, &c) in centres.iter().enumerate() {
+        if poll.tick(&mut ticks, 1) {
+            return Err(Error::Interrupted);
+        }
         let pc = cloud.points()[c];
         buckets.visit(&pc, label_half, |q| {
+            ticks += 1;
             let e = normalised_sq(&pc, &cloud.points()[q], &rb);
             if e.sqrt() <= 1.0 && e < best[q] {
                 best[q] = e;
@@ -366,6 +375,38 @@ pub fn subtractive_clustering(
 mod tests {
     use super::*;
     use crate::interrupt::never;
+
+    #[test]
+    fn interrupt_is_polled_inside_the_subtraction() {
+        // A density of small radius (quick), a subtraction radius that reaches every point:
+        // the loop's work is in its subtractions, each touching the whole cloud.
+        let pts: Vec<Point> = (0..4000)
+            .map(|i| {
+                let t = i as f64;
+                [
+                    (t * 0.618).fract(),
+                    (t * 0.414).fract(),
+                    (t * 0.732).fract(),
+                ]
+            })
+            .collect();
+        let params = Params {
+            ra: [1e-4; 3],
+            rb: [0.5; 3],
+            t_min: 0.0,
+            r: 1e-6,
+            cutoff: Some(1.0),
+            precision: crate::exact::Precision::Double,
+        };
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        // Stops at the first poll after the density (one check per chunk there).
+        let later = || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 4;
+        assert!(subtractive_clustering(&pts, &params, &never).is_ok());
+        assert_eq!(
+            subtractive_clustering(&pts, &params, &later),
+            Err(Error::Interrupted)
+        );
+    }
 
     /// The contract's loop, literally: O(N^2) and no skipping.
     fn brute(points: &[Point], p: &Params) -> Clusters {

@@ -49,24 +49,27 @@ fn pooled<T: Send, F: FnOnce() -> T + Send>(f: F) -> PyResult<T> {
     if *POOL_PID.get_or_init(|| pid) == pid {
         return Ok(f());
     }
-    let pool = {
-        let mut slot = CHILD_POOL
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner());
-        match slot.as_ref() {
-            Some((owner, pool)) if *owner == pid => Arc::clone(pool),
-            _ => {
-                let pool = Arc::new(rayon::ThreadPoolBuilder::new().build().map_err(|e| {
-                    PyRuntimeError::new_err(format!(
-                        "cannot start the kernels' threads in this forked process: {e}"
-                    ))
-                })?);
-                *slot = Some((pid, Arc::clone(&pool)));
-                pool
-            }
-        }
-    };
+    let pool = child_pool(pid)?;
     Ok(pool.install(f))
+}
+
+/// The pool of forked child `pid`, made on first use.
+fn child_pool(pid: u32) -> PyResult<Arc<rayon::ThreadPool>> {
+    let mut slot = CHILD_POOL
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    match slot.as_ref() {
+        Some((owner, pool)) if *owner == pid => Ok(Arc::clone(pool)),
+        _ => {
+            let pool = Arc::new(rayon::ThreadPoolBuilder::new().build().map_err(|e| {
+                PyRuntimeError::new_err(format!(
+                    "cannot start the kernels' threads in this forked process: {e}"
+                ))
+            })?);
+            *slot = Some((pid, Arc::clone(&pool)));
+            Ok(pool)
+        }
+    }
 }
 
 fn check_shape(shape: &[usize], name: &str) -> PyResult<()> {
@@ -168,8 +171,77 @@ fn to_py(err: fc::Error, pending: &Mutex<Option<PyErr>>) -> PyErr {
     }
 }
 
-/// Runs `work` with the GIL released; the interrupt check re-takes the GIL briefly to run
-/// Python's signal handlers, and a raised exception (Ctrl-C) stops the kernel.
+/// How often the calling thread looks for Ctrl-C while a kernel runs.
+const WATCH_INTERVAL: std::time::Duration = std::time::Duration::from_millis(20);
+
+/// Runs `work` on the kernels' pool while the calling thread watches: every
+/// [`WATCH_INTERVAL`] it calls `watch`, until `work` is done. (With rayon's `in_place_scope`
+/// the work may borrow from the caller; the scope returns once it has finished.)
+fn watched<T, F, W>(work: F, mut watch: W) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce() -> T + Send,
+    W: FnMut(),
+{
+    // (A panic in `work` is caught, handed over and resumed here: the watch must end.)
+    let done: Mutex<Option<std::thread::Result<T>>> = Mutex::new(None);
+    let wake = std::sync::Condvar::new();
+    let finish = |value: std::thread::Result<T>| {
+        let mut slot = done.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        *slot = Some(value);
+        wake.notify_all();
+    };
+    let watch_loop = |watch: &mut W| {
+        let mut slot = done.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        while slot.is_none() {
+            slot = match wake.wait_timeout(slot, WATCH_INTERVAL) {
+                Ok((guard, _)) => guard,
+                Err(poisoned) => poisoned.into_inner().0,
+            };
+            if slot.is_none() {
+                drop(slot);
+                watch();
+                slot = done.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+            }
+        }
+    };
+    pooled_scope(|scope| {
+        scope.spawn(|_| finish(std::panic::catch_unwind(std::panic::AssertUnwindSafe(work))));
+        watch_loop(&mut watch);
+    })?;
+    let value = done
+        .into_inner()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    match value {
+        Some(Ok(v)) => Ok(v),
+        Some(Err(panic)) => std::panic::resume_unwind(panic),
+        None => Err(PyRuntimeError::new_err(
+            "a kernel task ended without a result",
+        )),
+    }
+}
+
+/// [`pooled`] for a scope whose body runs on the calling thread (rayon's `in_place_scope`),
+/// on the global pool or a forked child's own.
+fn pooled_scope<'scope, F>(body: F) -> PyResult<()>
+where
+    F: for<'s> FnOnce(&'s rayon::Scope<'scope>),
+{
+    let pid = std::process::id();
+    if *POOL_PID.get_or_init(|| pid) == pid {
+        rayon::in_place_scope(body);
+        return Ok(());
+    }
+    let pool = child_pool(pid)?;
+    pool.in_place_scope(body);
+    Ok(())
+}
+
+/// Runs `work` with the GIL released, on the kernels' pool. The kernels' interrupt check is
+/// two atomic loads (this call's stop flag and the process's cancelled flag), cheap enough
+/// for their inner loops on every thread; meanwhile the calling thread re-takes the GIL every
+/// [`WATCH_INTERVAL`] to run Python's signal handlers (only the main thread's do anything),
+/// and a raised exception (Ctrl-C) or a cancel sets the stop flag.
 fn detached<T, F>(py: Python<'_>, work: F) -> PyResult<T>
 where
     T: Send,
@@ -179,20 +251,23 @@ where
         return Err(PyKeyboardInterrupt::new_err("interrupted"));
     }
     let pending: Mutex<Option<PyErr>> = Mutex::new(None);
+    let stop = AtomicBool::new(false);
     let result = py.detach(|| {
-        let check = || {
-            CANCELLED.load(Ordering::Relaxed)
-                || Python::attach(|py| match py.check_signals() {
-                    Ok(()) => false,
-                    Err(e) => {
-                        if let Ok(mut p) = pending.lock() {
-                            *p = Some(e);
-                        }
-                        true
+        let check = || stop.load(Ordering::Relaxed) || CANCELLED.load(Ordering::Relaxed);
+        let watch = || {
+            if stop.load(Ordering::Relaxed) || CANCELLED.load(Ordering::Relaxed) {
+                return;
+            }
+            Python::attach(|py| {
+                if let Err(e) = py.check_signals() {
+                    if let Ok(mut p) = pending.lock() {
+                        *p = Some(e);
                     }
-                })
+                    stop.store(true, Ordering::Relaxed);
+                }
+            });
         };
-        pooled(|| work(&check))
+        watched(|| work(&check), watch)
     });
     result?.map_err(|e| to_py(e, &pending))
 }

@@ -150,11 +150,8 @@ fn bands_cover_the_rows_in_order() {
 fn interrupt_is_checked_between_rounds() {
     let pts = cloud(2000, 0.0);
     let cloud = SortedCloud::new(&pts, [50.0; 3]).unwrap();
-    let calls = std::cell::Cell::new(0);
-    let third = || {
-        calls.set(calls.get() + 1);
-        calls.get() == 3
-    };
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let third = || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1 == 3;
     let got = sorted_sums(
         &cloud,
         [0.02; 3],
@@ -164,7 +161,7 @@ fn interrupt_is_checked_between_rounds() {
         &third,
     );
     assert_eq!(got, Err(Error::Interrupted));
-    assert_eq!(calls.get(), 3);
+    assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 3);
 }
 
 #[test]

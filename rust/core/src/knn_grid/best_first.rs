@@ -27,6 +27,8 @@ pub(super) struct Search {
     /// Squared distances to the points of one cell.
     leaf: Vec<f64>,
     cands: Vec<Cand>,
+    /// Work since this task last polled the interrupt.
+    pub(super) ticks: usize,
 }
 
 /// The k-NN mean of sorted position `p` by a best-first descent of the Morton levels

@@ -5,6 +5,7 @@
 use super::canonical::{canonical_mean, wanted, Cand};
 use super::levels::cascade;
 use super::{Grids, MAX_CANDIDATES, NONE, RETRY_LEVELS, TREE, UNBOUNDED};
+use crate::interrupt::Poll;
 use crate::isa::{self, Isa, Kernel};
 use crate::spatial::SortedCloud;
 use rayon::prelude::*;
@@ -45,6 +46,8 @@ pub(super) struct Scratch {
     /// threshold guess (neighbouring points have similar ones). It changes only how much
     /// work a point takes, never its result.
     guess2: f64,
+    /// Candidate distances since this task last polled the interrupt.
+    ticks: usize,
 }
 
 /// The sorted points (the caller's coordinates), one array per axis, and their weights as
@@ -403,7 +406,14 @@ pub(super) fn place_in(ranges: &[(usize, usize)], p: usize) -> usize {
 /// (cells twice as wide each time, up to [`RETRY_LEVELS`]), as long as those stay small
 /// enough to stream.
 #[inline(always)]
-pub(super) fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut [f64]) {
+pub(super) fn cell_knn(
+    g: &Grids,
+    c: usize,
+    k: usize,
+    s: &mut Scratch,
+    poll: &Poll,
+    out: &mut [f64],
+) {
     let cloud = g.cloud;
     let cell = g.levels[0].cells[c];
     let mut around = c;
@@ -431,6 +441,10 @@ pub(super) fn cell_knn(g: &Grids, c: usize, k: usize, s: &mut Scratch, out: &mut
             if li > 0 && *o >= 0.0 {
                 continue;
             }
+            // (Stopped: the caller discards every value.)
+            if poll.tick(&mut s.ticks, s.bx.len()) {
+                return;
+            }
             let cert = if everything {
                 f64::INFINITY
             } else {
@@ -450,6 +464,7 @@ struct CellKnn<'a> {
     cell: usize,
     k: usize,
     scratch: &'a mut Scratch,
+    poll: &'a Poll<'a>,
     out: &'a mut [f64],
 }
 
@@ -457,7 +472,14 @@ impl Kernel for CellKnn<'_> {
     type Output = ();
     #[inline(always)]
     fn run<const FMA: bool>(self) {
-        cell_knn(self.grids, self.cell, self.k, self.scratch, self.out)
+        cell_knn(
+            self.grids,
+            self.cell,
+            self.k,
+            self.scratch,
+            self.poll,
+            self.out,
+        )
     }
 }
 
@@ -468,6 +490,7 @@ pub(super) fn cell_knn_on(
     cell: usize,
     k: usize,
     scratch: &mut Scratch,
+    poll: &Poll,
     out: &mut [f64],
 ) {
     isa::run(
@@ -477,6 +500,7 @@ pub(super) fn cell_knn_on(
             cell,
             k,
             scratch,
+            poll,
             out,
         },
     )

@@ -46,7 +46,7 @@ mod levels;
 mod tests;
 
 use crate::error::{Error, Result};
-use crate::interrupt::Interrupt;
+use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa};
 use crate::spatial::{SortedCloud, CHUNK};
 use best_first::{best_first_on, Search};
@@ -123,29 +123,41 @@ pub(crate) fn grid_knn_with(
 ) -> Result<Vec<f64>> {
     let n = cloud.len();
     let mut out = vec![TREE; n];
+    // Every parallel loop below polls it by work (candidates met), so that a call whose
+    // chunks are long (a k close to N) stops within a fraction of a second too.
+    let poll = Poll::new(interrupt);
     if let Some(frame) = Frame::new(cloud) {
-        on_grid(cloud, &frame, k, level, interrupt, &mut out)?;
+        on_grid(cloud, &frame, k, level, &poll, &mut out)?;
     }
     // The rest (normally none: dense knots, a single distinct point) from the tree.
     let rest: Vec<usize> = (0..n)
         .filter(|&p| !(out[p] >= 0.0 && out[p].is_finite()))
         .collect();
     for chunk in rest.chunks(CHUNK) {
-        if interrupt() {
+        if poll.check() {
             return Err(Error::Interrupted);
         }
         // Streaming the cloud once per point beats building the tree for a few points.
         let brute = rest.len() <= BRUTE_MAX;
         let values: Vec<f64> = chunk
             .par_iter()
-            .map(|&p| {
-                if brute {
-                    brute_knn(cloud, p, k)
-                } else {
-                    tree_knn(cloud, p, k)
-                }
-            })
+            .map_init(
+                || 0usize,
+                |ticks, &p| {
+                    if poll.tick(ticks, if brute { n } else { k + 1 }) {
+                        return f64::NAN;
+                    }
+                    if brute {
+                        brute_knn(cloud, p, k)
+                    } else {
+                        tree_knn(cloud, p, k)
+                    }
+                },
+            )
             .collect();
+        if poll.stopped() {
+            return Err(Error::Interrupted);
+        }
         for (&p, v) in chunk.iter().zip(values) {
             out[p] = v;
         }
@@ -160,7 +172,7 @@ fn on_grid(
     frame: &Frame,
     k: usize,
     level: Isa,
-    interrupt: Interrupt,
+    poll: &Poll,
     out: &mut [f64],
 ) -> Result<()> {
     let mut levels = vec![Level::new(frame, choose_level(frame.keys, k))];
@@ -177,7 +189,7 @@ fn on_grid(
     let mut rest: &mut [f64] = out;
     let mut c0 = 0;
     while c0 < ncells {
-        if interrupt() {
+        if poll.check() {
             return Err(Error::Interrupted);
         }
         let c1 = (c0 + CELL_CHUNK).min(ncells);
@@ -201,6 +213,9 @@ fn on_grid(
             .for_each_init(Scratch::default, |s, (b, e, slice)| {
                 let base = fine.cells[b].start;
                 for c in b..e {
+                    if poll.stopped() {
+                        return;
+                    }
                     let cell = fine.cells[c];
                     cell_knn_on(
                         level,
@@ -208,10 +223,14 @@ fn on_grid(
                         c,
                         k,
                         s,
+                        poll,
                         &mut slice[cell.start - base..cell.end - base],
                     );
                 }
             });
+        if poll.stopped() {
+            return Err(Error::Interrupted);
+        }
         c0 = c1;
     }
     // The points not answered yet (negative values: minus a bound): a best-first descent
@@ -234,10 +253,13 @@ fn on_grid(
         while levels.len() <= top && push_coarser(frame, &mut levels) {}
         let levels = &levels;
         for chunk in pending.chunks_mut(CHUNK) {
-            if interrupt() {
+            if poll.check() {
                 return Err(Error::Interrupted);
             }
             chunk.par_iter_mut().for_each_init(Search::default, |s, q| {
+                if poll.tick(&mut s.ticks, k + 1) {
+                    return;
+                }
                 // Points whose blocks held too few points for a bound are isolated: a search
                 // from a few levels up often fails for them and is repeated from the root;
                 // starting there costs less in all.
@@ -247,6 +269,9 @@ fn on_grid(
                 q.value = best_first_on(level, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s)
                     .unwrap_or(f64::NAN);
             });
+        }
+        if poll.stopped() {
+            return Err(Error::Interrupted);
         }
         for q in &pending {
             if !q.value.is_nan() {

@@ -368,3 +368,16 @@ fn every_level_gives_the_same_bits() {
         }
     }
 }
+
+#[test]
+fn interrupt_is_polled_inside_the_cell_kernel() {
+    // k close to N: one cell's block holds every point, so the whole call is one chunk.
+    let pts = scan_like(3000, 11);
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let second_call_stops = || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 1;
+    assert_eq!(
+        knn_mean_distance(&pts, 2990, &second_call_stops),
+        Err(Error::Interrupted)
+    );
+    assert!(knn_mean_distance(&pts, 2990, &never).is_ok());
+}
