@@ -29,31 +29,38 @@ pub fn knn_mean_distance(points: &[Point], k: usize, interrupt: Interrupt) -> Re
     Ok(cloud.to_original(&sorted))
 }
 
+/// Eq. 2 by its definition, for the tests (here and in knn_grid): on the original points
+/// (copies included), the k smallest of all distances, summed in ascending order.
+#[cfg(test)]
+pub(crate) fn definition(points: &[Point], k: usize) -> Vec<f64> {
+    use crate::spatial::euclidean_sq;
+    use rayon::prelude::*;
+    let k = k.min(points.len().saturating_sub(1));
+    points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            if k == 0 {
+                return 0.0;
+            }
+            let mut d: Vec<f64> = points
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, q)| euclidean_sq(p, q).sqrt())
+                .collect();
+            d.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
+            d[..k].sort_by(|a, b| a.total_cmp(b));
+            d[..k].iter().sum::<f64>() / k as f64
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
+    use super::definition as brute;
     use super::*;
     use crate::interrupt::never;
-
-    fn brute(points: &[Point], k: usize) -> Vec<f64> {
-        let k = k.min(points.len().saturating_sub(1));
-        points
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                if k == 0 {
-                    return 0.0;
-                }
-                let mut d: Vec<f64> = points
-                    .iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != i)
-                    .map(|(_, q)| crate::spatial::euclidean_sq(p, q).sqrt())
-                    .collect();
-                d.sort_by(|a, b| a.total_cmp(b));
-                d[..k].iter().sum::<f64>() / k as f64
-            })
-            .collect()
-    }
 
     fn cloud(n: usize) -> Vec<Point> {
         (0..n)

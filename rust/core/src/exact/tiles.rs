@@ -99,6 +99,12 @@ fn tile_of<T>(v: &[T], t: usize) -> &[T; TILE] {
         .unwrap_or_else(|_| unreachable!("tiles are padded to TILE"))
 }
 
+/// Tile `t` of each of the four axes (x, y, z, weights), the same fill for either lane type.
+#[inline(always)]
+fn tile4<T>(axes: [&[T]; 4], t: usize) -> [&[T; TILE]; 4] {
+    axes.map(|v| tile_of(v, t))
+}
+
 /// The tiles again in f32, each relative to its own centre so that f32 keeps the digits
 /// that matter (differences of nearby points), whatever the cloud's extent or offset.
 pub(super) struct Tiles32 {
@@ -160,12 +166,7 @@ impl LaneTiles for Tiles {
 
     #[inline(always)]
     fn rows(&self, t: usize) -> [&[f64; TILE]; 4] {
-        [
-            tile_of(&self.x, t),
-            tile_of(&self.y, t),
-            tile_of(&self.z, t),
-            tile_of(&self.w, t),
-        ]
+        tile4([&self.x, &self.y, &self.z, &self.w], t)
     }
 
     /// One frame for the whole cloud: the tile as stored.
@@ -186,12 +187,7 @@ impl LaneTiles for Tiles32 {
 
     #[inline(always)]
     fn rows(&self, t: usize) -> [&[f32; TILE]; 4] {
-        [
-            tile_of(&self.x, t),
-            tile_of(&self.y, t),
-            tile_of(&self.z, t),
-            tile_of(&self.w, t),
-        ]
+        tile4([&self.x, &self.y, &self.z, &self.w], t)
     }
 
     /// Tile jt's points relative to tile it's centre (one rounding each).

@@ -2,33 +2,8 @@ use super::canonical::{brute_knn, canonical_mean, tree_knn, Cand};
 use super::levels::{cascade, median_occupancy, push_coarser, Frame, Level};
 use super::*;
 use crate::interrupt::never;
-use crate::knn::knn_mean_distance;
+use crate::knn::{definition as brute, knn_mean_distance};
 use crate::point::Point;
-use crate::spatial::euclidean_sq;
-
-/// The definition, on the original points (copies included): the k smallest of all
-/// distances, summed in ascending order.
-fn brute(points: &[Point], k: usize) -> Vec<f64> {
-    let k = k.min(points.len().saturating_sub(1));
-    points
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            if k == 0 {
-                return 0.0;
-            }
-            let mut d: Vec<f64> = points
-                .iter()
-                .enumerate()
-                .filter(|(j, _)| *j != i)
-                .map(|(_, q)| euclidean_sq(p, q).sqrt())
-                .collect();
-            d.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
-            d[..k].sort_by(|a, b| a.total_cmp(b));
-            d[..k].iter().sum::<f64>() / k as f64
-        })
-        .collect()
-}
 
 fn assert_close(got: &[f64], want: &[f64], what: &str) {
     assert_eq!(got.len(), want.len());
