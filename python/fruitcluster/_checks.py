@@ -251,13 +251,20 @@ def spread(pts: np.ndarray, name: str = "xyz") -> float:
     ValueError naming ``name`` when their differences overflow (above MAX_SPREAD)."""
     if pts.shape[0] < 2:
         return 0.0
+    ext = axis_extent(pts)
+    return _widest_ok(float(np.max(ext)) if ext.size else 0.0, name)
+
+
+def axis_extent(pts: np.ndarray) -> np.ndarray:
+    """(3,) float64 max - min per axis of (N, 3) float coordinates (N >= 1; NaN/inf rows are
+    passed over), from one native pass: NumPy's per-axis reductions over rows of 3 cost ~15 ms
+    per 1e5 points."""
     if pts.dtype in _FLOATS and pts.ndim == 2 and pts.shape[1] == 3:
         _, lo, hi = _native.extent(pts)
-        return _check_spread(pts.shape[0], lo, hi, name)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.subtract(hi, lo, dtype=np.float64)
     with np.errstate(over="ignore", invalid="ignore"):
-        ext = pts.max(axis=0).astype(np.float64) - pts.min(axis=0)
-    widest = float(np.max(ext)) if ext.size else 0.0
-    return _widest_ok(widest, name)
+        return np.asarray(pts.max(axis=0).astype(np.float64) - pts.min(axis=0))
 
 
 def _check_spread(n: int, lo: Sequence[float], hi: Sequence[float], name: str) -> float:

@@ -97,7 +97,7 @@ def check_density(pts: np.ndarray, ra: Sequence[float], cutoff: Optional[float],
     cells). A single cell runs on one thread, so the largest block counts once per thread."""
     if pts.shape[0] < 2:
         return
-    ext = pts.max(axis=0).astype(np.float64) - pts.min(axis=0)
+    ext = _checks.axis_extent(pts)
     if float(np.max(ext / np.asarray(ra, dtype=np.float64))) > _checks.MAX_SPREAD:
         raise ValueError(f"{name}: the coordinates span {float(ext.max()):.3g} m, over "
                          f"{_checks.MAX_SPREAD:.0e} radii: their normalised differences overflow")
@@ -122,7 +122,7 @@ def check_voxels(pts: np.ndarray, voxel_size: float, name: str = "voxel_size") -
     if pts.shape[0] < 2:
         return
     with np.errstate(over="ignore"):
-        spread = float((pts.max(axis=0).astype(np.float64) - pts.min(axis=0)).max())
+        spread = float(_checks.axis_extent(pts).max())
         per_axis = spread / voxel_size
     if not np.isfinite(per_axis) or per_axis > MAX_VOXELS_PER_AXIS:
         raise ValueError(f"{name}: {voxel_size:.3g} m gives {per_axis:.3g} voxels along a "
