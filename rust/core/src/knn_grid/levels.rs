@@ -361,14 +361,23 @@ pub(super) fn median_occupancy(keys: &[u64], level: u32) -> usize {
     CAP
 }
 
-/// The level whose median occupancy is nearest (in ratio) to `PER_CELL_PER_K * k`.
+/// The least median occupancy aimed at, whatever k: with fewer points a cell (k of 1 to 10)
+/// the per-cell work (its block, its ranges, the gather) costs more than streaming a few more
+/// candidates. Callgrind, one thread, the 1e6 scene's fruit points: 8 instead of 2 takes 11-12 %
+/// fewer instructions at k = 1 and 4 (132k points), 18 % at k = 1 on a 22k-point sample (the
+/// ScaleWarning guard's call); 4 and 16-32 gave less. The level changes only the work, never
+/// the result.
+const MIN_PER_CELL: f64 = 8.0;
+
+/// The level whose median occupancy is nearest (in ratio) to `PER_CELL_PER_K * k`, at least
+/// [`MIN_PER_CELL`].
 ///
 /// Measured rather than assumed: plant scans are surfaces (occupancy grows as s^2), but a
 /// line of points grows as s and a noisy volume as s^3. The median ignores a minority of
 /// sparse points (outliers, the far edge of a scan), which coarser levels answer. Occupancy
 /// only grows towards coarser levels, so a binary search finds the crossing.
 pub(super) fn choose_level(keys: &[u64], k: usize) -> u32 {
-    let target = (PER_CELL_PER_K * k as f64).max(2.0);
+    let target = (PER_CELL_PER_K * k as f64).max(MIN_PER_CELL);
     // Each level's median counted once (a pass over the keys each).
     let mut known = [None; LEVELS as usize + 1];
     let mut occupancy = |level: u32| {
