@@ -67,13 +67,15 @@ os._exit(code & 0xFF)
 
 
 def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = None,
-        wait_for: Optional[str] = None, env: Optional[dict] = None,
+        wait_for: Optional[str] = None, group: bool = False, env: Optional[dict] = None,
         cwd: Optional[str] = None, limit_as: Optional[int] = None,
         limit_fsize: Optional[int] = None) -> Run:
     """Run ``args``; optionally send SIGINT ``signal_after`` seconds after the start (or after
     ``wait_for`` appears on stderr/stdout), then wait at most ``timeout`` seconds (counted from
     the signal when one is sent) and kill. ``seconds`` is measured from the signal when one is
-    sent, else from the start."""
+    sent, else from the start. ``group=True`` sends SIGINT to the child's whole process group,
+    as Ctrl-C in a terminal does (its worker processes get it too; the launcher forwards its
+    own copy, so the child sees two)."""
     full_env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(HERE)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
     if env:
@@ -102,33 +104,45 @@ def run(args: Sequence[str], *, timeout: float, signal_after: Optional[float] = 
         finally:
             os.close(wfd)
         start = t0
+        done = None  # (status word, rusage) once the launcher has been reaped
+
+        def finished() -> bool:
+            # (not proc.poll(): it would reap the launcher and lose its rusage)
+            nonlocal done
+            if done is None:
+                pid, st, ru = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    done = (st, ru)
+            return done is not None
+
         if signal_after is not None:
             deadline = time.perf_counter() + 120
             if wait_for is not None:
-                while time.perf_counter() < deadline and proc.poll() is None:
+                while time.perf_counter() < deadline and not finished():
                     fe.seek(0)
                     fo.seek(0)
                     if wait_for in fe.read() or wait_for in fo.read():
                         break
                     time.sleep(0.05)
             time.sleep(signal_after)
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
+            if not finished():
+                if group:
+                    os.killpg(proc.pid, signal.SIGINT)
+                else:
+                    proc.send_signal(signal.SIGINT)
             start = time.perf_counter()
         killed = False
-        status: Optional[int] = None
-        rusage = None
-        while True:
-            pid, st, rusage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                status = os.waitstatus_to_exitcode(st)
-                break
+        while not finished():
             if time.perf_counter() - start > timeout:
                 os.killpg(proc.pid, signal.SIGKILL)  # the launcher and the measured child
-                _, st, rusage = os.wait4(proc.pid, 0)
+                _, st, ru = os.wait4(proc.pid, 0)
+                done = (st, ru)
                 killed = True
                 break
             time.sleep(0.01)
+        assert done is not None
+        st, rusage = done
+        status: Optional[int] = None if killed else os.waitstatus_to_exitcode(st)
         seconds = time.perf_counter() - start
         proc.returncode = status if status is not None else -9
         fo.seek(0)
