@@ -2,33 +2,8 @@ use super::canonical::{brute_knn, canonical_mean, tree_knn, Cand};
 use super::levels::{cascade, median_occupancy, push_coarser, Frame, Level};
 use super::*;
 use crate::interrupt::never;
-use crate::knn::knn_mean_distance;
+use crate::knn::{definition as brute, knn_mean_distance};
 use crate::point::Point;
-use crate::spatial::euclidean_sq;
-
-/// The definition, on the original points (copies included): the k smallest of all
-/// distances, summed in ascending order.
-fn brute(points: &[Point], k: usize) -> Vec<f64> {
-    let k = k.min(points.len().saturating_sub(1));
-    points
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            if k == 0 {
-                return 0.0;
-            }
-            let mut d: Vec<f64> = points
-                .iter()
-                .enumerate()
-                .filter(|(j, _)| *j != i)
-                .map(|(_, q)| euclidean_sq(p, q).sqrt())
-                .collect();
-            d.select_nth_unstable_by(k - 1, |a, b| a.total_cmp(b));
-            d[..k].sort_by(|a, b| a.total_cmp(b));
-            d[..k].iter().sum::<f64>() / k as f64
-        })
-        .collect()
-}
 
 fn assert_close(got: &[f64], want: &[f64], what: &str) {
     assert_eq!(got.len(), want.len());
@@ -367,4 +342,17 @@ fn every_level_gives_the_same_bits() {
             );
         }
     }
+}
+
+#[test]
+fn interrupt_is_polled_inside_the_cell_kernel() {
+    // k close to N: one cell's block holds every point, so the whole call is one chunk.
+    let pts = scan_like(3000, 11);
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let second_call_stops = || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 1;
+    assert_eq!(
+        knn_mean_distance(&pts, 2990, &second_call_stops),
+        Err(Error::Interrupted)
+    );
+    assert!(knn_mean_distance(&pts, 2990, &never).is_ok());
 }
