@@ -179,10 +179,18 @@ def test_ctrl_c_stops_a_tiled_run_on_worker_processes(tmp_path, group):
     worker, whose Nanny waited 4 s). Now the tiled runner cancels the workers' kernels of the
     cluster it made, and the workers leave a terminal's Ctrl-C to it (no traceback)."""
     pytest.importorskip("distributed")
-    scan = _slow_scan(tmp_path / "slow.ply")
+    # four of _slow_scan's cubes 1 m apart, a tile each: 40 s uninterrupted on a quiet machine
+    # (one cube took 9.8 s with the cluster's start), far past the signal
+    from fruitcluster.io import write_ply
+
+    rng = np.random.default_rng(0)
+    cubes = [rng.random((240_000, 3)) * 0.3 + [1.0 * i, 0.0, 0.0] for i in range(4)]
+    xyz = np.concatenate(cubes)
+    scan = tmp_path / "slow.ply"
+    write_ply(scan, xyz, np.tile(np.array([[230, 20, 20]], np.uint8), (len(xyz), 1)))
     out = tmp_path / "out.csv"
     r = cli("detect", str(scan), "--max-memory", "512M", "--workers", "1", "--cutoff", "none",
-            "--voxel-size", "none", "--no-refine", "--out", str(out), signal_after=10.0,
+            "--voxel-size", "none", "--no-refine", "--out", str(out), signal_after=7.0,
             group=group, timeout=BOUND + 10)
     _interrupted(r, "tiled detect --workers 1" + (", process group" if group else ""))
     assert not out.exists(), "an output file was written"
