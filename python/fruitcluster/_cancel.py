@@ -35,7 +35,8 @@ from typing import Any, Iterable, Iterator, Optional
 from . import _native
 
 __all__ = ["Cancelled", "EXIT_INTERRUPTED", "cancel", "cancelled", "check", "reset",
-           "sigint_cancels", "cancel_dask", "WORKER_PRELOAD", "dask_setup"]
+           "sigint_cancels", "cancel_dask", "WORKER_PRELOAD", "dask_setup", "INTERRUPTED",
+           "dask_task", "task_result"]
 
 #: The exit status of a command stopped by Ctrl-C (128 + SIGINT), as shells report it.
 EXIT_INTERRUPTED = 130
@@ -133,6 +134,28 @@ def cancel_dask(client: Any, futures: Iterable[Any], *, workers: bool = False) -
             client.cancel(items, force=True)
         except Exception:  # a closed or closing client: nothing left to cancel
             pass
+
+
+#: What :func:`dask_task` returns when the task's kernels were cancelled.
+INTERRUPTED = "fruitcluster: interrupted"
+
+
+def dask_task(fn: Any, *args: Any) -> Any:
+    """Run ``fn(*args)`` as a Dask task: its result, or :data:`INTERRUPTED` when its kernels were
+    cancelled (:func:`cancel_dask`). A KeyboardInterrupt raised out of a task would go through
+    Dask's task runner and take the worker's event loop down with a traceback (and an error
+    would be logged); :func:`task_result` turns the marker back into KeyboardInterrupt."""
+    try:
+        return fn(*args)
+    except KeyboardInterrupt:
+        return INTERRUPTED
+
+
+def task_result(value: Any) -> Any:
+    """``value`` (a :func:`dask_task` result), or KeyboardInterrupt when it is the marker."""
+    if isinstance(value, str) and value == INTERRUPTED:
+        raise KeyboardInterrupt("interrupted")
+    return value
 
 
 #: The Dask worker preload (``LocalCluster(preload=[WORKER_PRELOAD])``) of the clusters that

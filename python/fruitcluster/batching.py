@@ -97,19 +97,9 @@ def _lost_scan(item: Input, index: int, exc: BaseException) -> str:
     return f"{source}: the task failed on its worker ({type(exc).__name__}: {text})"
 
 
-def _detect_one(index: int, item: Input, params: DetectParams, errors: str) -> Dict[str, Any]:
-    """Scan one input (a path or an (xyz, rgb) pair) with :mod:`fruitcluster.scan`; return
-    plain arrays. A task whose kernels were cancelled (:func:`_cancel.cancel_dask`) returns
-    ``{"interrupted": True}``: a KeyboardInterrupt raised out of it would go through Dask's task
-    runner and take the worker's event loop down with a traceback (and an error would be
-    logged); the batch turns it back into KeyboardInterrupt."""
-    try:
-        return _scan_one(index, item, params, errors)
-    except KeyboardInterrupt:
-        return {"interrupted": True}
-
-
 def _scan_one(index: int, item: Input, params: DetectParams, errors: str) -> Dict[str, Any]:
+    """Scan one input (a path or an (xyz, rgb) pair) with :mod:`fruitcluster.scan`; return
+    plain arrays (run on the workers through :func:`_cancel.dask_task`)."""
     source = f"array[{index}]" if isinstance(item, tuple) else os.fspath(item)
     row: Dict[str, Any] = {"scan": index, "source": source, "n_points": 0, "n_fruit_points": 0,
                            "n_inliers": 0, "n_detections": 0, "seconds": 0.0, "error": "",
@@ -134,13 +124,6 @@ def _scan_one(index: int, item: Input, params: DetectParams, errors: str) -> Dic
                refined=(np.asarray(refined, dtype=np.float64) if refined is not None
                         else np.full((k, 3), np.nan)),
                radii=(np.asarray(radii, dtype=np.float64) if radii is not None else np.full(k, np.nan)))
-    return row
-
-
-def _interrupted(row: Dict[str, Any]) -> Dict[str, Any]:
-    """``row`` of a task, or KeyboardInterrupt when the task was cancelled."""
-    if row.get("interrupted"):
-        raise KeyboardInterrupt("interrupted")
     return row
 
 
@@ -252,8 +235,8 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
     # stop at their next check, and the cluster is closed before KeyboardInterrupt goes on
     with _cancel.sigint_cancels():
         try:
-            futures = [client.submit(_detect_one, i, item, resolved, errors, pure=False)
-                       for i, item in enumerate(items)]
+            futures = [client.submit(_cancel.dask_task, _scan_one, i, item, resolved, errors,
+                                     pure=False) for i, item in enumerate(items)]
             index = {fut.key: i for i, fut in enumerate(futures)}
             lost: List[int] = []
             rows: List[Dict[str, Any]] = [{} for _ in items]
@@ -266,7 +249,7 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
                 for fut in as_completed(futures):
                     i = index[fut.key]
                     try:
-                        row = _interrupted(fut.result())
+                        row = _cancel.task_result(fut.result())
                     except (ImportError, ValueError, TypeError, KeyboardInterrupt):
                         raise  # the scan's own error (errors="raise"), as detect gives it
                     except Exception:  # KilledWorker: the scan, or a neighbour, killed its worker
@@ -281,10 +264,11 @@ def run_batch(inputs: Sequence[Input], *, scheduler: Any = None,
             # A worker that dies takes the tasks queued on it along: each lost scan runs again
             # alone, so only a scan that kills its worker by itself is recorded as lost.
             for i in lost:
-                fut = client.submit(_detect_one, i, items[i], resolved, errors, pure=False)
+                fut = client.submit(_cancel.dask_task, _scan_one, i, items[i], resolved, errors,
+                                    pure=False)
                 futures.append(fut)
                 try:
-                    rows[i] = _interrupted(fut.result())
+                    rows[i] = _cancel.task_result(fut.result())
                 except (ImportError, ValueError, TypeError, KeyboardInterrupt):
                     raise
                 except Exception as exc:

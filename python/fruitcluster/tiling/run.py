@@ -17,26 +17,12 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 from .. import _cancel
 from .budget import BASE_ALLOWANCE, _Budget, _mib, _rss_now, peak_rss
 
-#: What a task on a worker returns when its kernels were cancelled (see :func:`_task`).
-_INTERRUPTED = "fruitcluster.tiling: interrupted"
-
 
 def _warm() -> int:
     """Worker set-up: import what the tasks use, return the resident memory after it."""
     from .. import _native, clustering, pipeline, refine  # noqa: F401
 
     return _rss_now()
-
-
-def _task(fn: Callable[..., Any], *args: Any) -> Any:
-    """A task on a Dask worker: ``fn(*args)``, or :data:`_INTERRUPTED` when its kernels were
-    cancelled (:func:`fruitcluster._cancel.cancel_dask`). A KeyboardInterrupt raised out of a
-    task would go through Dask's task runner and take the worker's event loop down with a
-    traceback; the runner turns the marker back into KeyboardInterrupt."""
-    try:
-        return fn(*args)
-    except KeyboardInterrupt:
-        return _INTERRUPTED
 
 
 class _Runner:
@@ -131,22 +117,20 @@ class _DaskRunner(_Runner):
             weights: Optional[Sequence[int]] = None) -> List[Any]:
         from distributed import as_completed
 
-        futures = [self.client.submit(_task, fn, *a, pure=False) for a in args]
+        futures = [self.client.submit(_cancel.dask_task, fn, *a, pure=False) for a in args]
         index = {f.key: i for i, f in enumerate(futures)}
         out: List[Any] = [None] * len(futures)
         try:
             for fut in as_completed(futures):
                 i = index[fut.key]
                 try:
-                    out[i] = fut.result()
+                    out[i] = _cancel.task_result(fut.result())
                 except Exception as exc:
                     if type(exc).__name__ != "KilledWorker":
                         raise
                     raise RuntimeError(
                         f"a Dask worker died running {fn.__name__.lstrip('_')} (over its memory "
                         f"limit of {_mib(self.budget.total)}, or killed): {exc}") from None
-                if isinstance(out[i], str) and out[i] == _INTERRUPTED:
-                    raise KeyboardInterrupt("interrupted")
                 if bar is not None:
                     bar.update(1 if weights is None else weights[i])
         except BaseException:
