@@ -40,7 +40,153 @@ impl Ord for Candidate {
     }
 }
 
+/// The points `idx` hashed by cells of size h.
+fn cell_map(p: &[Point], idx: &[usize], h: f64) -> super::Cells<Vec<usize>> {
+    let mut cells: super::Cells<Vec<usize>> = super::Cells::default();
+    for &i in idx {
+        cells
+            .entry(super::segments::cell_of(&p[i], h))
+            .or_default()
+            .push(i);
+    }
+    cells
+}
+
+/// Calls `f(j)` for every point j of `cells` in the 3x3x3 block of cells around q's.
+fn for_near(cells: &super::Cells<Vec<usize>>, q: &Point, h: f64, mut f: impl FnMut(usize)) {
+    let c = super::segments::cell_of(q, h);
+    for dx in -1..=1 {
+        for dy in -1..=1 {
+            for dz in -1..=1 {
+                if let Some(list) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                    list.iter().for_each(|&j| f(j));
+                }
+            }
+        }
+    }
+}
+
+/// The unit normal of the surface the points of `cells` sample at `q` (the least principal
+/// direction of those within h), turned away from `inside` (the centroid of the group: for a
+/// convex part every point of it, hence their centroid, lies behind the tangent plane at any
+/// of its surface points); None for fewer than 5 neighbours.
+fn local_normal(
+    p: &[Point],
+    cells: &super::Cells<Vec<usize>>,
+    q: &Point,
+    h: f64,
+    inside: &Point,
+) -> Option<[f64; 3]> {
+    let (mut n, mut s, mut ss) = (0usize, [0.0f64; 3], [[0.0f64; 3]; 3]);
+    for_near(cells, q, h, |j| {
+        let x = &p[j];
+        if dist(q, x) <= h {
+            n += 1;
+            let d = [x[0] - q[0], x[1] - q[1], x[2] - q[2]];
+            for r in 0..3 {
+                s[r] += d[r];
+                for c in 0..3 {
+                    ss[r][c] += d[r] * d[c];
+                }
+            }
+        }
+    });
+    if n < 5 {
+        return None;
+    }
+    let nf = n as f64;
+    let cov = nalgebra::Matrix3::from_fn(|r, c| ss[r][c] / nf - s[r] * s[c] / (nf * nf));
+    let eig = nalgebra::SymmetricEigen::new(cov);
+    let mut k = 0;
+    for i in 1..3 {
+        if eig.eigenvalues[i] < eig.eigenvalues[k] {
+            k = i;
+        }
+    }
+    let v = eig.eigenvectors.column(k);
+    let mut nv = [v[0], v[1], v[2]];
+    let out = [q[0] - inside[0], q[1] - inside[1], q[2] - inside[2]];
+    if nv[0] * out[0] + nv[1] * out[1] + nv[2] * out[2] < 0.0 {
+        nv = [-nv[0], -nv[1], -nv[2]];
+    }
+    Some(nv)
+}
+
+fn centroid(p: &[Point], idx: &[usize]) -> Point {
+    let mut c = [0.0; 3];
+    for &i in idx {
+        for a in 0..3 {
+            c[a] += p[i][a];
+        }
+    }
+    let n = idx.len().max(1) as f64;
+    [c[0] / n, c[1] / n, c[2] / n]
+}
+
+/// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
+const CONTACT_SAMPLES: usize = 32;
+
+/// The crease test: two groups whose surface normals across their contact meet at a median
+/// dot product below this (an angle above about 100 degrees: the normals point toward each
+/// other, a concave crease) are two convex bodies, never one fruit.
+pub(super) const CREASE_MIN_DOT: f64 = -0.2;
+
 impl Ctx<'_> {
+    /// The crease test's statistic: over the contact of two groups (each point of the
+    /// smaller one with a point of the other within `reach`, paired with the nearest; at most
+    /// CONTACT_SAMPLES of them, evenly strided) the median dot product of the two groups'
+    /// outward surface normals there (each from its own points within adjacency_distance).
+    /// About +1 where the groups are two parts of one smooth convex surface (also across a gap
+    /// an occluder left), negative where two convex bodies meet in a concave crease (their
+    /// normals point toward each other); None for fewer than 3 usable contact points.
+    pub(super) fn contact_normals(&self, a: &Group, b: &Group, reach: f64) -> Option<f64> {
+        let (small, big) = if a.idx.len() <= b.idx.len() {
+            (a, b)
+        } else {
+            (b, a)
+        };
+        let h = self.prm.adjacency_distance;
+        let reach = reach.max(h);
+        let p = self.p;
+        let cs = cell_map(p, &small.idx, h);
+        let cb = cell_map(p, &big.idx, h);
+        let wide = (reach > h).then(|| cell_map(p, &big.idx, reach));
+        let near_big = wide.as_ref().unwrap_or(&cb);
+        let mut contact: Vec<(usize, usize)> = Vec::new();
+        for &i in &small.idx {
+            let q = &p[i];
+            let mut best: Option<(f64, usize)> = None;
+            for_near(near_big, q, reach, |j| {
+                let d = dist(q, &p[j]);
+                if d <= reach && best.is_none_or(|(bd, bj)| d < bd || (d == bd && j < bj)) {
+                    best = Some((d, j));
+                }
+            });
+            if let Some((_, j)) = best {
+                contact.push((i, j));
+            }
+        }
+        if contact.len() < 3 {
+            return None;
+        }
+        let (ins, inb) = (centroid(p, &small.idx), centroid(p, &big.idx));
+        let step = contact.len().div_ceil(CONTACT_SAMPLES);
+        let mut dots: Vec<f64> = contact
+            .iter()
+            .step_by(step)
+            .filter_map(|&(i, j)| {
+                let ns = local_normal(p, &cs, &p[i], h, &ins)?;
+                let nb = local_normal(p, &cb, &p[j], h, &inb)?;
+                Some(ns[0] * nb[0] + ns[1] * nb[1] + ns[2] * nb[2])
+            })
+            .collect();
+        if dots.len() < 3 {
+            return None;
+        }
+        dots.sort_by(f64::total_cmp);
+        Some(dots[dots.len() / 2])
+    }
+
     /// Share of the points `idx` on the surface of `f`.
     pub(super) fn share_on_surface(&self, idx: &[usize], f: &Fit) -> f64 {
         let on = idx
@@ -52,7 +198,7 @@ impl Ctx<'_> {
 
     /// The common body of groups a and b if they should merge: plausible, holding at least
     /// merge_fraction of each on its surface, its RMS not much worse than either part's own
-    /// and at most merge_max_rms.
+    /// and at most merge_max_rms; with `crease_reach` also no concave crease between them.
     fn try_merge(&self, a: &Group, b: &Group) -> Option<Fit> {
         let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
         let fit = self.fit(&union, None, self.merge_points);
@@ -78,6 +224,15 @@ impl Ctx<'_> {
         }
         if fit.rms > self.prm.merge_max_rms {
             return None; // never merge into a group that would then be rejected
+        }
+        // the crease test (the ellipsoid pass): last, the cheap tests and the fit decide first
+        if let Some(reach) = self.crease_reach {
+            if self
+                .contact_normals(a, b, reach)
+                .is_some_and(|d| d < CREASE_MIN_DOT)
+            {
+                return None;
+            }
         }
         Some(fit)
     }
@@ -230,4 +385,88 @@ pub(super) fn merge_duplicates(
         ga.fit = ctx.fit(&ga.idx, None, ctx.fit_points);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::shape::FAILED;
+    use super::super::{Ctx, Group, RefineParams};
+    use super::CREASE_MIN_DOT;
+    use crate::point::Point;
+
+    /// Points on a sphere (centre, radius), `n` on a spiral.
+    fn sphere(c: Point, r: f64, n: usize) -> Vec<Point> {
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let t = i as f64 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                [c[0] + r * s * t.cos(), c[1] + r * s * t.sin(), c[2] + r * z]
+            })
+            .collect()
+    }
+
+    /// The crease statistic of the two groups of points `pts` split by `side`.
+    fn crease(pts: &[Point], side: impl Fn(&Point) -> Option<bool>, reach: f64) -> Option<f64> {
+        let ctx = Ctx {
+            p: pts,
+            prm: RefineParams::default(),
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(reach),
+        };
+        let group = |want: bool| Group {
+            ids: vec![usize::from(want)],
+            idx: (0..pts.len())
+                .filter(|&i| side(&pts[i]) == Some(want))
+                .collect(),
+            fit: FAILED,
+        };
+        ctx.contact_normals(&group(false), &group(true), reach)
+    }
+
+    #[test]
+    fn touching_spheres_meet_in_a_crease() {
+        let mut pts = sphere([0.0, 0.0, 0.0], 0.04, 3000);
+        pts.extend(sphere([0.079, 0.0, 0.0], 0.04, 3000));
+        let d = crease(&pts, |q| Some(q[0] > 0.0395), 0.012).unwrap();
+        assert!(d < -0.5, "{d}");
+        // two long fruits side by side touch along a line: the same crease
+        let mut pts: Vec<Point> = sphere([0.0; 3], 1.0, 6000)
+            .iter()
+            .map(|q| [0.09 * q[0], 0.035 * q[1], 0.035 * q[2]])
+            .collect();
+        let other: Vec<Point> = pts.iter().map(|q| [q[0], q[1] + 0.069, q[2]]).collect();
+        pts.extend(other);
+        let d = crease(&pts, |q| Some(q[1] > 0.0345), 0.012).unwrap();
+        assert!(d < CREASE_MIN_DOT, "{d}");
+    }
+
+    #[test]
+    fn two_parts_of_one_fruit_meet_smoothly() {
+        // a sphere cut in two halves, and a long fruit cut across its middle
+        let pts = sphere([0.0; 3], 0.04, 4000);
+        let d = crease(&pts, |q| Some(q[0] > 0.0), 0.012).unwrap();
+        assert!(d > 0.9, "{d}");
+        let long: Vec<Point> = sphere([0.0; 3], 1.0, 6000)
+            .iter()
+            .map(|q| [0.09 * q[0], 0.035 * q[1], 0.035 * q[2]])
+            .collect();
+        let d = crease(&long, |q| Some(q[0] > 0.01), 0.012).unwrap();
+        assert!(d > 0.9, "{d}");
+        // ... and with a 16 mm band hidden (a leaf in front): no contact within the
+        // adjacency distance, a smooth one within the ellipsoid pass' bridge
+        let band = |q: &Point| (q[0].abs() > 0.008).then_some(q[0] > 0.0);
+        assert_eq!(crease(&pts, band, 0.012), None);
+        let d = crease(&pts, band, 0.024).unwrap();
+        assert!(d > 0.5, "{d}");
+    }
+
+    #[test]
+    fn separate_spheres_facing_across_a_gap_meet_in_a_crease() {
+        let mut pts = sphere([0.0, 0.0, 0.0], 0.04, 3000);
+        pts.extend(sphere([0.095, 0.0, 0.0], 0.04, 3000));
+        let d = crease(&pts, |q| Some(q[0] > 0.0475), 0.024).unwrap();
+        assert!(d < CREASE_MIN_DOT, "{d}");
+    }
 }

@@ -104,6 +104,11 @@ impl Default for RefineParams {
     }
 }
 
+/// The ellipsoid pass also tests groups whose points come within this many times
+/// adjacency_distance (parts of one fruit an occluder separates), with the crease test on
+/// their contact within that reach.
+const BRIDGE_FACTOR: f64 = 2.0;
+
 /// The sphere refinement's merge_fraction, merge_rms_ratio and merge_max_rms, which the
 /// ellipsoid refinement's sphere pass uses.
 const SPHERE_MERGE: (f64, f64, f64) = (0.8, 1.6, 0.0045);
@@ -159,6 +164,8 @@ struct Ctx<'a> {
     merge_points: usize,
     /// ... and in every other fit (0: the body's own bound, all points for the sphere).
     fit_points: usize,
+    /// The crease test of merge candidates (the ellipsoid pass): its contact reach, metres.
+    crease_reach: Option<f64>,
 }
 
 /// The interrupt check, called every 64 steps of the merge, absorption and duplicate loops.
@@ -286,12 +293,14 @@ pub fn refine(
             prm: *prm,
             merge_points: 400,
             fit_points: 0,
+            crease_reach: None,
         },
         FruitModel::Ellipsoid => Ctx {
             p: xyz,
             prm: *prm,
             merge_points: 150,
             fit_points: 150,
+            crease_reach: Some(BRIDGE_FACTOR * prm.adjacency_distance),
         },
     };
     let mut stop = Stop { step: 0, interrupt };
@@ -319,6 +328,7 @@ pub fn refine(
                 },
                 merge_points: 200,
                 fit_points: 0,
+                crease_reach: None,
             };
             let (seg, mut groups) = segments::segments(&sphere, centers);
             let touching = segments::adjacent_pairs(xyz, &seg, prm.adjacency_distance);
@@ -330,12 +340,27 @@ pub fn refine(
                     key_of[id] = k;
                 }
             }
-            let touching: BTreeSet<(usize, usize)> = touching
+            let mut touching: BTreeSet<(usize, usize)> = touching
                 .iter()
                 .map(|&(a, b)| (key_of[a], key_of[b]))
                 .filter(|&(a, b)| a != b && a != usize::MAX && b != usize::MAX)
                 .map(|(a, b)| (a.min(b), a.max(b)))
                 .collect();
+            // ... and the groups a gap of up to BRIDGE_FACTOR times the adjacency separates
+            // (a leaf or a stalk in front of a fruit cuts its visible surface in two): the
+            // common body and the crease test decide those too
+            let group_of: Vec<i64> = seg
+                .iter()
+                .map(|&s| match usize::try_from(s).ok().map(|s| key_of[s]) {
+                    Some(k) if k != usize::MAX => k as i64,
+                    _ => -1,
+                })
+                .collect();
+            touching.extend(segments::adjacent_pairs(
+                xyz,
+                &group_of,
+                BRIDGE_FACTOR * prm.adjacency_distance,
+            ));
             // the groups keep their sphere fits until they merge or are re-assigned: the
             // ellipsoid test of a pair compares the common body's RMS with theirs (a sphere's,
             // no lower than the ellipsoid's; on the tuning families the same scores as with
@@ -526,6 +551,47 @@ mod tests {
         let mut pts = spheroid([0.0, 0.0, 0.0], 0.05, 0.04, 1500, 0.05);
         pts.extend(spheroid([0.0, 0.081, 0.0], 0.05, 0.04, 1500, 0.05));
         let centres = vec![pts[300], pts[1200], pts[1800], pts[2700]];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 2, "{r:?}");
+    }
+
+    #[test]
+    fn a_fruit_cut_by_an_occluder_is_one_detection() {
+        // an 18 x 7 cm fruit with a 16 mm band across its middle hidden (a leaf in front):
+        // its two parts never touch, the ellipsoid pass bridges the gap
+        let pts: Vec<Point> = spheroid([0.0, 0.0, 0.0], 0.09, 0.035, 4000, 0.03)
+            .into_iter()
+            .filter(|q| q[0].abs() > 0.008)
+            .collect();
+        let near = |x: f64| {
+            (0..pts.len())
+                .min_by(|&i, &j| (pts[i][0] - x).abs().total_cmp(&(pts[j][0] - x).abs()))
+                .unwrap_or(0)
+        };
+        let centres: Vec<Point> = [-0.06, -0.03, 0.03, 0.06]
+            .iter()
+            .map(|&x| pts[near(x)])
+            .collect();
+        let pot = vec![4.0, 3.0, 2.0, 1.0];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+        assert!(dist(&r.centers[0], &[0.0; 3]) < 0.005, "{:?}", r.centers);
+        // two separate round fruits 15 mm apart stay two
+        let mut pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.095, 0.0, 0.0], 0.04)], 1500);
+        pts.retain(|q| q[2] > -0.01); // one side seen
+        let centres: Vec<Point> = [
+            [-0.02, 0.0, 0.03],
+            [0.02, 0.0, 0.03],
+            [0.075, 0.0, 0.03],
+            [0.115, 0.0, 0.03],
+        ]
+        .iter()
+        .map(|t| {
+            *pts.iter()
+                .min_by(|a, b| dist(a, t).total_cmp(&dist(b, t)))
+                .unwrap_or(&pts[0])
+        })
+        .collect();
         let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 2, "{r:?}");
     }
