@@ -14,6 +14,8 @@ The two seed sets never overlap (``fruitcluster.scenes.TUNING_SEEDS`` = 100..111
     python scripts/tune.py tune-merge      # the ellipsoid refinement's merge limits (tuning families
                                            # and the legacy tuning plants)
     python scripts/tune.py validate-model  # the per-family tables of docs/ACCURACY.md (validation split)
+    python scripts/tune.py diagnose-merge  # why touching fruits share a detection and fruits get a
+                                           # second one, counted on the tuning split
 
 Both print Markdown. ``--plants N`` uses the first N plants of the set (smaller, quicker runs).
 """
@@ -273,6 +275,80 @@ def tune_merge(plants: int) -> None:
               f"{2 * tp / max(2 * tp + fp + fn, 1):.3f} |", flush=True)
 
 
+def _majority(fruit: np.ndarray) -> tuple[int, float]:
+    """The most common fruit id >= 0 among ``fruit`` and its share of all of them ((-1, 0) for none)."""
+    ids = fruit[fruit >= 0]
+    if ids.size == 0:
+        return -1, 0.0
+    cnt = np.bincount(ids)
+    return int(cnt.argmax()), float(cnt.max() / fruit.size)
+
+
+def diagnose_merge(adjacency: float = 0.012) -> None:
+    """Causes, counted on the tuning split with detect()'s defaults, of (1) counted fruits of
+    touching groups without their own detection and (2) second detections on one fruit, read
+    off the refinement's per-point labels (each refined point takes the fruit id of its nearest
+    scan point; a detection's fruit is the majority of its points)."""
+    from collections import Counter
+
+    from scipy.spatial import cKDTree
+
+    import fruitcluster.refine as fr
+    from fruitcluster.scenes import TUNING_FAMILIES, family_seeds
+    from fruitcluster.validation import cached_scene
+
+    real = fr.refine_detections
+    merged: Counter[str] = Counter()
+    second: Counter[str] = Counter()
+    for fam, seed in family_seeds("tuning"):
+        assert fam in TUNING_FAMILIES
+        s = cached_scene(fam, seed)
+        seen: dict[str, Any] = {}
+
+        def spy(*a: Any, **k: Any) -> Any:
+            seen["xyz"], seen["r"] = np.asarray(a[0]), real(*a, **k)
+            return seen["r"]
+        fr.refine_detections = spy  # type: ignore[assignment]
+        try:
+            d = fc.detect(s.xyz, s.rgb)
+        finally:
+            fr.refine_detections = real  # type: ignore[assignment]
+        xyz, r = seen["xyz"], seen["r"]
+        pf = s.fruit_id[cKDTree(s.xyz).query(xyz)[1]]
+        lab = np.asarray(r.labels)
+        f, g = s.fruits, np.flatnonzero(s.gt_mask())
+        sc = fc.evaluate(d.centers, f.centers[g], f.radii[g])
+        major = [_majority(pf[lab == k]) for k in range(len(d.centers))]
+        _, inv, cnt = np.unique(np.asarray(f.group)[g], return_inverse=True, return_counts=True)
+        for j in np.flatnonzero((cnt[inv] >= 2) & (sc.fruit_detection < 0)):
+            own = lab[pf == g[j]]
+            if own.size < 12:
+                merged["fewer than 12 points reach the refinement"] += 1
+            elif np.count_nonzero(own >= 0) < 0.3 * own.size:
+                merged["its points in no accepted detection"] += 1
+            elif major[np.bincount(own[own >= 0]).argmax()][0] == g[j]:
+                merged["its own detection, centre outside its radius + 1 cm"] += 1
+            else:
+                merged["merged into a touching neighbour's detection"] += 1
+        for j in range(g.size):
+            first = sc.fruit_detection[j]
+            for k in np.flatnonzero(sc.detection_fruit == j):
+                if k == first:
+                    continue
+                if major[k][0] != g[j]:
+                    second["another group's centre within the fruit's radius"] += 1
+                    continue
+                gap = cKDTree(xyz[lab == first]).query(xyz[lab == k])[0].min()
+                second["a part of the fruit, touching the first" if gap <= adjacency
+                       else "a part of the fruit, not touching the first"] += 1
+    print("| touching fruit without its own detection | fruits |\n|---|---|")
+    for k, v in merged.most_common():
+        print(f"| {k} | {v} |")
+    print("\n| second detection on one fruit | detections |\n|---|---|")
+    for k, v in second.most_common():
+        print(f"| {k} | {v} |")
+
+
 def validate_model(split: str) -> None:
     """The docs/ACCURACY.md 'After' tables: the validation harness on ``split`` for detect()'s
     defaults, refine=False, RANSAC and the sphere model, with the fruit sizes passed on."""
@@ -285,7 +361,7 @@ def validate_model(split: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=("tune", "tune-ransac", "sweep", "tune-model", "tune-length",
-                                     "tune-merge", "validate-model"))
+                                     "tune-merge", "validate-model", "diagnose-merge"))
     ap.add_argument("--split", default="validation", help="validate-model: the harness split")
     ap.add_argument("--seeds", default="100,101,102,103",
                     help="family tuning seeds for tune-model / tune-length")
@@ -299,6 +375,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         tune_model([int(x) for x in a.seeds.split(",")])
     elif a.what == "tune-length":
         tune_length([int(x) for x in a.seeds.split(",")])
+    elif a.what == "diagnose-merge":
+        diagnose_merge()
     elif a.what == "tune-merge":
         tune_merge(a.plants or len(TUNING_SEEDS))
     elif a.what == "tune-ransac":
