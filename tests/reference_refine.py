@@ -110,7 +110,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                           duplicate_distance: float = 0.5, merge_rms_ratio: float = 1.6,
                       absorb_fraction: float = 0.6, accept_rms: float = 0.006,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
-                      flat_ratio: float = 0.8, merge_max_rms: float = 0.0045) -> Refined:
+                      min_red_ratio: float = 0.0, flat_ratio: float = 0.8, merge_max_rms: float = 0.0045) -> Refined:
     """The NumPy refinement; arguments and result as fruitcluster.refine.refine_detections."""
     p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64))
     if clusters is not None:
@@ -120,12 +120,13 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     potentials = np.ones(centers.shape[0]) if potentials is None else np.asarray(potentials, np.float64)
     n_c, m = centers.shape[0], p.shape[0]
     fit_kw: dict[str, Any] = dict(radius_prior=radius_prior, prior_weight=prior_weight)
-    redness = None
+    redness = red_ratio = None
     if rgb is not None:
         col = np.asarray(rgb, dtype=np.float64)
         if col.shape != (m, 3):
             raise ValueError(f"rgb must have shape ({m}, 3) to match xyz, got {col.shape}")
         redness = col[:, 0] - col[:, 1]
+        red_ratio = redness / np.maximum(col[:, 0], 1.0)  # the red share (R - G) / R
 
     def empty() -> Refined:
         z3, z = np.zeros((0, 3)), np.zeros(0)
@@ -313,6 +314,8 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
             continue  # a plane explains the points better than the sphere: not a fruit
         red = float(np.mean(redness[idx])) if redness is not None else float("nan")
         if redness is not None and red < min_redness:
+            continue
+        if red_ratio is not None and min_red_ratio > 0 and np.mean(red_ratio[idx]) < min_red_ratio:
             continue
         det = len(out_c)
         lead = ids[int(np.argmax(potentials[ids]))]

@@ -104,6 +104,7 @@ def refine(
     centers: _Points,
     potentials: npt.NDArray[np.float64],
     redness: Optional[npt.NDArray[np.float64]],
+    red_ratio: Optional[npt.NDArray[np.float64]] = ...,
     *,
     r_min: float,
     r_max: float,
@@ -128,6 +129,7 @@ def refine(
     max_aspect: float,
     symmetry_weight: float,
     axis_prior_weight: float,
+    min_red_ratio: float = ...,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],

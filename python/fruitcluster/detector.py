@@ -89,6 +89,7 @@ class FruitDetector(BaseEstimator):  # type: ignore[misc]
                  t_min: float = _D["t_min"], r: float = _D["r"],
                  cutoff: Optional[float] = _D["cutoff"], drop_invalid: bool = _D["drop_invalid"],
                  refine: bool = _D["refine"], min_redness: float = _D["min_redness"],
+                 min_red_ratio: float = _D["min_red_ratio"],
                  r_min: float = _D["r_min"], r_max: float = _D["r_max"],
                  method: str = _D["method"], seed: int = _D["seed"],
                  allow_large: bool = _D["allow_large"], fruit_model: str = _D["fruit_model"],
@@ -106,6 +107,7 @@ class FruitDetector(BaseEstimator):  # type: ignore[misc]
         self.drop_invalid = drop_invalid
         self.refine = refine
         self.min_redness = min_redness
+        self.min_red_ratio = min_red_ratio
         self.r_min = r_min
         self.r_max = r_max
         self.method = method

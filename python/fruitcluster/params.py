@@ -105,11 +105,13 @@ class ClusteringParams:
 @dataclass(frozen=True)
 class RefineParams:
     """The keywords of :func:`fruitcluster.refine.refine_detections` that :func:`fruitcluster.detect`
-    sets: the mean R - G a fruit needs (``min_redness``, 0..255 scale) and the plausible fitted
+    sets: the mean R - G a fruit needs (``min_redness``, 0..255 scale), its mean red share
+    (R - G) / R (``min_red_ratio``, 0..1) and the plausible fitted
     radii [``r_min``, ``r_max``] (metres), and the body fitted to each fruit (``fruit_model``:
     "ellipsoid", the default, or "sphere"). The defaults are detect()'s."""
 
-    min_redness: float = 60.0
+    min_redness: float = 0.0
+    min_red_ratio: float = 0.6
     r_min: float = 0.015
     r_max: float = 0.075
     fruit_model: str = "ellipsoid"
@@ -118,6 +120,7 @@ class RefineParams:
         if self.fruit_model not in ("ellipsoid", "sphere"):
             raise ValueError(f"fruit_model: expected 'ellipsoid' or 'sphere', got {self.fruit_model!r}")
         _set(self, "min_redness", _checks.real(self.min_redness, "min_redness"))
+        _set(self, "min_red_ratio", _checks.real(self.min_red_ratio, "min_red_ratio"))
         lo = _checks.real(self.r_min, "r_min", positive=True)
         hi = _checks.real(self.r_max, "r_max", positive=True)
         if lo > hi:

@@ -34,7 +34,8 @@ def detect(
     cutoff: Optional[float] = 1.0,
     drop_invalid: bool = False,
     refine: bool = True,
-    min_redness: float = 60.0,
+    min_redness: float = 0.0,
+    min_red_ratio: float = 0.6,
     r_min: float = 0.015,
     r_max: float = 0.075,
     method: str = "subtractive",
@@ -55,7 +56,8 @@ def detect(
     are merged, a robust sphere is fitted to each fruit's points (``centers`` are then the
     fruit centres, inside the fruit; ``paper_centers`` the paper's cluster centres), and groups
     that are not fruit-shaped (fitted radius outside [``r_min``, ``r_max``] metres, poor fit)
-    or not red enough on average (mean R - G below ``min_redness``) are dropped.
+    or not red enough on average (mean red share (R - G) / R below ``min_red_ratio``, a
+    shading-invariant chromaticity; optionally also mean R - G below ``min_redness``) are dropped.
     ``fruit_model`` is the body fitted to each fruit (``Detection.fruits``): ``"ellipsoid"``
     (the default: centre, semi-axes, orientation, with shape priors of real peppers;
     ``lengths``, ``widths``, ``axes``, ``volumes``, ``rms`` per fruit; the segments are first
@@ -67,11 +69,15 @@ def detect(
     seeded by ``seed``).
 
     Defaults: ``k``, ``alpha``, ``two_sided``, ``r`` and ``rb = 1.5 ra`` are the paper's values;
-    ``delta = 40``, ``ra = 0.015`` m and ``min_redness = 60`` were chosen by best F1 with
+    ``delta = 40`` and ``ra = 0.015`` m were chosen by best F1 with
     ``python scripts/tune.py tune`` on the 12 tuning plants of :mod:`fruitcluster.scenes`
     (``TUNING_SEEDS``) only; the 5 validation plants (``VALIDATION_SEEDS``) were never used for
-    choosing. ``t_min`` changed nothing in the tuned range (the ratio test hardly ever fires on
-    voxel-down-sampled clouds), so it keeps the clustering default. ``voxel_size`` (4 mm) follows
+    choosing. ``min_red_ratio = 0.6`` replaced ``min_redness = 60`` (now 0: off), which
+    rejected partly ripe and shaded fruit: the share lies between the brownish leaves' (< 0.5)
+    and ripe fruit's (0.75-0.94); tuning families +3 TP, -3 FP (TPR 93.8 -> 94.3 %, FPR
+    8.3 -> 7.7 %), legacy tuning plants unchanged. ``t_min`` changed nothing in the tuned
+    range (the ratio test hardly ever fires on voxel-down-sampled clouds), so it keeps the
+    clustering default. ``voxel_size`` (4 mm) follows
     the paper's down-sampling. Numbers and a parameter sweep: docs/ACCURACY.md.
 
     Args:
@@ -92,7 +98,7 @@ def detect(
     params = DetectParams.from_kwargs(
         delta=delta, voxel_size=voxel_size, k=k, alpha=alpha, two_sided=two_sided, ra=ra, rb=rb,
         t_min=t_min, r=r, cutoff=cutoff, drop_invalid=drop_invalid, refine=refine,
-        min_redness=min_redness, r_min=r_min, r_max=r_max, method=method, seed=seed,
+        min_redness=min_redness, min_red_ratio=min_red_ratio, r_min=r_min, r_max=r_max, method=method, seed=seed,
         allow_large=allow_large, fruit_model=fruit_model)
     return run_detect(xyz, rgb, params)
 

@@ -258,6 +258,11 @@ class RefineOptions:
         min_redness: with colours, a final group's mean R - G (0..255 scale) must be at least
             this (brownish leaf patches pass a low colour threshold point by point but are far
             less red on average than a ripe fruit).
+        min_red_ratio: with colours, a final group's mean red share (R - G) / R must be at
+            least this (0: no test). Unlike R - G it does not change with the light: ripe red
+            fruit have G at 6-25 % of R (a share of 0.75-0.94) on their lit and shaded sides
+            alike, the brownish / yellowish leaf patches that pass the colour filter stay below
+            0.5 (docs/ACCURACY.md, "Misses on single-view scans").
         flat_ratio: a final group is flat (a leaf, not a fruit) when the RMS distance of its
             points to their best plane is below ``flat_ratio`` times the sphere-fit RMS (0
             disables).
@@ -294,6 +299,7 @@ class RefineOptions:
     absorb_fraction: float = 0.6
     accept_rms: Optional[float] = None
     min_redness: float = 0.0
+    min_red_ratio: float = 0.0
     flat_ratio: float = 0.8
     merge_max_rms: Optional[float] = None
     fruit_model: str = "ellipsoid"
@@ -354,7 +360,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         ``potentials`` directly.
     rgb:
         Optional (M, 3) colours of the points on the 0..255 scale (any dtype; not rescaled),
-        for the ``min_redness`` test.
+        for the ``min_redness`` and ``min_red_ratio`` tests.
     options:
         The settings (:class:`RefineOptions`; default: its defaults).
     **settings:
@@ -379,14 +385,16 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     if potentials.shape[0] != centers.shape[0]:
         raise ValueError(f"potentials: expected one value per centre ({centers.shape[0]}), got {potentials.shape[0]}")
     m = p.shape[0]
-    redness = None
+    redness = red_ratio = None
     if rgb is not None:
         col = np.asarray(rgb, dtype=np.float64)
         if col.shape != (m, 3):
             raise ValueError(f"rgb: expected shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
+        red_ratio = redness / np.maximum(col[:, 0], 1.0)
     (cen, radii, paper, pot, n_points, rms, frac, group, labels, red,
-     (lengths, widths, axes, semi, volumes)) = _native.refine(p, centers, potentials, redness, **opts.native())
+     (lengths, widths, axes, semi, volumes)) = _native.refine(p, centers, potentials, redness, red_ratio,
+                                                                 **opts.native())
     return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
                    rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red,
                    lengths=lengths, widths=widths, axes=axes, semi_axes=semi, volumes=volumes)

@@ -549,12 +549,13 @@ fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, P
 
 /// Fruit-level refinement: (centers (K, 3), radii, paper_centers (K, 3), potentials,
 /// n_points, rms, inlier_fraction, group (C,), labels (M,), redness or None, (lengths,
-/// widths, axes (K, 3), semi_axes (K, 3), volumes)). `model`: "sphere" or "ellipsoid".
+/// widths, axes (K, 3), semi_axes (K, 3), volumes)). `model`: "sphere" or "ellipsoid";
+/// `red_ratio` (M): each point's (R - G) / R, for the `min_red_ratio` test.
 #[pyfunction]
-#[pyo3(signature = (xyz, centers, potentials, redness, *, r_min, r_max, radius_prior, prior_weight,
+#[pyo3(signature = (xyz, centers, potentials, redness, red_ratio=None, *, r_min, r_max, radius_prior, prior_weight,
     assign_radius, inlier_tol, merge_fraction, accept_fraction, min_points, reassign, adjacency_distance,
     duplicate_distance, merge_rms_ratio, absorb_fraction, accept_rms, min_redness, flat_ratio, merge_max_rms,
-    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight))]
+    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight, min_red_ratio=0.0))]
 #[allow(clippy::too_many_arguments)]
 fn refine<'py>(
     py: Python<'py>,
@@ -562,6 +563,7 @@ fn refine<'py>(
     centers: &Bound<'py, PyAny>,
     potentials: PyReadonlyArray1<'py, f64>,
     redness: Option<PyReadonlyArray1<'py, f64>>,
+    red_ratio: Option<PyReadonlyArray1<'py, f64>>,
     r_min: f64,
     r_max: f64,
     radius_prior: f64,
@@ -585,6 +587,7 @@ fn refine<'py>(
     max_aspect: f64,
     symmetry_weight: f64,
     axis_prior_weight: f64,
+    min_red_ratio: f64,
 ) -> PyResult<RefineArrays<'py>> {
     let model = match model {
         "sphere" => fc::FruitModel::Sphere,
@@ -601,6 +604,7 @@ fn refine<'py>(
     let cen = cen.rows()?;
     let pot: Vec<f64> = potentials.as_array().iter().copied().collect();
     let red: Option<Vec<f64>> = redness.map(|r| r.as_array().iter().copied().collect());
+    let ratio: Option<Vec<f64>> = red_ratio.map(|r| r.as_array().iter().copied().collect());
     let prm = fc::RefineParams {
         r_min,
         r_max,
@@ -618,6 +622,7 @@ fn refine<'py>(
         absorb_fraction,
         accept_rms,
         min_redness,
+        min_red_ratio,
         flat_ratio,
         merge_max_rms,
         model,
@@ -627,7 +632,7 @@ fn refine<'py>(
         axis_prior_weight,
     };
     let r = detached(py, |stop| {
-        fc::refine(pts, cen, &pot, red.as_deref(), &prm, stop)
+        fc::refine_with_ratio(pts, cen, &pot, red.as_deref(), ratio.as_deref(), &prm, stop)
     })?;
     Ok((
         point_array(py, r.centers)?,

@@ -43,6 +43,18 @@ fn observed_length(p: &[Point], idx: &[usize], e: &EllipsoidFit) -> f64 {
     hi.min(e.axes[0]) + (-lo).min(e.axes[0])
 }
 
+/// The per-point colour the acceptance tests read: R - G (0..255 scale) and the red share
+/// (R - G) / R, each of the M points, when given.
+pub(super) struct Colour<'a> {
+    pub(super) redness: Option<&'a [f64]>,
+    pub(super) red_ratio: Option<&'a [f64]>,
+}
+
+/// Mean of `v` over the points `idx`.
+fn mean_over(v: &[f64], idx: &[usize]) -> f64 {
+    idx.iter().map(|&i| v[i]).sum::<f64>() / idx.len().max(1) as f64
+}
+
 /// One accepted fruit.
 struct Det {
     key: usize,
@@ -59,10 +71,11 @@ pub(super) fn accept(
     groups: &BTreeMap<usize, Group>,
     centers: &[Point],
     potentials: &[f64],
-    redness: Option<&[f64]>,
+    colour: Colour<'_>,
     empty: Refined,
 ) -> Refined {
     let prm = &ctx.prm;
+    let redness = colour.redness;
     let final_groups: Vec<(usize, &Group)> = groups.iter().map(|(&k, g)| (k, g)).collect();
     let checked: Vec<Option<Det>> = final_groups
         .par_iter()
@@ -79,11 +92,18 @@ pub(super) fn accept(
                 return None; // a plane explains the points better than the body: not a fruit
             }
             let red = match redness {
-                Some(r) => g.idx.iter().map(|&i| r[i]).sum::<f64>() / g.idx.len() as f64,
+                Some(r) => mean_over(r, &g.idx),
                 None => f64::NAN,
             };
             if redness.is_some() && red < prm.min_redness {
                 return None;
+            }
+            // the red share (R - G) / R: ripe red fruit 0.75-0.94 whether lit or shaded,
+            // brownish / yellowish leaves passing the colour filter below 0.5
+            if let Some(q) = colour.red_ratio {
+                if prm.min_red_ratio > 0.0 && mean_over(q, &g.idx) < prm.min_red_ratio {
+                    return None;
+                }
             }
             let mut lead = g.ids[0];
             for &id in &g.ids {
@@ -143,4 +163,57 @@ pub(super) fn accept(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{refine_with_ratio, RefineParams};
+    use crate::interrupt::never;
+    use crate::point::Point;
+
+    /// A 4 cm sphere sampled on a Fibonacci lattice (n points).
+    fn ball(n: usize) -> Vec<Point> {
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let s = (1.0 - z * z).sqrt();
+                let t = golden * i as f64;
+                [0.04 * s * t.cos(), 0.04 * s * t.sin(), 0.04 * z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_red_share_decides_and_the_difference_is_not_needed() {
+        let pts = ball(400);
+        let prm = RefineParams {
+            min_red_ratio: 0.6,
+            ..RefineParams::default()
+        };
+        let run = |minus_green: f64, share: f64| {
+            let d = vec![minus_green; pts.len()];
+            let q = vec![share; pts.len()];
+            refine_with_ratio(&pts, &[pts[7]], &[1.0], Some(&d), Some(&q), &prm, &never)
+                .unwrap()
+                .centers
+                .len()
+        };
+        // a shaded ripe fruit (R 60, G 9): little R - G, a ripe share; a leaf: the reverse
+        assert_eq!(run(51.0, 0.85), 1);
+        assert_eq!(run(51.0, 0.45), 0);
+        // without ratios, or with the test off, the share decides nothing
+        let d = vec![51.0; pts.len()];
+        let r = refine_with_ratio(&pts, &[pts[7]], &[1.0], Some(&d), None, &prm, &never).unwrap();
+        assert_eq!(r.centers.len(), 1);
+        let q = vec![0.1; pts.len()];
+        let off = RefineParams::default();
+        let r = refine_with_ratio(&pts, &[pts[7]], &[1.0], Some(&d), Some(&q), &off, &never);
+        assert_eq!(r.unwrap().centers.len(), 1);
+        // one ratio per point
+        let short = vec![0.9; 3];
+        assert!(
+            refine_with_ratio(&pts, &[pts[7]], &[1.0], None, Some(&short), &prm, &never).is_err()
+        );
+    }
 }

@@ -60,6 +60,9 @@ pub struct RefineParams {
     pub absorb_fraction: f64,
     pub accept_rms: f64,
     pub min_redness: f64,
+    /// Mean of (R - G) / R over a fruit's points must be at least this (0: no test), when
+    /// per-point ratios are given ([`refine_with_ratio`]).
+    pub min_red_ratio: f64,
     pub flat_ratio: f64,
     pub merge_max_rms: f64,
     /// The fruit body.
@@ -93,6 +96,7 @@ impl Default for RefineParams {
             absorb_fraction: 0.6,
             accept_rms: 0.007,
             min_redness: 0.0,
+            min_red_ratio: 0.0,
             flat_ratio: 0.8,
             merge_max_rms: 0.0045,
             model: FruitModel::Ellipsoid,
@@ -257,7 +261,28 @@ pub fn refine(
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
+    refine_with_ratio(xyz, centers, potentials, redness, None, prm, interrupt)
+}
+
+/// [`refine`] with each point's red share (R - G) / R (`red_ratio`, M), for the
+/// `min_red_ratio` acceptance test (a chromaticity: the same on the lit and the shaded side
+/// of a fruit, unlike R - G).
+pub fn refine_with_ratio(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+    prm: &RefineParams,
+    interrupt: Interrupt,
+) -> Result<Refined> {
     validate(xyz, centers, potentials, redness, prm)?;
+    if red_ratio.is_some_and(|q| q.len() != xyz.len()) {
+        return Err(invalid(
+            "rgb",
+            format!("must have one row per point ({})", xyz.len()),
+        ));
+    }
     let (n_c, m) = (centers.len(), xyz.len());
     let empty = Refined {
         centers: vec![],
@@ -347,8 +372,9 @@ pub fn refine(
     segments::reassign(&ctx, &mut groups, interrupt)?;
     absorb::absorb_fragments(&ctx, &mut groups, &mut stop)?;
     merge::merge_duplicates(&ctx, &mut groups, &mut stop)?;
+    let colour = accept::Colour { redness, red_ratio };
     Ok(accept::accept(
-        &ctx, &groups, centers, potentials, redness, empty,
+        &ctx, &groups, centers, potentials, colour, empty,
     ))
 }
 
