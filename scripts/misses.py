@@ -80,7 +80,12 @@ def classify(scene: Any, params: DetectParams) -> list[dict[str, Any]]:
         rec["labelled"] = int(on.size)
         thr = min(MIN_POINTS, rec["scan"])
         if rec["inliers"] < 4:
-            rec["stage"] = "colour" if rec["colour"] < thr else ("voxel" if rec["voxels"] < thr else "outliers")
+            if rec["colour"] < thr:
+                rec["stage"] = "colour"
+            elif rec["inliers"] == 0 or rec["inliers"] < 0.5 * rec["voxels"]:
+                rec["stage"] = "outliers"
+            else:
+                rec["stage"] = "voxel"
         elif rec["centres"] == 0 and on.size == 0:
             rec["stage"] = "clustering"
         elif on.size * 2 >= lab.size:
