@@ -1,56 +1,97 @@
-"""Frame measurement of docs/ACCURACY.md "Frames": detect() on the tuning scenes moved by a
-random rigid transform (MODE: trans, trans-voxel, trans-12mm, trans-novox, rot, rot-novox,
-perm), detections mapped back and compared.  python scripts/frames.py rot"""
-import sys, numpy as np, time
-from fruitcluster import detect, evaluate
-from fruitcluster.validation import cached_scene, select, score_scene, Tally
-from fruitcluster.scenes._row import transform_scene
+"""How much detect() moves with the frame (docs/ACCURACY.md, "Frames").
 
-def rand_rot(rng):
+Each tuning plant is moved by one random rigid transform (seeded), detect() runs in the new
+frame, its detections are mapped back and compared with those of the scene's own frame:
+scores, plants whose count changed, and how far each original detection is from the nearest
+moved-back one. Modes:
+
+* ``trans``: a shift uniform in +-50 m per axis; ``trans-voxel`` / ``trans-12mm``: the shift
+  rounded to whole 4 mm voxels / whole 12 mm cells (the voxel grid's and the refinement's
+  touching-segment cells); ``trans-novox``: any shift, no voxel grid (``voxel_size=None``);
+* ``rot``: a uniform random rotation and a shift; ``rot-novox``: the same without voxel grid;
+* ``perm``: a quarter turn about x (z up -> z as depth: cells onto cells) and a whole-cell shift.
+
+    python scripts/frames.py rot
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+
+from fruitcluster import detect
+from fruitcluster.scenes._row import transform_scene
+from fruitcluster.validation import Tally, cached_scene, score_scene, select
+
+MODES = ("trans", "trans-voxel", "trans-12mm", "trans-novox", "rot", "rot-novox", "perm")
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniform random rotation (3, 3) (QR of a Gaussian matrix, signs fixed)."""
     q, r = np.linalg.qr(rng.normal(size=(3, 3)))
     q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0: q[:, 0] = -q[:, 0]
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
     return q
 
-def match(a, b):
-    """per centre of a, distance to nearest of b"""
-    if len(a) == 0 or len(b) == 0: return np.full(len(a), np.inf)
-    d = np.linalg.norm(a[:, None] - b[None], axis=2)
-    return d.min(1)
 
-mode = sys.argv[1]   # rot | trans | rot-novox
-kw = {'voxel_size': None} if mode.endswith('novox') else {}
-pairs = select('tuning')
-rng = np.random.default_rng(13)
-base = Tally(); moved = Tally()
-dcount = []; dists = []
-for fam, seed in pairs:
-    s = cached_scene(fam, seed)
-    d0 = detect(s.xyz, s.rgb, **kw)
-    base.add(score_scene(s, d0.centers))
+def transform(mode: str, rng: np.random.Generator) -> np.ndarray:
+    """The rigid transform (4, 4) of ``mode`` (see the module docstring)."""
     t = np.eye(4)
-    if mode.startswith('rot'):
-        t[:3, :3] = rand_rot(rng)
+    if mode.startswith("rot"):
+        t[:3, :3] = random_rotation(rng)
     t[:3, 3] = rng.uniform(-50, 50, 3)
-    if mode == 'trans-voxel':  # a multiple of the 4 mm voxel
+    if mode == "trans-voxel":
         t[:3, 3] = np.round(t[:3, 3] / 0.004) * 0.004
-    if mode == 'trans-12mm':  # a multiple of the voxel and of the refinement's 12 mm cells
+    if mode in ("trans-12mm", "perm"):
         t[:3, 3] = np.round(t[:3, 3] / 0.012) * 0.012
-    if mode == 'perm':  # z up -> z as depth: a quarter turn about x, cells onto cells
+    if mode == "perm":
         t[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
-        t[:3, 3] = np.round(t[:3, 3] / 0.012) * 0.012
-    s2 = transform_scene(s, t, 'test')
-    d1 = detect(s2.xyz, s2.rgb, **kw)
-    moved.add(score_scene(s2, d1.centers))
-    back = (d1.centers - t[:3, 3]) @ t[:3, :3]   # inverse of x' = R x + t
-    dcount.append(len(d1) - len(d0))
-    dists.extend(match(d0.centers, back).tolist())
-dists = np.array(dists)
-b, m = base.row(), moved.row()
-print(f"{mode}: {len(pairs)} scenes; base TP/FP/FN {base.tp}/{base.fp}/{base.fn} TPR {100*b['tpr']:.1f} FPR {100*b['fpr']:.1f}"
-      f" | moved TP/FP/FN {moved.tp}/{moved.fp}/{moved.fn} TPR {100*m['tpr']:.1f} FPR {100*m['fpr']:.1f}")
-dc = np.array(dcount)
-print(f"  count change per scene: scenes changed {np.count_nonzero(dc)}, sum |dK| {np.abs(dc).sum()}, net {dc.sum()}")
-fin = np.isfinite(dists)
-print(f"  centre moved (mapped back, to nearest): median {1e3*np.median(dists[fin]):.3g} mm, p90 {1e3*np.quantile(dists[fin],0.9):.3g} mm,"
-      f" within 1 um {np.mean(dists<1e-6)*100:.1f} %, within 1 mm {np.mean(dists<1e-3)*100:.1f} %, max(finite) {1e3*dists[fin].max():.3g} mm")
+    return t
+
+
+def nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """For each row of ``a`` (K, 3) the distance to the nearest row of ``b`` (inf if none)."""
+    if len(a) == 0 or len(b) == 0:
+        return np.full(len(a), np.inf)
+    return np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1)
+
+
+def measure(mode: str, seed: int = 13) -> dict[str, Any]:
+    """The frame measurement of ``mode`` on the tuning split."""
+    kw: dict[str, Any] = {"voxel_size": None} if mode.endswith("novox") else {}
+    rng = np.random.default_rng(seed)
+    own, moved = Tally(), Tally()
+    changed, shifts = 0, []
+    for fam, s in select("tuning"):
+        scene = cached_scene(fam, s)
+        d0 = detect(scene.xyz, scene.rgb, **kw)
+        own.add(score_scene(scene, d0.centers))
+        t = transform(mode, rng)
+        other = transform_scene(scene, t, "test")
+        d1 = detect(other.xyz, other.rgb, **kw)
+        moved.add(score_scene(other, d1.centers))
+        back = (d1.centers - t[:3, 3]) @ t[:3, :3]  # x' = R x + t  ->  x = R^T (x' - t)
+        changed += len(d1) != len(d0)
+        shifts.extend(nearest(d0.centers, back).tolist())
+    return dict(own=own, moved=moved, changed=changed, shifts=np.array(shifts))
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 1 or argv[0] not in MODES:
+        print(__doc__, file=sys.stderr)
+        return 2
+    r = measure(argv[0])
+    own, moved, d = r["own"], r["moved"], r["shifts"]
+    fin = d[np.isfinite(d)]
+    print(f"{argv[0]}: own frame TP/FP/FN {own.tp}/{own.fp}/{own.fn}, moved {moved.tp}/{moved.fp}/{moved.fn}; "
+          f"plants with another count {r['changed']} of {own.n_scenes}; centre shift median "
+          f"{1e3 * np.median(fin):.3g} mm, p90 {1e3 * np.quantile(fin, 0.9):.3g} mm, "
+          f"within 1 um {100 * np.mean(d < 1e-6):.1f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
