@@ -10,7 +10,11 @@ pixels) get centres too. This module turns those centres into one detection per 
 2. **Merging centres that lie on one fruit surface**: two segments are merged when a single
    sphere explains both of them (each segment's points lie within ``inlier_tol`` times the
    radius from the common sphere, with a plausible radius); merges are greedy, best fit first,
-   and re-tested after each merge.
+   and re-tested after each merge. With ``fruit_model="ellipsoid"`` (the default) this runs
+   twice: spheres first, then the fruit body between the groups they left, which also tests
+   groups up to ``2 * adjacency_distance`` apart (parts of one fruit an occluder cut apart)
+   and never merges two groups whose surface normals meet concavely across their contact
+   (two touching convex fruits; median normal dot product below -0.2).
 3. **Re-assignment**: points are handed to the fruit sphere they fit best, and the spheres are
    re-fitted.
 4. **Refined centre and radius** per detection: a robust geometric sphere fit (algebraic start,
