@@ -8,7 +8,9 @@
 //! 1. segments: each point goes to its nearest centre (up to `assign_radius`) — [`segments`];
 //! 2. greedy merging, best common body first, of touching segments that one body explains
 //!    — [`merge`]; with the ellipsoid in two passes: spheres first (cheap fits; the parts
-//!    of a fruit within one sphere's reach), then ellipsoids between the groups they left;
+//!    of a fruit within one sphere's reach), then ellipsoids between the groups they left,
+//!    also across gaps of up to 24 mm (an occluder in front of a fruit), never across a
+//!    concave crease (two convex bodies touching);
 //! 3. re-assignment of points to the body they fit best, and re-fitting — [`segments`];
 //! 4. absorption of fragments lying mostly inside bigger bodies, smallest first — [`absorb`];
 //! 5. merging of bodies whose centres nearly coincide — [`merge`];
@@ -35,6 +37,7 @@ use crate::error::{invalid, Error, Result};
 use crate::grid::CellHasher;
 use crate::interrupt::Interrupt;
 use crate::point::Point;
+use rayon::prelude::*;
 use shape::Fit;
 use std::collections::{BTreeSet, HashMap};
 use std::hash::BuildHasherDefault;
@@ -108,6 +111,11 @@ impl Default for RefineParams {
     }
 }
 
+/// The ellipsoid pass also tests groups whose points come within this many times
+/// adjacency_distance (parts of one fruit an occluder separates), with the crease test on
+/// their contact within that reach.
+const BRIDGE_FACTOR: f64 = 2.0;
+
 /// The sphere refinement's merge_fraction, merge_rms_ratio and merge_max_rms, which the
 /// ellipsoid refinement's sphere pass uses.
 const SPHERE_MERGE: (f64, f64, f64) = (0.8, 1.6, 0.0045);
@@ -163,6 +171,8 @@ struct Ctx<'a> {
     merge_points: usize,
     /// ... and in every other fit (0: the body's own bound, all points for the sphere).
     fit_points: usize,
+    /// The crease test of merge candidates (the ellipsoid pass): its contact reach, metres.
+    crease_reach: Option<f64>,
 }
 
 /// The interrupt check, called every 64 steps of the merge, absorption and duplicate loops.
@@ -311,12 +321,14 @@ pub fn refine_with_ratio(
             prm: *prm,
             merge_points: 400,
             fit_points: 0,
+            crease_reach: None,
         },
         FruitModel::Ellipsoid => Ctx {
             p: xyz,
             prm: *prm,
             merge_points: 150,
             fit_points: 150,
+            crease_reach: Some(BRIDGE_FACTOR * prm.adjacency_distance),
         },
     };
     let mut stop = Stop { step: 0, interrupt };
@@ -344,6 +356,7 @@ pub fn refine_with_ratio(
                 },
                 merge_points: 200,
                 fit_points: 0,
+                crease_reach: None,
             };
             let (seg, mut groups) = segments::segments(&sphere, centers);
             let touching = segments::adjacent_pairs(xyz, &seg, prm.adjacency_distance);
@@ -355,12 +368,37 @@ pub fn refine_with_ratio(
                     key_of[id] = k;
                 }
             }
-            let touching: BTreeSet<(usize, usize)> = touching
+            let mut touching: BTreeSet<(usize, usize)> = touching
                 .iter()
                 .map(|&(a, b)| (key_of[a], key_of[b]))
                 .filter(|&(a, b)| a != b && a != usize::MAX && b != usize::MAX)
                 .map(|(a, b)| (a.min(b), a.max(b)))
                 .collect();
+            // ... and the groups a gap of up to BRIDGE_FACTOR times the adjacency separates
+            // (a leaf or a stalk in front of a fruit cuts its visible surface in two): the
+            // common body and the crease test decide those too
+            let group_of: Vec<i64> = seg
+                .iter()
+                .map(|&s| match usize::try_from(s).ok().map(|s| key_of[s]) {
+                    Some(k) if k != usize::MAX => k as i64,
+                    _ => -1,
+                })
+                .collect();
+            let bridge = BRIDGE_FACTOR * prm.adjacency_distance;
+            let near: Vec<(usize, usize)> = segments::adjacent_pairs(xyz, &group_of, bridge)
+                .into_iter()
+                .filter(|pair| !touching.contains(pair))
+                .collect();
+            // the cells hold pairs up to 2 sqrt(3) times their size apart: only those within
+            // the bridge (an exact test, far cheaper than the common fit it saves)
+            let close: Vec<bool> = near
+                .par_iter()
+                .map(|(a, b)| match (groups.get(a), groups.get(b)) {
+                    (Some(ga), Some(gb)) => merge::within(xyz, &ga.idx, &gb.idx, bridge),
+                    _ => false,
+                })
+                .collect();
+            touching.extend(near.into_iter().zip(close).filter(|x| x.1).map(|x| x.0));
             // the groups keep their sphere fits until they merge or are re-assigned: the
             // ellipsoid test of a pair compares the common body's RMS with theirs (a sphere's,
             // no lower than the ellipsoid's; on the tuning families the same scores as with
@@ -552,6 +590,47 @@ mod tests {
         let mut pts = spheroid([0.0, 0.0, 0.0], 0.05, 0.04, 1500, 0.05);
         pts.extend(spheroid([0.0, 0.081, 0.0], 0.05, 0.04, 1500, 0.05));
         let centres = vec![pts[300], pts[1200], pts[1800], pts[2700]];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 2, "{r:?}");
+    }
+
+    #[test]
+    fn a_fruit_cut_by_an_occluder_is_one_detection() {
+        // an 18 x 7 cm fruit with a 16 mm band across its middle hidden (a leaf in front):
+        // its two parts never touch, the ellipsoid pass bridges the gap
+        let pts: Vec<Point> = spheroid([0.0, 0.0, 0.0], 0.09, 0.035, 4000, 0.03)
+            .into_iter()
+            .filter(|q| q[0].abs() > 0.008)
+            .collect();
+        let near = |x: f64| {
+            (0..pts.len())
+                .min_by(|&i, &j| (pts[i][0] - x).abs().total_cmp(&(pts[j][0] - x).abs()))
+                .unwrap_or(0)
+        };
+        let centres: Vec<Point> = [-0.06, -0.03, 0.03, 0.06]
+            .iter()
+            .map(|&x| pts[near(x)])
+            .collect();
+        let pot = vec![4.0, 3.0, 2.0, 1.0];
+        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+        assert!(dist(&r.centers[0], &[0.0; 3]) < 0.005, "{:?}", r.centers);
+        // two separate round fruits 15 mm apart stay two
+        let mut pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.095, 0.0, 0.0], 0.04)], 1500);
+        pts.retain(|q| q[2] > -0.01); // one side seen
+        let centres: Vec<Point> = [
+            [-0.02, 0.0, 0.03],
+            [0.02, 0.0, 0.03],
+            [0.075, 0.0, 0.03],
+            [0.115, 0.0, 0.03],
+        ]
+        .iter()
+        .map(|t| {
+            *pts.iter()
+                .min_by(|a, b| dist(a, t).total_cmp(&dist(b, t)))
+                .unwrap_or(&pts[0])
+        })
+        .collect();
         let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 2, "{r:?}");
     }
