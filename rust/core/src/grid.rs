@@ -16,8 +16,8 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 
-/// Rows of a cell are padded to a multiple of this (one AVX-512 vector of f64).
-const ROW_PAD: usize = 8;
+/// Rows of a cell are padded to a multiple of this (the fast kernel's chunk of rows).
+const ROW_PAD: usize = CHUNK;
 /// Coordinate of padding rows: far from everything, with a finite square.
 const PAD: f64 = 1e150;
 /// Cells processed between two interrupt checks.
@@ -256,12 +256,26 @@ fn density_rows_exact<const FMA: bool>(
     acc
 }
 
+/// Rows of a cell handled together against each neighbour: one AVX2 vector of f64 (two
+/// half-vectors in the baseline build, half an AVX-512 one). A fixed-size chunk keeps its
+/// sums in registers across the whole neighbour loop, and a cell of a few points runs as
+/// one vector instead of the scalar remainder of a wider unrolled loop (a chunk of 8 was
+/// no faster on the AVX2 machine).
+const CHUNK: usize = 4;
+
 /// The cell's density sums, or `None` when some pair lies so close to the cutoff that
 /// rounding could decide it (then the caller runs [`density_rows_exact`]). Multiplies by
 /// 1/ra and compares d2 against the square of the cutoff instead of dividing and taking a
 /// square root per pair (those were most of the time): the terms agree with the exact
 /// formula to ~1e-15, and every pair outside a 1e-12 band around the cutoff is decided as
 /// the exact formula decides it.
+///
+/// The rows go in chunks of [`CHUNK`]; each chunk meets every neighbour j in a fixed
+/// order, so each row's sum runs over j in the block's order whatever the vector width.
+/// When no row of the chunk is within the band's outer edge of j, the chunk's terms are
+/// all exactly 0 and the exponential is skipped (adding 0.0 to the sums would not change
+/// a bit): with ~4x more candidates in a 27-cell block than pairs within the cutoff, most
+/// (chunk, neighbour) meetings are of that kind.
 #[inline(always)]
 fn density_rows_fast<const FMA: bool>(
     grid: &Grid,
@@ -277,25 +291,44 @@ fn density_rows_fast<const FMA: bool>(
     // (an integer OR: a floating-point count would be a sequential reduction and keep the
     // loop from vectorising)
     let mut unsure = 0u64;
-    // For each neighbour j, one element-wise pass over the cell's rows i: the compiler
-    // vectorises it over i; each row's sum runs over j in a fixed order.
-    for &(start, end) in &s.ranges {
-        for j in start..end {
-            if poll.tick(ticks, rx.len()) {
-                // Stopped: the caller discards every cell's values (and must not retry).
-                return Some(acc);
-            }
-            let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
-            for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
-                let dx = (x - qx) * inv[0];
-                let dy = (y - qy) * inv[1];
-                let dz = (z - qz) * inv[2];
-                let d2 = dx * dx + dy * dy + dz * dz;
-                let term = w * exp_neg::<FMA>(-4.0 * d2);
-                *a += if d2 <= band[0] { term } else { 0.0 };
-                unsure |= (d2 > band[0] && d2 <= band[1]) as u64;
+    let block: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
+    for (((out, cx), cy), cz) in acc
+        .chunks_exact_mut(CHUNK)
+        .zip(rx.chunks_exact(CHUNK))
+        .zip(ry.chunks_exact(CHUNK))
+        .zip(rz.chunks_exact(CHUNK))
+    {
+        if poll.tick(ticks, CHUNK * block) {
+            // Stopped: the caller discards every cell's values (and must not retry).
+            return Some(acc);
+        }
+        let x: [f64; CHUNK] = std::array::from_fn(|l| cx[l]);
+        let y: [f64; CHUNK] = std::array::from_fn(|l| cy[l]);
+        let z: [f64; CHUNK] = std::array::from_fn(|l| cz[l]);
+        let mut a = [0.0f64; CHUNK];
+        let mut un = [0u64; CHUNK];
+        for &(start, end) in &s.ranges {
+            for j in start..end {
+                let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
+                let d2: [f64; CHUNK] = std::array::from_fn(|l| {
+                    let dx = (x[l] - qx) * inv[0];
+                    let dy = (y[l] - qy) * inv[1];
+                    let dz = (z[l] - qz) * inv[2];
+                    dx * dx + dy * dy + dz * dz
+                });
+                let near = d2.iter().fold(false, |n, &v| n | (v <= band[1]));
+                if !near {
+                    continue;
+                }
+                for l in 0..CHUNK {
+                    let term = w * exp_neg::<FMA>(-4.0 * d2[l]);
+                    a[l] += if d2[l] <= band[0] { term } else { 0.0 };
+                    un[l] |= (d2[l] > band[0] && d2[l] <= band[1]) as u64;
+                }
             }
         }
+        out.copy_from_slice(&a);
+        unsure |= un.iter().fold(0, |u, &v| u | v);
     }
     if unsure != 0 {
         return None;
