@@ -5,8 +5,9 @@
 //! residuals |p - c| - R with Huber weights and a soft prior pulling R toward a typical fruit
 //! radius, which keeps small caps of occluded fruit well posed.
 
+use crate::isa::{self, Kernel};
 use crate::point::Point;
-use nalgebra::{Matrix4, Vector3, Vector4};
+use nalgebra::{Matrix4, Vector4};
 
 /// The parameters of [`fit_sphere`] (metres).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,44 +54,170 @@ const BAD: SphereFit = SphereFit {
     ok: false,
 };
 
+/// Points of one fit in a block of the Gauss-Newton pass: their per-point terms are
+/// computed side by side (vectorised), then summed in point order.
+const BLOCK: usize = 16;
+
 /// Fits a sphere to `points` (metres).
+///
+/// The arithmetic is that of the straightforward nalgebra formulation (kept in the tests as
+/// the reference, bit for bit): the same operations in the same order per point and the same
+/// sequential sums over points. It reads the strided points in place (no copies), computes
+/// each Gauss-Newton block's distances, weights and Jacobians side by side and adds them to
+/// the normal equations in point order, all compiled for the widest ISA level (no fused
+/// operations, so every level gives the same bits).
 pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
+    isa::run(isa::detected(), SphereKernel { points, params })
+}
+
+struct SphereKernel<'a> {
+    points: &'a [Point],
+    params: &'a SphereParams,
+}
+
+impl Kernel for SphereKernel<'_> {
+    type Output = SphereFit;
+    #[inline(always)]
+    fn run<const FMA: bool>(self) -> SphereFit {
+        fit(self.points, self.params)
+    }
+}
+
+/// The input's evenly strided subset, centred on its mean.
+struct Centred<'a> {
+    points: &'a [Point],
+    stride: usize,
+    n: usize,
+    mean: [f64; 3],
+}
+
+impl Centred<'_> {
+    #[inline(always)]
+    fn get(&self, i: usize) -> [f64; 3] {
+        let p = &self.points[i * self.stride];
+        [
+            p[0] - self.mean[0],
+            p[1] - self.mean[1],
+            p[2] - self.mean[2],
+        ]
+    }
+}
+
+#[inline(always)]
+fn norm_sq(v: [f64; 3]) -> f64 {
+    v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+}
+
+/// The Huber-weighted Gauss-Newton normal equations (h, g) at centre `c` and `radius`.
+#[inline(always)]
+fn normal_equations(
+    q: &Centred,
+    c: [f64; 3],
+    radius: f64,
+    huber: f64,
+) -> ([[f64; 4]; 4], [f64; 4]) {
+    let mut h = [0.0f64; 16];
+    let mut g = [0.0f64; 4];
+    let mut start = 0;
+    while start < q.n {
+        let len = (q.n - start).min(BLOCK);
+        // the block's offsets from the centre (lanes past `len` stay at the centre: computed,
+        // never summed)
+        let mut d = [[0.0f64; BLOCK]; 3];
+        for l in 0..len {
+            let v = q.get(start + l);
+            for a in 0..3 {
+                d[a][l] = v[a] - c[a];
+            }
+        }
+        let mut jac = [[0.0f64; BLOCK]; 3];
+        let mut wt = [0.0f64; BLOCK];
+        let mut err = [0.0f64; BLOCK];
+        for l in 0..BLOCK {
+            let dist = norm_sq([d[0][l], d[1][l], d[2][l]]).sqrt().max(1e-9);
+            let e = dist - radius;
+            wt[l] = (huber / e.abs().max(1e-12)).min(1.0);
+            err[l] = e;
+            for a in 0..3 {
+                jac[a][l] = -d[a][l] / dist;
+            }
+        }
+        for l in 0..len {
+            let j = [jac[0][l], jac[1][l], jac[2][l], -1.0];
+            let w = wt[l];
+            let jw = j.map(|v| v * w);
+            let we = w * err[l];
+            // h[r][k] += j[r] jw[k], as 16 lanes side by side (4 vector multiply-adds)
+            let left: [f64; 16] = std::array::from_fn(|t| j[t / 4]);
+            let right: [f64; 16] = std::array::from_fn(|t| jw[t % 4]);
+            for t in 0..16 {
+                h[t] += left[t] * right[t];
+            }
+            for r in 0..4 {
+                g[r] += j[r] * we;
+            }
+        }
+        start += len;
+    }
+    (
+        std::array::from_fn(|r| std::array::from_fn(|k| h[4 * r + k])),
+        g,
+    )
+}
+
+#[inline(always)]
+fn fit(points: &[Point], params: &SphereParams) -> SphereFit {
     let stride = if params.max_points > 0 && points.len() > params.max_points {
         points.len().div_ceil(params.max_points)
     } else {
         1
     };
-    let p: Vec<Vector3<f64>> = points
-        .iter()
-        .step_by(stride)
-        .map(|v| Vector3::new(v[0], v[1], v[2]))
-        .collect();
-    let n = p.len();
+    let n = points.len().div_ceil(stride);
     if n < 4 {
         return BAD;
     }
-    let mean = p.iter().fold(Vector3::zeros(), |a, v| a + v) / n as f64;
-    let q: Vec<Vector3<f64>> = p.iter().map(|v| v - mean).collect();
-    let scale = (q.iter().map(|v| v.norm_squared()).sum::<f64>() / n as f64).sqrt();
+    let mut sum = [0.0f64; 3];
+    for p in points.iter().step_by(stride) {
+        for a in 0..3 {
+            sum[a] += p[a];
+        }
+    }
+    let q = Centred {
+        points,
+        stride,
+        n,
+        mean: sum.map(|v| v / n as f64),
+    };
+    let scale = ((0..n).map(|i| norm_sq(q.get(i))).sum::<f64>() / n as f64).sqrt();
     if !(scale.is_finite() && scale > 0.0) {
         return BAD;
     }
     let (mut c, mut radius) = match params.init {
-        Some((centre, r)) => (Vector3::new(centre[0], centre[1], centre[2]) - mean, r),
+        Some((centre, r)) => (std::array::from_fn(|a| centre[a] - q.mean[a]), r),
         None => {
             // Kasa: |q|^2 = 2 c.q + d, normal equations in centred coordinates.
-            let mut ata = Matrix4::<f64>::zeros();
-            let mut atb = Vector4::<f64>::zeros();
-            for v in &q {
-                let row = Vector4::new(2.0 * v.x, 2.0 * v.y, 2.0 * v.z, 1.0);
-                ata += row * row.transpose();
-                atb += row * v.norm_squared();
+            let mut ata = [[0.0f64; 4]; 4];
+            let mut atb = [0.0f64; 4];
+            for i in 0..n {
+                let v = q.get(i);
+                let row = [2.0 * v[0], 2.0 * v[1], 2.0 * v[2], 1.0];
+                let b = norm_sq(v);
+                for r in 0..4 {
+                    for k in 0..4 {
+                        ata[r][k] += row[r] * row[k];
+                    }
+                    atb[r] += row[r] * b;
+                }
             }
-            let Some(sol) = (ata + Matrix4::identity() * 1e-15).lu().solve(&atb) else {
+            let m = Matrix4::from_fn(|r, k| ata[r][k]);
+            let Some(sol) = (m + Matrix4::identity() * 1e-15)
+                .lu()
+                .solve(&Vector4::from(atb))
+            else {
                 return BAD;
             };
-            let c = Vector3::new(sol[0], sol[1], sol[2]);
-            let r2 = sol[3] + c.norm_squared();
+            let c = [sol[0], sol[1], sol[2]];
+            let r2 = sol[3] + norm_sq(c);
             if !(r2.is_finite() && r2 > 0.0) {
                 return BAD;
             }
@@ -99,28 +226,25 @@ pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
     };
     if radius > 50.0 * params.radius_prior.max(scale) {
         // Nearly flat: start at the prior radius behind the plane, on the side Kasa chose.
-        c = c / c.norm() * params.radius_prior;
+        let norm = norm_sq(c).sqrt();
+        c = c.map(|v| v / norm * params.radius_prior);
         radius = params.radius_prior;
     }
     let lam = params.prior_weight * n as f64;
     for _ in 0..params.iterations {
-        let mut h = Matrix4::<f64>::zeros();
-        let mut g = Vector4::<f64>::zeros();
-        for v in &q {
-            let d = v - c;
-            let dist = d.norm().max(1e-9);
-            let e = dist - radius;
-            let w = (params.huber / e.abs().max(1e-12)).min(1.0);
-            let jac = Vector4::new(-d.x / dist, -d.y / dist, -d.z / dist, -1.0);
-            h += jac * (jac * w).transpose();
-            g += jac * (w * e);
-        }
-        h[(3, 3)] += lam;
+        let (mut h, mut g) = normal_equations(&q, c, radius, params.huber);
+        h[3][3] += lam;
         g[3] += lam * (radius - params.radius_prior);
-        let Some(step) = (h + Matrix4::identity() * 1e-12).lu().solve(&(-g)) else {
+        let m = Matrix4::from_fn(|r, k| h[r][k]);
+        let Some(step) = (m + Matrix4::identity() * 1e-12)
+            .lu()
+            .solve(&(-Vector4::from(g)))
+        else {
             return BAD;
         };
-        c += Vector3::new(step[0], step[1], step[2]);
+        for a in 0..3 {
+            c[a] += step[a];
+        }
         radius += step[3];
         if radius.is_nan() || radius <= 0.0 {
             return BAD;
@@ -133,16 +257,16 @@ pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
     let cap = (3.0 * params.huber).powi(2);
     let mut sq = 0.0;
     let mut on = 0usize;
-    for v in &q {
-        let e = (v - c).norm() - radius;
+    for i in 0..n {
+        let v = q.get(i);
+        let e = norm_sq([v[0] - c[0], v[1] - c[1], v[2] - c[2]]).sqrt() - radius;
         sq += (e * e).min(cap);
         if e.abs() <= tol {
             on += 1;
         }
     }
-    let centre = c + mean;
     SphereFit {
-        center: [centre.x, centre.y, centre.z],
+        center: std::array::from_fn(|a| c[a] + q.mean[a]),
         radius,
         rms: (sq / n as f64).sqrt(),
         inlier_fraction: on as f64 / n as f64,
@@ -154,6 +278,106 @@ pub fn fit_sphere(points: &[Point], params: &SphereParams) -> SphereFit {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{Matrix4, Vector3, Vector4};
+
+    /// The first implementation (nalgebra vectors, copies of the points): the reference
+    /// the fast path must match bit for bit.
+    fn reference(points: &[Point], params: &SphereParams) -> SphereFit {
+        let stride = if params.max_points > 0 && points.len() > params.max_points {
+            points.len().div_ceil(params.max_points)
+        } else {
+            1
+        };
+        let p: Vec<Vector3<f64>> = points
+            .iter()
+            .step_by(stride)
+            .map(|v| Vector3::new(v[0], v[1], v[2]))
+            .collect();
+        let n = p.len();
+        if n < 4 {
+            return BAD;
+        }
+        let mean = p.iter().fold(Vector3::zeros(), |a, v| a + v) / n as f64;
+        let q: Vec<Vector3<f64>> = p.iter().map(|v| v - mean).collect();
+        let scale = (q.iter().map(|v| v.norm_squared()).sum::<f64>() / n as f64).sqrt();
+        if !(scale.is_finite() && scale > 0.0) {
+            return BAD;
+        }
+        let (mut c, mut radius) = match params.init {
+            Some((centre, r)) => (Vector3::new(centre[0], centre[1], centre[2]) - mean, r),
+            None => {
+                // Kasa: |q|^2 = 2 c.q + d, normal equations in centred coordinates.
+                let mut ata = Matrix4::<f64>::zeros();
+                let mut atb = Vector4::<f64>::zeros();
+                for v in &q {
+                    let row = Vector4::new(2.0 * v.x, 2.0 * v.y, 2.0 * v.z, 1.0);
+                    ata += row * row.transpose();
+                    atb += row * v.norm_squared();
+                }
+                let Some(sol) = (ata + Matrix4::identity() * 1e-15).lu().solve(&atb) else {
+                    return BAD;
+                };
+                let c = Vector3::new(sol[0], sol[1], sol[2]);
+                let r2 = sol[3] + c.norm_squared();
+                if !(r2.is_finite() && r2 > 0.0) {
+                    return BAD;
+                }
+                (c, r2.sqrt())
+            }
+        };
+        if radius > 50.0 * params.radius_prior.max(scale) {
+            // Nearly flat: start at the prior radius behind the plane, on the side Kasa chose.
+            c = c / c.norm() * params.radius_prior;
+            radius = params.radius_prior;
+        }
+        let lam = params.prior_weight * n as f64;
+        for _ in 0..params.iterations {
+            let mut h = Matrix4::<f64>::zeros();
+            let mut g = Vector4::<f64>::zeros();
+            for v in &q {
+                let d = v - c;
+                let dist = d.norm().max(1e-9);
+                let e = dist - radius;
+                let w = (params.huber / e.abs().max(1e-12)).min(1.0);
+                let jac = Vector4::new(-d.x / dist, -d.y / dist, -d.z / dist, -1.0);
+                h += jac * (jac * w).transpose();
+                g += jac * (w * e);
+            }
+            h[(3, 3)] += lam;
+            g[3] += lam * (radius - params.radius_prior);
+            let Some(step) = (h + Matrix4::identity() * 1e-12).lu().solve(&(-g)) else {
+                return BAD;
+            };
+            c += Vector3::new(step[0], step[1], step[2]);
+            radius += step[3];
+            if radius.is_nan() || radius <= 0.0 {
+                return BAD;
+            }
+            if step.amax() < 1e-5 {
+                break;
+            }
+        }
+        let tol = params.tol.unwrap_or(0.25 * radius);
+        let cap = (3.0 * params.huber).powi(2);
+        let mut sq = 0.0;
+        let mut on = 0usize;
+        for v in &q {
+            let e = (v - c).norm() - radius;
+            sq += (e * e).min(cap);
+            if e.abs() <= tol {
+                on += 1;
+            }
+        }
+        let centre = c + mean;
+        SphereFit {
+            center: [centre.x, centre.y, centre.z],
+            radius,
+            rms: (sq / n as f64).sqrt(),
+            inlier_fraction: on as f64 / n as f64,
+            n,
+            ok: radius.is_finite(),
+        }
+    }
 
     fn params() -> SphereParams {
         SphereParams {
@@ -164,6 +388,62 @@ mod tests {
             huber: 0.003,
             init: None,
             max_points: 0,
+        }
+    }
+
+    #[test]
+    fn matches_the_reference_bit_for_bit() {
+        // Caps and whole spheres, noisy, with outliers, strided, started from a previous
+        // fit, nearly flat patches and degenerate sets: every field has the same bits.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut u = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..400 {
+            let n = 3 + (u() * 300.0) as usize;
+            let (c, r) = ([u() - 0.5, u() - 0.5, 1.0 + u()], 0.01 + 0.08 * u());
+            let cap = 0.3 + 2.8 * u();
+            let flat = case % 17 == 0;
+            let pts: Vec<Point> = (0..n)
+                .map(|i| {
+                    let th = cap * u();
+                    let ph = std::f64::consts::TAU * u();
+                    let rr = r + 0.002 * (u() - 0.5) + if i % 11 == 0 { 0.02 * u() } else { 0.0 };
+                    if flat {
+                        [c[0] + 0.05 * u(), c[1] + 0.05 * u(), c[2] + 1e-5 * u()]
+                    } else {
+                        [
+                            c[0] + rr * th.sin() * ph.cos(),
+                            c[1] + rr * th.sin() * ph.sin(),
+                            c[2] + rr * th.cos(),
+                        ]
+                    }
+                })
+                .collect();
+            let mut prm = params();
+            prm.max_points = [0, 50, 150][case % 3];
+            prm.iterations = [12, 8, 3][case % 3];
+            if case % 4 == 1 {
+                prm.init = Some(([c[0] + 0.01, c[1], c[2] - 0.01], r * 1.2));
+            }
+            if case % 5 == 2 {
+                prm.tol = Some(0.002);
+            }
+            let (got, want) = (fit_sphere(&pts, &prm), reference(&pts, &prm));
+            let bits = |f: &SphereFit| {
+                (
+                    f.center.map(f64::to_bits),
+                    f.radius.to_bits(),
+                    f.rms.to_bits(),
+                    f.inlier_fraction.to_bits(),
+                    f.n,
+                    f.ok,
+                )
+            };
+            assert_eq!(bits(&got), bits(&want), "case {case}: {got:?} vs {want:?}");
         }
     }
 
