@@ -279,11 +279,14 @@ pub fn subtractive_clustering(
     let mut heap = MaxTree::new(sorted_density, cloud.order().to_vec());
 
     // Subtraction terms below 1e-12 D_cl (rb-normalised distance beyond SUBTRACT_REACH) are
-    // skipped; the cells are as wide as that reach, so that its box spans 3 x 3 x 3 cells.
+    // skipped; the cells are half as wide as that reach, so that its box spans 5 x 5 x 5
+    // cells (2.5 reaches across instead of the 3 of cells as wide as the reach: on the
+    // benchmark's fruit surfaces ~30 % fewer points visited per centre, for ~100 more cell
+    // look-ups). Every point is visited once per box, so the cell size changes no result.
     let reach = SUBTRACT_REACH * (1.0 + 1e-9);
     let reach_sq = reach * reach;
     let subtract_half = rb.map(|b| reach * b);
-    let buckets = Buckets::new(cloud.points(), subtract_half);
+    let buckets = Buckets::new(cloud.points(), subtract_half.map(|h| 0.5 * h));
     // With the defaults the Euclidean ball of radius r lies inside the subtraction's box.
     let r_half = [params.r * (1.0 + 1e-9); 3];
     let r_inside = (0..3).all(|a| r_half[a] <= subtract_half[a]);
@@ -379,8 +382,9 @@ mod tests {
     #[test]
     fn interrupt_is_polled_inside_the_subtraction() {
         // A density of small radius (quick), a subtraction radius that reaches every point:
-        // the loop's work is in its subtractions, each touching the whole cloud.
-        let pts: Vec<Point> = (0..4000)
+        // the loop's work is in its subtractions, each touching most of the cloud (enough
+        // points that the subtractions alone, not the label pass after them, poll 4 times).
+        let pts: Vec<Point> = (0..12000)
             .map(|i| {
                 let t = i as f64;
                 [
