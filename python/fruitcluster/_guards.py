@@ -91,25 +91,13 @@ def density_pairs(pts: np.ndarray, h: Sequence[float], sample: int = 8192
     if n < 2:
         return float(n), float(n)
     step = max(1, n // sample)
-    s = np.asarray(pts[::step][:sample], dtype=np.float64)
+    s = np.ascontiguousarray(pts[::step][:sample], dtype=np.float64)
     m = s.shape[0]
-    s = np.unique(s, axis=0)
-    lo = s.min(axis=0)
-    cells = np.floor((s - lo) / np.asarray(h, dtype=np.float64)).astype(np.int64)
-    span = cells.max(axis=0) + 3
-    key = lambda c: ((c[:, 0] + 1) * span[1] + (c[:, 1] + 1)) * span[2] + (c[:, 2] + 1)  # noqa: E731
-    keys, counts = np.unique(key(cells), return_counts=True)
-    uniq = np.unique(cells, axis=0)
-    block = np.zeros(uniq.shape[0], dtype=np.float64)
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                nk = key(uniq + np.array([dx, dy, dz]))
-                pos = np.clip(np.searchsorted(keys, nk), 0, keys.size - 1)
-                block += np.where(keys[pos] == nk, counts[pos], 0)
-    own = counts[np.searchsorted(keys, key(uniq))]
+    # (native: the distinct rows, their cells' counts and 27-cell block sums; NumPy's
+    # np.unique(axis=0) and 27 searchsorted passes took ~10 ms a call)
+    total, largest = _native.cell_block_pairs(s, [float(v) for v in h])
     scale = (n / m) ** 2
-    return float(np.dot(own, block)) * scale, float((own * block).max()) * scale
+    return total * scale, largest * scale
 
 
 def check_density(pts: np.ndarray, ra: Sequence[float], cutoff: Optional[float],

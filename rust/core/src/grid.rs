@@ -432,6 +432,50 @@ pub(crate) fn grid_density_with(
     ))
 }
 
+/// The work guard's pair estimate (python/fruitcluster/_guards.py `density_pairs`) on a
+/// sample: the distinct points (exact duplicates count once, as SortedCloud merges them)
+/// grouped by cells of `h` metres per axis from their minimum corner, and each cell's
+/// points times the points of its 3 x 3 x 3 block. Returns (the sum over cells, the largest
+/// cell's product); counts, so exact in f64 below 2^53. `h` must be positive and the cell
+/// coordinates within i64 (the guard checks the spread first).
+pub fn cell_block_pairs(points: &[Point], h: [f64; 3]) -> (f64, f64) {
+    // (+ 0.0: -0.0 and 0.0 are one point, as SortedCloud merges them)
+    let mut pts: Vec<Point> = points.iter().map(|p| p.map(|v| v + 0.0)).collect();
+    pts.sort_unstable_by(|a, b| {
+        a[0].total_cmp(&b[0])
+            .then(a[1].total_cmp(&b[1]))
+            .then(a[2].total_cmp(&b[2]))
+    });
+    pts.dedup();
+    if pts.is_empty() {
+        return (0.0, 0.0);
+    }
+    let (lo, _) = bounds(&pts);
+    let mut counts: CellMap = CellMap::default();
+    for p in &pts {
+        let key: [i64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64);
+        *counts.entry(key).or_insert(0) += 1;
+    }
+    let (mut total, mut largest) = (0.0f64, 0.0f64);
+    for (k, &own) in &counts {
+        let mut block = 0usize;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    block += counts
+                        .get(&[k[0] + dx, k[1] + dy, k[2] + dz])
+                        .copied()
+                        .unwrap_or(0);
+                }
+            }
+        }
+        let pairs = (own * block) as f64;
+        total += pairs;
+        largest = largest.max(pairs);
+    }
+    (total, largest)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -569,6 +613,40 @@ mod tests {
         let stop = second_call_stops();
         let got = grid_density(&cloud, [1e3; 3], 1.0, &stop).expect("a grid of one cell");
         assert_eq!(got, Err(Error::Interrupted));
+    }
+
+    #[test]
+    fn cell_block_pairs_counts_each_cells_block() {
+        // Two points in one cell, one in the next, one far away; a duplicate counts once
+        // (-0.0 and 0.0 too).
+        let pts = [
+            [-0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0],
+            [0.5, 0.5, 0.5],
+            [0.5, 0.5, 0.5],
+            [1.5, 0.0, 0.0],
+            [9.0, 9.0, 9.0],
+        ];
+        // cells (0,0,0): 2 points, block 3; (1,0,0): 1, block 3; (9,9,9): 1, block 1
+        assert_eq!(cell_block_pairs(&pts, [1.0; 3]), (6.0 + 3.0 + 1.0, 6.0));
+        assert_eq!(cell_block_pairs(&[], [1.0; 3]), (0.0, 0.0));
+        // by brute force on a random cloud
+        let pts = cloud(3000, 11);
+        let h = [0.02, 0.03, 0.025];
+        let mut d = pts.clone();
+        d.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        d.dedup();
+        let lo: [f64; 3] =
+            std::array::from_fn(|a| d.iter().map(|p| p[a]).fold(f64::INFINITY, f64::min));
+        let cell = |p: &Point| -> [i64; 3] {
+            std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64)
+        };
+        let near = |a: [i64; 3], b: [i64; 3]| (0..3).all(|i| (a[i] - b[i]).abs() <= 1);
+        let want: usize = d
+            .iter()
+            .map(|p| d.iter().filter(|q| near(cell(p), cell(q))).count())
+            .sum();
+        assert_eq!(cell_block_pairs(&pts, h).0, want as f64);
     }
 
     #[test]

@@ -42,6 +42,7 @@ pub use density::density;
 pub use ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
 pub use error::{Error, Result};
 pub use exact::Precision;
+pub use grid::cell_block_pairs;
 pub use interrupt::{never, Interrupt};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, remove_outliers};

@@ -109,6 +109,8 @@ fn norm_sq(v: [f64; 3]) -> f64 {
 }
 
 /// The Huber-weighted Gauss-Newton normal equations (h, g) at centre `c` and `radius`.
+// (lane loops index several arrays by the same lane)
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn normal_equations(
     q: &Centred,
@@ -165,6 +167,7 @@ fn normal_equations(
     )
 }
 
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn fit(points: &[Point], params: &SphereParams) -> SphereFit {
     let stride = if params.max_points > 0 && points.len() > params.max_points {

@@ -316,6 +316,15 @@ fn extent(py: Python<'_>, xyz: &Bound<'_, PyAny>) -> PyResult<(usize, [f64; 3], 
     Ok((e.nonfinite, e.min, e.max))
 }
 
+/// The density guard's pair estimate on a sample: (sum over cells of h metres of the cell's
+/// distinct points times its 3 x 3 x 3 block's, the largest such product).
+#[pyfunction]
+fn cell_block_pairs(py: Python<'_>, xyz: &Bound<'_, PyAny>, h: [f64; 3]) -> PyResult<(f64, f64)> {
+    let pts = points(xyz, "xyz")?;
+    let pts = pts.rows()?;
+    Ok(py.detach(|| fc::cell_block_pairs(pts, h)))
+}
+
 /// Inlier mask (Eq. 4) of given distances.
 #[pyfunction]
 fn inlier_mask<'py>(
@@ -711,6 +720,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(remove_outliers, m)?)?;
     m.add_function(wrap_pyfunction!(inlier_mask, m)?)?;
     m.add_function(wrap_pyfunction!(extent, m)?)?;
+    m.add_function(wrap_pyfunction!(cell_block_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(density, m)?)?;
     m.add_function(wrap_pyfunction!(subtractive_clustering, m)?)?;
     m.add_function(wrap_pyfunction!(voxel_downsample, m)?)?;
