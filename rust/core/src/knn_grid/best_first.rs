@@ -19,8 +19,8 @@ pub(super) struct Search {
     /// The cells pushed so far: (level index, cell).
     open: Vec<(u32, u32)>,
     cells: Vec<u32>,
-    /// The top cell whose block `cells` holds.
-    top_cell: Option<usize>,
+    /// The top level and cell whose block `cells` holds.
+    top_cell: Option<(usize, usize)>,
     /// The nearest others met so far: (squared distance, sorted position), ascending; at
     /// most those within the farthest needed copy's distance, ties included.
     best: Vec<(f64, usize)>,
@@ -63,11 +63,11 @@ pub(super) fn best_first(
     let top = *lv
         .map()
         .get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
-    if s.top_cell != Some(top) {
+    if s.top_cell != Some((li_top, top)) {
         s.cells.clear();
         s.cells
             .extend(lv.block27(top).iter().copied().filter(|&o| o != NONE));
-        s.top_cell = Some(top);
+        s.top_cell = Some((li_top, top));
     }
     let raw = cloud.points()[p];
     let everything = s

@@ -64,12 +64,9 @@ pub(super) struct Soa {
 
 impl Soa {
     pub(super) fn new(cloud: &SortedCloud) -> Soa {
-        // One pass over the points for the three axes.
-        let (x, (y, z)): (Vec<f64>, (Vec<f64>, Vec<f64>)) = cloud
-            .points()
-            .par_iter()
-            .map(|q| (q[0], (q[1], q[2])))
-            .unzip();
+        // One parallel copy per axis (a rayon `unzip` into three vectors cost ~5x as much).
+        let axis = |a: usize| -> Vec<f64> { cloud.points().par_iter().map(|q| q[a]).collect() };
+        let (x, y, z) = (axis(0), axis(1), axis(2));
         let unit = cloud.weights().par_iter().all(|&w| w == 1.0);
         // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
         // when every point is a single copy.
@@ -359,12 +356,11 @@ pub(super) fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scr
     };
     // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
     s.ranges.clear();
-    s.ranges.extend(
-        block
-            .iter()
-            .filter(|&&o| o != NONE)
-            .map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)),
-    );
+    s.ranges
+        .extend(block.iter().filter(|&&o| o != NONE).map(|&o| {
+            let o = o as usize;
+            (lv.edges[o] as usize, lv.edges[o + 1] as usize)
+        }));
     s.ranges.sort_unstable();
     let mut merged = 0;
     for i in 0..s.ranges.len() {

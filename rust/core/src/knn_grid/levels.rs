@@ -115,6 +115,13 @@ pub(super) struct Level {
     /// Edge of a cell, caller units.
     pub(super) size: f64,
     pub(super) cells: Vec<Cell>,
+    /// `edges[c]..edges[c + 1]`: the sorted positions of cell `c` (the cells of a level tile
+    /// them), and `kids[c]`: its first child's index one level finer and its occupied
+    /// octants. Compact copies of what the block kernel reads for every neighbour of every
+    /// cell: 4 and 8 bytes a cell rather than a 64-byte `Cell` (the finest level's cells do
+    /// not fit the caches, their edges do).
+    pub(super) edges: Vec<u32>,
+    pub(super) kids: Vec<(u32, u8)>,
     /// Prefix -> index in `cells`; only occupied cells, so at most one entry per point.
     /// Built on first use: only the top level built is ever looked up (the others derive
     /// their blocks from it, [`cascade`]).
@@ -131,10 +138,19 @@ impl Level {
                 std::array::from_fn(|a| frame.lo[a] + (index[a] << shift) as f64 / frame.scale);
         });
         let size = (1u64 << shift) as f64 / frame.scale;
+        // Positions fit u32: a cloud holds at most `MAX_POINTS` (u32::MAX) points.
+        let mut edges: Vec<u32> = cells.par_iter().map(|cell| cell.start as u32).collect();
+        edges.push(cells.last().map_or(0, |cell| cell.end as u32));
+        let kids = cells
+            .par_iter()
+            .map(|cell| (cell.first, cell.octants))
+            .collect();
         Level {
             level,
             size,
             cells,
+            edges,
+            kids,
             map: OnceLock::new(),
         }
     }
@@ -245,9 +261,9 @@ impl Level {
         for (slot, &(at, oc)) in out.iter_mut().zip(table) {
             let q = parent_block[at as usize];
             if q != NONE {
-                let qc = &self.cells[q as usize];
-                if qc.octants & (1 << oc) != 0 {
-                    *slot = qc.first + (qc.octants & ((1u8 << oc) - 1)).count_ones();
+                let (first, octants) = self.kids[q as usize];
+                if octants & (1 << oc) != 0 {
+                    *slot = first + (octants & ((1u8 << oc) - 1)).count_ones();
                 }
             }
         }

@@ -48,10 +48,11 @@ mod tests;
 use crate::error::{Error, Result};
 use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa};
+use crate::spatial::euclidean_sq;
 use crate::spatial::{SortedCloud, CHUNK};
 use best_first::{best_first_on, Search};
 use block::{cell_knn_on, Scratch, Soa};
-use canonical::{brute_knn, tree_knn};
+use canonical::{brute_knn, enough_within, tree_knn, wanted};
 use levels::{choose_level, push_coarser, Frame, Level};
 use rayon::prelude::*;
 
@@ -74,9 +75,6 @@ const CASCADE: usize = 3;
 /// Levels above the finest whose blocks [`block::cell_knn`] tries for the points its own block
 /// cannot answer.
 const RETRY_LEVELS: usize = 1;
-/// Levels above the finest that [`best_first::best_first`] starts from (cells 8 times as wide); the
-/// few points whose neighbours lie farther start again from the root.
-const SEARCH_LEVELS: usize = 3;
 /// Up to this many points the grid gives up on are answered by streaming the whole cloud
 /// (about a millisecond each at 1e6 points) rather than from a tree built for them.
 const BRUTE_MAX: usize = 64;
@@ -94,6 +92,8 @@ struct Pending {
     p: usize,
     /// Enough copies lie within this squared distance (infinite if unknown).
     upper2: f64,
+    /// The level (index above the finest) its search starts from.
+    start: usize,
     /// The answer once found, NaN before.
     value: f64,
 }
@@ -163,6 +163,54 @@ pub(crate) fn grid_knn_with(
         }
     }
     Ok(out)
+}
+
+/// An upper bound of the squared distance from sorted position `p` to its farthest needed
+/// neighbour: that of the nearest needed copies among its neighbours in Morton order (any
+/// points holding enough copies bound it); infinite if they hold too few. (`best`: work space.)
+fn window_bound(
+    cloud: &SortedCloud,
+    unit: bool,
+    p: usize,
+    k: usize,
+    best: &mut Vec<(f64, usize)>,
+) -> f64 {
+    let need = wanted(cloud.weights()[p], k);
+    if need <= 0.0 {
+        return 0.0;
+    }
+    let m = need as usize;
+    let q = cloud.points()[p];
+    best.clear();
+    best.extend(
+        (p.saturating_sub(2 * m)..(p + 2 * m + 1).min(cloud.len()))
+            .filter(|&j| j != p)
+            .map(|j| (euclidean_sq(&q, &cloud.points()[j]), j)),
+    );
+    if best.len() < m {
+        return f64::INFINITY;
+    }
+    if unit {
+        // Single copies: the m-th nearest of them (a selection, not a sort).
+        let (_, kth, _) = best.select_nth_unstable_by(m - 1, |a, b| a.0.total_cmp(&b.0));
+        return kth.0;
+    }
+    best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    enough_within(best, cloud.weights(), need).map_or(f64::INFINITY, |(d2, _)| d2)
+}
+
+/// The level (index above the finest level, `fine_level`) whose cells are wide enough for a
+/// search bounded by `upper2` (squared): the certified radius of a block there, at least the
+/// cell size less the slack of [`Level::certified_radius`], reaches beyond the bound. Past the
+/// root (`> fine_level`) when no level's is.
+fn start_level(frame: &Frame, fine_level: usize, upper2: f64) -> usize {
+    let bound = upper2.sqrt() * (1.0 + 1e-9);
+    (0..=fine_level)
+        .find(|&li| {
+            let size = (1u64 << (LEVELS as usize - fine_level + li)) as f64 / frame.scale;
+            size - (1e-6 * size + frame.slack) > bound
+        })
+        .unwrap_or(fine_level + 1)
 }
 
 /// The grid: every point from its cell's block at the chosen level, then a best-first
@@ -243,13 +291,32 @@ fn on_grid(
         .map(|(p, &v)| Pending {
             p,
             upper2: -v,
+            start: 0,
             value: f64::NAN,
         })
         .collect();
-    for top in [SEARCH_LEVELS, LEVELS as usize] {
+    // Every bound tightened by the point's Morton-order neighbours (isolated points had
+    // none), and the level each search starts from chosen from it: the finest whose cells
+    // are wider than the bound, so that the block there holds every point within it.
+    let fine_level = fine.level as usize;
+    pending.par_iter_mut().for_each_init(Vec::new, |best, q| {
+        q.upper2 = q.upper2.min(window_bound(cloud, soa.unit, q.p, k, best));
+        q.start = start_level(frame, fine_level, q.upper2);
+    });
+    for root in [false, true] {
         if pending.is_empty() {
             break;
         }
+        let top = if root {
+            LEVELS as usize
+        } else {
+            pending
+                .iter()
+                .map(|q| q.start)
+                .filter(|&l| l <= fine_level)
+                .max()
+                .unwrap_or(0)
+        };
         while levels.len() <= top && push_coarser(frame, &mut levels) {}
         let levels = &levels;
         for chunk in pending.chunks_mut(CHUNK) {
@@ -260,12 +327,13 @@ fn on_grid(
                 if poll.tick(&mut s.ticks, k + 1) {
                     return;
                 }
-                // Points whose blocks held too few points for a bound are isolated: a search
-                // from a few levels up often fails for them and is repeated from the root;
-                // starting there costs less in all.
-                if top == SEARCH_LEVELS && q.upper2 == f64::INFINITY {
+                // From the chosen level first (none if the bound reaches beyond the root's
+                // cells), then from the root for the rare point whose search fails there.
+                let from = if root { levels.len() - 1 } else { q.start };
+                if from >= levels.len() {
                     return;
                 }
+                let levels = &levels[..=from];
                 q.value = best_first_on(level, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s)
                     .unwrap_or(f64::NAN);
             });
