@@ -25,9 +25,10 @@
 //! it (sparse points, outliers, edges) try the block of their cell's parent (cells twice as
 //! wide, already at hand through [`levels::cascade`]); the ~2.5 % still unanswered get a
 //! best-first descent of the levels ([`best_first::best_first`]), bounded by what their
-//! blocks already found. A block too full to be worth streaming (a dense knot finer than
-//! the finest cell) leaves its points to the k-d tree, or, for a handful of points, to a
-//! scan of the whole cloud.
+//! blocks already found and by their Morton-order neighbours, from the finest level whose
+//! cells are wider than that bound (the root only if it fails there). A block too full to
+//! be worth streaming (a dense knot finer than the finest cell) leaves its points to the
+//! k-d tree, or, for a handful of points, to a scan of the whole cloud.
 //!
 //! Bit-identical results whatever the path and the thread count: squared distances use one
 //! formula (`(dx*dx + dy*dy) + dz*dz` on the caller's coordinates, even where the tree
