@@ -251,10 +251,14 @@ def warn_if_not_metres(pts: np.ndarray, expected_spacing: float, stacklevel: int
         return
     step = max(1, n // 20000)
     s = np.ascontiguousarray(pts[::step], dtype=np.float64)
+    spread = float((s.max(axis=0) - s.min(axis=0)).max())
+    if spread <= 50:
+        # no warning whatever the spacing: the k-NN below (15-35 ms in detect's colour
+        # stage on a loaded 2-core machine) is skipped for every metre-scale scan
+        return
     # a sample of 1/step of the points: spacing on a surface grows as sqrt(step)
     spacing = float(np.median(_native.knn_mean_distance(s, 1))) / np.sqrt(step)
-    spread = float((s.max(axis=0) - s.min(axis=0)).max())
-    if spacing > 50 * expected_spacing and spread > 50:
+    if spacing > 50 * expected_spacing:
         warnings.warn(f"xyz: the points are {spacing:.3g} units apart over {spread:.3g} units; "
                       "this looks like millimetres (fruitcluster expects metres: divide by 1000)",
                       ScaleWarning, stacklevel=stacklevel)
