@@ -354,24 +354,32 @@ pub(super) fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scr
     } else {
         lv.block27(c)
     };
-    // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
-    s.ranges.clear();
-    s.ranges
-        .extend(block.iter().filter(|&&o| o != NONE).map(|&o| {
-            let o = o as usize;
-            (lv.edges[o] as usize, lv.edges[o + 1] as usize)
-        }));
-    s.ranges.sort_unstable();
-    let mut merged = 0;
-    for i in 0..s.ranges.len() {
-        if merged > 0 && s.ranges[merged - 1].1 == s.ranges[i].0 {
-            s.ranges[merged - 1].1 = s.ranges[i].1;
-        } else {
-            s.ranges[merged] = s.ranges[i];
-            merged += 1;
+    // Its ranges in memory order, neighbours that touch merged: fewer, longer copies. The
+    // cells of a level tile the sorted positions in index order, so sorting the occupied
+    // neighbours' indices orders their ranges, and consecutive indices touch.
+    let mut cells = [0u32; 27];
+    let mut count = 0;
+    for &o in &block {
+        if o != NONE {
+            cells[count] = o;
+            count += 1;
         }
     }
-    s.ranges.truncate(merged);
+    let cells = &mut cells[..count];
+    cells.sort_unstable();
+    s.ranges.clear();
+    let mut i = 0;
+    while i < cells.len() {
+        let first = cells[i] as usize;
+        let mut last = first;
+        i += 1;
+        while i < cells.len() && cells[i] as usize == last + 1 {
+            last += 1;
+            i += 1;
+        }
+        s.ranges
+            .push((lv.edges[first] as usize, lv.edges[last + 1] as usize));
+    }
     let total: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
     if total > MAX_CANDIDATES.max(64 * k) {
         return false;
