@@ -64,12 +64,9 @@ pub(super) struct Soa {
 
 impl Soa {
     pub(super) fn new(cloud: &SortedCloud) -> Soa {
-        // One pass over the points for the three axes.
-        let (x, (y, z)): (Vec<f64>, (Vec<f64>, Vec<f64>)) = cloud
-            .points()
-            .par_iter()
-            .map(|q| (q[0], (q[1], q[2])))
-            .unzip();
+        // One parallel copy per axis (a rayon `unzip` into three vectors cost ~5x as much).
+        let axis = |a: usize| -> Vec<f64> { cloud.points().par_iter().map(|q| q[a]).collect() };
+        let (x, y, z) = (axis(0), axis(1), axis(2));
         let unit = cloud.weights().par_iter().all(|&w| w == 1.0);
         // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
         // when every point is a single copy.
@@ -357,25 +354,32 @@ pub(super) fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scr
     } else {
         lv.block27(c)
     };
-    // Its ranges in memory order, neighbours that touch merged: fewer, longer copies.
-    s.ranges.clear();
-    s.ranges.extend(
-        block
-            .iter()
-            .filter(|&&o| o != NONE)
-            .map(|&o| (lv.cells[o as usize].start, lv.cells[o as usize].end)),
-    );
-    s.ranges.sort_unstable();
-    let mut merged = 0;
-    for i in 0..s.ranges.len() {
-        if merged > 0 && s.ranges[merged - 1].1 == s.ranges[i].0 {
-            s.ranges[merged - 1].1 = s.ranges[i].1;
-        } else {
-            s.ranges[merged] = s.ranges[i];
-            merged += 1;
+    // Its ranges in memory order, neighbours that touch merged: fewer, longer copies. The
+    // cells of a level tile the sorted positions in index order, so sorting the occupied
+    // neighbours' indices orders their ranges, and consecutive indices touch.
+    let mut cells = [0u32; 27];
+    let mut count = 0;
+    for &o in &block {
+        if o != NONE {
+            cells[count] = o;
+            count += 1;
         }
     }
-    s.ranges.truncate(merged);
+    let cells = &mut cells[..count];
+    cells.sort_unstable();
+    s.ranges.clear();
+    let mut i = 0;
+    while i < cells.len() {
+        let first = cells[i] as usize;
+        let mut last = first;
+        i += 1;
+        while i < cells.len() && cells[i] as usize == last + 1 {
+            last += 1;
+            i += 1;
+        }
+        s.ranges
+            .push((lv.edges[first] as usize, lv.edges[last + 1] as usize));
+    }
     let total: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
     if total > MAX_CANDIDATES.max(64 * k) {
         return false;
