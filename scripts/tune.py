@@ -205,11 +205,29 @@ def tune_model(seeds: Sequence[int]) -> None:
               f"{100 * r['second']:.1f} | {100 * r['group_sep']:.1f} | {f1:.3f} | {100 * worst:.1f} |", flush=True)
 
 
+def _detect_spying_refine(s: Any) -> tuple[Any, np.ndarray, Any]:
+    """detect() with its defaults on scene ``s``, and what it handed the refinement: the
+    (M, 3) points (metres) and refine_detections' result."""
+    import fruitcluster.refine as fr
+
+    real = fr.refine_detections
+    seen: dict[str, Any] = {}
+
+    def spy(*a: Any, **k: Any) -> Any:
+        seen["xyz"], seen["r"] = np.asarray(a[0]), real(*a, **k)
+        return seen["r"]
+    fr.refine_detections = spy  # type: ignore[assignment]
+    try:
+        d = fc.detect(s.xyz, s.rgb)
+    finally:
+        fr.refine_detections = real  # type: ignore[assignment]
+    return d, seen["xyz"], seen["r"]
+
+
 def tune_length(seeds: Sequence[int]) -> None:
     """Median length error on > 50 % visible fruits of the tuning families for three ways of
     reading the length off an ellipsoid fit: 2 a0, the points' extent along the main axis, and
     per side the nearer of the two (the default)."""
-    import fruitcluster.refine as fr
     from fruitcluster.scenes import FAMILY_TUNING_SEEDS, TUNING_FAMILIES
     from fruitcluster.validation import cached_scene
 
@@ -218,18 +236,7 @@ def tune_length(seeds: Sequence[int]) -> None:
     for fam in TUNING_FAMILIES:
         for seed in seeds:
             s = cached_scene(fam, seed)
-            seen: dict[str, Any] = {}
-            real = fr.refine_detections
-
-            def spy(*a: Any, **k: Any) -> Any:
-                seen["xyz"], seen["r"] = a[0], real(*a, **k)
-                return seen["r"]
-            fr.refine_detections = spy  # type: ignore[assignment]
-            try:
-                d = fc.detect(s.xyz, s.rgb)
-            finally:
-                fr.refine_detections = real  # type: ignore[assignment]
-            r, xyz = seen["r"], seen["xyz"]
+            d, xyz, r = _detect_spying_refine(s)
             f, g = s.fruits, np.flatnonzero(s.gt_mask())
             sc = fc.evaluate(d.centers, f.centers[g], f.radii[g])
             for j, k in enumerate(sc.fruit_detection):
@@ -293,27 +300,15 @@ def diagnose_merge(adjacency: float = 0.012) -> None:
 
     from scipy.spatial import cKDTree
 
-    import fruitcluster.refine as fr
     from fruitcluster.scenes import TUNING_FAMILIES, family_seeds
     from fruitcluster.validation import cached_scene
 
-    real = fr.refine_detections
     merged: Counter[str] = Counter()
     second: Counter[str] = Counter()
     for fam, seed in family_seeds("tuning"):
         assert fam in TUNING_FAMILIES
         s = cached_scene(fam, seed)
-        seen: dict[str, Any] = {}
-
-        def spy(*a: Any, **k: Any) -> Any:
-            seen["xyz"], seen["r"] = np.asarray(a[0]), real(*a, **k)
-            return seen["r"]
-        fr.refine_detections = spy  # type: ignore[assignment]
-        try:
-            d = fc.detect(s.xyz, s.rgb)
-        finally:
-            fr.refine_detections = real  # type: ignore[assignment]
-        xyz, r = seen["xyz"], seen["r"]
+        d, xyz, r = _detect_spying_refine(s)
         pf = s.fruit_id[cKDTree(s.xyz).query(xyz)[1]]
         lab = np.asarray(r.labels)
         f, g = s.fruits, np.flatnonzero(s.gt_mask())
