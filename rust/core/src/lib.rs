@@ -47,7 +47,7 @@ pub use interrupt::{never, Interrupt};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, remove_outliers};
 pub use point::Point;
-pub use refine::{refine, refine_with_ratio, FruitModel, RefineParams, Refined};
+pub use refine::{refine, FruitModel, RefineParams, Refined};
 pub use spatial::current_threads;
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
 pub use subtractive::{subtractive_clustering, Clusters, Params};

@@ -641,7 +641,7 @@ fn refine<'py>(
         axis_prior_weight,
     };
     let r = detached(py, |stop| {
-        fc::refine_with_ratio(pts, cen, &pot, red.as_deref(), ratio.as_deref(), &prm, stop)
+        fc::refine(pts, cen, &pot, red.as_deref(), ratio.as_deref(), &prm, stop)
     })?;
     Ok((
         point_array(py, r.centers)?,

@@ -167,7 +167,7 @@ pub(super) fn accept(
 
 #[cfg(test)]
 mod tests {
-    use super::super::{refine_with_ratio, RefineParams};
+    use super::super::{refine, RefineParams};
     use crate::interrupt::never;
     use crate::point::Point;
 
@@ -194,7 +194,7 @@ mod tests {
         let run = |minus_green: f64, share: f64| {
             let d = vec![minus_green; pts.len()];
             let q = vec![share; pts.len()];
-            refine_with_ratio(&pts, &[pts[7]], &[1.0], Some(&d), Some(&q), &prm, &never)
+            refine(&pts, &[pts[7]], &[1.0], Some(&d), Some(&q), &prm, &never)
                 .unwrap()
                 .centers
                 .len()
@@ -204,16 +204,14 @@ mod tests {
         assert_eq!(run(51.0, 0.45), 0);
         // without ratios, or with the test off, the share decides nothing
         let d = vec![51.0; pts.len()];
-        let r = refine_with_ratio(&pts, &[pts[7]], &[1.0], Some(&d), None, &prm, &never).unwrap();
+        let r = refine(&pts, &[pts[7]], &[1.0], Some(&d), None, &prm, &never).unwrap();
         assert_eq!(r.centers.len(), 1);
         let q = vec![0.1; pts.len()];
         let off = RefineParams::default();
-        let r = refine_with_ratio(&pts, &[pts[7]], &[1.0], Some(&d), Some(&q), &off, &never);
+        let r = refine(&pts, &[pts[7]], &[1.0], Some(&d), Some(&q), &off, &never);
         assert_eq!(r.unwrap().centers.len(), 1);
         // one ratio per point
         let short = vec![0.9; 3];
-        assert!(
-            refine_with_ratio(&pts, &[pts[7]], &[1.0], None, Some(&short), &prm, &never).is_err()
-        );
+        assert!(refine(&pts, &[pts[7]], &[1.0], None, Some(&short), &prm, &never).is_err());
     }
 }

@@ -64,7 +64,7 @@ pub struct RefineParams {
     pub accept_rms: f64,
     pub min_redness: f64,
     /// Mean of (R - G) / R over a fruit's points must be at least this (0: no test), when
-    /// per-point ratios are given ([`refine_with_ratio`]).
+    /// per-point ratios are given ([`refine`]'s `red_ratio`).
     pub min_red_ratio: f64,
     pub flat_ratio: f64,
     pub merge_max_rms: f64,
@@ -261,23 +261,11 @@ fn validate(
 }
 
 /// Refines cluster `centers` (C) with `potentials` (C) over the points `xyz` (M) they came
-/// from; `redness` (M), when given, is each point's R - G (0..255 scale). `interrupt` is
-/// checked between steps and every few dozen merges or absorptions.
+/// from. `redness` (M), when given, is each point's R - G (0..255 scale), for the
+/// `min_redness` test; `red_ratio` (M) its red share (R - G) / R, for the `min_red_ratio`
+/// test (a chromaticity: the same on the lit and the shaded side of a fruit, unlike R - G).
+/// `interrupt` is checked between steps and every few dozen merges or absorptions.
 pub fn refine(
-    xyz: &[Point],
-    centers: &[Point],
-    potentials: &[f64],
-    redness: Option<&[f64]>,
-    prm: &RefineParams,
-    interrupt: Interrupt,
-) -> Result<Refined> {
-    refine_with_ratio(xyz, centers, potentials, redness, None, prm, interrupt)
-}
-
-/// [`refine`] with each point's red share (R - G) / R (`red_ratio`, M), for the
-/// `min_red_ratio` acceptance test (a chromaticity: the same on the lit and the shaded side
-/// of a fruit, unlike R - G).
-pub fn refine_with_ratio(
     xyz: &[Point],
     centers: &[Point],
     potentials: &[f64],
@@ -442,7 +430,16 @@ mod tests {
         // three centres on the first fruit, two on the second (points of the surfaces)
         let centres = vec![pts[10], pts[400], pts[790], pts[805], pts[1500]];
         let pot = vec![5.0, 4.0, 3.0, 2.0, 6.0];
-        let r = refine(&pts, &centres, &pot, None, &RefineParams::default(), &never).unwrap();
+        let r = refine(
+            &pts,
+            &centres,
+            &pot,
+            None,
+            None,
+            &RefineParams::default(),
+            &never,
+        )
+        .unwrap();
         assert_eq!(r.centers.len(), 2);
         // strongest first: the second fruit holds potential 6
         assert!(
@@ -465,6 +462,7 @@ mod tests {
             &[flat[450]],
             &[1.0],
             None,
+            None,
             &RefineParams::default(),
             &never,
         )
@@ -476,23 +474,26 @@ mod tests {
             min_redness: 60.0,
             ..RefineParams::default()
         };
-        assert!(refine(&pts, &[pts[3]], &[1.0], Some(&pale), &prm, &never)
-            .unwrap()
-            .centers
-            .is_empty());
+        assert!(
+            refine(&pts, &[pts[3]], &[1.0], Some(&pale), None, &prm, &never)
+                .unwrap()
+                .centers
+                .is_empty()
+        );
         let red = vec![90.0; pts.len()];
-        let r = refine(&pts, &[pts[3]], &[1.0], Some(&red), &prm, &never).unwrap();
+        let r = refine(&pts, &[pts[3]], &[1.0], Some(&red), None, &prm, &never).unwrap();
         assert_eq!(r.redness, Some(vec![90.0]));
     }
 
     #[test]
     fn empty_and_bad_inputs() {
-        let r = refine(&[], &[], &[], None, &RefineParams::default(), &never).unwrap();
+        let r = refine(&[], &[], &[], None, None, &RefineParams::default(), &never).unwrap();
         assert!(r.centers.is_empty());
         assert!(refine(
             &[[0.0; 3]],
             &[[0.0; 3]],
             &[],
+            None,
             None,
             &RefineParams::default(),
             &never
@@ -503,6 +504,7 @@ mod tests {
             &[[0.0; 3]],
             &[1.0],
             None,
+            None,
             &RefineParams::default(),
             &never
         )
@@ -511,7 +513,7 @@ mod tests {
             r_max: -1.0,
             ..RefineParams::default()
         };
-        assert!(refine(&[[0.0; 3]], &[[0.0; 3]], &[1.0], None, &bad, &never).is_err());
+        assert!(refine(&[[0.0; 3]], &[[0.0; 3]], &[1.0], None, None, &bad, &never).is_err());
     }
 
     /// Points on a prolate spheroid (centre, half-length a, half-width b, unit main axis
@@ -557,7 +559,7 @@ mod tests {
         let pts = spheroid([0.2, 0.1, 1.5], 0.09, 0.035, 3000, 0.04);
         let centres = vec![pts[100], pts[800], pts[1500], pts[2200], pts[2900]];
         let pot = vec![5.0, 4.0, 3.0, 2.0, 1.0];
-        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 1, "{r:?}");
         let c = r.centers[0];
         assert!(dist(&c, &[0.2, 0.1, 1.5]) < 0.003, "{c:?}");
@@ -565,7 +567,7 @@ mod tests {
         assert!((r.widths[0] / 0.07 - 1.0).abs() < 0.05, "{:?}", r.widths);
         assert!(r.axes[0][0].abs() > 0.99, "{:?}", r.axes);
         assert_eq!(r.group, vec![0; 5]);
-        let s = refine(&pts, &centres, &pot, None, &sphere_prm(), &never).unwrap();
+        let s = refine(&pts, &centres, &pot, None, None, &sphere_prm(), &never).unwrap();
         assert!(
             s.centers.len() != 1,
             "the sphere model cannot hold it: {s:?}"
@@ -578,7 +580,7 @@ mod tests {
         let pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.079, 0.0, 0.0], 0.04)], 1500);
         let centres = vec![pts[200], pts[900], pts[1700], pts[2600]];
         let pot = vec![4.0, 3.0, 2.0, 1.0];
-        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 2, "{r:?}");
         let mut xs: Vec<f64> = r.centers.iter().map(|c| c[0]).collect();
         xs.sort_by(f64::total_cmp);
@@ -590,7 +592,7 @@ mod tests {
         let mut pts = spheroid([0.0, 0.0, 0.0], 0.05, 0.04, 1500, 0.05);
         pts.extend(spheroid([0.0, 0.081, 0.0], 0.05, 0.04, 1500, 0.05));
         let centres = vec![pts[300], pts[1200], pts[1800], pts[2700]];
-        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 2, "{r:?}");
     }
 
@@ -612,7 +614,7 @@ mod tests {
             .map(|&x| pts[near(x)])
             .collect();
         let pot = vec![4.0, 3.0, 2.0, 1.0];
-        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 1, "{r:?}");
         assert!(dist(&r.centers[0], &[0.0; 3]) < 0.005, "{:?}", r.centers);
         // two separate round fruits 15 mm apart stay two
@@ -631,7 +633,7 @@ mod tests {
                 .unwrap_or(&pts[0])
         })
         .collect();
-        let r = refine(&pts, &centres, &pot, None, &ellipsoid_prm(), &never).unwrap();
+        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 2, "{r:?}");
     }
 
@@ -640,13 +642,22 @@ mod tests {
         let flat: Vec<Point> = (0..900)
             .map(|i| [(i % 30) as f64 * 0.002, (i / 30) as f64 * 0.002, 0.0])
             .collect();
-        let r = refine(&flat, &[flat[450]], &[1.0], None, &ellipsoid_prm(), &never).unwrap();
+        let r = refine(
+            &flat,
+            &[flat[450]],
+            &[1.0],
+            None,
+            None,
+            &ellipsoid_prm(),
+            &never,
+        )
+        .unwrap();
         assert!(r.centers.is_empty() && r.group == vec![-1]);
         let bad = RefineParams {
             max_aspect: 0.5,
             ..ellipsoid_prm()
         };
-        assert!(refine(&flat, &[flat[450]], &[1.0], None, &bad, &never).is_err());
+        assert!(refine(&flat, &[flat[450]], &[1.0], None, None, &bad, &never).is_err());
     }
 
     #[test]
