@@ -501,13 +501,7 @@ mod tests {
 
     /// Blobs and a sparse spray, every ninth point an exact copy (weights above 1).
     fn cloud(n: usize, seed: u64) -> Vec<Point> {
-        let mut s = seed | 1;
-        let mut u = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut u = crate::test_rng::uniform(seed | 1);
         let mut pts: Vec<Point> = Vec::with_capacity(n);
         while pts.len() < n {
             if pts.len() % 9 == 8 {

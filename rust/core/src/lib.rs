@@ -35,6 +35,8 @@ mod refine;
 mod spatial;
 mod sphere;
 mod subtractive;
+#[cfg(test)]
+mod test_rng;
 mod voxel;
 
 pub use check::{extent, Extent};

@@ -398,13 +398,7 @@ mod tests {
     fn matches_the_reference_bit_for_bit() {
         // Caps and whole spheres, noisy, with outliers, strided, started from a previous
         // fit, nearly flat patches and degenerate sets: every field has the same bits.
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut u = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut u = crate::test_rng::uniform(0x9e37_79b9_7f4a_7c15);
         for case in 0..400 {
             let n = 3 + (u() * 300.0) as usize;
             let (c, r) = ([u() - 0.5, u() - 0.5, 1.0 + u()], 0.01 + 0.08 * u());

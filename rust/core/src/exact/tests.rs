@@ -50,13 +50,7 @@ fn brute(pts: &[Point], ra: [f64; 3]) -> Vec<f64> {
 /// (so that some tile pairs are skipped when it is long), every seventh point repeated
 /// (weights above 1).
 fn cloud(n: usize, length: f64) -> Vec<Point> {
-    let mut s = 0x9e37_79b9_7f4a_7c15u64;
-    let mut u = move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut u = crate::test_rng::uniform(0x9e37_79b9_7f4a_7c15);
     let mut pts: Vec<Point> = Vec::with_capacity(n);
     while pts.len() < n {
         if pts.len() % 7 == 6 {
