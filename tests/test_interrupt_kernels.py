@@ -9,15 +9,11 @@ second. Each case runs in a child process, whose full run is estimated from a sm
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
-import time
 
 import pytest
 
-from conftest import HERE
+from reliability_tools import run
 
 CHILD = r"""
 import json, signal, sys, time
@@ -53,33 +49,19 @@ print("FINISHED", flush=True)
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a child process is POSIX")
 @pytest.mark.parametrize("case", ["density", "subtractive", "knn"])
 def test_sigint_stops_a_long_kernel_chunk(case: str) -> None:
-    env = dict(os.environ, PYTHONPATH=str(HERE))
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, case], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        line = proc.stdout.readline()
-        assert line, f"child died before starting: {proc.communicate(timeout=30)[1][-3000:]}"
-        info = json.loads(line)
-        time.sleep(1.5)  # into the long call
-        assert proc.poll() is None, f"the long call returned or failed at once: {proc.communicate()}"
-        sent = time.perf_counter()
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, err = proc.communicate(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, err = proc.communicate()
-            pytest.fail("no reaction to SIGINT within 60 s")
-        latency = time.perf_counter() - sent
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    print(f"\n{case}: estimated full run {info['estimate_s']:.1f} s; exit {proc.returncode} "
-          f"{latency:.2f} s after SIGINT (process exit included); child: {out.strip().splitlines()[-1:]}")
-    assert "FINISHED" not in out
+    # SIGINT 1.5 s after the estimate line, i.e. into the long call
+    r = run([sys.executable, "-c", CHILD, case], timeout=60, signal_after=1.5, wait_for="estimate_s")
+    lines = r.out.strip().splitlines()
+    assert lines, f"child died before starting: {r.err[-3000:]}"
+    info = json.loads(lines[0])
+    if r.killed:
+        pytest.fail("no reaction to SIGINT within 60 s")
+    latency = r.seconds
+    print(f"\n{case}: estimated full run {info['estimate_s']:.1f} s; exit {r.status} "
+          f"{latency:.2f} s after SIGINT (process exit included); child: {lines[-1:]}")
+    assert "FINISHED" not in r.out
     assert info["estimate_s"] > 3 * (latency + 1.5), "the call would have finished anyway"
-    assert "KeyboardInterrupt" in err, f"no KeyboardInterrupt traceback:\n{err[-3000:]}"
-    assert proc.returncode != 0
+    assert "KeyboardInterrupt" in r.err, f"no KeyboardInterrupt traceback:\n{r.err[-3000:]}"
+    assert r.status != 0
     # Generous: it stops in well under a second; a loaded 2-core machine adds scheduling delays.
     assert latency < 10.0, f"took {latency:.2f} s to stop after SIGINT"

@@ -4,15 +4,11 @@ KeyboardInterrupt within ~2 s of Ctrl-C (SIGINT), long before it could have fini
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
-import time
 
 import pytest
 
-from conftest import EXPERT_KWARGS, HERE
+from reliability_tools import run
 
 CHILD = r"""
 import json, signal, sys, time
@@ -37,32 +33,18 @@ print("FINISHED", flush=True)
 @pytest.mark.timeout(180)
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a child process is POSIX")
 def test_sigint_stops_exact_density_quickly():
-    env = dict(os.environ, PYTHONPATH=str(HERE))
-    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        line = proc.stdout.readline()
-        assert line, f"child died before starting: {proc.communicate(timeout=30)[1][-3000:]}"
-        info = json.loads(line)
-        time.sleep(1.0)  # let the long call get going
-        assert proc.poll() is None, f"the exact density returned or failed at once: {proc.communicate()}"
-        sent = time.perf_counter()
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, err = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, err = proc.communicate()
-            pytest.fail("no reaction to SIGINT within 30 s")
-        latency = time.perf_counter() - sent
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    # SIGINT 1 s after the estimate line: the long call is under way
+    r = run([sys.executable, "-c", CHILD], timeout=30, signal_after=1.0, wait_for="estimate_s")
+    lines = r.out.strip().splitlines()
+    assert lines, f"child died before starting: {r.err[-3000:]}"
+    info = json.loads(lines[0])
+    if r.killed:
+        pytest.fail("no reaction to SIGINT within 30 s")
+    latency = r.seconds
     print(f"\nexpert kwarg: {info['expert_kwarg']}; estimated full run {info['estimate_s']:.1f} s; "
-          f"exit {proc.returncode} {latency:.2f} s after SIGINT")
-    assert "FINISHED" not in out
+          f"exit {r.status} {latency:.2f} s after SIGINT")
+    assert "FINISHED" not in r.out
     assert info["estimate_s"] > 5 * (latency + 1.0), "the call would have finished anyway"
-    assert "KeyboardInterrupt" in err, f"no KeyboardInterrupt traceback:\n{err[-3000:]}"
-    assert proc.returncode != 0
+    assert "KeyboardInterrupt" in r.err, f"no KeyboardInterrupt traceback:\n{r.err[-3000:]}"
+    assert r.status != 0
     assert latency < 2.5, f"took {latency:.2f} s to stop after SIGINT"
