@@ -239,7 +239,7 @@ def warn_if_not_metres(pts: np.ndarray, expected_spacing: float, stacklevel: int
         return
     step = max(1, n // 20000)
     s = np.ascontiguousarray(pts[::step], dtype=np.float64)
-    spread = float((s.max(axis=0) - s.min(axis=0)).max())
+    spread = float(_checks.axis_extent(s).max())
     if spread <= 50:
         # no warning whatever the spacing: the k-NN below (15-35 ms in detect's colour
         # stage on a loaded 2-core machine) is skipped for every metre-scale scan
