@@ -11,7 +11,7 @@ use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa, Kernel};
 use crate::lane::exp_neg;
 use crate::point::Point;
-use crate::spatial::{bounds, spread_bits, SortedCloud};
+use crate::spatial::{bounds, SortedCloud};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
@@ -68,19 +68,197 @@ impl Hasher for CellHasher {
 }
 
 type CellMap = HashMap<[i64; 3], usize, BuildHasherDefault<CellHasher>>;
+type ColumnMap = HashMap<u64, (u32, u32), BuildHasherDefault<CellHasher>>;
+
+/// Bits of a cell coordinate in a packed key (so at most 2^21 cells per axis).
+const AXIS_BITS: u32 = 21;
+/// Bits sorted per pass of [`radix_order`].
+const DIGIT_BITS: u32 = 11;
+
+/// The positions 0..keys.len() in ascending key order, ties in ascending position: a stable
+/// LSD radix sort over the `bits` low bits of the keys (every key must fit them).
+pub(crate) fn radix_order(keys: &[u64], bits: u32) -> Vec<u32> {
+    let mut order: Vec<u32> = (0..keys.len() as u32).collect();
+    let mut next = vec![0u32; keys.len()];
+    let mut shift = 0;
+    while shift < bits {
+        let digit = |i: u32| ((keys[i as usize] >> shift) & ((1 << DIGIT_BITS) - 1)) as usize;
+        let mut start = vec![0usize; (1 << DIGIT_BITS) + 1];
+        for &i in &order {
+            start[digit(i) + 1] += 1;
+        }
+        for d in 1..start.len() {
+            start[d] += start[d - 1];
+        }
+        for &i in &order {
+            let d = digit(i);
+            next[start[d]] = i;
+            start[d] += 1;
+        }
+        std::mem::swap(&mut order, &mut next);
+        shift += DIGIT_BITS;
+    }
+    order
+}
+
+/// Points grouped by the cells of size `h` (per axis) counted from a corner `lo`: occupied
+/// cells in lexicographic (x, y, z) order, each cell's points in ascending position. The
+/// cells of one (x, y) column are consecutive, so the cells z - 1 ..= z + 1 of a column
+/// are one range of `members`: a 3 x 3 x 3 block is 9 ranges, and the block's points come
+/// in the order of the cells' offsets (dx, dy, dz) lexicographically.
+pub(crate) struct CellIndex {
+    lo: Point,
+    h: [f64; 3],
+    /// Point positions, grouped by cell.
+    members: Vec<u32>,
+    /// Per occupied cell: its (x, y, z) coordinates and its range in `members`.
+    cells: Vec<([i64; 3], usize, usize)>,
+    /// Per occupied (x, y) column (key `x << 21 | y`): its range in `cells`, ascending z.
+    columns: ColumnMap,
+}
+
+impl CellIndex {
+    /// Groups `points` by cells of `h` from the corner `lo` (every point at or above it);
+    /// `None` when some point's cell coordinate is not below 2^21 (or NaN).
+    pub(crate) fn new(points: &[Point], lo: Point, h: [f64; 3]) -> Option<CellIndex> {
+        let limit = (1u64 << AXIS_BITS) as f64;
+        let coords: Vec<Option<u64>> = points
+            .par_iter()
+            .map(|p| {
+                let mut key = 0u64;
+                for a in 0..3 {
+                    let c = ((p[a] - lo[a]) / h[a]).floor();
+                    if !(c >= 0.0 && c < limit) {
+                        return None;
+                    }
+                    key |= (c as u64) << (AXIS_BITS * (2 - a as u32));
+                }
+                Some(key)
+            })
+            .collect();
+        let keys: Vec<u64> = coords.into_iter().collect::<Option<Vec<u64>>>()?;
+        let top = keys.iter().fold(0u64, |m, &k| m | k);
+        let order = radix_order(&keys, 64 - top.leading_zeros());
+        let mask = (1u64 << AXIS_BITS) - 1;
+        let unpack = |k: u64| -> [i64; 3] {
+            std::array::from_fn(|a| ((k >> (AXIS_BITS * (2 - a as u32))) & mask) as i64)
+        };
+        let mut cells = Vec::new();
+        let mut columns = ColumnMap::default();
+        let mut start = 0;
+        while start < order.len() {
+            let k = keys[order[start] as usize];
+            let mut end = start + 1;
+            while end < order.len() && keys[order[end] as usize] == k {
+                end += 1;
+            }
+            let column = k >> AXIS_BITS;
+            let c = cells.len() as u32;
+            columns
+                .entry(column)
+                .and_modify(|r: &mut (u32, u32)| r.1 = c + 1)
+                .or_insert((c, c + 1));
+            cells.push((unpack(k), start, end));
+            start = end;
+        }
+        Some(CellIndex {
+            lo,
+            h,
+            members: order,
+            cells,
+            columns,
+        })
+    }
+
+    /// The cells' size per axis.
+    pub(crate) fn cell_size(&self) -> [f64; 3] {
+        self.h
+    }
+
+    /// Number of occupied cells.
+    pub(crate) fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    /// The `members` range of the cells z0 ..= z1 of column (x, y), if any is occupied.
+    #[inline]
+    fn column_range(&self, x: i64, y: i64, z0: i64, z1: i64) -> Option<(usize, usize)> {
+        if x < 0 || y < 0 || x > (1 << AXIS_BITS) || y > (1 << AXIS_BITS) {
+            return None;
+        }
+        let &(s, e) = self.columns.get(&(((x as u64) << AXIS_BITS) | y as u64))?;
+        let col = &self.cells[s as usize..e as usize];
+        let a = col.partition_point(|c| c.0[2] < z0);
+        let b = col.partition_point(|c| c.0[2] <= z1);
+        (a < b).then(|| (col[a].1, col[b - 1].2))
+    }
+
+    /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`, one
+    /// per occupied column, in the order of the offsets (dx, dy, dz).
+    fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
+        out.clear();
+        let k = self.cells[cell].0;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some(r) = self.column_range(k[0] + dx, k[1] + dy, k[2] - 1, k[2] + 1) {
+                    out.push(r);
+                }
+            }
+        }
+    }
+
+    /// Calls `f` with every position whose point may lie within `half[a]` of `centre` on
+    /// every axis (all of those, and others of the same cells). `centre` must be finite.
+    pub(crate) fn visit(&self, centre: &Point, half: [f64; 3], mut f: impl FnMut(usize)) {
+        // (a margin of 1e-6 cell against the rounding of the cell coordinates; clamped to
+        // the occupied range, so that far-off boxes cannot overflow)
+        let top = (1i64 << AXIS_BITS) as f64;
+        let range = |a: usize| {
+            let t = (centre[a] - self.lo[a]) / self.h[a];
+            let w = half[a] / self.h[a] + 1e-6;
+            (
+                (t - w).floor().clamp(-1.0, top) as i64,
+                (t + w).floor().clamp(-1.0, top) as i64,
+            )
+        };
+        let (x, y, z) = (range(0), range(1), range(2));
+        let span = |(a, b): (i64, i64)| (b - a + 1).max(0) as f64;
+        if span(x) * span(y) > self.columns.len() as f64 {
+            // A box of more columns than are occupied (r far beyond rb): the occupied cells
+            // in it, in cell order.
+            for &(k, s, e) in &self.cells {
+                if (x.0..=x.1).contains(&k[0])
+                    && (y.0..=y.1).contains(&k[1])
+                    && (z.0..=z.1).contains(&k[2])
+                {
+                    for &m in &self.members[s..e] {
+                        f(m as usize);
+                    }
+                }
+            }
+            return;
+        }
+        for i in x.0..=x.1 {
+            for j in y.0..=y.1 {
+                if let Some((s, e)) = self.column_range(i, j, z.0, z.1) {
+                    for &m in &self.members[s..e] {
+                        f(m as usize);
+                    }
+                }
+            }
+        }
+    }
+}
 
 /// The distinct points of a [`SortedCloud`] grouped by cells of size `h` (per axis).
 pub(crate) struct Grid {
     /// Cloud sorted positions, grouped by cell.
-    members: Vec<usize>,
+    index: CellIndex,
     /// Coordinates and weights in `members` order, so that a cell's points are contiguous.
     xs: Vec<f64>,
     ys: Vec<f64>,
     zs: Vec<f64>,
     ws: Vec<f64>,
-    /// Per occupied cell: its key and its range in `members`.
-    cells: Vec<([i64; 3], usize, usize)>,
-    map: CellMap,
 }
 
 impl Grid {
@@ -96,70 +274,42 @@ impl Grid {
         if (0..3).any(|a| cells(a).is_nan() || cells(a) >= MAX_CELLS_PER_AXIS) {
             return None;
         }
-        // Cell indices of 21 bits per axis interleaved into one Morton key: cells sort along
-        // a Z-curve, so a cell's neighbours mostly sit nearby in memory.
-        let key = |p: &Point| -> u64 {
-            let c: [u64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as u64);
-            spread_bits(c[0]) | (spread_bits(c[1]) << 1) | (spread_bits(c[2]) << 2)
+        let index = CellIndex::new(raw, lo, h)?;
+        let column = |a: usize| -> Vec<f64> {
+            index
+                .members
+                .par_iter()
+                .map(|&i| raw[i as usize][a])
+                .collect()
         };
-        let mut keyed: Vec<(u64, u32)> = raw
+        let (xs, ys, zs) = (column(0), column(1), column(2));
+        let ws = index
+            .members
             .par_iter()
-            .enumerate()
-            .map(|(i, p)| (key(p), i as u32))
+            .map(|&i| weight[i as usize])
             .collect();
-        keyed.par_sort_unstable();
-        let unpack = |k: u64| -> [i64; 3] { std::array::from_fn(|a| compact_bits(k >> a) as i64) };
-        let mut cells = Vec::new();
-        let mut start = 0;
-        while start < keyed.len() {
-            let k = keyed[start].0;
-            let mut end = start + 1;
-            while end < keyed.len() && keyed[end].0 == k {
-                end += 1;
-            }
-            cells.push((unpack(k), start, end));
-            start = end;
-        }
-        let map: CellMap = cells
-            .iter()
-            .enumerate()
-            .map(|(c, &(k, _, _))| (k, c))
-            .collect();
-        let members: Vec<usize> = keyed.into_iter().map(|(_, i)| i as usize).collect();
-        let xs = members.iter().map(|&i| raw[i][0]).collect();
-        let ys = members.iter().map(|&i| raw[i][1]).collect();
-        let zs = members.iter().map(|&i| raw[i][2]).collect();
-        let ws = members.iter().map(|&i| weight[i]).collect();
         Some(Grid {
-            members,
+            index,
             xs,
             ys,
             zs,
             ws,
-            cells,
-            map,
         })
     }
 
-    fn members_of(&self, cell: usize) -> &[usize] {
-        let (_, s, e) = self.cells[cell];
-        &self.members[s..e]
+    /// The cell index (positions of the cloud grouped by cell).
+    pub(crate) fn index(&self) -> &CellIndex {
+        &self.index
+    }
+
+    fn members_of(&self, cell: usize) -> &[u32] {
+        let (_, s, e) = self.index.cells[cell];
+        &self.index.members[s..e]
     }
 
     /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`.
     fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
-        out.clear();
-        let k = self.cells[cell].0;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    if let Some(&c) = self.map.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
-                        let (_, s, e) = self.cells[c];
-                        out.push((s, e));
-                    }
-                }
-            }
-        }
+        self.index.block(cell, out)
     }
 }
 
@@ -181,7 +331,7 @@ where
     F: Fn(usize, &mut Scratch, &Poll) -> Vec<f64> + Sync,
 {
     let mut out = vec![0.0; n];
-    let ncells = grid.cells.len();
+    let ncells = grid.index.len();
     let poll = Poll::new(interrupt);
     let mut start = 0;
     while start < ncells {
@@ -198,7 +348,7 @@ where
         }
         for (c, vals) in (start..end).zip(values) {
             for (&q, v) in grid.members_of(c).iter().zip(vals) {
-                out[q] = v;
+                out[q as usize] = v;
             }
         }
         start = end;
@@ -215,7 +365,7 @@ fn load_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, s: &mut Scratch) -> 
     let padded = members.len().div_ceil(ROW_PAD) * ROW_PAD;
     for (a, v) in s.rows.iter_mut().enumerate() {
         v.clear();
-        v.extend(members.iter().map(|&i| cloud.points()[i][a]));
+        v.extend(members.iter().map(|&i| cloud.points()[i as usize][a]));
         v.resize(padded, PAD);
     }
     members.len()
@@ -411,25 +561,33 @@ pub(crate) fn grid_density_with(
     interrupt: Interrupt,
 ) -> Option<Result<Vec<f64>>> {
     let grid = Grid::new(cloud.points(), cloud.weights(), ra.map(|r| r * cutoff))?;
-    Some(over_cells(
-        &grid,
-        cloud.len(),
-        interrupt,
-        |cell, scratch, poll| {
-            isa::run(
-                level,
-                CellDensity {
-                    cloud,
-                    grid: &grid,
-                    cell,
-                    ra,
-                    cutoff,
-                    scratch,
-                    poll,
-                },
-            )
-        },
-    ))
+    Some(density_on_grid(cloud, &grid, ra, cutoff, level, interrupt))
+}
+
+/// [`grid_density_with`] on a grid already built over `cloud` with cells of `cutoff * ra`
+/// ([`Grid::new`] on the cloud's points and weights).
+pub(crate) fn density_on_grid(
+    cloud: &SortedCloud,
+    grid: &Grid,
+    ra: [f64; 3],
+    cutoff: f64,
+    level: Isa,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
+    over_cells(grid, cloud.len(), interrupt, |cell, scratch, poll| {
+        isa::run(
+            level,
+            CellDensity {
+                cloud,
+                grid,
+                cell,
+                ra,
+                cutoff,
+                scratch,
+                poll,
+            },
+        )
+    })
 }
 
 /// The work guard's pair estimate (python/fruitcluster/_guards.py `density_pairs`) on a
@@ -641,6 +799,80 @@ mod tests {
             .map(|p| d.iter().filter(|q| near(cell(p), cell(q))).count())
             .sum();
         assert_eq!(cell_block_pairs(&pts, h).0, want as f64);
+    }
+
+    #[test]
+    fn radix_order_is_a_stable_sort() {
+        let mut u = crate::test_rng::uniform(23);
+        for (n, bits) in [(0usize, 8u32), (1, 1), (500, 5), (3000, 30), (2000, 63)] {
+            let keys: Vec<u64> = (0..n)
+                .map(|_| ((u() * (1u64 << 53) as f64) as u64) & ((1u64 << bits) - 1))
+                .collect();
+            let mut want: Vec<u32> = (0..n as u32).collect();
+            want.sort_by_key(|&i| (keys[i as usize], i));
+            assert_eq!(radix_order(&keys, bits), want, "n={n} bits={bits}");
+        }
+    }
+
+    #[test]
+    fn cell_index_blocks_and_boxes_match_their_definitions() {
+        let pts = cloud(3000, 29);
+        let h = [0.02, 0.03, 0.025];
+        let (lo, _) = bounds(&pts);
+        let index = CellIndex::new(&pts, lo, h).unwrap();
+        let cell = |p: &Point| -> [i64; 3] {
+            std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64)
+        };
+        // Cells in lexicographic order, members ascending within a cell.
+        assert!(index.cells.windows(2).all(|w| w[0].0 < w[1].0));
+        for &(k, s, e) in &index.cells {
+            let m = &index.members[s..e];
+            assert!(m.windows(2).all(|w| w[0] < w[1]));
+            assert!(m.iter().all(|&i| cell(&pts[i as usize]) == k));
+        }
+        assert_eq!(index.members.len(), pts.len());
+        // A block: the points of the 27 cells around, in offset order (dx, dy, dz).
+        let mut ranges = Vec::new();
+        for c in (0..index.len()).step_by(7) {
+            index.block(c, &mut ranges);
+            let got: Vec<u32> = ranges
+                .iter()
+                .flat_map(|&(s, e)| index.members[s..e].iter().copied())
+                .collect();
+            let k = index.cells[c].0;
+            let mut want = Vec::new();
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let n = [k[0] + dx, k[1] + dy, k[2] + dz];
+                        want.extend((0..pts.len() as u32).filter(|&i| cell(&pts[i as usize]) == n));
+                    }
+                }
+            }
+            assert_eq!(got, want, "cell {k:?}");
+        }
+        // A box visits every point within it, each once (boxes of a few cells and boxes
+        // wider than the cloud, which take the all-cells path).
+        for (i, half) in [[0.01, 0.02, 0.005], [0.07, 0.05, 0.09], [5.0, 5.0, 5.0]]
+            .into_iter()
+            .enumerate()
+        {
+            for centre in pts.iter().step_by(97 + i) {
+                let mut seen = Vec::new();
+                index.visit(centre, half, |q| seen.push(q));
+                let mut once = seen.clone();
+                once.sort_unstable();
+                once.dedup();
+                assert_eq!(once.len(), seen.len());
+                for (q, p) in pts.iter().enumerate() {
+                    if (0..3).all(|a| (p[a] - centre[a]).abs() <= half[a]) {
+                        assert!(once.binary_search(&q).is_ok(), "{q} missing");
+                    }
+                }
+            }
+        }
+        // Cell coordinates of 2^21 and above are refused.
+        assert!(CellIndex::new(&pts, lo, [1e-9; 3]).is_none());
     }
 
     #[test]

@@ -7,16 +7,14 @@
 //! found through a grid of cells as wide as that reach).
 
 use crate::check::{check_finite, check_positive, check_radii};
-use crate::density::cloud_density;
+use crate::density::{cloud_density, EXACT_CUTOFF};
 use crate::error::{invalid, Error, Result};
 use crate::exact::Precision;
-use crate::grid::CellHasher;
+use crate::grid::{density_on_grid, CellIndex, Grid};
 use crate::interrupt::{Interrupt, Poll};
+use crate::isa;
 use crate::point::Point;
 use crate::spatial::{bounds, euclidean_sq, normalised_sq, SortedCloud};
-use rayon::prelude::*;
-use std::collections::HashMap;
-use std::hash::BuildHasherDefault;
 
 /// The parameters of the clustering (metres, per axis where an array).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -167,91 +165,18 @@ impl MaxTree {
     }
 }
 
-/// The distinct points bucketed by cells of `h` metres per axis, for the few ball queries of
-/// the loop (one per accepted centre) and of the labels: cheaper than a k-d tree, whose
-/// construction cost more than all those queries together.
-struct Buckets {
-    lo: Point,
-    h: [f64; 3],
-    /// Sorted positions, grouped by cell.
-    members: Vec<u32>,
-    /// Per occupied cell: its range in `members`.
-    cells: HashMap<[i64; 3], (usize, usize), BuildHasherDefault<CellHasher>>,
-}
-
-impl Buckets {
-    fn new(raw: &[Point], h: [f64; 3]) -> Buckets {
-        let (lo, hi) = bounds(raw);
-        // At most 1e9 cells per axis, so that cell coordinates stay exact to 1e-6 of a cell.
-        let h: [f64; 3] = std::array::from_fn(|a| h[a].max((hi[a] - lo[a]) * 1e-9));
-        let cell = |p: &Point| -> [i64; 3] {
-            std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64)
-        };
-        let mut keyed: Vec<([i64; 3], u32)> = raw
-            .par_iter()
-            .enumerate()
-            .map(|(i, p)| (cell(p), i as u32))
-            .collect();
-        keyed.par_sort_unstable();
-        let mut cells = HashMap::default();
-        let mut start = 0;
-        for run in keyed.chunk_by(|a, b| a.0 == b.0) {
-            cells.insert(run[0].0, (start, start + run.len()));
-            start += run.len();
-        }
-        Buckets {
-            lo,
-            h,
-            members: keyed.into_iter().map(|(_, i)| i).collect(),
-            cells,
-        }
-    }
-
-    /// Calls `f` with every sorted position whose point may lie within `half[a]` metres of
-    /// `centre` on every axis (all of those, and others of the same cells).
-    fn visit(&self, centre: &Point, half: [f64; 3], mut f: impl FnMut(usize)) {
-        // (a margin of 1e-6 cell against the rounding of the cell coordinates)
-        let range = |a: usize| {
-            let t = (centre[a] - self.lo[a]) / self.h[a];
-            let w = half[a] / self.h[a] + 1e-6;
-            ((t - w).floor() as i64, (t + w).floor() as i64)
-        };
-        let (x, y, z) = (range(0), range(1), range(2));
-        // A box of more cells than are occupied (r far beyond rb): the occupied cells in it.
-        let span = |(a, b): (i64, i64)| (b as f64 - a as f64 + 1.0).max(0.0);
-        if span(x) * span(y) * span(z) > self.cells.len() as f64 {
-            let inside = |k: &[i64; 3]| {
-                (x.0..=x.1).contains(&k[0])
-                    && (y.0..=y.1).contains(&k[1])
-                    && (z.0..=z.1).contains(&k[2])
-            };
-            // (sorted, so that the visiting order does not depend on the hash map's)
-            let mut hit: Vec<(usize, usize)> = self
-                .cells
-                .iter()
-                .filter(|(k, _)| inside(k))
-                .map(|(_, &r)| r)
-                .collect();
-            hit.sort_unstable();
-            for (s, e) in hit {
-                for &m in &self.members[s..e] {
-                    f(m as usize);
-                }
-            }
-            return;
-        }
-        for i in x.0..=x.1 {
-            for j in y.0..=y.1 {
-                for k in z.0..=z.1 {
-                    if let Some(&(s, e)) = self.cells.get(&[i, j, k]) {
-                        for &m in &self.members[s..e] {
-                            f(m as usize);
-                        }
-                    }
-                }
-            }
-        }
-    }
+/// The distinct points bucketed by cells of `h` metres per axis (at least 1 / 2e6 of the
+/// extent), for the few ball queries of the loop (one per accepted centre) and of the labels:
+/// cheaper than a k-d tree, whose construction cost more than all those queries together.
+fn buckets(raw: &[Point], h: [f64; 3]) -> Result<CellIndex> {
+    let (lo, hi) = bounds(raw);
+    let h: [f64; 3] = std::array::from_fn(|a| h[a].max((hi[a] - lo[a]) / 2e6));
+    CellIndex::new(raw, lo, h).ok_or_else(|| {
+        invalid(
+            "rb",
+            format!("cells of {h:?} m are degenerate over a cloud from {lo:?} to {hi:?}"),
+        )
+    })
 }
 
 /// Runs subtractive clustering on `points` (metres).
@@ -273,20 +198,41 @@ pub fn subtractive_clustering(
     let ra = params.ra;
     let rb = params.rb;
     let cloud = SortedCloud::new(points, ra.map(|r| 1.0 / r))?;
-    let density = cloud_density(&cloud, ra, params.cutoff, params.precision, interrupt)?;
+    // The density's grid, when it has one, also buckets the points for the loop below.
+    let grid = match params.cutoff {
+        Some(c) if c < EXACT_CUTOFF => {
+            Grid::new(cloud.points(), cloud.weights(), ra.map(|r| r * c))
+        }
+        _ => None,
+    };
     // Duplicates share one sorted position (see SortedCloud): same density, same fate.
-    let sorted_density: Vec<f64> = cloud.order().iter().map(|&i| density[i]).collect();
+    let sorted_density: Vec<f64> = match (&grid, params.cutoff) {
+        (Some(g), Some(c)) => density_on_grid(&cloud, g, ra, c, isa::detected(), interrupt)?,
+        _ => {
+            let density = cloud_density(&cloud, ra, params.cutoff, params.precision, interrupt)?;
+            cloud.order().iter().map(|&i| density[i]).collect()
+        }
+    };
     let mut heap = MaxTree::new(sorted_density, cloud.order().to_vec());
 
     // Subtraction terms below 1e-12 D_cl (rb-normalised distance beyond SUBTRACT_REACH) are
     // skipped; the cells are half as wide as that reach, so that its box spans 5 x 5 x 5
     // cells (2.5 reaches across instead of the 3 of cells as wide as the reach: on the
     // benchmark's fruit surfaces ~30 % fewer points visited per centre, for ~100 more cell
-    // look-ups). Every point is visited once per box, so the cell size changes no result.
+    // look-ups). Every point is visited once per box, so the cell size changes no result:
+    // the density's cells serve when a box spans at most 11 of them per axis (the defaults:
+    // cells of ra, a box of 2 x 2.63 x 1.5 ra, 9 cells).
     let reach = SUBTRACT_REACH * (1.0 + 1e-9);
     let reach_sq = reach * reach;
     let subtract_half = rb.map(|b| reach * b);
-    let buckets = Buckets::new(cloud.points(), subtract_half.map(|h| 0.5 * h));
+    let own: CellIndex;
+    let buckets: &CellIndex = match &grid {
+        Some(g) if (0..3).all(|a| subtract_half[a] <= 5.0 * g.index().cell_size()[a]) => g.index(),
+        _ => {
+            own = buckets(cloud.points(), subtract_half.map(|h| 0.5 * h))?;
+            &own
+        }
+    };
     // With the defaults the Euclidean ball of radius r lies inside the subtraction's box.
     let r_half = [params.r * (1.0 + 1e-9); 3];
     let r_inside = (0..3).all(|a| r_half[a] <= subtract_half[a]);
