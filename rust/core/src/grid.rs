@@ -9,15 +9,14 @@
 use crate::error::{Error, Result};
 use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa, Kernel};
-use crate::lane::exp_neg;
+use crate::lane::{exp_neg, lane_sum};
 use crate::point::Point;
 use crate::spatial::{bounds, SortedCloud};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
+use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Rows of a cell are padded to a multiple of this (the fast kernel's chunk of rows).
-const ROW_PAD: usize = CHUNK;
 /// Coordinate of padding rows: far from everything, with a finite square.
 const PAD: f64 = 1e150;
 /// Cells processed between two interrupt checks.
@@ -176,7 +175,8 @@ impl CellIndex {
     }
 
     /// Number of occupied cells.
-    pub(crate) fn len(&self) -> usize {
+    #[cfg(test)]
+    fn len(&self) -> usize {
         self.cells.len()
     }
 
@@ -195,6 +195,7 @@ impl CellIndex {
 
     /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`, one
     /// per occupied column, in the order of the offsets (dx, dy, dz).
+    #[cfg(test)]
     fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
         out.clear();
         let k = self.cells[cell].0;
@@ -301,110 +302,27 @@ impl Grid {
     pub(crate) fn index(&self) -> &CellIndex {
         &self.index
     }
-
-    fn members_of(&self, cell: usize) -> &[u32] {
-        let (_, s, e) = self.index.cells[cell];
-        &self.index.members[s..e]
-    }
-
-    /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`.
-    fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
-        self.index.block(cell, out)
-    }
 }
 
 /// Per-thread work space.
 #[derive(Default)]
 struct Scratch {
+    /// The `members` ranges of the current cell's forward half-block.
     ranges: Vec<(usize, usize)>,
-    /// The current cell's rows, axis by axis.
+    /// The current cell's rows, axis by axis, padded to whole chunks with far-away rows.
     rows: [Vec<f64>; 3],
+    /// The rows' weights (0 for padding).
+    weights: Vec<f64>,
+    /// The rows' sums over the cell and its forward half-block.
+    sums: Vec<f64>,
+    /// The half-block's points' sums over the cell's rows (one per point of `ranges`).
+    cols: Vec<f64>,
     /// Pair terms since the task last polled the interrupt.
     ticks: usize,
 }
 
-/// Runs `per_cell` over every occupied cell in parallel (chunks of cells between interrupt
-/// checks; inside a cell the kernels poll it every few thousand pair terms, so that one huge
-/// cell stops too) and writes each cell's values to its members' sorted positions.
-fn over_cells<F>(grid: &Grid, n: usize, interrupt: Interrupt, per_cell: F) -> Result<Vec<f64>>
-where
-    F: Fn(usize, &mut Scratch, &Poll) -> Vec<f64> + Sync,
-{
-    let mut out = vec![0.0; n];
-    let ncells = grid.index.len();
-    let poll = Poll::new(interrupt);
-    let mut start = 0;
-    while start < ncells {
-        if poll.check() {
-            return Err(Error::Interrupted);
-        }
-        let end = (start + CELL_CHUNK).min(ncells);
-        let values: Vec<Vec<f64>> = (start..end)
-            .into_par_iter()
-            .map_init(Scratch::default, |s, c| per_cell(c, s, &poll))
-            .collect();
-        if poll.stopped() {
-            return Err(Error::Interrupted);
-        }
-        for (c, vals) in (start..end).zip(values) {
-            for (&q, v) in grid.members_of(c).iter().zip(vals) {
-                out[q as usize] = v;
-            }
-        }
-        start = end;
-    }
-    Ok(out)
-}
-
 // ---------------------------------------------------------------------------------------
 // Truncated density
-
-/// The rows of one cell, axis by axis, padded to whole vectors with far-away rows.
-fn load_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, s: &mut Scratch) -> usize {
-    let members = grid.members_of(cell);
-    let padded = members.len().div_ceil(ROW_PAD) * ROW_PAD;
-    for (a, v) in s.rows.iter_mut().enumerate() {
-        v.clear();
-        v.extend(members.iter().map(|&i| cloud.points()[i as usize][a]));
-        v.resize(padded, PAD);
-    }
-    members.len()
-}
-
-/// The contract's formula in the reference's operation order (divisions, square root):
-/// used for cells where the fast kernel met a pair within rounding of the cutoff.
-#[inline(always)]
-fn density_rows_exact<const FMA: bool>(
-    grid: &Grid,
-    ra: [f64; 3],
-    cutoff: f64,
-    s: &Scratch,
-    m: usize,
-    poll: &Poll,
-    ticks: &mut usize,
-) -> Vec<f64> {
-    let [rx, ry, rz] = &s.rows;
-    let mut acc = vec![0.0f64; rx.len()];
-    for &(start, end) in &s.ranges {
-        for j in start..end {
-            if poll.tick(ticks, rx.len()) {
-                // Stopped: the caller discards every cell's values.
-                return acc;
-            }
-            let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
-            for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
-                let dx = (x - qx) / ra[0];
-                let dy = (y - qy) / ra[1];
-                let dz = (z - qz) / ra[2];
-                let d2 = dx * dx + dy * dy + dz * dz;
-                let term = w * exp_neg::<FMA>(-4.0 * d2);
-                *a += if d2.sqrt() <= cutoff { term } else { 0.0 };
-            }
-        }
-    }
-    acc.truncate(m);
-    acc
-}
 
 /// Rows of a cell handled together against each neighbour: one AVX2 vector of f64 (two
 /// half-vectors in the baseline build, half an AVX-512 one). A fixed-size chunk keeps its
@@ -412,110 +330,207 @@ fn density_rows_exact<const FMA: bool>(
 /// one vector instead of the scalar remainder of a wider unrolled loop (a chunk of 8 was
 /// no faster on the AVX2 machine).
 const CHUNK: usize = 4;
+/// Rows of a cell are padded to a multiple of this.
+const ROW_PAD: usize = CHUNK;
 
-/// The cell's density sums, or `None` when some pair lies so close to the cutoff that
-/// rounding could decide it (then the caller runs [`density_rows_exact`]). Multiplies by
-/// 1/ra and compares d2 against the square of the cutoff instead of dividing and taking a
-/// square root per pair (those were most of the time): the terms agree with the exact
-/// formula to ~1e-15, and every pair outside a 1e-12 band around the cutoff is decided as
-/// the exact formula decides it.
-///
-/// The rows go in chunks of [`CHUNK`]; each chunk meets every neighbour j in a fixed
-/// order, so each row's sum runs over j in the block's order whatever the vector width.
-/// When no row of the chunk is within the band's outer edge of j, the chunk's terms are
-/// all exactly 0 and the exponential is skipped (adding 0.0 to the sums would not change
-/// a bit): with ~4x more candidates in a 27-cell block than pairs within the cutoff, most
-/// (chunk, neighbour) meetings are of that kind.
+impl CellIndex {
+    /// The `members` ranges of the occupied cells of `cell`'s forward half-block: the 13
+    /// neighbours whose offset (dx, dy, dz) comes after (0, 0, 0) lexicographically (dz = 1
+    /// of its own column, dy = 1 of its x, all of x + 1). Every unordered pair of
+    /// neighbouring cells is one cell and a cell of its forward half-block.
+    fn forward(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
+        out.clear();
+        let k = self.cells[cell].0;
+        let columns = [
+            (0, 0, k[2] + 1),
+            (0, 1, k[2] - 1),
+            (1, -1, k[2] - 1),
+            (1, 0, k[2] - 1),
+            (1, 1, k[2] - 1),
+        ];
+        for (dx, dy, z0) in columns {
+            if let Some(r) = self.column_range(k[0] + dx, k[1] + dy, z0, k[2] + 1) {
+                out.push(r);
+            }
+        }
+    }
+}
+
+/// The masked pair terms exp(-4 d2) of a chunk of rows against one point, or `None` when
+/// all are exactly 0. `EXACT`: the contract's formula in the reference's operation order
+/// (divisions by `scale` = ra, a pair counts when sqrt(d2) <= `limit[0]` = cutoff). Else
+/// multiplications by `scale` = 1/ra and a comparison of d2 with the squared cutoff band
+/// `limit` = [c2 (1 - 1e-12), c2 (1 + 1e-12)]: the terms agree with the exact formula to
+/// ~1e-15, and every pair outside the band is decided as the exact formula decides it;
+/// `unsure` is set for a lane that met a pair inside it (the caller then takes the exact
+/// path for the whole cell).
 #[inline(always)]
-fn density_rows_fast<const FMA: bool>(
+fn chunk_terms<const FMA: bool, const EXACT: bool>(
+    x: &[f64; CHUNK],
+    y: &[f64; CHUNK],
+    z: &[f64; CHUNK],
+    q: [f64; 3],
+    scale: [f64; 3],
+    limit: [f64; 2],
+    unsure: &mut [u64; CHUNK],
+) -> Option<[f64; CHUNK]> {
+    let d2: [f64; CHUNK] = std::array::from_fn(|l| {
+        let (dx, dy, dz) = if EXACT {
+            (
+                (x[l] - q[0]) / scale[0],
+                (y[l] - q[1]) / scale[1],
+                (z[l] - q[2]) / scale[2],
+            )
+        } else {
+            (
+                (x[l] - q[0]) * scale[0],
+                (y[l] - q[1]) * scale[1],
+                (z[l] - q[2]) * scale[2],
+            )
+        };
+        dx * dx + dy * dy + dz * dz
+    });
+    if EXACT {
+        let inside: [bool; CHUNK] = std::array::from_fn(|l| d2[l].sqrt() <= limit[0]);
+        if !inside.iter().fold(false, |n, &v| n | v) {
+            return None;
+        }
+        Some(std::array::from_fn(|l| {
+            let t = exp_neg::<FMA>(-4.0 * d2[l]);
+            if inside[l] {
+                t
+            } else {
+                0.0
+            }
+        }))
+    } else {
+        if !d2.iter().fold(false, |n, &v| n | (v <= limit[1])) {
+            return None;
+        }
+        for l in 0..CHUNK {
+            unsure[l] |= (d2[l] > limit[0] && d2[l] <= limit[1]) as u64;
+        }
+        Some(std::array::from_fn(|l| {
+            let t = exp_neg::<FMA>(-4.0 * d2[l]);
+            if d2[l] <= limit[0] {
+                t
+            } else {
+                0.0
+            }
+        }))
+    }
+}
+
+/// One cell's share of the density: in `s.sums` its rows' sums over the cell itself and
+/// over its forward half-block (`s.ranges`), in `s.cols` each half-block point's sum over
+/// the cell's rows; every pair term exp(-4 d2) is computed once for both of its points.
+/// False (fast path only) when some pair lay within the band (see [`chunk_terms`]).
+///
+/// The rows go in chunks of [`CHUNK`]; each chunk meets the cell's own points, then the
+/// half-block's, in a fixed order, so every sum runs in an order fixed by the grid alone
+/// (a chunk's terms for one point are summed across lanes pairwise, [`lane_sum`]). A
+/// (chunk, point) meeting whose terms are all exactly 0 is skipped (adding 0.0 would not
+/// change a bit): with ~3x more candidates in a block than pairs within the cutoff, most
+/// meetings are of that kind.
+#[inline(always)]
+fn cell_sums<const FMA: bool, const EXACT: bool>(
     grid: &Grid,
-    inv: [f64; 3],
-    band: [f64; 2],
-    s: &Scratch,
-    m: usize,
+    own: (usize, usize),
+    scale: [f64; 3],
+    limit: [f64; 2],
+    s: &mut Scratch,
     poll: &Poll,
-    ticks: &mut usize,
-) -> Option<Vec<f64>> {
-    let [rx, ry, rz] = &s.rows;
-    let mut acc = vec![0.0f64; rx.len()];
-    // (an integer OR: a floating-point count would be a sequential reduction and keep the
-    // loop from vectorising)
-    let mut unsure = 0u64;
-    let block: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
-    for (((out, cx), cy), cz) in acc
+) -> bool {
+    let Scratch {
+        ranges,
+        rows: [rx, ry, rz],
+        weights,
+        sums,
+        cols,
+        ticks,
+    } = s;
+    let forward: usize = ranges.iter().map(|&(a, b)| b - a).sum();
+    sums.clear();
+    sums.resize(rx.len(), 0.0);
+    cols.clear();
+    cols.resize(forward, 0.0);
+    let mut unsure = [0u64; CHUNK];
+    let work = CHUNK * (own.1 - own.0 + forward);
+    for ((((out, cx), cy), cz), cw) in sums
         .chunks_exact_mut(CHUNK)
         .zip(rx.chunks_exact(CHUNK))
         .zip(ry.chunks_exact(CHUNK))
         .zip(rz.chunks_exact(CHUNK))
+        .zip(weights.chunks_exact(CHUNK))
     {
-        if poll.tick(ticks, CHUNK * block) {
+        if poll.tick(ticks, work) {
             // Stopped: the caller discards every cell's values (and must not retry).
-            return Some(acc);
+            return true;
         }
         let x: [f64; CHUNK] = std::array::from_fn(|l| cx[l]);
         let y: [f64; CHUNK] = std::array::from_fn(|l| cy[l]);
         let z: [f64; CHUNK] = std::array::from_fn(|l| cz[l]);
+        let w: [f64; CHUNK] = std::array::from_fn(|l| cw[l]);
         let mut a = [0.0f64; CHUNK];
-        let mut un = [0u64; CHUNK];
-        for &(start, end) in &s.ranges {
-            for j in start..end {
-                let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
-                let d2: [f64; CHUNK] = std::array::from_fn(|l| {
-                    let dx = (x[l] - qx) * inv[0];
-                    let dy = (y[l] - qy) * inv[1];
-                    let dz = (z[l] - qz) * inv[2];
-                    dx * dx + dy * dy + dz * dz
-                });
-                let near = d2.iter().fold(false, |n, &v| n | (v <= band[1]));
-                if !near {
-                    continue;
-                }
+        for j in own.0..own.1 {
+            let q = [grid.xs[j], grid.ys[j], grid.zs[j]];
+            if let Some(t) = chunk_terms::<FMA, EXACT>(&x, &y, &z, q, scale, limit, &mut unsure) {
                 for l in 0..CHUNK {
-                    let term = w * exp_neg::<FMA>(-4.0 * d2[l]);
-                    a[l] += if d2[l] <= band[0] { term } else { 0.0 };
-                    un[l] |= (d2[l] > band[0] && d2[l] <= band[1]) as u64;
+                    a[l] += grid.ws[j] * t[l];
+                }
+            }
+        }
+        let mut col = cols.iter_mut();
+        for &(start, end) in ranges.iter() {
+            for (j, c) in (start..end).zip(&mut col) {
+                let q = [grid.xs[j], grid.ys[j], grid.zs[j]];
+                if let Some(t) = chunk_terms::<FMA, EXACT>(&x, &y, &z, q, scale, limit, &mut unsure)
+                {
+                    for l in 0..CHUNK {
+                        a[l] += grid.ws[j] * t[l];
+                    }
+                    *c += lane_sum::<f64, CHUNK>(std::array::from_fn(|l| w[l] * t[l]));
                 }
             }
         }
         out.copy_from_slice(&a);
-        unsure |= un.iter().fold(0, |u, &v| u | v);
     }
-    if unsure != 0 {
-        return None;
-    }
-    acc.truncate(m);
-    Some(acc)
+    EXACT || unsure.iter().all(|&u| u == 0)
 }
 
+/// [`cell_sums`] of one cell, by the fast path unless it meets a pair within rounding of
+/// the cutoff (or the radii are extreme: the relative-error argument needs normal numbers).
 #[inline(always)]
-fn density_rows<const FMA: bool>(
-    cloud: &SortedCloud,
+fn cell_density<const FMA: bool>(
     grid: &Grid,
     cell: usize,
     ra: [f64; 3],
     cutoff: f64,
     s: &mut Scratch,
     poll: &Poll,
-) -> Vec<f64> {
-    grid.block(cell, &mut s.ranges);
-    let m = load_rows(cloud, grid, cell, s);
+) {
+    let (_, start, end) = grid.index.cells[cell];
+    grid.index.forward(cell, &mut s.ranges);
+    let padded = (end - start).div_ceil(ROW_PAD) * ROW_PAD;
+    for (v, axis) in s.rows.iter_mut().zip([&grid.xs, &grid.ys, &grid.zs]) {
+        v.clear();
+        v.extend_from_slice(&axis[start..end]);
+        v.resize(padded, PAD);
+    }
+    s.weights.clear();
+    s.weights.extend_from_slice(&grid.ws[start..end]);
+    s.weights.resize(padded, 0.0);
     let inv = ra.map(|r| 1.0 / r);
     let c2 = cutoff * cutoff;
     let band = [c2 * (1.0 - 1e-12), c2 * (1.0 + 1e-12)];
-    // (the relative-error argument needs normal numbers: extreme radii take the exact path)
     let fast_ok = c2.is_normal() && c2 < 1e300 && inv.iter().all(|v| v.is_normal() && *v < 1e100);
-    let mut ticks = std::mem::take(&mut s.ticks);
-    let sums = fast_ok
-        .then(|| density_rows_fast::<FMA>(grid, inv, band, s, m, poll, &mut ticks))
-        .flatten()
-        .unwrap_or_else(|| density_rows_exact::<FMA>(grid, ra, cutoff, s, m, poll, &mut ticks));
-    s.ticks = ticks;
-    sums
+    if !(fast_ok && cell_sums::<FMA, false>(grid, (start, end), inv, band, s, poll)) {
+        cell_sums::<FMA, true>(grid, (start, end), ra, [cutoff; 2], s, poll);
+    }
 }
 
-/// [`density_rows`] of one cell as a [`Kernel`] for the dispatch.
+/// [`cell_density`] of one cell as a [`Kernel`] for the dispatch.
 struct CellDensity<'a> {
-    cloud: &'a SortedCloud,
     grid: &'a Grid,
     cell: usize,
     ra: [f64; 3],
@@ -525,11 +540,10 @@ struct CellDensity<'a> {
 }
 
 impl Kernel for CellDensity<'_> {
-    type Output = Vec<f64>;
+    type Output = ();
     #[inline(always)]
-    fn run<const FMA: bool>(self) -> Vec<f64> {
-        density_rows::<FMA>(
-            self.cloud,
+    fn run<const FMA: bool>(self) {
+        cell_density::<FMA>(
             self.grid,
             self.cell,
             self.ra,
@@ -564,8 +578,19 @@ pub(crate) fn grid_density_with(
     Some(density_on_grid(cloud, &grid, ra, cutoff, level, interrupt))
 }
 
+/// Phases of the symmetric kernel: cells of one phase (x mod 2, y mod 3, z mod 3 alike)
+/// write disjoint rows (a cell writes its own and its forward half-block's, which lie
+/// within x ..= x + 1, y - 1 ..= y + 1, z - 1 ..= z + 1).
+const PHASES: usize = 18;
+
 /// [`grid_density_with`] on a grid already built over `cloud` with cells of `cutoff * ra`
 /// ([`Grid::new`] on the cloud's points and weights).
+///
+/// Each cell computes its pairs with itself and with its forward half-block, each pair
+/// once ([`cell_sums`]), and adds the sums to the rows they belong to. The cells run in
+/// [`PHASES`] fixed phases, in parallel within a phase, whose cells write disjoint rows:
+/// every row receives its partial sums in phase order, so the result does not depend on
+/// the number of threads or on the scheduling.
 pub(crate) fn density_on_grid(
     cloud: &SortedCloud,
     grid: &Grid,
@@ -574,20 +599,60 @@ pub(crate) fn density_on_grid(
     level: Isa,
     interrupt: Interrupt,
 ) -> Result<Vec<f64>> {
-    over_cells(grid, cloud.len(), interrupt, |cell, scratch, poll| {
-        isa::run(
-            level,
-            CellDensity {
-                cloud,
-                grid,
-                cell,
-                ra,
-                cutoff,
-                scratch,
-                poll,
-            },
-        )
-    })
+    let mut phases: Vec<Vec<usize>> = vec![Vec::new(); PHASES];
+    for (c, &(k, _, _)) in grid.index.cells.iter().enumerate() {
+        let p = (k[0] % 2) * 9 + (k[1] % 3) * 3 + k[2] % 3;
+        phases[p as usize].push(c);
+    }
+    // (f64 bits; 0 is +0.0. Relaxed loads and stores: within a phase no two cells touch
+    // one row, and rayon's join orders the phases.)
+    let acc: Vec<AtomicU64> = (0..grid.xs.len()).map(|_| AtomicU64::new(0)).collect();
+    let add = |k: usize, v: f64| {
+        let a = &acc[k];
+        a.store(
+            (f64::from_bits(a.load(Ordering::Relaxed)) + v).to_bits(),
+            Ordering::Relaxed,
+        );
+    };
+    let poll = Poll::new(interrupt);
+    for phase in &phases {
+        for cells in phase.chunks(CELL_CHUNK) {
+            if poll.check() {
+                return Err(Error::Interrupted);
+            }
+            cells
+                .par_iter()
+                .for_each_init(Scratch::default, |s, &cell| {
+                    isa::run(
+                        level,
+                        CellDensity {
+                            grid,
+                            cell,
+                            ra,
+                            cutoff,
+                            scratch: s,
+                            poll: &poll,
+                        },
+                    );
+                    let (_, start, end) = grid.index.cells[cell];
+                    for (k, &v) in (start..end).zip(&s.sums) {
+                        add(k, v);
+                    }
+                    let points = s.ranges.iter().flat_map(|&(a, b)| a..b);
+                    for (k, &v) in points.zip(&s.cols) {
+                        add(k, v);
+                    }
+                });
+            if poll.stopped() {
+                return Err(Error::Interrupted);
+            }
+        }
+    }
+    let mut out = vec![0.0; cloud.len()];
+    for (&q, a) in grid.index.members.iter().zip(acc) {
+        out[q as usize] = f64::from_bits(a.into_inner());
+    }
+    Ok(out)
 }
 
 /// The work guard's pair estimate (python/fruitcluster/_guards.py `density_pairs`) on a
@@ -873,6 +938,60 @@ mod tests {
         }
         // Cell coordinates of 2^21 and above are refused.
         assert!(CellIndex::new(&pts, lo, [1e-9; 3]).is_none());
+    }
+
+    #[test]
+    fn bits_do_not_depend_on_the_threads() {
+        let pts = cloud(6000, 31);
+        let ra = [0.02, 0.03, 0.025];
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| density_at(&pts, ra, 1.0, crate::isa::detected()))
+        };
+        let one = run(1);
+        for threads in [2, 3, 5] {
+            let other = run(threads);
+            assert!(
+                one.iter()
+                    .zip(&other)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{threads} threads"
+            );
+        }
+    }
+
+    #[test]
+    fn forward_half_blocks_pair_each_neighbouring_cell_once() {
+        let pts = cloud(4000, 37);
+        let (lo, _) = bounds(&pts);
+        let index = CellIndex::new(&pts, lo, [0.02, 0.015, 0.01]).unwrap();
+        let cells_of = |ranges: &[(usize, usize)]| -> Vec<usize> {
+            (0..index.len())
+                .filter(|&c| {
+                    let (_, s, e) = index.cells[c];
+                    ranges.iter().any(|&(a, b)| a <= s && e <= b)
+                })
+                .collect()
+        };
+        let mut ranges = Vec::new();
+        let forward: Vec<Vec<usize>> = (0..index.len())
+            .map(|c| {
+                index.forward(c, &mut ranges);
+                cells_of(&ranges)
+            })
+            .collect();
+        for c in 0..index.len() {
+            index.block(c, &mut ranges);
+            let mut want = cells_of(&ranges);
+            want.retain(|&d| d != c);
+            let mut got: Vec<usize> = forward[c].clone();
+            got.extend((0..index.len()).filter(|&d| forward[d].contains(&c)));
+            got.sort_unstable();
+            assert_eq!(got, want, "cell {:?}", index.cells[c].0);
+        }
     }
 
     #[test]
