@@ -112,8 +112,18 @@ pub(crate) struct CellIndex {
     members: Vec<u32>,
     /// Per occupied cell: its (x, y, z) coordinates and its range in `members`.
     cells: Vec<([i64; 3], usize, usize)>,
-    /// Per occupied (x, y) column (key `x << 21 | y`): its range in `cells`, ascending z.
-    columns: ColumnMap,
+    /// Per (x, y) column: its range in `cells`, ascending z.
+    columns: Columns,
+    /// Number of occupied columns.
+    occupied_columns: usize,
+}
+
+/// Where each (x, y) column's cells are: a dense table over 0 ..= max x, 0 ..= max y when
+/// it is small (entry `x * ny + y`, empty ranges for empty columns), else a map keyed
+/// `x << 21 | y`.
+enum Columns {
+    Dense { ny: u64, ranges: Vec<(u32, u32)> },
+    Sparse(ColumnMap),
 }
 
 impl CellIndex {
@@ -143,7 +153,7 @@ impl CellIndex {
             std::array::from_fn(|a| ((k >> (AXIS_BITS * (2 - a as u32))) & mask) as i64)
         };
         let mut cells = Vec::new();
-        let mut columns = ColumnMap::default();
+        let mut map = ColumnMap::default();
         let mut start = 0;
         while start < order.len() {
             let k = keys[order[start] as usize];
@@ -153,19 +163,32 @@ impl CellIndex {
             }
             let column = k >> AXIS_BITS;
             let c = cells.len() as u32;
-            columns
-                .entry(column)
+            map.entry(column)
                 .and_modify(|r: &mut (u32, u32)| r.1 = c + 1)
                 .or_insert((c, c + 1));
             cells.push((unpack(k), start, end));
             start = end;
         }
+        let (nx, ny) = cells.iter().fold((0u64, 0u64), |(x, y), &(k, _, _)| {
+            (x.max(k[0] as u64 + 1), y.max(k[1] as u64 + 1))
+        });
+        let occupied_columns = map.len();
+        let columns = if nx * ny <= (1 << 16).max(8 * points.len() as u64) {
+            let mut ranges = vec![(0u32, 0u32); (nx * ny) as usize];
+            for (&key, &r) in &map {
+                ranges[((key >> AXIS_BITS) * ny + (key & mask)) as usize] = r;
+            }
+            Columns::Dense { ny, ranges }
+        } else {
+            Columns::Sparse(map)
+        };
         Some(CellIndex {
             lo,
             h,
             members: order,
             cells,
             columns,
+            occupied_columns,
         })
     }
 
@@ -186,7 +209,16 @@ impl CellIndex {
         if x < 0 || y < 0 || x > (1 << AXIS_BITS) || y > (1 << AXIS_BITS) {
             return None;
         }
-        let &(s, e) = self.columns.get(&(((x as u64) << AXIS_BITS) | y as u64))?;
+        let (x, y) = (x as u64, y as u64);
+        let (s, e) = match &self.columns {
+            Columns::Dense { ny, ranges } => {
+                if y >= *ny {
+                    return None;
+                }
+                *ranges.get((x * ny + y) as usize)?
+            }
+            Columns::Sparse(map) => *map.get(&((x << AXIS_BITS) | y))?,
+        };
         let col = &self.cells[s as usize..e as usize];
         let a = col.partition_point(|c| c.0[2] < z0);
         let b = col.partition_point(|c| c.0[2] <= z1);
@@ -224,7 +256,7 @@ impl CellIndex {
         };
         let (x, y, z) = (range(0), range(1), range(2));
         let span = |(a, b): (i64, i64)| (b - a + 1).max(0) as f64;
-        if span(x) * span(y) > self.columns.len() as f64 {
+        if span(x) * span(y) > self.occupied_columns as f64 {
             // A box of more columns than are occupied (r far beyond rb): the occupied cells
             // in it, in cell order.
             for &(k, s, e) in &self.cells {
@@ -881,10 +913,24 @@ mod tests {
 
     #[test]
     fn cell_index_blocks_and_boxes_match_their_definitions() {
-        let pts = cloud(3000, 29);
+        // (with a far-off point the column table is a map, not a dense table)
+        for far in [false, true] {
+            let mut pts = cloud(3000, 29);
+            if far {
+                pts.push([900.0, 700.0, 0.0]);
+            }
+            check_cell_index(&pts);
+        }
+    }
+
+    fn check_cell_index(pts: &[Point]) {
         let h = [0.02, 0.03, 0.025];
-        let (lo, _) = bounds(&pts);
-        let index = CellIndex::new(&pts, lo, h).unwrap();
+        let (lo, _) = bounds(pts);
+        let index = CellIndex::new(pts, lo, h).unwrap();
+        assert_eq!(
+            matches!(index.columns, Columns::Dense { .. }),
+            pts.len() == 3000
+        );
         let cell = |p: &Point| -> [i64; 3] {
             std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64)
         };
@@ -937,7 +983,7 @@ mod tests {
             }
         }
         // Cell coordinates of 2^21 and above are refused.
-        assert!(CellIndex::new(&pts, lo, [1e-9; 3]).is_none());
+        assert!(CellIndex::new(pts, lo, [1e-9; 3]).is_none());
     }
 
     #[test]
