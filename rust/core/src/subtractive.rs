@@ -275,6 +275,11 @@ pub fn subtractive_clustering(
         let near = |q: usize| euclidean_sq(&pc, &cloud.points()[q]).sqrt() <= params.r;
         let value = &heap.value;
         buckets.visit(&pc, subtract_half, |q| {
+            // (a point already out of the candidates stays at -inf whatever is subtracted:
+            // most points of a box are, near the centres accepted before)
+            if value[q] == f64::NEG_INFINITY {
+                return;
+            }
             let e = normalised_sq(&pc, &cloud.points()[q], &rb);
             if r_inside && near(q) {
                 changed.push((q, f64::NEG_INFINITY));
