@@ -11,7 +11,7 @@ use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa, Kernel};
 use crate::lane::{exp_neg, lane_sum};
 use crate::point::Point;
-use crate::spatial::{bounds, SortedCloud};
+use crate::spatial::{bounds, radix_order, SortedCloud};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
@@ -71,35 +71,6 @@ type ColumnMap = HashMap<u64, (u32, u32), BuildHasherDefault<CellHasher>>;
 
 /// Bits of a cell coordinate in a packed key (so at most 2^21 cells per axis).
 const AXIS_BITS: u32 = 21;
-/// Bits sorted per pass of [`radix_order`].
-const DIGIT_BITS: u32 = 11;
-
-/// The positions 0..keys.len() in ascending key order, ties in ascending position: a stable
-/// LSD radix sort over the `bits` low bits of the keys (every key must fit them).
-pub(crate) fn radix_order(keys: &[u64], bits: u32) -> Vec<u32> {
-    let mut order: Vec<u32> = (0..keys.len() as u32).collect();
-    let mut next = vec![0u32; keys.len()];
-    let mut shift = 0;
-    while shift < bits {
-        let digit = |i: u32| ((keys[i as usize] >> shift) & ((1 << DIGIT_BITS) - 1)) as usize;
-        let mut start = vec![0usize; (1 << DIGIT_BITS) + 1];
-        for &i in &order {
-            start[digit(i) + 1] += 1;
-        }
-        for d in 1..start.len() {
-            start[d] += start[d - 1];
-        }
-        for &i in &order {
-            let d = digit(i);
-            next[start[d]] = i;
-            start[d] += 1;
-        }
-        std::mem::swap(&mut order, &mut next);
-        shift += DIGIT_BITS;
-    }
-    order
-}
-
 /// Points grouped by the cells of size `h` (per axis) counted from a corner `lo`: occupied
 /// cells in lexicographic (x, y, z) order, each cell's points in ascending position. The
 /// cells of one (x, y) column are consecutive, so the cells z - 1 ..= z + 1 of a column
@@ -131,27 +102,34 @@ impl CellIndex {
     /// `None` when some point's cell coordinate is not below 2^21 (or NaN).
     pub(crate) fn new(points: &[Point], lo: Point, h: [f64; 3]) -> Option<CellIndex> {
         let limit = (1u64 << AXIS_BITS) as f64;
-        let coords: Vec<Option<u64>> = points
+        let coords: Vec<Option<[u32; 3]>> = points
             .par_iter()
             .map(|p| {
-                let mut key = 0u64;
+                let mut c = [0u32; 3];
                 for a in 0..3 {
-                    let c = ((p[a] - lo[a]) / h[a]).floor();
-                    if !(c >= 0.0 && c < limit) {
+                    let v = ((p[a] - lo[a]) / h[a]).floor();
+                    if !(v >= 0.0 && v < limit) {
                         return None;
                     }
-                    key |= (c as u64) << (AXIS_BITS * (2 - a as u32));
+                    c[a] = v as u32;
                 }
-                Some(key)
+                Some(c)
             })
             .collect();
-        let keys: Vec<u64> = coords.into_iter().collect::<Option<Vec<u64>>>()?;
-        let top = keys.iter().fold(0u64, |m, &k| m | k);
-        let order = radix_order(&keys, 64 - top.leading_zeros());
+        let coords: Vec<[u32; 3]> = coords.into_iter().collect::<Option<Vec<_>>>()?;
+        // Sorted on keys packed as tight as the occupied ranges allow (fewer radix passes).
+        let top = coords
+            .iter()
+            .fold([0u32; 3], |m, c| std::array::from_fn(|a| m[a] | c[a]));
+        let bits = top.map(|t| 32 - t.leading_zeros());
+        let keys: Vec<u64> = coords
+            .par_iter()
+            .map(|c| {
+                ((c[0] as u64) << (bits[1] + bits[2])) | ((c[1] as u64) << bits[2]) | c[2] as u64
+            })
+            .collect();
+        let order = radix_order(&keys, bits.iter().sum());
         let mask = (1u64 << AXIS_BITS) - 1;
-        let unpack = |k: u64| -> [i64; 3] {
-            std::array::from_fn(|a| ((k >> (AXIS_BITS * (2 - a as u32))) & mask) as i64)
-        };
         let mut cells = Vec::new();
         let mut map = ColumnMap::default();
         let mut start = 0;
@@ -161,12 +139,13 @@ impl CellIndex {
             while end < order.len() && keys[order[end] as usize] == k {
                 end += 1;
             }
-            let column = k >> AXIS_BITS;
+            let at = coords[order[start] as usize].map(|v| v as i64);
+            let column = ((at[0] as u64) << AXIS_BITS) | at[1] as u64;
             let c = cells.len() as u32;
             map.entry(column)
                 .and_modify(|r: &mut (u32, u32)| r.1 = c + 1)
                 .or_insert((c, c + 1));
-            cells.push((unpack(k), start, end));
+            cells.push((at, start, end));
             start = end;
         }
         let (nx, ny) = cells.iter().fold((0u64, 0u64), |(x, y), &(k, _, _)| {
@@ -896,19 +875,6 @@ mod tests {
             .map(|p| d.iter().filter(|q| near(cell(p), cell(q))).count())
             .sum();
         assert_eq!(cell_block_pairs(&pts, h).0, want as f64);
-    }
-
-    #[test]
-    fn radix_order_is_a_stable_sort() {
-        let mut u = crate::test_rng::uniform(23);
-        for (n, bits) in [(0usize, 8u32), (1, 1), (500, 5), (3000, 30), (2000, 63)] {
-            let keys: Vec<u64> = (0..n)
-                .map(|_| ((u() * (1u64 << 53) as f64) as u64) & ((1u64 << bits) - 1))
-                .collect();
-            let mut want: Vec<u32> = (0..n as u32).collect();
-            want.sort_by_key(|&i| (keys[i as usize], i));
-            assert_eq!(radix_order(&keys, bits), want, "n={n} bits={bits}");
-        }
     }
 
     #[test]

@@ -37,6 +37,66 @@ pub(crate) fn spread_bits(v: u64) -> u64 {
     x
 }
 
+/// Most bits sorted per pass of [`radix_order`].
+const DIGIT_BITS: u32 = 12;
+
+/// The positions 0..keys.len() in ascending key order, ties in ascending position: a stable
+/// LSD radix sort over the `bits` low bits of the keys (every key must fit them), in
+/// ceil(bits / 12) passes of equal digits.
+pub(crate) fn radix_order(keys: &[u64], bits: u32) -> Vec<u32> {
+    let mut order: Vec<u32> = (0..keys.len() as u32).collect();
+    let mut next = vec![0u32; keys.len()];
+    let passes = bits.div_ceil(DIGIT_BITS);
+    let width = if passes == 0 {
+        0
+    } else {
+        bits.div_ceil(passes)
+    };
+    let mut shift = 0;
+    while shift < bits {
+        let digit = |i: u32| ((keys[i as usize] >> shift) & ((1 << width) - 1)) as usize;
+        let mut start = vec![0usize; (1 << width) + 1];
+        for &i in &order {
+            start[digit(i) + 1] += 1;
+        }
+        for d in 1..start.len() {
+            start[d] += start[d - 1];
+        }
+        for &i in &order {
+            let d = digit(i);
+            next[start[d]] = i;
+            start[d] += 1;
+        }
+        std::mem::swap(&mut order, &mut next);
+        shift += width;
+    }
+    order
+}
+
+/// Up to this many points the Morton keys are radix-sorted (one thread, 6 passes); beyond, a
+/// parallel comparison sort is faster on two cores (the k-NN at 1e6 points: 1.04x slower by
+/// radix).
+const RADIX_SORT_MAX: usize = 1 << 18;
+
+/// (key, position) pairs in ascending order (ties by position) of 63-bit `keys`, by a radix
+/// sort or by a parallel comparison sort: the same result.
+fn keyed_order(keys: Vec<u64>, radix: bool) -> Vec<(u64, u32)> {
+    if radix {
+        radix_order(&keys, 63)
+            .into_par_iter()
+            .map(|i| (keys[i as usize], i))
+            .collect()
+    } else {
+        let mut keyed: Vec<(u64, u32)> = keys
+            .into_par_iter()
+            .enumerate()
+            .map(|(i, k)| (k, i as u32))
+            .collect();
+        keyed.par_sort_unstable();
+        keyed
+    }
+}
+
 /// The Morton (Z-order) key of each point, 21 bits per axis over the cloud's bounding cube.
 #[cfg(test)]
 pub(crate) fn morton_keys(points: &[Point]) -> Vec<u64> {
@@ -138,12 +198,8 @@ impl SortedCloud {
         // Morton order (ties by index); equal coordinates share a key, so within each run of
         // equal keys a second sort by the coordinates' bits makes duplicates adjacent.
         let frame = MortonFrame::new(points);
-        let mut keyed: Vec<(u64, u32)> = points
-            .par_iter()
-            .enumerate()
-            .map(|(i, p)| (frame.key(p), i as u32))
-            .collect();
-        keyed.par_sort_unstable();
+        let keys: Vec<u64> = points.par_iter().map(|p| frame.key(p)).collect();
+        let mut keyed = keyed_order(keys, points.len() <= RADIX_SORT_MAX);
         // The inverse map, scattered from all threads (relaxed stores of distinct slots:
         // plain writes, the order of no consequence).
         let slot: Vec<AtomicUsize> = (0..points.len())
@@ -392,6 +448,36 @@ pub(crate) fn euclidean_sq(a: &Point, b: &Point) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn radix_order_is_a_stable_sort() {
+        let mut u = crate::test_rng::uniform(23);
+        for (n, bits) in [(0usize, 8u32), (1, 1), (500, 5), (3000, 30), (2000, 63)] {
+            let keys: Vec<u64> = (0..n)
+                .map(|_| ((u() * (1u64 << 53) as f64) as u64) & ((1u64 << bits) - 1))
+                .collect();
+            let mut want: Vec<u32> = (0..n as u32).collect();
+            want.sort_by_key(|&i| (keys[i as usize], i));
+            assert_eq!(radix_order(&keys, bits), want, "n={n} bits={bits}");
+        }
+    }
+
+    #[test]
+    fn both_key_sorts_agree() {
+        let mut u = crate::test_rng::uniform(41);
+        let keys: Vec<u64> = (0..5000)
+            .map(|i| {
+                if i % 7 == 0 {
+                    12345
+                } else {
+                    (u() * (1u64 << 63) as f64) as u64
+                }
+            })
+            .collect();
+        let radix = keyed_order(keys.clone(), true);
+        assert_eq!(radix, keyed_order(keys, false));
+        assert!(radix.windows(2).all(|w| w[0] < w[1]));
+    }
 
     #[test]
     fn sorted_cloud_is_a_permutation() {
