@@ -9,15 +9,14 @@
 use crate::error::{Error, Result};
 use crate::interrupt::{Interrupt, Poll};
 use crate::isa::{self, Isa, Kernel};
-use crate::lane::exp_neg;
+use crate::lane::{exp_neg, lane_sum};
 use crate::point::Point;
-use crate::spatial::{bounds, spread_bits, SortedCloud};
+use crate::spatial::{bounds, radix_order, SortedCloud};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
+use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Rows of a cell are padded to a multiple of this (the fast kernel's chunk of rows).
-const ROW_PAD: usize = CHUNK;
 /// Coordinate of padding rows: far from everything, with a finite square.
 const PAD: f64 = 1e150;
 /// Cells processed between two interrupt checks.
@@ -68,19 +67,210 @@ impl Hasher for CellHasher {
 }
 
 type CellMap = HashMap<[i64; 3], usize, BuildHasherDefault<CellHasher>>;
+type ColumnMap = HashMap<u64, (u32, u32), BuildHasherDefault<CellHasher>>;
+
+/// Bits of a cell coordinate in a packed key (so at most 2^21 cells per axis).
+const AXIS_BITS: u32 = 21;
+/// Points grouped by the cells of size `h` (per axis) counted from a corner `lo`: occupied
+/// cells in lexicographic (x, y, z) order, each cell's points in ascending position. The
+/// cells of one (x, y) column are consecutive, so the cells z - 1 ..= z + 1 of a column
+/// are one range of `members`: a 3 x 3 x 3 block is 9 ranges, and the block's points come
+/// in the order of the cells' offsets (dx, dy, dz) lexicographically.
+pub(crate) struct CellIndex {
+    lo: Point,
+    h: [f64; 3],
+    /// Point positions, grouped by cell.
+    members: Vec<u32>,
+    /// Per occupied cell: its (x, y, z) coordinates and its range in `members`.
+    cells: Vec<([i64; 3], usize, usize)>,
+    /// Per (x, y) column: its range in `cells`, ascending z.
+    columns: Columns,
+    /// Number of occupied columns.
+    occupied_columns: usize,
+}
+
+/// Where each (x, y) column's cells are: a dense table over 0 ..= max x, 0 ..= max y when
+/// it is small (entry `x * ny + y`, empty ranges for empty columns), else a map keyed
+/// `x << 21 | y`.
+enum Columns {
+    Dense { ny: u64, ranges: Vec<(u32, u32)> },
+    Sparse(ColumnMap),
+}
+
+impl CellIndex {
+    /// Groups `points` by cells of `h` from the corner `lo` (every point at or above it);
+    /// `None` when some point's cell coordinate is not below 2^21 (or NaN).
+    pub(crate) fn new(points: &[Point], lo: Point, h: [f64; 3]) -> Option<CellIndex> {
+        let limit = (1u64 << AXIS_BITS) as f64;
+        let coords: Vec<Option<[u32; 3]>> = points
+            .par_iter()
+            .map(|p| {
+                let mut c = [0u32; 3];
+                for a in 0..3 {
+                    let v = ((p[a] - lo[a]) / h[a]).floor();
+                    if !(v >= 0.0 && v < limit) {
+                        return None;
+                    }
+                    c[a] = v as u32;
+                }
+                Some(c)
+            })
+            .collect();
+        let coords: Vec<[u32; 3]> = coords.into_iter().collect::<Option<Vec<_>>>()?;
+        // Sorted on keys packed as tight as the occupied ranges allow (fewer radix passes).
+        let top = coords
+            .iter()
+            .fold([0u32; 3], |m, c| std::array::from_fn(|a| m[a] | c[a]));
+        let bits = top.map(|t| 32 - t.leading_zeros());
+        let keys: Vec<u64> = coords
+            .par_iter()
+            .map(|c| {
+                ((c[0] as u64) << (bits[1] + bits[2])) | ((c[1] as u64) << bits[2]) | c[2] as u64
+            })
+            .collect();
+        let order = radix_order(&keys, bits.iter().sum());
+        let mask = (1u64 << AXIS_BITS) - 1;
+        let mut cells = Vec::new();
+        let mut map = ColumnMap::default();
+        let mut start = 0;
+        while start < order.len() {
+            let k = keys[order[start] as usize];
+            let mut end = start + 1;
+            while end < order.len() && keys[order[end] as usize] == k {
+                end += 1;
+            }
+            let at = coords[order[start] as usize].map(|v| v as i64);
+            let column = ((at[0] as u64) << AXIS_BITS) | at[1] as u64;
+            let c = cells.len() as u32;
+            map.entry(column)
+                .and_modify(|r: &mut (u32, u32)| r.1 = c + 1)
+                .or_insert((c, c + 1));
+            cells.push((at, start, end));
+            start = end;
+        }
+        let (nx, ny) = cells.iter().fold((0u64, 0u64), |(x, y), &(k, _, _)| {
+            (x.max(k[0] as u64 + 1), y.max(k[1] as u64 + 1))
+        });
+        let occupied_columns = map.len();
+        let columns = if nx * ny <= (1 << 16).max(8 * points.len() as u64) {
+            let mut ranges = vec![(0u32, 0u32); (nx * ny) as usize];
+            for (&key, &r) in &map {
+                ranges[((key >> AXIS_BITS) * ny + (key & mask)) as usize] = r;
+            }
+            Columns::Dense { ny, ranges }
+        } else {
+            Columns::Sparse(map)
+        };
+        Some(CellIndex {
+            lo,
+            h,
+            members: order,
+            cells,
+            columns,
+            occupied_columns,
+        })
+    }
+
+    /// The cells' size per axis.
+    pub(crate) fn cell_size(&self) -> [f64; 3] {
+        self.h
+    }
+
+    /// Number of occupied cells.
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    /// The `members` range of the cells z0 ..= z1 of column (x, y), if any is occupied.
+    #[inline]
+    fn column_range(&self, x: i64, y: i64, z0: i64, z1: i64) -> Option<(usize, usize)> {
+        if x < 0 || y < 0 || x > (1 << AXIS_BITS) || y > (1 << AXIS_BITS) {
+            return None;
+        }
+        let (x, y) = (x as u64, y as u64);
+        let (s, e) = match &self.columns {
+            Columns::Dense { ny, ranges } => {
+                if y >= *ny {
+                    return None;
+                }
+                *ranges.get((x * ny + y) as usize)?
+            }
+            Columns::Sparse(map) => *map.get(&((x << AXIS_BITS) | y))?,
+        };
+        let col = &self.cells[s as usize..e as usize];
+        let a = col.partition_point(|c| c.0[2] < z0);
+        let b = col.partition_point(|c| c.0[2] <= z1);
+        (a < b).then(|| (col[a].1, col[b - 1].2))
+    }
+
+    /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`, one
+    /// per occupied column, in the order of the offsets (dx, dy, dz).
+    #[cfg(test)]
+    fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
+        out.clear();
+        let k = self.cells[cell].0;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some(r) = self.column_range(k[0] + dx, k[1] + dy, k[2] - 1, k[2] + 1) {
+                    out.push(r);
+                }
+            }
+        }
+    }
+
+    /// Calls `f` with every position whose point may lie within `half[a]` of `centre` on
+    /// every axis (all of those, and others of the same cells). `centre` must be finite.
+    pub(crate) fn visit(&self, centre: &Point, half: [f64; 3], mut f: impl FnMut(usize)) {
+        // (a margin of 1e-6 cell against the rounding of the cell coordinates; clamped to
+        // the occupied range, so that far-off boxes cannot overflow)
+        let top = (1i64 << AXIS_BITS) as f64;
+        let range = |a: usize| {
+            let t = (centre[a] - self.lo[a]) / self.h[a];
+            let w = half[a] / self.h[a] + 1e-6;
+            (
+                (t - w).floor().clamp(-1.0, top) as i64,
+                (t + w).floor().clamp(-1.0, top) as i64,
+            )
+        };
+        let (x, y, z) = (range(0), range(1), range(2));
+        let span = |(a, b): (i64, i64)| (b - a + 1).max(0) as f64;
+        if span(x) * span(y) > self.occupied_columns as f64 {
+            // A box of more columns than are occupied (r far beyond rb): the occupied cells
+            // in it, in cell order.
+            for &(k, s, e) in &self.cells {
+                if (x.0..=x.1).contains(&k[0])
+                    && (y.0..=y.1).contains(&k[1])
+                    && (z.0..=z.1).contains(&k[2])
+                {
+                    for &m in &self.members[s..e] {
+                        f(m as usize);
+                    }
+                }
+            }
+            return;
+        }
+        for i in x.0..=x.1 {
+            for j in y.0..=y.1 {
+                if let Some((s, e)) = self.column_range(i, j, z.0, z.1) {
+                    for &m in &self.members[s..e] {
+                        f(m as usize);
+                    }
+                }
+            }
+        }
+    }
+}
 
 /// The distinct points of a [`SortedCloud`] grouped by cells of size `h` (per axis).
 pub(crate) struct Grid {
     /// Cloud sorted positions, grouped by cell.
-    members: Vec<usize>,
+    index: CellIndex,
     /// Coordinates and weights in `members` order, so that a cell's points are contiguous.
     xs: Vec<f64>,
     ys: Vec<f64>,
     zs: Vec<f64>,
     ws: Vec<f64>,
-    /// Per occupied cell: its key and its range in `members`.
-    cells: Vec<([i64; 3], usize, usize)>,
-    map: CellMap,
 }
 
 impl Grid {
@@ -96,165 +286,54 @@ impl Grid {
         if (0..3).any(|a| cells(a).is_nan() || cells(a) >= MAX_CELLS_PER_AXIS) {
             return None;
         }
-        // Cell indices of 21 bits per axis interleaved into one Morton key: cells sort along
-        // a Z-curve, so a cell's neighbours mostly sit nearby in memory.
-        let key = |p: &Point| -> u64 {
-            let c: [u64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as u64);
-            spread_bits(c[0]) | (spread_bits(c[1]) << 1) | (spread_bits(c[2]) << 2)
+        let index = CellIndex::new(raw, lo, h)?;
+        let column = |a: usize| -> Vec<f64> {
+            index
+                .members
+                .par_iter()
+                .map(|&i| raw[i as usize][a])
+                .collect()
         };
-        let mut keyed: Vec<(u64, u32)> = raw
+        let (xs, ys, zs) = (column(0), column(1), column(2));
+        let ws = index
+            .members
             .par_iter()
-            .enumerate()
-            .map(|(i, p)| (key(p), i as u32))
+            .map(|&i| weight[i as usize])
             .collect();
-        keyed.par_sort_unstable();
-        let unpack = |k: u64| -> [i64; 3] { std::array::from_fn(|a| compact_bits(k >> a) as i64) };
-        let mut cells = Vec::new();
-        let mut start = 0;
-        while start < keyed.len() {
-            let k = keyed[start].0;
-            let mut end = start + 1;
-            while end < keyed.len() && keyed[end].0 == k {
-                end += 1;
-            }
-            cells.push((unpack(k), start, end));
-            start = end;
-        }
-        let map: CellMap = cells
-            .iter()
-            .enumerate()
-            .map(|(c, &(k, _, _))| (k, c))
-            .collect();
-        let members: Vec<usize> = keyed.into_iter().map(|(_, i)| i as usize).collect();
-        let xs = members.iter().map(|&i| raw[i][0]).collect();
-        let ys = members.iter().map(|&i| raw[i][1]).collect();
-        let zs = members.iter().map(|&i| raw[i][2]).collect();
-        let ws = members.iter().map(|&i| weight[i]).collect();
         Some(Grid {
-            members,
+            index,
             xs,
             ys,
             zs,
             ws,
-            cells,
-            map,
         })
     }
 
-    fn members_of(&self, cell: usize) -> &[usize] {
-        let (_, s, e) = self.cells[cell];
-        &self.members[s..e]
-    }
-
-    /// The `members` ranges of the occupied cells of the 3 x 3 x 3 block around `cell`.
-    fn block(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
-        out.clear();
-        let k = self.cells[cell].0;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    if let Some(&c) = self.map.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
-                        let (_, s, e) = self.cells[c];
-                        out.push((s, e));
-                    }
-                }
-            }
-        }
+    /// The cell index (positions of the cloud grouped by cell).
+    pub(crate) fn index(&self) -> &CellIndex {
+        &self.index
     }
 }
 
 /// Per-thread work space.
 #[derive(Default)]
 struct Scratch {
+    /// The `members` ranges of the current cell's forward half-block.
     ranges: Vec<(usize, usize)>,
-    /// The current cell's rows, axis by axis.
+    /// The current cell's rows, axis by axis, padded to whole chunks with far-away rows.
     rows: [Vec<f64>; 3],
+    /// The rows' weights (0 for padding).
+    weights: Vec<f64>,
+    /// The rows' sums over the cell and its forward half-block.
+    sums: Vec<f64>,
+    /// The half-block's points' sums over the cell's rows (one per point of `ranges`).
+    cols: Vec<f64>,
     /// Pair terms since the task last polled the interrupt.
     ticks: usize,
 }
 
-/// Runs `per_cell` over every occupied cell in parallel (chunks of cells between interrupt
-/// checks; inside a cell the kernels poll it every few thousand pair terms, so that one huge
-/// cell stops too) and writes each cell's values to its members' sorted positions.
-fn over_cells<F>(grid: &Grid, n: usize, interrupt: Interrupt, per_cell: F) -> Result<Vec<f64>>
-where
-    F: Fn(usize, &mut Scratch, &Poll) -> Vec<f64> + Sync,
-{
-    let mut out = vec![0.0; n];
-    let ncells = grid.cells.len();
-    let poll = Poll::new(interrupt);
-    let mut start = 0;
-    while start < ncells {
-        if poll.check() {
-            return Err(Error::Interrupted);
-        }
-        let end = (start + CELL_CHUNK).min(ncells);
-        let values: Vec<Vec<f64>> = (start..end)
-            .into_par_iter()
-            .map_init(Scratch::default, |s, c| per_cell(c, s, &poll))
-            .collect();
-        if poll.stopped() {
-            return Err(Error::Interrupted);
-        }
-        for (c, vals) in (start..end).zip(values) {
-            for (&q, v) in grid.members_of(c).iter().zip(vals) {
-                out[q] = v;
-            }
-        }
-        start = end;
-    }
-    Ok(out)
-}
-
 // ---------------------------------------------------------------------------------------
 // Truncated density
-
-/// The rows of one cell, axis by axis, padded to whole vectors with far-away rows.
-fn load_rows(cloud: &SortedCloud, grid: &Grid, cell: usize, s: &mut Scratch) -> usize {
-    let members = grid.members_of(cell);
-    let padded = members.len().div_ceil(ROW_PAD) * ROW_PAD;
-    for (a, v) in s.rows.iter_mut().enumerate() {
-        v.clear();
-        v.extend(members.iter().map(|&i| cloud.points()[i][a]));
-        v.resize(padded, PAD);
-    }
-    members.len()
-}
-
-/// The contract's formula in the reference's operation order (divisions, square root):
-/// used for cells where the fast kernel met a pair within rounding of the cutoff.
-#[inline(always)]
-fn density_rows_exact<const FMA: bool>(
-    grid: &Grid,
-    ra: [f64; 3],
-    cutoff: f64,
-    s: &Scratch,
-    m: usize,
-    poll: &Poll,
-    ticks: &mut usize,
-) -> Vec<f64> {
-    let [rx, ry, rz] = &s.rows;
-    let mut acc = vec![0.0f64; rx.len()];
-    for &(start, end) in &s.ranges {
-        for j in start..end {
-            if poll.tick(ticks, rx.len()) {
-                // Stopped: the caller discards every cell's values.
-                return acc;
-            }
-            let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
-            for (((a, &x), &y), &z) in acc.iter_mut().zip(rx).zip(ry).zip(rz) {
-                let dx = (x - qx) / ra[0];
-                let dy = (y - qy) / ra[1];
-                let dz = (z - qz) / ra[2];
-                let d2 = dx * dx + dy * dy + dz * dz;
-                let term = w * exp_neg::<FMA>(-4.0 * d2);
-                *a += if d2.sqrt() <= cutoff { term } else { 0.0 };
-            }
-        }
-    }
-    acc.truncate(m);
-    acc
-}
 
 /// Rows of a cell handled together against each neighbour: one AVX2 vector of f64 (two
 /// half-vectors in the baseline build, half an AVX-512 one). A fixed-size chunk keeps its
@@ -262,110 +341,207 @@ fn density_rows_exact<const FMA: bool>(
 /// one vector instead of the scalar remainder of a wider unrolled loop (a chunk of 8 was
 /// no faster on the AVX2 machine).
 const CHUNK: usize = 4;
+/// Rows of a cell are padded to a multiple of this.
+const ROW_PAD: usize = CHUNK;
 
-/// The cell's density sums, or `None` when some pair lies so close to the cutoff that
-/// rounding could decide it (then the caller runs [`density_rows_exact`]). Multiplies by
-/// 1/ra and compares d2 against the square of the cutoff instead of dividing and taking a
-/// square root per pair (those were most of the time): the terms agree with the exact
-/// formula to ~1e-15, and every pair outside a 1e-12 band around the cutoff is decided as
-/// the exact formula decides it.
-///
-/// The rows go in chunks of [`CHUNK`]; each chunk meets every neighbour j in a fixed
-/// order, so each row's sum runs over j in the block's order whatever the vector width.
-/// When no row of the chunk is within the band's outer edge of j, the chunk's terms are
-/// all exactly 0 and the exponential is skipped (adding 0.0 to the sums would not change
-/// a bit): with ~4x more candidates in a 27-cell block than pairs within the cutoff, most
-/// (chunk, neighbour) meetings are of that kind.
+impl CellIndex {
+    /// The `members` ranges of the occupied cells of `cell`'s forward half-block: the 13
+    /// neighbours whose offset (dx, dy, dz) comes after (0, 0, 0) lexicographically (dz = 1
+    /// of its own column, dy = 1 of its x, all of x + 1). Every unordered pair of
+    /// neighbouring cells is one cell and a cell of its forward half-block.
+    fn forward(&self, cell: usize, out: &mut Vec<(usize, usize)>) {
+        out.clear();
+        let k = self.cells[cell].0;
+        let columns = [
+            (0, 0, k[2] + 1),
+            (0, 1, k[2] - 1),
+            (1, -1, k[2] - 1),
+            (1, 0, k[2] - 1),
+            (1, 1, k[2] - 1),
+        ];
+        for (dx, dy, z0) in columns {
+            if let Some(r) = self.column_range(k[0] + dx, k[1] + dy, z0, k[2] + 1) {
+                out.push(r);
+            }
+        }
+    }
+}
+
+/// The masked pair terms exp(-4 d2) of a chunk of rows against one point, or `None` when
+/// all are exactly 0. `EXACT`: the contract's formula in the reference's operation order
+/// (divisions by `scale` = ra, a pair counts when sqrt(d2) <= `limit[0]` = cutoff). Else
+/// multiplications by `scale` = 1/ra and a comparison of d2 with the squared cutoff band
+/// `limit` = [c2 (1 - 1e-12), c2 (1 + 1e-12)]: the terms agree with the exact formula to
+/// ~1e-15, and every pair outside the band is decided as the exact formula decides it;
+/// `unsure` is set for a lane that met a pair inside it (the caller then takes the exact
+/// path for the whole cell).
 #[inline(always)]
-fn density_rows_fast<const FMA: bool>(
+fn chunk_terms<const FMA: bool, const EXACT: bool>(
+    x: &[f64; CHUNK],
+    y: &[f64; CHUNK],
+    z: &[f64; CHUNK],
+    q: [f64; 3],
+    scale: [f64; 3],
+    limit: [f64; 2],
+    unsure: &mut [u64; CHUNK],
+) -> Option<[f64; CHUNK]> {
+    let d2: [f64; CHUNK] = std::array::from_fn(|l| {
+        let (dx, dy, dz) = if EXACT {
+            (
+                (x[l] - q[0]) / scale[0],
+                (y[l] - q[1]) / scale[1],
+                (z[l] - q[2]) / scale[2],
+            )
+        } else {
+            (
+                (x[l] - q[0]) * scale[0],
+                (y[l] - q[1]) * scale[1],
+                (z[l] - q[2]) * scale[2],
+            )
+        };
+        dx * dx + dy * dy + dz * dz
+    });
+    if EXACT {
+        let inside: [bool; CHUNK] = std::array::from_fn(|l| d2[l].sqrt() <= limit[0]);
+        if !inside.iter().fold(false, |n, &v| n | v) {
+            return None;
+        }
+        Some(std::array::from_fn(|l| {
+            let t = exp_neg::<FMA>(-4.0 * d2[l]);
+            if inside[l] {
+                t
+            } else {
+                0.0
+            }
+        }))
+    } else {
+        if !d2.iter().fold(false, |n, &v| n | (v <= limit[1])) {
+            return None;
+        }
+        for l in 0..CHUNK {
+            unsure[l] |= (d2[l] > limit[0] && d2[l] <= limit[1]) as u64;
+        }
+        Some(std::array::from_fn(|l| {
+            let t = exp_neg::<FMA>(-4.0 * d2[l]);
+            if d2[l] <= limit[0] {
+                t
+            } else {
+                0.0
+            }
+        }))
+    }
+}
+
+/// One cell's share of the density: in `s.sums` its rows' sums over the cell itself and
+/// over its forward half-block (`s.ranges`), in `s.cols` each half-block point's sum over
+/// the cell's rows; every pair term exp(-4 d2) is computed once for both of its points.
+/// False (fast path only) when some pair lay within the band (see [`chunk_terms`]).
+///
+/// The rows go in chunks of [`CHUNK`]; each chunk meets the cell's own points, then the
+/// half-block's, in a fixed order, so every sum runs in an order fixed by the grid alone
+/// (a chunk's terms for one point are summed across lanes pairwise, [`lane_sum`]). A
+/// (chunk, point) meeting whose terms are all exactly 0 is skipped (adding 0.0 would not
+/// change a bit): with ~3x more candidates in a block than pairs within the cutoff, most
+/// meetings are of that kind.
+#[inline(always)]
+fn cell_sums<const FMA: bool, const EXACT: bool>(
     grid: &Grid,
-    inv: [f64; 3],
-    band: [f64; 2],
-    s: &Scratch,
-    m: usize,
+    own: (usize, usize),
+    scale: [f64; 3],
+    limit: [f64; 2],
+    s: &mut Scratch,
     poll: &Poll,
-    ticks: &mut usize,
-) -> Option<Vec<f64>> {
-    let [rx, ry, rz] = &s.rows;
-    let mut acc = vec![0.0f64; rx.len()];
-    // (an integer OR: a floating-point count would be a sequential reduction and keep the
-    // loop from vectorising)
-    let mut unsure = 0u64;
-    let block: usize = s.ranges.iter().map(|&(a, b)| b - a).sum();
-    for (((out, cx), cy), cz) in acc
+) -> bool {
+    let Scratch {
+        ranges,
+        rows: [rx, ry, rz],
+        weights,
+        sums,
+        cols,
+        ticks,
+    } = s;
+    let forward: usize = ranges.iter().map(|&(a, b)| b - a).sum();
+    sums.clear();
+    sums.resize(rx.len(), 0.0);
+    cols.clear();
+    cols.resize(forward, 0.0);
+    let mut unsure = [0u64; CHUNK];
+    let work = CHUNK * (own.1 - own.0 + forward);
+    for ((((out, cx), cy), cz), cw) in sums
         .chunks_exact_mut(CHUNK)
         .zip(rx.chunks_exact(CHUNK))
         .zip(ry.chunks_exact(CHUNK))
         .zip(rz.chunks_exact(CHUNK))
+        .zip(weights.chunks_exact(CHUNK))
     {
-        if poll.tick(ticks, CHUNK * block) {
+        if poll.tick(ticks, work) {
             // Stopped: the caller discards every cell's values (and must not retry).
-            return Some(acc);
+            return true;
         }
         let x: [f64; CHUNK] = std::array::from_fn(|l| cx[l]);
         let y: [f64; CHUNK] = std::array::from_fn(|l| cy[l]);
         let z: [f64; CHUNK] = std::array::from_fn(|l| cz[l]);
+        let w: [f64; CHUNK] = std::array::from_fn(|l| cw[l]);
         let mut a = [0.0f64; CHUNK];
-        let mut un = [0u64; CHUNK];
-        for &(start, end) in &s.ranges {
-            for j in start..end {
-                let (qx, qy, qz, w) = (grid.xs[j], grid.ys[j], grid.zs[j], grid.ws[j]);
-                let d2: [f64; CHUNK] = std::array::from_fn(|l| {
-                    let dx = (x[l] - qx) * inv[0];
-                    let dy = (y[l] - qy) * inv[1];
-                    let dz = (z[l] - qz) * inv[2];
-                    dx * dx + dy * dy + dz * dz
-                });
-                let near = d2.iter().fold(false, |n, &v| n | (v <= band[1]));
-                if !near {
-                    continue;
-                }
+        for j in own.0..own.1 {
+            let q = [grid.xs[j], grid.ys[j], grid.zs[j]];
+            if let Some(t) = chunk_terms::<FMA, EXACT>(&x, &y, &z, q, scale, limit, &mut unsure) {
                 for l in 0..CHUNK {
-                    let term = w * exp_neg::<FMA>(-4.0 * d2[l]);
-                    a[l] += if d2[l] <= band[0] { term } else { 0.0 };
-                    un[l] |= (d2[l] > band[0] && d2[l] <= band[1]) as u64;
+                    a[l] += grid.ws[j] * t[l];
+                }
+            }
+        }
+        let mut col = cols.iter_mut();
+        for &(start, end) in ranges.iter() {
+            for (j, c) in (start..end).zip(&mut col) {
+                let q = [grid.xs[j], grid.ys[j], grid.zs[j]];
+                if let Some(t) = chunk_terms::<FMA, EXACT>(&x, &y, &z, q, scale, limit, &mut unsure)
+                {
+                    for l in 0..CHUNK {
+                        a[l] += grid.ws[j] * t[l];
+                    }
+                    *c += lane_sum::<f64, CHUNK>(std::array::from_fn(|l| w[l] * t[l]));
                 }
             }
         }
         out.copy_from_slice(&a);
-        unsure |= un.iter().fold(0, |u, &v| u | v);
     }
-    if unsure != 0 {
-        return None;
-    }
-    acc.truncate(m);
-    Some(acc)
+    EXACT || unsure.iter().all(|&u| u == 0)
 }
 
+/// [`cell_sums`] of one cell, by the fast path unless it meets a pair within rounding of
+/// the cutoff (or the radii are extreme: the relative-error argument needs normal numbers).
 #[inline(always)]
-fn density_rows<const FMA: bool>(
-    cloud: &SortedCloud,
+fn cell_density<const FMA: bool>(
     grid: &Grid,
     cell: usize,
     ra: [f64; 3],
     cutoff: f64,
     s: &mut Scratch,
     poll: &Poll,
-) -> Vec<f64> {
-    grid.block(cell, &mut s.ranges);
-    let m = load_rows(cloud, grid, cell, s);
+) {
+    let (_, start, end) = grid.index.cells[cell];
+    grid.index.forward(cell, &mut s.ranges);
+    let padded = (end - start).div_ceil(ROW_PAD) * ROW_PAD;
+    for (v, axis) in s.rows.iter_mut().zip([&grid.xs, &grid.ys, &grid.zs]) {
+        v.clear();
+        v.extend_from_slice(&axis[start..end]);
+        v.resize(padded, PAD);
+    }
+    s.weights.clear();
+    s.weights.extend_from_slice(&grid.ws[start..end]);
+    s.weights.resize(padded, 0.0);
     let inv = ra.map(|r| 1.0 / r);
     let c2 = cutoff * cutoff;
     let band = [c2 * (1.0 - 1e-12), c2 * (1.0 + 1e-12)];
-    // (the relative-error argument needs normal numbers: extreme radii take the exact path)
     let fast_ok = c2.is_normal() && c2 < 1e300 && inv.iter().all(|v| v.is_normal() && *v < 1e100);
-    let mut ticks = std::mem::take(&mut s.ticks);
-    let sums = fast_ok
-        .then(|| density_rows_fast::<FMA>(grid, inv, band, s, m, poll, &mut ticks))
-        .flatten()
-        .unwrap_or_else(|| density_rows_exact::<FMA>(grid, ra, cutoff, s, m, poll, &mut ticks));
-    s.ticks = ticks;
-    sums
+    if !(fast_ok && cell_sums::<FMA, false>(grid, (start, end), inv, band, s, poll)) {
+        cell_sums::<FMA, true>(grid, (start, end), ra, [cutoff; 2], s, poll);
+    }
 }
 
-/// [`density_rows`] of one cell as a [`Kernel`] for the dispatch.
+/// [`cell_density`] of one cell as a [`Kernel`] for the dispatch.
 struct CellDensity<'a> {
-    cloud: &'a SortedCloud,
     grid: &'a Grid,
     cell: usize,
     ra: [f64; 3],
@@ -375,11 +551,10 @@ struct CellDensity<'a> {
 }
 
 impl Kernel for CellDensity<'_> {
-    type Output = Vec<f64>;
+    type Output = ();
     #[inline(always)]
-    fn run<const FMA: bool>(self) -> Vec<f64> {
-        density_rows::<FMA>(
-            self.cloud,
+    fn run<const FMA: bool>(self) {
+        cell_density::<FMA>(
             self.grid,
             self.cell,
             self.ra,
@@ -411,25 +586,84 @@ pub(crate) fn grid_density_with(
     interrupt: Interrupt,
 ) -> Option<Result<Vec<f64>>> {
     let grid = Grid::new(cloud.points(), cloud.weights(), ra.map(|r| r * cutoff))?;
-    Some(over_cells(
-        &grid,
-        cloud.len(),
-        interrupt,
-        |cell, scratch, poll| {
-            isa::run(
-                level,
-                CellDensity {
-                    cloud,
-                    grid: &grid,
-                    cell,
-                    ra,
-                    cutoff,
-                    scratch,
-                    poll,
-                },
-            )
-        },
-    ))
+    Some(density_on_grid(cloud, &grid, ra, cutoff, level, interrupt))
+}
+
+/// Phases of the symmetric kernel: cells of one phase (x mod 2, y mod 3, z mod 3 alike)
+/// write disjoint rows (a cell writes its own and its forward half-block's, which lie
+/// within x ..= x + 1, y - 1 ..= y + 1, z - 1 ..= z + 1).
+const PHASES: usize = 18;
+
+/// [`grid_density_with`] on a grid already built over `cloud` with cells of `cutoff * ra`
+/// ([`Grid::new`] on the cloud's points and weights).
+///
+/// Each cell computes its pairs with itself and with its forward half-block, each pair
+/// once ([`cell_sums`]), and adds the sums to the rows they belong to. The cells run in
+/// [`PHASES`] fixed phases, in parallel within a phase, whose cells write disjoint rows:
+/// every row receives its partial sums in phase order, so the result does not depend on
+/// the number of threads or on the scheduling.
+pub(crate) fn density_on_grid(
+    cloud: &SortedCloud,
+    grid: &Grid,
+    ra: [f64; 3],
+    cutoff: f64,
+    level: Isa,
+    interrupt: Interrupt,
+) -> Result<Vec<f64>> {
+    let mut phases: Vec<Vec<usize>> = vec![Vec::new(); PHASES];
+    for (c, &(k, _, _)) in grid.index.cells.iter().enumerate() {
+        let p = (k[0] % 2) * 9 + (k[1] % 3) * 3 + k[2] % 3;
+        phases[p as usize].push(c);
+    }
+    // (f64 bits; 0 is +0.0. Relaxed loads and stores: within a phase no two cells touch
+    // one row, and rayon's join orders the phases.)
+    let acc: Vec<AtomicU64> = (0..grid.xs.len()).map(|_| AtomicU64::new(0)).collect();
+    let add = |k: usize, v: f64| {
+        let a = &acc[k];
+        a.store(
+            (f64::from_bits(a.load(Ordering::Relaxed)) + v).to_bits(),
+            Ordering::Relaxed,
+        );
+    };
+    let poll = Poll::new(interrupt);
+    for phase in &phases {
+        for cells in phase.chunks(CELL_CHUNK) {
+            if poll.check() {
+                return Err(Error::Interrupted);
+            }
+            cells
+                .par_iter()
+                .for_each_init(Scratch::default, |s, &cell| {
+                    isa::run(
+                        level,
+                        CellDensity {
+                            grid,
+                            cell,
+                            ra,
+                            cutoff,
+                            scratch: s,
+                            poll: &poll,
+                        },
+                    );
+                    let (_, start, end) = grid.index.cells[cell];
+                    for (k, &v) in (start..end).zip(&s.sums) {
+                        add(k, v);
+                    }
+                    let points = s.ranges.iter().flat_map(|&(a, b)| a..b);
+                    for (k, &v) in points.zip(&s.cols) {
+                        add(k, v);
+                    }
+                });
+            if poll.stopped() {
+                return Err(Error::Interrupted);
+            }
+        }
+    }
+    let mut out = vec![0.0; cloud.len()];
+    for (&q, a) in grid.index.members.iter().zip(acc) {
+        out[q as usize] = f64::from_bits(a.into_inner());
+    }
+    Ok(out)
 }
 
 /// The work guard's pair estimate (python/fruitcluster/_guards.py `density_pairs`) on a
@@ -641,6 +875,135 @@ mod tests {
             .map(|p| d.iter().filter(|q| near(cell(p), cell(q))).count())
             .sum();
         assert_eq!(cell_block_pairs(&pts, h).0, want as f64);
+    }
+
+    #[test]
+    fn cell_index_blocks_and_boxes_match_their_definitions() {
+        // (with a far-off point the column table is a map, not a dense table)
+        for far in [false, true] {
+            let mut pts = cloud(3000, 29);
+            if far {
+                pts.push([900.0, 700.0, 0.0]);
+            }
+            check_cell_index(&pts);
+        }
+    }
+
+    fn check_cell_index(pts: &[Point]) {
+        let h = [0.02, 0.03, 0.025];
+        let (lo, _) = bounds(pts);
+        let index = CellIndex::new(pts, lo, h).unwrap();
+        assert_eq!(
+            matches!(index.columns, Columns::Dense { .. }),
+            pts.len() == 3000
+        );
+        let cell = |p: &Point| -> [i64; 3] {
+            std::array::from_fn(|a| ((p[a] - lo[a]) / h[a]).floor() as i64)
+        };
+        // Cells in lexicographic order, members ascending within a cell.
+        assert!(index.cells.windows(2).all(|w| w[0].0 < w[1].0));
+        for &(k, s, e) in &index.cells {
+            let m = &index.members[s..e];
+            assert!(m.windows(2).all(|w| w[0] < w[1]));
+            assert!(m.iter().all(|&i| cell(&pts[i as usize]) == k));
+        }
+        assert_eq!(index.members.len(), pts.len());
+        // A block: the points of the 27 cells around, in offset order (dx, dy, dz).
+        let mut ranges = Vec::new();
+        for c in (0..index.len()).step_by(7) {
+            index.block(c, &mut ranges);
+            let got: Vec<u32> = ranges
+                .iter()
+                .flat_map(|&(s, e)| index.members[s..e].iter().copied())
+                .collect();
+            let k = index.cells[c].0;
+            let mut want = Vec::new();
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let n = [k[0] + dx, k[1] + dy, k[2] + dz];
+                        want.extend((0..pts.len() as u32).filter(|&i| cell(&pts[i as usize]) == n));
+                    }
+                }
+            }
+            assert_eq!(got, want, "cell {k:?}");
+        }
+        // A box visits every point within it, each once (boxes of a few cells and boxes
+        // wider than the cloud, which take the all-cells path).
+        for (i, half) in [[0.01, 0.02, 0.005], [0.07, 0.05, 0.09], [5.0, 5.0, 5.0]]
+            .into_iter()
+            .enumerate()
+        {
+            for centre in pts.iter().step_by(97 + i) {
+                let mut seen = Vec::new();
+                index.visit(centre, half, |q| seen.push(q));
+                let mut once = seen.clone();
+                once.sort_unstable();
+                once.dedup();
+                assert_eq!(once.len(), seen.len());
+                for (q, p) in pts.iter().enumerate() {
+                    if (0..3).all(|a| (p[a] - centre[a]).abs() <= half[a]) {
+                        assert!(once.binary_search(&q).is_ok(), "{q} missing");
+                    }
+                }
+            }
+        }
+        // Cell coordinates of 2^21 and above are refused.
+        assert!(CellIndex::new(pts, lo, [1e-9; 3]).is_none());
+    }
+
+    #[test]
+    fn bits_do_not_depend_on_the_threads() {
+        let pts = cloud(6000, 31);
+        let ra = [0.02, 0.03, 0.025];
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| density_at(&pts, ra, 1.0, crate::isa::detected()))
+        };
+        let one = run(1);
+        for threads in [2, 3, 5] {
+            let other = run(threads);
+            assert!(
+                one.iter()
+                    .zip(&other)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{threads} threads"
+            );
+        }
+    }
+
+    #[test]
+    fn forward_half_blocks_pair_each_neighbouring_cell_once() {
+        let pts = cloud(4000, 37);
+        let (lo, _) = bounds(&pts);
+        let index = CellIndex::new(&pts, lo, [0.02, 0.015, 0.01]).unwrap();
+        let cells_of = |ranges: &[(usize, usize)]| -> Vec<usize> {
+            (0..index.len())
+                .filter(|&c| {
+                    let (_, s, e) = index.cells[c];
+                    ranges.iter().any(|&(a, b)| a <= s && e <= b)
+                })
+                .collect()
+        };
+        let mut ranges = Vec::new();
+        let forward: Vec<Vec<usize>> = (0..index.len())
+            .map(|c| {
+                index.forward(c, &mut ranges);
+                cells_of(&ranges)
+            })
+            .collect();
+        for c in 0..index.len() {
+            index.block(c, &mut ranges);
+            let mut want = cells_of(&ranges);
+            want.retain(|&d| d != c);
+            let mut got: Vec<usize> = forward[c].clone();
+            got.extend((0..index.len()).filter(|&d| forward[d].contains(&c)));
+            got.sort_unstable();
+            assert_eq!(got, want, "cell {:?}", index.cells[c].0);
+        }
     }
 
     #[test]
