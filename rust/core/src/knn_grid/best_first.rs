@@ -2,8 +2,8 @@
 //! beyond their cell's block.
 
 use super::canonical::{canonical_mean, enough_within, wanted, Cand};
-use super::levels::{box_distances_sq, Frame, Level};
-use super::{LEAF, LEVELS, NONE};
+use super::levels::{box_distances_sq, cascade, Frame, Level};
+use super::{LEAF, NONE};
 use crate::isa::{self, Isa, Kernel};
 use crate::spatial::{euclidean_sq, SortedCloud};
 use std::cmp::Reverse;
@@ -21,6 +21,8 @@ pub(super) struct Search {
     cells: Vec<u32>,
     /// The top level and cell whose block `cells` holds.
     top_cell: Option<(usize, usize)>,
+    /// The ancestors' blocks ([`cascade`]).
+    chain: Vec<(u32, [u32; 27])>,
     /// The nearest others met so far: (squared distance, sorted position), ascending; at
     /// most those within the farthest needed copy's distance, ties included.
     best: Vec<(f64, usize)>,
@@ -46,9 +48,10 @@ pub(super) struct Search {
 pub(super) fn best_first(
     cloud: &SortedCloud,
     frame: &Frame,
-    levels: &[Level],
+    all: &[Level],
+    from: usize,
     unit: bool,
-    p: usize,
+    (p, fine_cell): (usize, usize),
     k: usize,
     upper2: f64,
     s: &mut Search,
@@ -58,15 +61,20 @@ pub(super) fn best_first(
         return Some(0.0);
     }
     let m = need as usize;
-    let li_top = levels.len() - 1;
+    let levels = &all[..=from];
+    let li_top = from;
     let lv = &levels[li_top];
-    let top = *lv
-        .map()
-        .get(&(frame.keys[p] >> (3 * (LEVELS - lv.level))))? as usize;
+    // The point's cell at the top level, up its cell's parents (no lookup), and that cell's
+    // block derived from its ancestors' (cached from query to query: consecutive queries
+    // share them), rather than by 27 lookups per query.
+    let mut top = fine_cell;
+    for level in &levels[..li_top] {
+        top = level.cells[top].parent as usize;
+    }
     if s.top_cell != Some((li_top, top)) {
+        let block = cascade(all, &mut s.chain, li_top, top);
         s.cells.clear();
-        s.cells
-            .extend(lv.block27(top).iter().copied().filter(|&o| o != NONE));
+        s.cells.extend(block.iter().copied().filter(|&o| o != NONE));
         s.top_cell = Some((li_top, top));
     }
     let raw = cloud.points()[p];
@@ -156,6 +164,13 @@ pub(super) fn best_first(
             }
         }
     }
+    if unit && s.best.len() == m {
+        // Single copies and no tie beyond the `m`-th: the kept are the neighbours, summed in
+        // ascending sorted position as the canonical rule does (its sorts spared).
+        s.best.sort_unstable_by_key(|b| b.1);
+        let sum = s.best.iter().fold(0.0, |sum, b| sum + b.0.sqrt());
+        return Some(sum / k as f64);
+    }
     s.cands.clear();
     s.cands
         .extend(s.best.iter().map(|&(d2, j)| (j, d2, cloud.weights()[j])));
@@ -184,8 +199,9 @@ struct BestFirst<'a> {
     cloud: &'a SortedCloud,
     frame: &'a Frame<'a>,
     levels: &'a [Level],
+    from: usize,
     unit: bool,
-    p: usize,
+    p: (usize, usize),
     k: usize,
     upper2: f64,
     search: &'a mut Search,
@@ -199,6 +215,7 @@ impl Kernel for BestFirst<'_> {
             self.cloud,
             self.frame,
             self.levels,
+            self.from,
             self.unit,
             self.p,
             self.k,
@@ -215,8 +232,9 @@ pub(super) fn best_first_on(
     cloud: &SortedCloud,
     frame: &Frame,
     levels: &[Level],
+    from: usize,
     unit: bool,
-    p: usize,
+    p: (usize, usize),
     k: usize,
     upper2: f64,
     search: &mut Search,
@@ -227,6 +245,7 @@ pub(super) fn best_first_on(
             cloud,
             frame,
             levels,
+            from,
             unit,
             p,
             k,

@@ -208,27 +208,14 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     if s.copies != copies {
         threshold(s, limit);
     }
-    // Compaction, in candidate order (ascending sorted position): only the kept
-    // candidates cost a scalar step. (Through local slices: the stores could otherwise
-    // alias the vectors' own fields, which would then be reloaded at every step.)
-    let mut n = 0;
-    {
-        let (d2, sel, sd) = (&s.d2[..], &mut s.sel[..], &mut s.sd[..]);
-        for (c, &mask) in s.masks.iter().enumerate() {
-            let mut mask = mask;
-            while mask != 0 {
-                let j = c * 64 + mask.trailing_zeros() as usize;
-                sel[n] = j as u32;
-                sd[n] = d2[j];
-                n += 1;
-                mask &= mask - 1;
-            }
-        }
-    }
+    // The kept distances alone when every candidate is a single copy (their places are
+    // needed only for copies and ties, and then compacted again).
+    let n = compact(s, !s.unit);
     if s.unit {
         if let Some(found) = nearest_single_copies(s, n, need as usize, k) {
             return Some(found);
         }
+        compact(s, true);
     }
     // Copies, or ties at the farthest needed distance: the general rule over the kept.
     s.cands.clear();
@@ -236,6 +223,30 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     s.cands
         .extend((0..n).map(|i| (s.sel[i] as usize, s.sd[i], copies_of(s.sel[i] as usize))));
     canonical_mean(&mut s.cands, need as f64, k)
+}
+
+/// Compaction of the candidates marked in `s.masks`, in candidate order (ascending sorted
+/// position): their distances into `s.sd` and, if `places`, their places into `s.sel`; only
+/// the kept candidates cost a scalar step. Returns how many.
+#[inline(always)]
+fn compact(s: &mut Scratch, places: bool) -> usize {
+    // (Through local slices: the stores could otherwise alias the vectors' own fields,
+    // which would then be reloaded at every step.)
+    let mut n = 0;
+    let (d2, sel, sd) = (&s.d2[..], &mut s.sel[..], &mut s.sd[..]);
+    for (c, &mask) in s.masks.iter().enumerate() {
+        let mut mask = mask;
+        while mask != 0 {
+            let j = c * 64 + mask.trailing_zeros() as usize;
+            if places {
+                sel[n] = j as u32;
+            }
+            sd[n] = d2[j];
+            n += 1;
+            mask &= mask - 1;
+        }
+    }
+    n
 }
 
 /// The k-NN mean over the `n` kept candidates (`s.sd`, candidate order), all single copies,
@@ -275,25 +286,23 @@ pub(super) fn nearest_single_copies(
     if below != m {
         return None;
     }
-    // The kept roots and distances, the others zeroed, in one vectorised pass (a branch per
-    // candidate would be mispredicted half the time); then the roots added in order:
-    // adding 0.0 leaves a sum of non-negative terms unchanged.
-    s.roots.resize(n, 0.0);
-    s.kept.resize(n, 0.0);
-    for (((root, kept), &d), &r) in s
-        .roots
-        .iter_mut()
-        .zip(s.kept.iter_mut())
-        .zip(&s.sd[..n])
-        .zip(&rank[..n])
+    // The `m` kept distances, in candidate order, without a branch (a branch per candidate
+    // would be mispredicted half the time: each is written, and the next write moves on only
+    // past a kept one); then their roots (vectorised) added in that order.
+    s.kept.resize(n + 1, 0.0);
+    let mut at = 0;
     {
-        // All ones or all zeros; applied to the bits, not chosen by a branch.
-        let mask = 0u64.wrapping_sub(((r as usize) < m) as u64);
-        *root = f64::from_bits(d.sqrt().to_bits() & mask);
-        *kept = f64::from_bits(d.to_bits() & mask);
+        let kept = &mut s.kept[..];
+        for (&d, &r) in s.sd[..n].iter().zip(&rank[..n]) {
+            kept[at] = d;
+            at += ((r as usize) < m) as usize;
+        }
     }
+    let kept = &s.kept[..m];
+    s.roots.clear();
+    s.roots.extend(kept.iter().map(|&d| d.sqrt()));
     let sum = s.roots.iter().fold(0.0, |sum, &root| sum + root);
-    let farthest = s.kept.iter().fold(0.0, |far: f64, &d| far.max(d));
+    let farthest = kept.iter().fold(0.0, |far: f64, &d| far.max(d));
     Some((sum / k as f64, farthest))
 }
 

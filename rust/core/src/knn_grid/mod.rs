@@ -72,7 +72,7 @@ const MAX_CANDIDATES: usize = 4096;
 /// rather than opened.
 const LEAF: usize = 32;
 /// Levels above the finest through which the blocks are derived ([`levels::cascade`]).
-const CASCADE: usize = 3;
+const CASCADE: usize = 5;
 /// Levels above the finest whose blocks [`block::cell_knn`] tries for the points its own block
 /// cannot answer.
 const RETRY_LEVELS: usize = 1;
@@ -91,6 +91,8 @@ const TREE: f64 = f64::INFINITY;
 #[derive(Clone, Copy)]
 struct Pending {
     p: usize,
+    /// Its cell at the finest level.
+    cell: usize,
     /// Enough copies lie within this squared distance (infinite if unknown).
     upper2: f64,
     /// The level (index above the finest) its search starts from.
@@ -291,6 +293,7 @@ fn on_grid(
         .filter(|(_, &v)| v < 0.0)
         .map(|(p, &v)| Pending {
             p,
+            cell: 0,
             upper2: -v,
             start: 0,
             value: f64::NAN,
@@ -303,6 +306,8 @@ fn on_grid(
     pending.par_iter_mut().for_each_init(Vec::new, |best, q| {
         q.upper2 = q.upper2.min(window_bound(cloud, soa.unit, q.p, k, best));
         q.start = start_level(frame, fine_level, q.upper2);
+        // (The cells tile the sorted positions: the last starting at or before `p`.)
+        q.cell = fine.edges.partition_point(|&e| e as usize <= q.p) - 1;
     });
     for root in [false, true] {
         if pending.is_empty() {
@@ -334,9 +339,19 @@ fn on_grid(
                 if from >= levels.len() {
                     return;
                 }
-                let levels = &levels[..=from];
-                q.value = best_first_on(level, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s)
-                    .unwrap_or(f64::NAN);
+                q.value = best_first_on(
+                    level,
+                    cloud,
+                    frame,
+                    levels,
+                    from,
+                    soa.unit,
+                    (q.p, q.cell),
+                    k,
+                    q.upper2,
+                    s,
+                )
+                .unwrap_or(f64::NAN);
             });
         }
         if poll.stopped() {
