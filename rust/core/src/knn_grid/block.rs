@@ -10,6 +10,9 @@ use crate::isa::{self, Isa, Kernel};
 use crate::spatial::SortedCloud;
 use rayon::prelude::*;
 
+/// Points per task when [`Soa`] is built.
+const SOA_CHUNK: usize = 1 << 14;
+
 /// Per-task work space, reused from cell to cell.
 #[derive(Default)]
 pub(super) struct Scratch {
@@ -64,10 +67,24 @@ pub(super) struct Soa {
 
 impl Soa {
     pub(super) fn new(cloud: &SortedCloud) -> Soa {
-        // One parallel copy per axis (a rayon `unzip` into three vectors cost ~5x as much).
-        let axis = |a: usize| -> Vec<f64> { cloud.points().par_iter().map(|q| q[a]).collect() };
-        let (x, y, z) = (axis(0), axis(1), axis(2));
-        let unit = cloud.weights().par_iter().all(|&w| w == 1.0);
+        // One parallel pass writing the three axes (a rayon `unzip` into three vectors cost
+        // ~5x as much, and one pass per axis read the points three times).
+        let n = cloud.len();
+        let (mut x, mut y, mut z) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        x.par_chunks_mut(SOA_CHUNK)
+            .zip(y.par_chunks_mut(SOA_CHUNK))
+            .zip(z.par_chunks_mut(SOA_CHUNK))
+            .zip(cloud.points().par_chunks(SOA_CHUNK))
+            .for_each(|(((x, y), z), pts)| {
+                for (((x, y), z), q) in x.iter_mut().zip(y.iter_mut()).zip(z.iter_mut()).zip(pts) {
+                    (*x, *y, *z) = (q[0], q[1], q[2]);
+                }
+            });
+        // (A fold per chunk rather than `all`, which stops early and so is not vectorised.)
+        let unit = cloud
+            .weights()
+            .par_chunks(SOA_CHUNK)
+            .all(|w| w.iter().fold(true, |all, &w| all & (w == 1.0)));
         // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
         // when every point is a single copy.
         let w: Vec<u32> = if unit {
@@ -212,7 +229,7 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     // needed only for copies and ties, and then compacted again).
     let n = compact(s, !s.unit);
     if s.unit {
-        if let Some(found) = nearest_single_copies(s, n, need as usize, k) {
+        if let Some(found) = nearest_single_copies(s, n, need as usize, k, (short, limit)) {
             return Some(found);
         }
         compact(s, true);
@@ -249,49 +266,89 @@ fn compact(s: &mut Scratch, places: bool) -> usize {
     n
 }
 
+/// Bisection steps [`split_at`] takes before it leaves a point to the ranking.
+const SPLIT_STEPS: usize = 10;
+
+/// A threshold `t` under which exactly `m` of `sd` lie (`short` keeps fewer than `m`, `limit`
+/// all of them), found by halving the interval on the kept alone (a vectorised count of a
+/// few dozen values per step); `None` after [`SPLIT_STEPS`] or when the interval can no
+/// longer be halved (a tie, or values a few ulps apart, at the `m`-th place).
+#[inline(always)]
+pub(super) fn split_at(sd: &[f64], m: usize, short: f64, limit: f64) -> Option<f64> {
+    if sd.len() == m {
+        return Some(limit);
+    }
+    let (mut lo, mut hi) = (short, limit);
+    for _ in 0..SPLIT_STEPS {
+        let mid = 0.5 * (lo + hi);
+        if !(mid > lo && mid < hi) {
+            return None;
+        }
+        let c = sd.iter().fold(0usize, |c, &d| c + (d <= mid) as usize);
+        if c == m {
+            return Some(mid);
+        }
+        // (Selects rather than branches: which side is taken is a coin toss.)
+        let above = c > m;
+        hi = if above { mid } else { hi };
+        lo = if above { lo } else { mid };
+    }
+    None
+}
+
 /// The k-NN mean over the `n` kept candidates (`s.sd`, candidate order), all single copies,
-/// when their `m` nearest are set apart from the rest: ranked by counting in single
-/// precision, sixteen or thirty-two to a register, then summed in candidate order as the
-/// canonical rule does. `None` (left to [`canonical_mean`]) if a tie, true or made by the
-/// rounding, straddles the `m`-th place.
+/// within `limit` (squared; `short` keeps fewer than `m`), when their `m` nearest are set
+/// apart from the rest: by a threshold between the `m`-th and the next ([`split_at`]), else
+/// ranked by counting in single precision, sixteen or thirty-two to a register; then summed
+/// in candidate order as the canonical rule does. `None` (left to [`canonical_mean`]) if a
+/// tie, true or made by the rounding, straddles the `m`-th place.
 ///
-/// Exactness: with `rank(i) = #{j: f32(d_j) < f32(d_i)}`, if exactly `m` candidates rank
-/// below `m`, every candidate left out has a rounded value above every one kept (an equal
-/// or lower one would rank as low), so its distance is larger too: the kept are the `m`
-/// nearest.
+/// Exactness: every candidate not kept lies beyond `limit`. Under a threshold `t` that
+/// exactly `m` kept lie within, those are the `m` nearest. With `rank(i) = #{j: f32(d_j) <
+/// f32(d_i)}`, if exactly `m` candidates rank below `m`, every candidate left out has a
+/// rounded value above every one kept (an equal or lower one would rank as low), so its
+/// distance is larger too: the kept are the `m` nearest. Either way the same `m`.
 #[inline(always)]
 pub(super) fn nearest_single_copies(
     s: &mut Scratch,
     n: usize,
     m: usize,
     k: usize,
+    (short, limit): (f64, f64),
 ) -> Option<(f64, f64)> {
-    let n16 = n.div_ceil(16) * 16;
-    s.sd32.clear();
-    s.sd32.extend(s.sd[..n].iter().map(|&d| d as f32));
-    s.sd32.resize(n16, f32::INFINITY);
-    s.rank.resize(n16, 0);
-    let (sd32, rank) = (&s.sd32[..], &mut s.rank[..]);
-    if n16 == 32 {
-        // The common case (a little over k kept): all ranks in one pass.
-        rank_lanes::<32>(sd32, &sd32[..n], rank);
-    } else {
-        for (r16, d16) in rank.chunks_exact_mut(16).zip(sd32.chunks_exact(16)) {
-            rank_lanes::<16>(d16, &sd32[..n], r16);
-        }
-    }
-    let below = rank[..n]
-        .iter()
-        .fold(0, |c, &r| c + ((r as usize) < m) as usize);
-    if below != m {
-        return None;
-    }
     // The `m` kept distances, in candidate order, without a branch (a branch per candidate
     // would be mispredicted half the time: each is written, and the next write moves on only
     // past a kept one); then their roots (vectorised) added in that order.
     s.kept.resize(n + 1, 0.0);
-    let mut at = 0;
-    {
+    if let Some(t) = split_at(&s.sd[..n], m, short, limit) {
+        let mut at = 0;
+        let kept = &mut s.kept[..];
+        for &d in &s.sd[..n] {
+            kept[at] = d;
+            at += (d <= t) as usize;
+        }
+    } else {
+        let n16 = n.div_ceil(16) * 16;
+        s.sd32.clear();
+        s.sd32.extend(s.sd[..n].iter().map(|&d| d as f32));
+        s.sd32.resize(n16, f32::INFINITY);
+        s.rank.resize(n16, 0);
+        let (sd32, rank) = (&s.sd32[..], &mut s.rank[..]);
+        if n16 == 32 {
+            // The common case (a little over k kept): all ranks in one pass.
+            rank_lanes::<32>(sd32, &sd32[..n], rank);
+        } else {
+            for (r16, d16) in rank.chunks_exact_mut(16).zip(sd32.chunks_exact(16)) {
+                rank_lanes::<16>(d16, &sd32[..n], r16);
+            }
+        }
+        let below = rank[..n]
+            .iter()
+            .fold(0, |c, &r| c + ((r as usize) < m) as usize);
+        if below != m {
+            return None;
+        }
+        let mut at = 0;
         let kept = &mut s.kept[..];
         for (&d, &r) in s.sd[..n].iter().zip(&rank[..n]) {
             kept[at] = d;

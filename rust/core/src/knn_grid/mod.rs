@@ -170,13 +170,14 @@ pub(crate) fn grid_knn_with(
 
 /// An upper bound of the squared distance from sorted position `p` to its farthest needed
 /// neighbour: that of the nearest needed copies among its neighbours in Morton order (any
-/// points holding enough copies bound it); infinite if they hold too few. (`best`: work space.)
+/// points holding enough copies bound it); infinite if they hold too few. (`best`, `bits`:
+/// work space.)
 fn window_bound(
     cloud: &SortedCloud,
     unit: bool,
     p: usize,
     k: usize,
-    best: &mut Vec<(f64, usize)>,
+    (best, bits): &mut (Vec<(f64, usize)>, Vec<u64>),
 ) -> f64 {
     let need = wanted(cloud.weights()[p], k);
     if need <= 0.0 {
@@ -194,9 +195,13 @@ fn window_bound(
         return f64::INFINITY;
     }
     if unit {
-        // Single copies: the m-th nearest of them (a selection, not a sort).
-        let (_, kth, _) = best.select_nth_unstable_by(m - 1, |a, b| a.0.total_cmp(&b.0));
-        return kth.0;
+        // Single copies: the m-th nearest of them (a selection, not a sort), on the bits of
+        // the squared distances (finite and >= 0, so their bits order as their values: an
+        // integer compare instead of `total_cmp`).
+        bits.clear();
+        bits.extend(best.iter().map(|b| b.0.to_bits()));
+        let (_, kth, _) = bits.select_nth_unstable(m - 1);
+        return f64::from_bits(*kth);
     }
     best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     enough_within(best, cloud.weights(), need).map_or(f64::INFINITY, |(d2, _)| d2)
@@ -303,12 +308,14 @@ fn on_grid(
     // none), and the level each search starts from chosen from it: the finest whose cells
     // are wider than the bound, so that the block there holds every point within it.
     let fine_level = fine.level as usize;
-    pending.par_iter_mut().for_each_init(Vec::new, |best, q| {
-        q.upper2 = q.upper2.min(window_bound(cloud, soa.unit, q.p, k, best));
-        q.start = start_level(frame, fine_level, q.upper2);
-        // (The cells tile the sorted positions: the last starting at or before `p`.)
-        q.cell = fine.edges.partition_point(|&e| e as usize <= q.p) - 1;
-    });
+    pending
+        .par_iter_mut()
+        .for_each_init(Default::default, |best, q| {
+            q.upper2 = q.upper2.min(window_bound(cloud, soa.unit, q.p, k, best));
+            q.start = start_level(frame, fine_level, q.upper2);
+            // (The cells tile the sorted positions: the last starting at or before `p`.)
+            q.cell = fine.edges.partition_point(|&e| e as usize <= q.p) - 1;
+        });
     for root in [false, true] {
         if pending.is_empty() {
             break;

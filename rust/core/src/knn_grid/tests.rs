@@ -356,3 +356,68 @@ fn interrupt_is_polled_inside_the_cell_kernel() {
     );
     assert!(knn_mean_distance(&pts, 2990, &never).is_ok());
 }
+
+#[test]
+fn ties_copies_cell_borders_and_extents_match_the_scan_bit_for_bit() {
+    // A 24 x 24 lattice plane (four equidistant neighbours everywhere, the exact ties the
+    // kernel's threshold split and ranking must leave to the canonical rule), points on its
+    // lattice lines half way (on the borders of power-of-two cells of the bounding cube), a
+    // sprinkling of copies and sparse points; at tiny, unit and huge scales and offsets.
+    let mut rng = Rng(23);
+    let mut base: Vec<Point> = (0..576)
+        .map(|i| [(i % 24) as f64, (i / 24) as f64, 0.0])
+        .collect();
+    base.extend((0..23).map(|i| [i as f64 + 0.5, 12.0, 0.0]));
+    base.extend((0..23).map(|i| [8.0, i as f64 + 0.5, 0.0]));
+    for _ in 0..40 {
+        let copy = base[(rng.uniform() * base.len() as f64) as usize];
+        base.push(copy);
+    }
+    base.extend((0..30).map(|_| {
+        [
+            rng.uniform() * 40.0 - 8.0,
+            rng.uniform() * 40.0 - 8.0,
+            rng.uniform() * 20.0 - 10.0,
+        ]
+    }));
+    for (scale, offset) in [(1e-9, 1e-3), (1.0, 0.0), (1.0, 1e6), (1e9, -3e12)] {
+        let pts: Vec<Point> = base.iter().map(|p| p.map(|v| v * scale + offset)).collect();
+        let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+        for k in [1, 4, 8, 16, 33] {
+            let grid = grid_knn(&cloud, k, &never).unwrap();
+            let scan: Vec<f64> = (0..cloud.len()).map(|p| brute_knn(&cloud, p, k)).collect();
+            for (p, (g, w)) in grid.iter().zip(&scan).enumerate() {
+                assert_eq!(
+                    g.to_bits(),
+                    w.to_bits(),
+                    "scale {scale} offset {offset} k={k} point {p}: {g} vs {w}"
+                );
+            }
+            assert_close(
+                &cloud.to_original(&grid),
+                &brute(&pts, k),
+                &format!("scale {scale} offset {offset} k={k}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn threshold_split_parts_exactly_m_or_declines() {
+    use super::block::split_at;
+    let mut rng = Rng(5);
+    for _ in 0..200 {
+        let sd: Vec<f64> = (0..30).map(|_| rng.uniform()).collect();
+        let m = 1 + (rng.uniform() * 29.0) as usize;
+        if let Some(t) = split_at(&sd, m, 0.0, 1.0) {
+            assert_eq!(sd.iter().filter(|&&d| d <= t).count(), m);
+        }
+    }
+    // A tie at the m-th place (or values an ulp apart) cannot be parted.
+    let tied = [0.1, 0.2, 0.3, 0.3, 0.5];
+    assert_eq!(split_at(&tied, 3, 0.0, 0.5), None);
+    let next = 0.3f64.next_up();
+    assert_eq!(split_at(&[0.1, 0.2, 0.3, next, 0.5], 3, 0.0, 0.5), None);
+    // All kept are wanted: the limit itself.
+    assert_eq!(split_at(&[0.4, 0.1], 2, 0.0, 0.5), Some(0.5));
+}
