@@ -288,10 +288,12 @@ pub(super) fn split_at(sd: &[f64], m: usize, short: f64, limit: f64) -> Option<f
         if c == m {
             return Some(mid);
         }
-        // (Selects rather than branches: which side is taken is a coin toss.)
-        let above = c > m;
-        hi = if above { mid } else { hi };
-        lo = if above { lo } else { mid };
+        // Which side moves is a coin toss: chosen on the bits (all ones or all zeros), not
+        // by a branch.
+        let above = 0u64.wrapping_sub((c > m) as u64);
+        let (mid, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
+        hi = f64::from_bits((mid & above) | (h & !above));
+        lo = f64::from_bits((l & above) | (mid & !above));
     }
     None
 }
@@ -426,10 +428,9 @@ pub(super) fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scr
     let mut cells = [0u32; 27];
     let mut count = 0;
     for &o in &block {
-        if o != NONE {
-            cells[count] = o;
-            count += 1;
-        }
+        // (Written always, kept only if occupied: no branch.)
+        cells[count] = o;
+        count += (o != NONE) as usize;
     }
     let cells = &mut cells[..count];
     cells.sort_unstable();

@@ -12,6 +12,23 @@ use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 use std::sync::OnceLock;
 
+/// `OCTANT_RANK[octants][o]`: how many of the occupied `octants` (a bit each) come before
+/// octant `o` (a table: the builds without the popcount instruction count bits in a dozen
+/// steps).
+const OCTANT_RANK: [[u8; 8]; 256] = {
+    let mut table = [[0u8; 8]; 256];
+    let mut octants = 0;
+    while octants < 256 {
+        let mut o = 0;
+        while o < 8 {
+            table[octants][o] = ((octants as u8) & ((1u8 << o) - 1)).count_ones() as u8;
+            o += 1;
+        }
+        octants += 1;
+    }
+    table
+};
+
 /// For a child in octant `o` of its parent, and each of its 27 block offsets: the parent's
 /// block entry holding that neighbour and the neighbour's octant within it.
 pub(super) const CHILD_BLOCK: [[(u8, u8); 27]; 8] = {
@@ -258,14 +275,15 @@ impl Level {
     ) -> [u32; 27] {
         let table = &CHILD_BLOCK[(fine.cells[child].prefix & 7) as usize];
         let mut out = [NONE; 27];
+        // Without a branch (which neighbours are occupied is a coin toss from cell to cell):
+        // an unoccupied neighbour reads cell 0's entry, and the selects discard it.
         for (slot, &(at, oc)) in out.iter_mut().zip(table) {
             let q = parent_block[at as usize];
-            if q != NONE {
-                let (first, octants) = self.kids[q as usize];
-                if octants & (1 << oc) != 0 {
-                    *slot = first + (octants & ((1u8 << oc) - 1)).count_ones();
-                }
-            }
+            let occupied = q != NONE;
+            let (first, octants) = self.kids[if occupied { q as usize } else { 0 }];
+            let child = first + OCTANT_RANK[octants as usize][oc as usize] as u32;
+            let there = occupied & (octants & (1 << oc) != 0);
+            *slot = if there { child } else { NONE };
         }
         out
     }
