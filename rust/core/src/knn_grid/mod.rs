@@ -15,9 +15,10 @@
 //! Kernel ([`block::cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of
 //! cells ONCE into contiguous buffers (one per axis); each of its points streams them in a
 //! loop the compiler vectorises, marks the candidates under a threshold in bit masks, and
-//! ranks the few it keeps by counting, 16 or 32 at a time. Neighbour cells come from the
-//! parents' blocks ([`levels::cascade`]), so only every few cells look cells up in a hash
-//! map.
+//! parts the m nearest of the few it keeps by halving a threshold over them (ranking them by
+//! counting, 16 or 32 at a time, where a near-tie defeats that). Neighbour cells come from
+//! the parents' blocks ([`levels::cascade`], without branches), so only every few cells look
+//! cells up in a hash map.
 //!
 //! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
 //! cell size, `margin` its distance to the nearest face of its cell), so the kernel takes
