@@ -10,6 +10,9 @@ use crate::isa::{self, Isa, Kernel};
 use crate::spatial::SortedCloud;
 use rayon::prelude::*;
 
+/// Points per task when [`Soa`] is built.
+const SOA_CHUNK: usize = 1 << 14;
+
 /// Per-task work space, reused from cell to cell.
 #[derive(Default)]
 pub(super) struct Scratch {
@@ -64,10 +67,24 @@ pub(super) struct Soa {
 
 impl Soa {
     pub(super) fn new(cloud: &SortedCloud) -> Soa {
-        // One parallel copy per axis (a rayon `unzip` into three vectors cost ~5x as much).
-        let axis = |a: usize| -> Vec<f64> { cloud.points().par_iter().map(|q| q[a]).collect() };
-        let (x, y, z) = (axis(0), axis(1), axis(2));
-        let unit = cloud.weights().par_iter().all(|&w| w == 1.0);
+        // One parallel pass writing the three axes (a rayon `unzip` into three vectors cost
+        // ~5x as much, and one pass per axis read the points three times).
+        let n = cloud.len();
+        let (mut x, mut y, mut z) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        x.par_chunks_mut(SOA_CHUNK)
+            .zip(y.par_chunks_mut(SOA_CHUNK))
+            .zip(z.par_chunks_mut(SOA_CHUNK))
+            .zip(cloud.points().par_chunks(SOA_CHUNK))
+            .for_each(|(((x, y), z), pts)| {
+                for (((x, y), z), q) in x.iter_mut().zip(y.iter_mut()).zip(z.iter_mut()).zip(pts) {
+                    (*x, *y, *z) = (q[0], q[1], q[2]);
+                }
+            });
+        // (A fold per chunk rather than `all`, which stops early and so is not vectorised.)
+        let unit = cloud
+            .weights()
+            .par_chunks(SOA_CHUNK)
+            .all(|w| w.iter().fold(true, |all, &w| all & (w == 1.0)));
         // Weights count points, so they fit u32 (at most u32::MAX points); none are needed
         // when every point is a single copy.
         let w: Vec<u32> = if unit {
@@ -208,27 +225,14 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     if s.copies != copies {
         threshold(s, limit);
     }
-    // Compaction, in candidate order (ascending sorted position): only the kept
-    // candidates cost a scalar step. (Through local slices: the stores could otherwise
-    // alias the vectors' own fields, which would then be reloaded at every step.)
-    let mut n = 0;
-    {
-        let (d2, sel, sd) = (&s.d2[..], &mut s.sel[..], &mut s.sd[..]);
-        for (c, &mask) in s.masks.iter().enumerate() {
-            let mut mask = mask;
-            while mask != 0 {
-                let j = c * 64 + mask.trailing_zeros() as usize;
-                sel[n] = j as u32;
-                sd[n] = d2[j];
-                n += 1;
-                mask &= mask - 1;
-            }
-        }
-    }
+    // The kept distances alone when every candidate is a single copy (their places are
+    // needed only for copies and ties, and then compacted again).
+    let n = compact(s, !s.unit);
     if s.unit {
-        if let Some(found) = nearest_single_copies(s, n, need as usize, k) {
+        if let Some(found) = nearest_single_copies(s, n, need as usize, k, (short, limit)) {
             return Some(found);
         }
+        compact(s, true);
     }
     // Copies, or ties at the farthest needed distance: the general rule over the kept.
     s.cands.clear();
@@ -238,62 +242,126 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     canonical_mean(&mut s.cands, need as f64, k)
 }
 
+/// Compaction of the candidates marked in `s.masks`, in candidate order (ascending sorted
+/// position): their distances into `s.sd` and, if `places`, their places into `s.sel`; only
+/// the kept candidates cost a scalar step. Returns how many.
+#[inline(always)]
+fn compact(s: &mut Scratch, places: bool) -> usize {
+    // (Through local slices: the stores could otherwise alias the vectors' own fields,
+    // which would then be reloaded at every step.)
+    let mut n = 0;
+    let (d2, sel, sd) = (&s.d2[..], &mut s.sel[..], &mut s.sd[..]);
+    for (c, &mask) in s.masks.iter().enumerate() {
+        let mut mask = mask;
+        while mask != 0 {
+            let j = c * 64 + mask.trailing_zeros() as usize;
+            if places {
+                sel[n] = j as u32;
+            }
+            sd[n] = d2[j];
+            n += 1;
+            mask &= mask - 1;
+        }
+    }
+    n
+}
+
+/// Bisection steps [`split_at`] takes before it leaves a point to the ranking.
+const SPLIT_STEPS: usize = 10;
+
+/// A threshold `t` under which exactly `m` of `sd` lie (`short` keeps fewer than `m`, `limit`
+/// all of them), found by halving the interval on the kept alone (a vectorised count of a
+/// few dozen values per step); `None` after [`SPLIT_STEPS`] or when the interval can no
+/// longer be halved (a tie, or values a few ulps apart, at the `m`-th place).
+#[inline(always)]
+pub(super) fn split_at(sd: &[f64], m: usize, short: f64, limit: f64) -> Option<f64> {
+    if sd.len() == m {
+        return Some(limit);
+    }
+    let (mut lo, mut hi) = (short, limit);
+    for _ in 0..SPLIT_STEPS {
+        let mid = 0.5 * (lo + hi);
+        if !(mid > lo && mid < hi) {
+            return None;
+        }
+        let c = sd.iter().fold(0usize, |c, &d| c + (d <= mid) as usize);
+        if c == m {
+            return Some(mid);
+        }
+        // Which side moves is a coin toss: chosen on the bits (all ones or all zeros), not
+        // by a branch.
+        let above = 0u64.wrapping_sub((c > m) as u64);
+        let (mid, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
+        hi = f64::from_bits((mid & above) | (h & !above));
+        lo = f64::from_bits((l & above) | (mid & !above));
+    }
+    None
+}
+
 /// The k-NN mean over the `n` kept candidates (`s.sd`, candidate order), all single copies,
-/// when their `m` nearest are set apart from the rest: ranked by counting in single
-/// precision, sixteen or thirty-two to a register, then summed in candidate order as the
-/// canonical rule does. `None` (left to [`canonical_mean`]) if a tie, true or made by the
-/// rounding, straddles the `m`-th place.
+/// within `limit` (squared; `short` keeps fewer than `m`), when their `m` nearest are set
+/// apart from the rest: by a threshold between the `m`-th and the next ([`split_at`]), else
+/// ranked by counting in single precision, sixteen or thirty-two to a register; then summed
+/// in candidate order as the canonical rule does. `None` (left to [`canonical_mean`]) if a
+/// tie, true or made by the rounding, straddles the `m`-th place.
 ///
-/// Exactness: with `rank(i) = #{j: f32(d_j) < f32(d_i)}`, if exactly `m` candidates rank
-/// below `m`, every candidate left out has a rounded value above every one kept (an equal
-/// or lower one would rank as low), so its distance is larger too: the kept are the `m`
-/// nearest.
+/// Exactness: every candidate not kept lies beyond `limit`. Under a threshold `t` that
+/// exactly `m` kept lie within, those are the `m` nearest. With `rank(i) = #{j: f32(d_j) <
+/// f32(d_i)}`, if exactly `m` candidates rank below `m`, every candidate left out has a
+/// rounded value above every one kept (an equal or lower one would rank as low), so its
+/// distance is larger too: the kept are the `m` nearest. Either way the same `m`.
 #[inline(always)]
 pub(super) fn nearest_single_copies(
     s: &mut Scratch,
     n: usize,
     m: usize,
     k: usize,
+    (short, limit): (f64, f64),
 ) -> Option<(f64, f64)> {
-    let n16 = n.div_ceil(16) * 16;
-    s.sd32.clear();
-    s.sd32.extend(s.sd[..n].iter().map(|&d| d as f32));
-    s.sd32.resize(n16, f32::INFINITY);
-    s.rank.resize(n16, 0);
-    let (sd32, rank) = (&s.sd32[..], &mut s.rank[..]);
-    if n16 == 32 {
-        // The common case (a little over k kept): all ranks in one pass.
-        rank_lanes::<32>(sd32, &sd32[..n], rank);
+    // The `m` kept distances, in candidate order, without a branch (a branch per candidate
+    // would be mispredicted half the time: each is written, and the next write moves on only
+    // past a kept one); then their roots (vectorised) added in that order.
+    s.kept.resize(n + 1, 0.0);
+    if let Some(t) = split_at(&s.sd[..n], m, short, limit) {
+        let mut at = 0;
+        let kept = &mut s.kept[..];
+        for &d in &s.sd[..n] {
+            kept[at] = d;
+            at += (d <= t) as usize;
+        }
     } else {
-        for (r16, d16) in rank.chunks_exact_mut(16).zip(sd32.chunks_exact(16)) {
-            rank_lanes::<16>(d16, &sd32[..n], r16);
+        let n16 = n.div_ceil(16) * 16;
+        s.sd32.clear();
+        s.sd32.extend(s.sd[..n].iter().map(|&d| d as f32));
+        s.sd32.resize(n16, f32::INFINITY);
+        s.rank.resize(n16, 0);
+        let (sd32, rank) = (&s.sd32[..], &mut s.rank[..]);
+        if n16 == 32 {
+            // The common case (a little over k kept): all ranks in one pass.
+            rank_lanes::<32>(sd32, &sd32[..n], rank);
+        } else {
+            for (r16, d16) in rank.chunks_exact_mut(16).zip(sd32.chunks_exact(16)) {
+                rank_lanes::<16>(d16, &sd32[..n], r16);
+            }
+        }
+        let below = rank[..n]
+            .iter()
+            .fold(0, |c, &r| c + ((r as usize) < m) as usize);
+        if below != m {
+            return None;
+        }
+        let mut at = 0;
+        let kept = &mut s.kept[..];
+        for (&d, &r) in s.sd[..n].iter().zip(&rank[..n]) {
+            kept[at] = d;
+            at += ((r as usize) < m) as usize;
         }
     }
-    let below = rank[..n]
-        .iter()
-        .fold(0, |c, &r| c + ((r as usize) < m) as usize);
-    if below != m {
-        return None;
-    }
-    // The kept roots and distances, the others zeroed, in one vectorised pass (a branch per
-    // candidate would be mispredicted half the time); then the roots added in order:
-    // adding 0.0 leaves a sum of non-negative terms unchanged.
-    s.roots.resize(n, 0.0);
-    s.kept.resize(n, 0.0);
-    for (((root, kept), &d), &r) in s
-        .roots
-        .iter_mut()
-        .zip(s.kept.iter_mut())
-        .zip(&s.sd[..n])
-        .zip(&rank[..n])
-    {
-        // All ones or all zeros; applied to the bits, not chosen by a branch.
-        let mask = 0u64.wrapping_sub(((r as usize) < m) as u64);
-        *root = f64::from_bits(d.sqrt().to_bits() & mask);
-        *kept = f64::from_bits(d.to_bits() & mask);
-    }
+    let kept = &s.kept[..m];
+    s.roots.clear();
+    s.roots.extend(kept.iter().map(|&d| d.sqrt()));
     let sum = s.roots.iter().fold(0.0, |sum, &root| sum + root);
-    let farthest = s.kept.iter().fold(0.0, |far: f64, &d| far.max(d));
+    let farthest = kept.iter().fold(0.0, |far: f64, &d| far.max(d));
     Some((sum / k as f64, farthest))
 }
 
@@ -360,10 +428,9 @@ pub(super) fn gather_block(g: &Grids, li: usize, c: usize, k: usize, s: &mut Scr
     let mut cells = [0u32; 27];
     let mut count = 0;
     for &o in &block {
-        if o != NONE {
-            cells[count] = o;
-            count += 1;
-        }
+        // (Written always, kept only if occupied: no branch.)
+        cells[count] = o;
+        count += (o != NONE) as usize;
     }
     let cells = &mut cells[..count];
     cells.sort_unstable();

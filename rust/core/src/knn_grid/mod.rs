@@ -15,9 +15,10 @@
 //! Kernel ([`block::cell_knn`]): each cell copies the points of its 3 x 3 x 3 block of
 //! cells ONCE into contiguous buffers (one per axis); each of its points streams them in a
 //! loop the compiler vectorises, marks the candidates under a threshold in bit masks, and
-//! ranks the few it keeps by counting, 16 or 32 at a time. Neighbour cells come from the
-//! parents' blocks ([`levels::cascade`]), so only every few cells look cells up in a hash
-//! map.
+//! parts the m nearest of the few it keeps by halving a threshold over them (ranking them by
+//! counting, 16 or 32 at a time, where a near-tie defeats that). Neighbour cells come from
+//! the parents' blocks ([`levels::cascade`], without branches), so only every few cells look
+//! cells up in a hash map.
 //!
 //! Exactness: every point outside a block is at least `s + margin` from the point (`s` the
 //! cell size, `margin` its distance to the nearest face of its cell), so the kernel takes
@@ -72,7 +73,7 @@ const MAX_CANDIDATES: usize = 4096;
 /// rather than opened.
 const LEAF: usize = 32;
 /// Levels above the finest through which the blocks are derived ([`levels::cascade`]).
-const CASCADE: usize = 3;
+const CASCADE: usize = 5;
 /// Levels above the finest whose blocks [`block::cell_knn`] tries for the points its own block
 /// cannot answer.
 const RETRY_LEVELS: usize = 1;
@@ -91,6 +92,8 @@ const TREE: f64 = f64::INFINITY;
 #[derive(Clone, Copy)]
 struct Pending {
     p: usize,
+    /// Its cell at the finest level.
+    cell: usize,
     /// Enough copies lie within this squared distance (infinite if unknown).
     upper2: f64,
     /// The level (index above the finest) its search starts from.
@@ -168,13 +171,14 @@ pub(crate) fn grid_knn_with(
 
 /// An upper bound of the squared distance from sorted position `p` to its farthest needed
 /// neighbour: that of the nearest needed copies among its neighbours in Morton order (any
-/// points holding enough copies bound it); infinite if they hold too few. (`best`: work space.)
+/// points holding enough copies bound it); infinite if they hold too few. (`best`, `bits`:
+/// work space.)
 fn window_bound(
     cloud: &SortedCloud,
     unit: bool,
     p: usize,
     k: usize,
-    best: &mut Vec<(f64, usize)>,
+    (best, bits): &mut (Vec<(f64, usize)>, Vec<u64>),
 ) -> f64 {
     let need = wanted(cloud.weights()[p], k);
     if need <= 0.0 {
@@ -192,9 +196,13 @@ fn window_bound(
         return f64::INFINITY;
     }
     if unit {
-        // Single copies: the m-th nearest of them (a selection, not a sort).
-        let (_, kth, _) = best.select_nth_unstable_by(m - 1, |a, b| a.0.total_cmp(&b.0));
-        return kth.0;
+        // Single copies: the m-th nearest of them (a selection, not a sort), on the bits of
+        // the squared distances (finite and >= 0, so their bits order as their values: an
+        // integer compare instead of `total_cmp`).
+        bits.clear();
+        bits.extend(best.iter().map(|b| b.0.to_bits()));
+        let (_, kth, _) = bits.select_nth_unstable(m - 1);
+        return f64::from_bits(*kth);
     }
     best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     enough_within(best, cloud.weights(), need).map_or(f64::INFINITY, |(d2, _)| d2)
@@ -291,6 +299,7 @@ fn on_grid(
         .filter(|(_, &v)| v < 0.0)
         .map(|(p, &v)| Pending {
             p,
+            cell: 0,
             upper2: -v,
             start: 0,
             value: f64::NAN,
@@ -300,10 +309,14 @@ fn on_grid(
     // none), and the level each search starts from chosen from it: the finest whose cells
     // are wider than the bound, so that the block there holds every point within it.
     let fine_level = fine.level as usize;
-    pending.par_iter_mut().for_each_init(Vec::new, |best, q| {
-        q.upper2 = q.upper2.min(window_bound(cloud, soa.unit, q.p, k, best));
-        q.start = start_level(frame, fine_level, q.upper2);
-    });
+    pending
+        .par_iter_mut()
+        .for_each_init(Default::default, |best, q| {
+            q.upper2 = q.upper2.min(window_bound(cloud, soa.unit, q.p, k, best));
+            q.start = start_level(frame, fine_level, q.upper2);
+            // (The cells tile the sorted positions: the last starting at or before `p`.)
+            q.cell = fine.edges.partition_point(|&e| e as usize <= q.p) - 1;
+        });
     for root in [false, true] {
         if pending.is_empty() {
             break;
@@ -334,9 +347,19 @@ fn on_grid(
                 if from >= levels.len() {
                     return;
                 }
-                let levels = &levels[..=from];
-                q.value = best_first_on(level, cloud, frame, levels, soa.unit, q.p, k, q.upper2, s)
-                    .unwrap_or(f64::NAN);
+                q.value = best_first_on(
+                    level,
+                    cloud,
+                    frame,
+                    levels,
+                    from,
+                    soa.unit,
+                    (q.p, q.cell),
+                    k,
+                    q.upper2,
+                    s,
+                )
+                .unwrap_or(f64::NAN);
             });
         }
         if poll.stopped() {
