@@ -3,7 +3,9 @@ reference the Rust `refine` is checked against (tests/test_refine_reference.py).
 
 Kept verbatim apart from the imports: the per-step semantics (merge order, fragment
 absorption order, tie-breaks) are what the Rust port reproduces. Slow (Python loops over
-groups, restarts after every absorption); only for test-sized scenes.
+groups, restarts after every absorption); only for test-sized scenes. Changed since, with
+the Rust: segments are adjacent when two of their points lie within adjacency_distance
+(exact distances; first: points in the same or neighbouring cells of that size).
 """
 
 from __future__ import annotations
@@ -63,18 +65,19 @@ def _plane_rms(xyz: np.ndarray) -> float:
 
 
 def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tuple[int, int]]:
-    """Pairs (a, b), a < b, of labels >= 0 having points in the same or touching cells of size h."""
-    ok = labels >= 0
-    if not np.any(ok):
+    """Pairs (a, b), a < b, of labels >= 0 with some point of a within distance h (metres) of
+    some point of b (exact; cells of size h only gather the candidate point pairs)."""
+    ok = np.flatnonzero(labels >= 0)
+    if ok.size == 0:
         return set()
     cell = np.floor(points[ok] / h).astype(np.int64)
     cell -= cell.min(axis=0) - 1
     dims = cell.max(axis=0) + 2
-    lab = labels[ok]
-    nl = int(lab.max()) + 1
     lin = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    keys = np.unique(lin * nl + lab)
-    kc, kl = keys // nl, keys % nl
+    order = np.argsort(lin, kind="stable")
+    kc, pid = lin[order], ok[order]
+    lab = labels[pid]
+    nl = int(lab.max()) + 1
     found: list[np.ndarray] = []
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
@@ -82,9 +85,8 @@ def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tup
                 off = (dx * dims[1] + dy) * dims[2] + dz
                 if off < 0:
                     continue
-                target = kc + off
-                lo = np.searchsorted(kc, target, side="left")
-                hi = np.searchsorted(kc, target, side="right")
+                lo = np.searchsorted(kc, kc + off, side="left")
+                hi = np.searchsorted(kc, kc + off, side="right")
                 has = hi > lo
                 if not np.any(has):
                     continue
@@ -93,9 +95,12 @@ def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tup
                 # the ranges lo..hi of every source, concatenated without a Python loop
                 first = np.repeat(lo[has] - np.cumsum(count) + count, count)
                 dst = first + np.arange(int(count.sum()))
-                la, lb = kl[src], kl[dst]
+                la, lb = lab[src], lab[dst]
                 diff = la != lb
-                found.append(np.minimum(la, lb)[diff] * nl + np.maximum(la, lb)[diff])
+                src, dst, la, lb = src[diff], dst[diff], la[diff], lb[diff]
+                d = points[pid[src]] - points[pid[dst]]
+                near = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]) <= h
+                found.append(np.minimum(la, lb)[near] * nl + np.maximum(la, lb)[near])
     if not found:
         return set()
     pairs = np.unique(np.concatenate(found))
@@ -106,7 +111,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       potentials: Optional[np.ndarray] = None, r_min: float = 0.015, r_max: float = 0.075,
                       radius_prior: float = 0.04, prior_weight: float = 0.02, assign_radius: float = 0.06,
                       inlier_tol: float = 0.25, merge_fraction: float = 0.8, accept_fraction: float = 0.6,
-                      min_points: int = 12, reassign: int = 2, adjacency_distance: float = 0.012,
+                      min_points: int = 12, reassign: int = 2, adjacency_distance: float = 0.015,
                           duplicate_distance: float = 0.5, merge_rms_ratio: float = 1.6,
                       absorb_fraction: float = 0.6, accept_rms: float = 0.006,
                       rgb: Optional[np.ndarray] = None, min_redness: float = 0.0,
@@ -170,7 +175,7 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
             return None  # never merge into a group that would then be rejected
         return fit.rms, fit
 
-    # segments touch when their points come within adjacency (cells of that size)
+    # segments touch when two of their points come within adjacency_distance
     adjacency: dict[int, set[int]] = {g: set() for g in groups}
     for a, b in _adjacent_pairs(p, seg, adjacency_distance):
         if a in adjacency and b in adjacency:

@@ -245,7 +245,9 @@ class RefineOptions:
         reassign: rounds of handing points to their best-fitting fruit body and re-fitting
             (None: 2 with the sphere, 1 with the ellipsoid, whose second round changed nothing
             on the tuning families but cost a tenth of its time: docs/ACCURACY.md).
-        adjacency_distance: segments are merge candidates when their points come this close.
+        adjacency_distance: segments are merge candidates when two of their points come this
+            close (metres, an exact distance: the same pairs in any frame; 15 mm chosen on the
+            tuning plants among 12-24 mm, docs/ACCURACY.md).
         duplicate_distance: two fitted bodies whose centres are closer than this times the
             smaller radius (the ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two
             visible parts of a fruit split by a leaf).
@@ -297,7 +299,7 @@ class RefineOptions:
     accept_fraction: float = 0.6
     min_points: int = 12
     reassign: Optional[int] = None
-    adjacency_distance: float = 0.012
+    adjacency_distance: float = 0.015
     duplicate_distance: float = 0.5
     merge_rms_ratio: Optional[float] = None
     absorb_fraction: float = 0.6

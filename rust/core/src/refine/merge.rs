@@ -66,17 +66,6 @@ fn for_near(cells: &super::Cells<Vec<usize>>, q: &Point, h: f64, mut f: impl FnM
     }
 }
 
-/// Whether some point of `a` lies within `d` of some point of `b`.
-pub(super) fn within(p: &[Point], a: &[usize], b: &[usize], d: f64) -> bool {
-    let (small, big) = if a.len() <= b.len() { (a, b) } else { (b, a) };
-    let cells = cell_map(p, big, d);
-    small.iter().any(|&i| {
-        let mut hit = false;
-        for_near(&cells, &p[i], d, |j| hit |= dist(&p[i], &p[j]) <= d);
-        hit
-    })
-}
-
 /// The unit normal of the surface the points of `cells` sample at `q` (the least principal
 /// direction of those within h), turned away from `inside` (the centroid of the group: for a
 /// convex part every point of it, hence their centroid, lies behind the tangent plane at any

@@ -37,7 +37,6 @@ use crate::error::{invalid, Error, Result};
 use crate::grid::CellHasher;
 use crate::interrupt::Interrupt;
 use crate::point::Point;
-use rayon::prelude::*;
 use shape::Fit;
 use std::collections::{BTreeSet, HashMap};
 use std::hash::BuildHasherDefault;
@@ -93,7 +92,7 @@ impl Default for RefineParams {
             accept_fraction: 0.6,
             min_points: 12,
             reassign: 2,
-            adjacency_distance: 0.012,
+            adjacency_distance: 0.015,
             duplicate_distance: 0.5,
             merge_rms_ratio: 1.2,
             absorb_fraction: 0.6,
@@ -385,20 +384,12 @@ pub fn refine_with_ratio(
                 })
                 .collect();
             let bridge = BRIDGE_FACTOR * prm.adjacency_distance;
+            // (exact distances: the pairs with two points within the bridge)
             let near: Vec<(usize, usize)> = segments::adjacent_pairs(xyz, &group_of, bridge)
                 .into_iter()
                 .filter(|pair| !touching.contains(pair))
                 .collect();
-            // the cells hold pairs up to 2 sqrt(3) times their size apart: only those within
-            // the bridge (an exact test, far cheaper than the common fit it saves)
-            let close: Vec<bool> = near
-                .par_iter()
-                .map(|(a, b)| match (groups.get(a), groups.get(b)) {
-                    (Some(ga), Some(gb)) => merge::within(xyz, &ga.idx, &gb.idx, bridge),
-                    _ => false,
-                })
-                .collect();
-            touching.extend(near.into_iter().zip(close).filter(|x| x.1).map(|x| x.0));
+            touching.extend(near);
             // the groups keep their sphere fits until they merge or are re-assigned: the
             // ellipsoid test of a pair compares the common body's RMS with theirs (a sphere's,
             // no lower than the ellipsoid's; on the tuning families the same scores as with

@@ -95,38 +95,64 @@ pub(super) fn nearest_site_bounded(
     out
 }
 
-/// Pairs (a, b), a < b, of labels >= 0 with points in the same or touching cells of size h.
+/// Pairs (a, b), a < b, of labels >= 0 with some point of a within Euclidean distance h of
+/// some point of b (exact: the cells of size h only narrow the search, so the pairs do not
+/// depend on where the grid falls, i.e. on the frame).
 pub(super) fn adjacent_pairs(points: &[Point], labels: &[i64], h: f64) -> BTreeSet<(usize, usize)> {
     let mut cells: Cells<Vec<usize>> = Cells::default();
-    for (p, &l) in points.iter().zip(labels) {
+    for (i, (p, &l)) in points.iter().zip(labels).enumerate() {
         if l >= 0 {
-            cells.entry(cell_of(p, h)).or_default().push(l as usize);
+            cells.entry(cell_of(p, h)).or_default().push(i);
         }
     }
+    // each cell's points in runs of one label
     for v in cells.values_mut() {
-        v.sort_unstable();
-        v.dedup();
+        v.sort_unstable_by_key(|&i| (labels[i], i));
     }
-    let mut pairs = BTreeSet::new();
-    for (c, la) in &cells {
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(lb) = cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else {
-                        continue;
-                    };
-                    for &a in la {
-                        for &b in lb {
-                            if a < b {
-                                pairs.insert((a, b));
+    let mut keys: Vec<[i64; 3]> = cells.keys().copied().collect();
+    keys.sort_unstable();
+    let found: Vec<Vec<(usize, usize)>> = keys
+        .par_iter()
+        .map(|c| {
+            let own = cells.get(c).map_or(&[][..], |v| v.as_slice());
+            let mut local: BTreeSet<(usize, usize)> = BTreeSet::new();
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let n = [c[0] + dx, c[1] + dy, c[2] + dz];
+                        // each unordered pair of cells once (a cell with itself too)
+                        if n < *c {
+                            continue;
+                        }
+                        let Some(other) = cells.get(&n) else {
+                            continue;
+                        };
+                        for ra in own.chunk_by(|&i, &j| labels[i] == labels[j]) {
+                            let la = labels[ra[0]] as usize;
+                            for rb in other.chunk_by(|&i, &j| labels[i] == labels[j]) {
+                                let lb = labels[rb[0]] as usize;
+                                if la == lb {
+                                    continue;
+                                }
+                                let pair = (la.min(lb), la.max(lb));
+                                if local.contains(&pair) {
+                                    continue;
+                                }
+                                let near = ra.iter().any(|&i| {
+                                    rb.iter().any(|&j| dist(&points[i], &points[j]) <= h)
+                                });
+                                if near {
+                                    local.insert(pair);
+                                }
                             }
                         }
                     }
                 }
             }
-        }
-    }
-    pairs
+            local.into_iter().collect()
+        })
+        .collect();
+    found.into_iter().flatten().collect()
 }
 
 /// Stage 1: each point to its nearest centre (up to `assign_radius`), one group per centre
@@ -259,4 +285,61 @@ pub(super) fn reassign(
             .collect();
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::adjacent_pairs;
+    use crate::point::Point;
+
+    /// Two small segments whose nearest points are `gap` apart along a diagonal, moved by
+    /// `shift` (so the grid falls anywhere across them).
+    fn two_segments(gap: f64, shift: [f64; 3]) -> (Vec<Point>, Vec<i64>) {
+        let dir = [0.6, 0.0, 0.8];
+        let mut pts = Vec::new();
+        let mut labels = Vec::new();
+        for k in 0..5 {
+            let t = k as f64 * 0.004;
+            // segment 0 runs away from the gap, segment 1 starts `gap` beyond its end
+            pts.push([
+                shift[0] - dir[0] * t,
+                shift[1] - dir[1] * t,
+                shift[2] - dir[2] * t,
+            ]);
+            labels.push(0);
+            pts.push([
+                shift[0] + dir[0] * (gap + t),
+                shift[1] + dir[1] * (gap + t),
+                shift[2] + dir[2] * (gap + t),
+            ]);
+            labels.push(1);
+        }
+        (pts, labels)
+    }
+
+    #[test]
+    fn adjacency_is_exact_wherever_the_grid_falls() {
+        let d = 0.012;
+        for s in 0..40 {
+            let f = s as f64 / 40.0;
+            // offsets across a whole cell, far from the origin too
+            let shift = [f * d + 50.0, (1.0 - f) * d * 0.7 - 3.0, f * f * d];
+            let (pts, labels) = two_segments(1.5 * d, shift);
+            assert!(adjacent_pairs(&pts, &labels, d).is_empty(), "1.5 d at {f}");
+            let (pts, labels) = two_segments(0.5 * d, shift);
+            let pairs: Vec<(usize, usize)> = adjacent_pairs(&pts, &labels, d).into_iter().collect();
+            assert_eq!(pairs, vec![(0, 1)], "0.5 d at {f}");
+        }
+    }
+
+    #[test]
+    fn adjacency_ignores_unlabelled_points_and_orders_pairs() {
+        let pts: Vec<Point> = vec![[0.0, 0.0, 0.0], [0.005, 0.0, 0.0], [0.010, 0.0, 0.0]];
+        // label 3 and 1 touch only through the unlabelled middle point: not adjacent
+        let labels = vec![3, -1, 1];
+        assert!(adjacent_pairs(&pts, &labels, 0.006).is_empty());
+        let labels = vec![3, 1, -1];
+        let pairs: Vec<(usize, usize)> = adjacent_pairs(&pts, &labels, 0.006).into_iter().collect();
+        assert_eq!(pairs, vec![(1, 3)]);
+    }
 }
