@@ -7,7 +7,7 @@ moved-back one. Modes:
 
 * ``trans``: a shift uniform in +-50 m per axis; ``trans-voxel`` / ``trans-12mm``: the shift
   rounded to whole 4 mm voxels / whole 12 mm cells (the voxel grid's and the refinement's
-  touching-segment cells); ``trans-novox``: any shift, no voxel grid (``voxel_size=None``);
+  former touching-segment cells, now exact distances); ``trans-novox``: any shift, no voxel grid (``voxel_size=None``);
 * ``rot``: a uniform random rotation and a shift; ``rot-novox``: the same without voxel grid;
 * ``perm``: a quarter turn about x (z up -> z as depth: cells onto cells) and a whole-cell shift.
 

@@ -1,9 +1,9 @@
 """detect() in other frames: what must not move when the scan's coordinates do (issue 13).
 
-The voxel grid (4 mm) and the refinement's touching-segment cells (``adjacency_distance``,
-12 mm) are axis-aligned grids anchored at the origin, so a general rotation or a shift by a
-fraction of a cell changes which points share a cell, and with it the result (measured in
-docs/ACCURACY.md, "Frames"). What must hold:
+The voxel grid (4 mm) is an axis-aligned grid anchored at the origin, so a general rotation
+or a shift by a fraction of a voxel changes which points share a voxel, and with it the
+result (measured in docs/ACCURACY.md, "Frames"; the refinement's touching segments, once
+cells of 12 mm too, are now exact distances). What must hold:
 
 * a shift by whole cells of both grids (a multiple of 12 mm), however far from the origin
   (tens of metres: a greenhouse map), gives the same detections moved by the shift: the same
