@@ -14,7 +14,9 @@ pixels) get centres too. This module turns those centres into one detection per 
    twice: spheres first, then the fruit body between the groups they left, which also tests
    groups up to ``2 * adjacency_distance`` apart (parts of one fruit an occluder cut apart)
    and never merges two groups whose surface normals meet concavely across their contact
-   (two touching convex fruits; median normal dot product below -0.2).
+   (two touching convex fruits; median normal dot product below -0.2) or whose contact lies
+   deep inside the common body (the waist between two convex fruits one body spans: on
+   average more than 1.5 times the body's residual RMS inside).
 3. **Re-assignment**: points are handed to the fruit sphere they fit best, and the spheres are
    re-fitted.
 4. **Refined centre and radius** per detection: a robust geometric sphere fit (algebraic start,

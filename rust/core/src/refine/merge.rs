@@ -123,6 +123,29 @@ fn centroid(p: &[Point], idx: &[usize]) -> Point {
     [c[0] / n, c[1] / n, c[2] / n]
 }
 
+/// The points of `from` within Euclidean distance h of some point of `to` (`to_cells`:
+/// `to`'s points hashed by cells of size h), in `from`'s order.
+fn near_points(
+    p: &[Point],
+    from: &[usize],
+    to_cells: &super::Cells<Vec<usize>>,
+    h: f64,
+) -> Vec<usize> {
+    from.iter()
+        .copied()
+        .filter(|&i| {
+            let mut near = false;
+            for_near(to_cells, &p[i], h, |j| near |= dist(&p[i], &p[j]) <= h);
+            near
+        })
+        .collect()
+}
+
+/// The waist test: two groups whose contact lies on average deeper inside their common body
+/// than this many times the body's residual RMS are two convex bodies (the body spans the
+/// concave waist where they meet), never one fruit.
+pub(super) const WAIST_DEPTH: f64 = 1.5;
+
 /// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
 const CONTACT_SAMPLES: usize = 32;
 
@@ -187,6 +210,38 @@ impl Ctx<'_> {
         Some(dots[dots.len() / 2])
     }
 
+    /// The waist test's statistic: the mean signed residual (> 0 outside) under the common
+    /// body `f` of the two groups' contact (the points of each within adjacency_distance of
+    /// the other; with fewer than 3, as for groups an occluder separates, within `reach`), in
+    /// units of the body's RMS (at least 1.5 mm); None for fewer than 3 contact points. About 0 where the groups
+    /// are two parts of one fruit (their seam is on its surface like any other point), well
+    /// below 0 where one body spans two convex fruits: their contact is the concave waist
+    /// between them, inside the body.
+    pub(super) fn contact_depth(&self, a: &Group, b: &Group, f: &Fit, reach: f64) -> Option<f64> {
+        let p = self.p;
+        let contact = |r: f64| {
+            let (ca, cb) = (cell_map(p, &a.idx, r), cell_map(p, &b.idx, r));
+            let mut c = near_points(p, &a.idx, &cb, r);
+            c.extend(near_points(p, &b.idx, &ca, r));
+            c
+        };
+        let h = self.prm.adjacency_distance;
+        let mut c = contact(h);
+        if c.len() < 3 && reach > h {
+            c = contact(reach);
+        }
+        if c.len() < 3 || !f.rms.is_finite() {
+            return None;
+        }
+        let signed = |q: &Point| match &f.ell {
+            Some(e) => e.residual(q).0,
+            None => dist(q, &f.center) - f.radius,
+        };
+        let mean = c.iter().map(|&i| signed(&p[i])).sum::<f64>() / c.len() as f64;
+        // (at least the 1.5 mm of try_merge's RMS test: scan noise)
+        Some(mean / f.rms.max(0.0015))
+    }
+
     /// Share of the points `idx` on the surface of `f`.
     pub(super) fn share_on_surface(&self, idx: &[usize], f: &Fit) -> f64 {
         let on = idx
@@ -198,7 +253,8 @@ impl Ctx<'_> {
 
     /// The common body of groups a and b if they should merge: plausible, holding at least
     /// merge_fraction of each on its surface, its RMS not much worse than either part's own
-    /// and at most merge_max_rms; with `crease_reach` also no concave crease between them.
+    /// and at most merge_max_rms; with `crease_reach` also no concave crease between them and
+    /// their contact not deep inside the body (a waist).
     fn try_merge(&self, a: &Group, b: &Group) -> Option<Fit> {
         let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
         let fit = self.fit(&union, None, self.merge_points);
@@ -225,11 +281,18 @@ impl Ctx<'_> {
         if fit.rms > self.prm.merge_max_rms {
             return None; // never merge into a group that would then be rejected
         }
-        // the crease test (the ellipsoid pass): last, the cheap tests and the fit decide first
+        // the crease and waist tests (the ellipsoid pass): last, the cheap tests and the fit
+        // decide first
         if let Some(reach) = self.crease_reach {
             if self
                 .contact_normals(a, b, reach)
                 .is_some_and(|d| d < CREASE_MIN_DOT)
+            {
+                return None;
+            }
+            if self
+                .contact_depth(a, b, &fit, reach)
+                .is_some_and(|d| d < -WAIST_DEPTH)
             {
                 return None;
             }
@@ -460,6 +523,56 @@ mod tests {
         assert_eq!(crease(&pts, band, 0.012), None);
         let d = crease(&pts, band, 0.024).unwrap();
         assert!(d > 0.5, "{d}");
+    }
+
+    /// The waist statistic of the two groups of points `pts` split by `side` (of the point's
+    /// index), under their
+    /// common ellipsoid.
+    fn waist(pts: &[Point], side: impl Fn(usize) -> bool) -> Option<f64> {
+        let ctx = Ctx {
+            p: pts,
+            prm: RefineParams::default(),
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(0.03),
+        };
+        let group = |want: bool| Group {
+            ids: vec![usize::from(want)],
+            idx: (0..pts.len()).filter(|&i| side(i) == want).collect(),
+            fit: FAILED,
+        };
+        let (a, b) = (group(false), group(true));
+        let all: Vec<usize> = (0..pts.len()).collect();
+        let fit = ctx.fit(&all, None, 150);
+        assert!(fit.ok);
+        ctx.contact_depth(&a, &b, &fit, 0.03)
+    }
+
+    #[test]
+    fn two_fruits_under_one_body_leave_a_waist() {
+        // a 5 cm and a 3.4 cm fruit 6 cm apart (their surfaces meet in a circle), seen from
+        // one side: one ellipsoid spans both, their contact lies deep inside it
+        let (c0, c1) = ([0.0, 0.0, 0.0], [0.059, 0.0, 0.0]);
+        let mut pts: Vec<Point> = sphere(c0, 0.05, 4000)
+            .into_iter()
+            .filter(|q| super::dist(q, &c1) > 0.034 && q[2] > -0.01)
+            .collect();
+        let first = pts.len();
+        pts.extend(
+            sphere(c1, 0.034, 2000)
+                .into_iter()
+                .filter(|q| super::dist(q, &c0) > 0.05 && q[2] > -0.01),
+        );
+        let d = waist(&pts, |i| i >= first).unwrap();
+        assert!(d < -super::WAIST_DEPTH, "{d}");
+        // two parts of one long fruit: their seam is on the body like the rest
+        let long: Vec<Point> = sphere([0.0; 3], 1.0, 6000)
+            .iter()
+            .map(|q| [0.09 * q[0], 0.035 * q[1], 0.035 * q[2]])
+            .filter(|q| q[2] > -0.01)
+            .collect();
+        let d = waist(&long, |i| long[i][0] > 0.02).unwrap();
+        assert!(d.abs() < 0.5, "{d}");
     }
 
     #[test]

@@ -10,7 +10,8 @@
 //!    — [`merge`]; with the ellipsoid in two passes: spheres first (cheap fits; the parts
 //!    of a fruit within one sphere's reach), then ellipsoids between the groups they left,
 //!    also across gaps of up to 24 mm (an occluder in front of a fruit), never across a
-//!    concave crease (two convex bodies touching);
+//!    concave crease or across a waist deep inside the common body (two convex bodies
+//!    touching);
 //! 3. re-assignment of points to the body they fit best, and re-fitting — [`segments`];
 //! 4. absorption of fragments lying mostly inside bigger bodies, smallest first — [`absorb`];
 //! 5. merging of bodies whose centres nearly coincide — [`merge`];
