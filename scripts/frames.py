@@ -9,7 +9,9 @@ moved-back one. Modes:
   rounded to whole 4 mm voxels / whole 12 mm cells (the voxel grid's and the refinement's
   former touching-segment cells, now exact distances); ``trans-novox``: any shift, no voxel grid (``voxel_size=None``);
 * ``rot``: a uniform random rotation and a shift; ``rot-novox``: the same without voxel grid;
-* ``perm``: a quarter turn about x (z up -> z as depth: cells onto cells) and a whole-cell shift.
+* ``perm``: a quarter turn about x (z up -> z as depth: cells onto cells) and a whole-cell shift;
+* ``shuffle``: the same frame, the refinement's input points (and their colours) in a random
+  order (its labels mapped back).
 
     python scripts/frames.py rot
 """
@@ -17,15 +19,17 @@ moved-back one. Modes:
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
+import fruitcluster.refine as fr
 from fruitcluster import detect
 from fruitcluster.scenes._row import transform_scene
 from fruitcluster.validation import Tally, cached_scene, score_scene, select
 
-MODES = ("trans", "trans-voxel", "trans-12mm", "trans-novox", "rot", "rot-novox", "perm")
+MODES = ("trans", "trans-voxel", "trans-12mm", "trans-novox", "rot", "rot-novox", "perm", "shuffle")
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -59,6 +63,25 @@ def nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1)
 
 
+def detect_shuffled(xyz: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> Any:
+    """detect() with the points handed to the refinement (and their colours) in a random order
+    (the refinement's labels mapped back to the original order)."""
+    real = fr.refine_detections
+
+    def shuffled(points: np.ndarray, *a: Any, rgb: Any = None, **k: Any) -> Any:
+        perm = rng.permutation(len(points))
+        r = real(np.asarray(points)[perm], *a, rgb=None if rgb is None else np.asarray(rgb)[perm], **k)
+        labels = np.empty_like(r.labels)
+        labels[perm] = r.labels
+        return replace(r, labels=labels)
+
+    fr.refine_detections = shuffled  # type: ignore[assignment]
+    try:
+        return detect(xyz, rgb)
+    finally:
+        fr.refine_detections = real  # type: ignore[assignment]
+
+
 def measure(mode: str, seed: int = 13) -> dict[str, Any]:
     """The frame measurement of ``mode`` on the tuning split."""
     kw: dict[str, Any] = {"voxel_size": None} if mode.endswith("novox") else {}
@@ -69,9 +92,13 @@ def measure(mode: str, seed: int = 13) -> dict[str, Any]:
         scene = cached_scene(fam, s)
         d0 = detect(scene.xyz, scene.rgb, **kw)
         own.add(score_scene(scene, d0.centers))
-        t = transform(mode, rng)
-        other = transform_scene(scene, t, "test")
-        d1 = detect(other.xyz, other.rgb, **kw)
+        if mode == "shuffle":
+            t, other = np.eye(4), scene
+            d1 = detect_shuffled(scene.xyz, scene.rgb, rng)
+        else:
+            t = transform(mode, rng)
+            other = transform_scene(scene, t, "test")
+            d1 = detect(other.xyz, other.rgb, **kw)
         moved.add(score_scene(other, d1.centers))
         back = (d1.centers - t[:3, 3]) @ t[:3, :3]  # x' = R x + t  ->  x = R^T (x' - t)
         changed += len(d1) != len(d0)

@@ -11,7 +11,9 @@ cells of 12 mm too, are now exact distances). What must hold:
   coordinates far from the origin: squared coordinates, float32, sums of raw coordinates);
 * float32 input far from the origin stays within float32's own resolution there;
 * the front end (colour filter, voxel grid, outlier removal) is isotropic: a quarter turn,
-  which maps grid cells onto grid cells, keeps the same voxels and inliers.
+  which maps grid cells onto grid cells, keeps the same voxels and inliers;
+* the refinement does not depend on the order of its points (it refines them in a canonical
+  order): the same detections bit for bit, the labels permuted with the points.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 import pytest
 
 import fruitcluster as fc
+import fruitcluster.refine as fr
 from fruitcluster import scenes
 from fruitcluster.frontend import run_front_end
 from fruitcluster.params import FrontEndParams
@@ -82,3 +85,29 @@ def test_the_front_end_is_isotropic_under_a_quarter_turn(plant: scenes.Scene) ->
     np.testing.assert_array_equal(b.keep[rb], a.keep[ra])
     np.testing.assert_array_equal(b.inlier_mask(), a.inlier_mask())
     assert 0 < np.count_nonzero(a.keep) < a.keep.size
+
+
+def test_the_refinement_does_not_depend_on_the_order_of_its_points(plant: scenes.Scene) -> None:
+    seen: dict = {}
+    real = fr.refine_detections
+
+    def spy(*a: object, **k: object) -> fr.Refined:
+        seen["a"], seen["k"] = a, k
+        return real(*a, **k)
+
+    fr.refine_detections = spy  # type: ignore[assignment]
+    try:
+        fc.detect(plant.xyz, plant.rgb)
+    finally:
+        fr.refine_detections = real  # type: ignore[assignment]
+    (xyz, clusters), kw = seen["a"], dict(seen["k"])
+    rgb = kw.pop("rgb")
+    base = real(xyz, clusters, rgb=rgb, **kw)
+    assert len(base) >= 10
+    rng = np.random.default_rng(5)
+    for perm in (np.arange(len(xyz))[::-1], rng.permutation(len(xyz))):
+        got = real(xyz[perm], clusters, rgb=rgb[perm], **kw)
+        for f in ("centers", "radii", "paper_centers", "n_points", "rms", "inlier_fraction", "group",
+                  "redness", "lengths", "widths", "semi_axes", "volumes"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(base, f), err_msg=f)
+        np.testing.assert_array_equal(got.labels, base.labels[perm])

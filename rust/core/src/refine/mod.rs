@@ -260,11 +260,86 @@ fn validate(
     Ok(())
 }
 
+/// Spreads the low 21 bits of `v` to every third bit (the Morton code of one axis).
+fn spread(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | (x << 32)) & 0x1f_0000_0000_ffff;
+    x = (x | (x << 16)) & 0x1f_0000_ff00_00ff;
+    x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
+    x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
+    x = (x | (x << 2)) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// The canonical order of the points: along the Morton (Z-order) curve of their coordinates
+/// (2^21 steps per axis over the cloud's bounding cube), then by x, y, z, redness and red
+/// share (the values, -0 equal to +0), then by index (only points equal in every value, which
+/// are interchangeable, keep their input order). A space-filling curve keeps every evenly
+/// strided subset of a group (the fits' bounded subsets) spread evenly over its surface at
+/// every scale, as the voxel grid's row order did.
+fn canonical_order(
+    xyz: &[Point],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+) -> Vec<usize> {
+    use rayon::prelude::*;
+    use std::cmp::Ordering;
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for q in xyz {
+        for a in 0..3 {
+            lo[a] = lo[a].min(q[a]);
+            hi[a] = hi[a].max(q[a]);
+        }
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+    let scale = if extent > 0.0 {
+        ((1u64 << 21) - 1) as f64 / extent
+    } else {
+        0.0
+    };
+    let morton: Vec<u64> = xyz
+        .par_iter()
+        .map(|q| {
+            // (x - lo) * scale lies in [0, 2^21 - 1]; the cast saturates at the ends
+            let c = |a: usize| spread(((q[a] - lo[a]) * scale) as u64);
+            c(0) | (c(1) << 1) | (c(2) << 2)
+        })
+        .collect();
+    // by key (cheap comparisons), then the rare runs of one key by value
+    let mut keyed: Vec<(u64, usize)> = morton.into_iter().zip(0..).collect();
+    keyed.par_sort_unstable();
+    let value = |v: Option<&[f64]>, i: usize| v.map_or(0.0, |v| v[i]);
+    // the values are finite (checked): partial_cmp is a total order on them
+    let cmp = |a: f64, b: f64| a.partial_cmp(&b).unwrap_or(Ordering::Equal);
+    let mut order: Vec<usize> = keyed.iter().map(|&(_, i)| i).collect();
+    let mut start = 0;
+    while start < keyed.len() {
+        let end = start + keyed[start..].partition_point(|k| k.0 == keyed[start].0);
+        if end - start > 1 {
+            order[start..end].sort_unstable_by(|&i, &j| {
+                let (p, q) = (&xyz[i], &xyz[j]);
+                cmp(p[0], q[0])
+                    .then(cmp(p[1], q[1]))
+                    .then(cmp(p[2], q[2]))
+                    .then(cmp(value(redness, i), value(redness, j)))
+                    .then(cmp(value(red_ratio, i), value(red_ratio, j)))
+                    .then(i.cmp(&j))
+            });
+        }
+        start = end;
+    }
+    order
+}
+
 /// Refines cluster `centers` (C) with `potentials` (C) over the points `xyz` (M) they came
 /// from. `redness` (M), when given, is each point's R - G (0..255 scale), for the
 /// `min_redness` test; `red_ratio` (M) its red share (R - G) / R, for the `min_red_ratio`
 /// test (a chromaticity: the same on the lit and the shaded side of a fruit, unlike R - G).
 /// `interrupt` is checked between steps and every few dozen merges or absorptions.
+///
+/// The result does not depend on the order of the points: they are refined in a canonical
+/// order ([`canonical_order`]: the evenly strided subsets of the fits and every sum then
+/// see the same points in the same order), the labels mapped back.
 pub fn refine(
     xyz: &[Point],
     centers: &[Point],
@@ -281,6 +356,37 @@ pub fn refine(
             format!("must have one row per point ({})", xyz.len()),
         ));
     }
+    let order = canonical_order(xyz, redness, red_ratio);
+    let pick = |v: &[f64]| -> Vec<f64> { order.iter().map(|&i| v[i]).collect() };
+    let sorted: Vec<Point> = order.iter().map(|&i| xyz[i]).collect();
+    let (red, ratio) = (redness.map(pick), red_ratio.map(pick));
+    let mut out = refine_canonical(
+        &sorted,
+        centers,
+        potentials,
+        red.as_deref(),
+        ratio.as_deref(),
+        prm,
+        interrupt,
+    )?;
+    let mut labels = vec![-1i64; xyz.len()];
+    for (&i, &l) in order.iter().zip(&out.labels) {
+        labels[i] = l;
+    }
+    out.labels = labels;
+    Ok(out)
+}
+
+/// [`refine`] on points in canonical order (arguments checked).
+fn refine_canonical(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+    prm: &RefineParams,
+    interrupt: Interrupt,
+) -> Result<Refined> {
     let (n_c, m) = (centers.len(), xyz.len());
     let empty = Refined {
         centers: vec![],
@@ -650,6 +756,53 @@ mod tests {
             ..ellipsoid_prm()
         };
         assert!(refine(&flat, &[flat[450]], &[1.0], None, None, &bad, &never).is_err());
+    }
+
+    #[test]
+    fn the_result_does_not_depend_on_the_order_of_the_points() {
+        // two touching fruits, a long one and scattered points, with colours (so that the
+        // strided fit subsets, the merges and the colour means all take part)
+        let mut pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.079, 0.0, 0.0], 0.04)], 700);
+        pts.extend(spheroid([0.1, 0.25, 0.0], 0.09, 0.035, 1500, 0.04));
+        let mut u = crate::test_rng::uniform(0x2545_f491_4f6c_dd1d);
+        for _ in 0..200 {
+            pts.push([0.4 * u() - 0.1, 0.4 * u(), 0.2 * u() - 0.1]);
+        }
+        let red: Vec<f64> = (0..pts.len()).map(|_| 60.0 + 80.0 * u()).collect();
+        let ratio: Vec<f64> = red.iter().map(|r| r / 160.0).collect();
+        let centres: Vec<Point> = [5, 300, 900, 1200, 1500, 2100, 2600, 2850]
+            .iter()
+            .map(|&i| pts[i])
+            .collect();
+        let pot: Vec<f64> = (0..centres.len()).map(|k| 8.0 - k as f64).collect();
+        for prm in [ellipsoid_prm(), sphere_prm()] {
+            let run = |order: &[usize]| {
+                let p: Vec<Point> = order.iter().map(|&i| pts[i]).collect();
+                let r: Vec<f64> = order.iter().map(|&i| red[i]).collect();
+                let q: Vec<f64> = order.iter().map(|&i| ratio[i]).collect();
+                let mut out = refine(&p, &centres, &pot, Some(&r), Some(&q), &prm, &never).unwrap();
+                // the labels back in the original order
+                let mut labels = vec![0; pts.len()];
+                for (k, &i) in order.iter().enumerate() {
+                    labels[i] = out.labels[k];
+                }
+                out.labels = labels;
+                out
+            };
+            let ident: Vec<usize> = (0..pts.len()).collect();
+            let base = run(&ident);
+            assert!(base.centers.len() >= 3, "{base:?}");
+            let reversed: Vec<usize> = ident.iter().rev().copied().collect();
+            let mut shuffled = ident.clone();
+            for k in (1..shuffled.len()).rev() {
+                shuffled.swap(k, (u() * (k + 1) as f64) as usize);
+            }
+            for order in [reversed, shuffled] {
+                // bit for bit (as printed: the sphere's axes are NaN): every fit saw the same
+                // points in the same order
+                assert_eq!(format!("{:?}", run(&order)), format!("{base:?}"));
+            }
+        }
     }
 
     #[test]
