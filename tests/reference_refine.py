@@ -107,22 +107,10 @@ def _adjacent_pairs(points: np.ndarray, labels: np.ndarray, h: float) -> set[tup
     return {(int(a), int(b)) for a, b in zip((pairs // nl).tolist(), (pairs % nl).tolist())}
 
 
-def _morton(p: np.ndarray) -> np.ndarray:
-    """(M,) uint64 Morton (Z-order) keys of the points: 2^21 steps per axis over their bounding
-    cube (as rust/core/src/refine/mod.rs `canonical_order`)."""
-    if p.shape[0] == 0:
-        return np.zeros(0, np.uint64)
-    lo = p.min(axis=0)
-    extent = max(float((p.max(axis=0) - lo).max()), 0.0)
-    scale = float((1 << 21) - 1) / extent if extent > 0 else 0.0
-    key = np.zeros(p.shape[0], np.uint64)
-    for a in range(3):
-        x = ((p[:, a] - lo[a]) * scale).astype(np.uint64) & np.uint64(0x1FFFFF)
-        for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
-                            (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
-            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-        key |= x << np.uint64(a)
-    return key
+def _cells(p: np.ndarray) -> list[np.ndarray]:
+    """Sort keys of the points' cells of the 4 mm grid (as rust/core/src/refine/mod.rs
+    `canonical_order`): z, y, x cell indices (np.lexsort's order of keys: x primary)."""
+    return [np.floor(p[:, a] / 0.004).astype(np.int64) for a in (2, 1, 0)]
 
 
 def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optional[np.ndarray] = None,
@@ -136,10 +124,10 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
                       min_red_ratio: float = 0.0, flat_ratio: float = 0.8, merge_max_rms: float = 0.0045) -> Refined:
     """The NumPy refinement; arguments and result as fruitcluster.refine.refine_detections."""
     p = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)).reshape(-1, 3)
-    # the points in canonical order (the Morton curve, then x, y, z, redness, red share, then
+    # the points in canonical order (by 4 mm cell, then x, y, z, redness, red share, then
     # index: the result does not depend on the input order), the labels mapped back at the end
     col_in = None if rgb is None else np.asarray(rgb, dtype=np.float64)
-    keys = [p[:, 2], p[:, 1], p[:, 0], _morton(p)]
+    keys = [p[:, 2], p[:, 1], p[:, 0]] + _cells(p)
     if col_in is not None and col_in.shape == (p.shape[0], 3):
         red_in = col_in[:, 0] - col_in[:, 1]
         keys = [red_in / np.maximum(col_in[:, 0], 1.0), red_in] + keys

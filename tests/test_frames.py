@@ -18,6 +18,8 @@ cells of 12 mm too, are now exact distances). What must hold:
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -88,10 +90,10 @@ def test_the_front_end_is_isotropic_under_a_quarter_turn(plant: scenes.Scene) ->
 
 
 def test_the_refinement_does_not_depend_on_the_order_of_its_points(plant: scenes.Scene) -> None:
-    seen: dict = {}
+    seen: dict[str, Any] = {}
     real = fr.refine_detections
 
-    def spy(*a: object, **k: object) -> fr.Refined:
+    def spy(*a: Any, **k: Any) -> fr.Refined:
         seen["a"], seen["k"] = a, k
         return real(*a, **k)
 

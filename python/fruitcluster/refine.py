@@ -29,7 +29,9 @@ pixels) get centres too. This module turns those centres into one detection per 
    when colours are given, a mean R - G below ``min_redness`` (brownish leaves pass a low
    per-point colour threshold in patches, but are far less red on average than a ripe fruit).
 
-Everything is in metres and works in any frame (no axis is assumed to be up). The work runs
+Everything is in metres and works in any frame (no axis is assumed to be up); the result does not
+depend on the order of the points (they are refined in a canonical order, by their cells of a
+4 mm grid, the voxel grid's row order, and the labels mapped back). The work runs
 in the Rust core (rust/core/src/refine.rs: grids for the nearest-centre queries, a heap for
 the merges, fragment tests cached and re-run only near a change); the NumPy implementation it
 replaced is kept as the test reference (tests/reference_refine.py).

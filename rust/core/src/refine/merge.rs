@@ -213,10 +213,10 @@ impl Ctx<'_> {
     /// The waist test's statistic: the mean signed residual (> 0 outside) under the common
     /// body `f` of the two groups' contact (the points of each within adjacency_distance of
     /// the other; with fewer than 3, as for groups an occluder separates, within `reach`), in
-    /// units of the body's RMS (at least 1.5 mm); None for fewer than 3 contact points. About 0 where the groups
-    /// are two parts of one fruit (their seam is on its surface like any other point), well
-    /// below 0 where one body spans two convex fruits: their contact is the concave waist
-    /// between them, inside the body.
+    /// units of the body's RMS (at least 1.5 mm); None for fewer than 3 contact points.
+    /// About 0 where the groups are two parts of one fruit (their seam is on its surface like
+    /// any other point), well below 0 where one body spans two convex fruits: their contact
+    /// is the concave waist between them, inside the body.
     pub(super) fn contact_depth(&self, a: &Group, b: &Group, f: &Fit, reach: f64) -> Option<f64> {
         let p = self.p;
         let contact = |r: f64| {
@@ -526,8 +526,7 @@ mod tests {
     }
 
     /// The waist statistic of the two groups of points `pts` split by `side` (of the point's
-    /// index), under their
-    /// common ellipsoid.
+    /// index), under their common ellipsoid.
     fn waist(pts: &[Point], side: impl Fn(usize) -> bool) -> Option<f64> {
         let ctx = Ctx {
             p: pts,

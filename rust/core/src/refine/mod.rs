@@ -260,23 +260,16 @@ fn validate(
     Ok(())
 }
 
-/// Spreads the low 21 bits of `v` to every third bit (the Morton code of one axis).
-fn spread(v: u64) -> u64 {
-    let mut x = v & 0x1f_ffff;
-    x = (x | (x << 32)) & 0x1f_0000_0000_ffff;
-    x = (x | (x << 16)) & 0x1f_0000_ff00_00ff;
-    x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
-    x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
-    x = (x | (x << 2)) & 0x1249_2492_4924_9249;
-    x
-}
+/// The cells of the canonical order: those of the default 4 mm voxel grid, metres.
+const ORDER_CELL: f64 = 0.004;
 
-/// The canonical order of the points: along the Morton (Z-order) curve of their coordinates
-/// (2^21 steps per axis over the cloud's bounding cube), then by x, y, z, redness and red
-/// share (the values, -0 equal to +0), then by index (only points equal in every value, which
-/// are interchangeable, keep their input order). A space-filling curve keeps every evenly
-/// strided subset of a group (the fits' bounded subsets) spread evenly over its surface at
-/// every scale, as the voxel grid's row order did.
+/// The canonical order of the points: by their cell of [`ORDER_CELL`] (anchored at the origin;
+/// x, then y, then z: the row order of the voxel grid's output, which it keeps), then by x, y,
+/// z, redness and red share (the values, -0 equal to +0), then by index (only points equal in
+/// every value, which are interchangeable, keep their input order). The order of two points
+/// depends on those two only, so a subset of the points (a tile of the scan) keeps its
+/// relative order, and a shift by whole cells keeps it too; every evenly strided subset of a
+/// group (the fits' bounded subsets) takes every k-th cell row by row.
 fn canonical_order(
     xyz: &[Point],
     redness: Option<&[f64]>,
@@ -284,50 +277,27 @@ fn canonical_order(
 ) -> Vec<usize> {
     use rayon::prelude::*;
     use std::cmp::Ordering;
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for q in xyz {
-        for a in 0..3 {
-            lo[a] = lo[a].min(q[a]);
-            hi[a] = hi[a].max(q[a]);
-        }
-    }
-    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
-    let scale = if extent > 0.0 {
-        ((1u64 << 21) - 1) as f64 / extent
-    } else {
-        0.0
-    };
-    let morton: Vec<u64> = xyz
+    // (as the voxel grid computes its keys; a saturating cast far out: still a total order)
+    let cell = |v: f64| (v / ORDER_CELL).floor() as i64;
+    let cells: Vec<[i64; 3]> = xyz
         .par_iter()
-        .map(|q| {
-            // (x - lo) * scale lies in [0, 2^21 - 1]; the cast saturates at the ends
-            let c = |a: usize| spread(((q[a] - lo[a]) * scale) as u64);
-            c(0) | (c(1) << 1) | (c(2) << 2)
-        })
+        .map(|q| [cell(q[0]), cell(q[1]), cell(q[2])])
         .collect();
-    // by key (cheap comparisons), then the rare runs of one key by value
-    let mut keyed: Vec<(u64, usize)> = morton.into_iter().zip(0..).collect();
-    keyed.par_sort_unstable();
     let value = |v: Option<&[f64]>, i: usize| v.map_or(0.0, |v| v[i]);
     // the values are finite (checked): partial_cmp is a total order on them
     let cmp = |a: f64, b: f64| a.partial_cmp(&b).unwrap_or(Ordering::Equal);
-    let mut order: Vec<usize> = keyed.iter().map(|&(_, i)| i).collect();
-    let mut start = 0;
-    while start < keyed.len() {
-        let end = start + keyed[start..].partition_point(|k| k.0 == keyed[start].0);
-        if end - start > 1 {
-            order[start..end].sort_unstable_by(|&i, &j| {
-                let (p, q) = (&xyz[i], &xyz[j]);
-                cmp(p[0], q[0])
-                    .then(cmp(p[1], q[1]))
-                    .then(cmp(p[2], q[2]))
-                    .then(cmp(value(redness, i), value(redness, j)))
-                    .then(cmp(value(red_ratio, i), value(red_ratio, j)))
-                    .then(i.cmp(&j))
-            });
-        }
-        start = end;
-    }
+    let mut order: Vec<usize> = (0..xyz.len()).collect();
+    order.par_sort_unstable_by(|&i, &j| {
+        cells[i].cmp(&cells[j]).then_with(|| {
+            let (p, q) = (&xyz[i], &xyz[j]);
+            cmp(p[0], q[0])
+                .then(cmp(p[1], q[1]))
+                .then(cmp(p[2], q[2]))
+                .then(cmp(value(redness, i), value(redness, j)))
+                .then(cmp(value(red_ratio, i), value(red_ratio, j)))
+                .then(i.cmp(&j))
+        })
+    });
     order
 }
 
