@@ -14,7 +14,9 @@ pixels) get centres too. This module turns those centres into one detection per 
    twice: spheres first, then the fruit body between the groups they left, which also tests
    groups up to ``2 * adjacency_distance`` apart (parts of one fruit an occluder cut apart)
    and never merges two groups whose surface normals meet concavely across their contact
-   (two touching convex fruits; median normal dot product below -0.2).
+   (two touching convex fruits; median normal dot product below -0.2) or whose contact lies
+   deep inside the common body (the waist between two convex fruits one body spans: on
+   average more than 1.5 times the body's residual RMS inside).
 3. **Re-assignment**: points are handed to the fruit sphere they fit best, and the spheres are
    re-fitted.
 4. **Refined centre and radius** per detection: a robust geometric sphere fit (algebraic start,
@@ -27,7 +29,9 @@ pixels) get centres too. This module turns those centres into one detection per 
    when colours are given, a mean R - G below ``min_redness`` (brownish leaves pass a low
    per-point colour threshold in patches, but are far less red on average than a ripe fruit).
 
-Everything is in metres and works in any frame (no axis is assumed to be up). The work runs
+Everything is in metres and works in any frame (no axis is assumed to be up); the result does not
+depend on the order of the points (they are refined in a canonical order, by their cells of a
+4 mm grid, the voxel grid's row order, and the labels mapped back). The work runs
 in the Rust core (rust/core/src/refine.rs: grids for the nearest-centre queries, a heap for
 the merges, fragment tests cached and re-run only near a change); the NumPy implementation it
 replaced is kept as the test reference (tests/reference_refine.py).
@@ -245,7 +249,9 @@ class RefineOptions:
         reassign: rounds of handing points to their best-fitting fruit body and re-fitting
             (None: 2 with the sphere, 1 with the ellipsoid, whose second round changed nothing
             on the tuning families but cost a tenth of its time: docs/ACCURACY.md).
-        adjacency_distance: segments are merge candidates when their points come this close.
+        adjacency_distance: segments are merge candidates when two of their points come this
+            close (metres, an exact distance: the same pairs in any frame; 15 mm chosen on the
+            tuning plants among 12-24 mm, docs/ACCURACY.md).
         duplicate_distance: two fitted bodies whose centres are closer than this times the
             smaller radius (the ellipsoid's mean equatorial semi-axis) are one fruit (e.g. two
             visible parts of a fruit split by a leaf).
@@ -297,7 +303,7 @@ class RefineOptions:
     accept_fraction: float = 0.6
     min_points: int = 12
     reassign: Optional[int] = None
-    adjacency_distance: float = 0.012
+    adjacency_distance: float = 0.015
     duplicate_distance: float = 0.5
     merge_rms_ratio: Optional[float] = None
     absorb_fraction: float = 0.6

@@ -10,7 +10,8 @@
 //!    — [`merge`]; with the ellipsoid in two passes: spheres first (cheap fits; the parts
 //!    of a fruit within one sphere's reach), then ellipsoids between the groups they left,
 //!    also across gaps of up to 24 mm (an occluder in front of a fruit), never across a
-//!    concave crease (two convex bodies touching);
+//!    concave crease or across a waist deep inside the common body (two convex bodies
+//!    touching);
 //! 3. re-assignment of points to the body they fit best, and re-fitting — [`segments`];
 //! 4. absorption of fragments lying mostly inside bigger bodies, smallest first — [`absorb`];
 //! 5. merging of bodies whose centres nearly coincide — [`merge`];
@@ -37,7 +38,6 @@ use crate::error::{invalid, Error, Result};
 use crate::grid::CellHasher;
 use crate::interrupt::Interrupt;
 use crate::point::Point;
-use rayon::prelude::*;
 use shape::Fit;
 use std::collections::{BTreeSet, HashMap};
 use std::hash::BuildHasherDefault;
@@ -93,7 +93,7 @@ impl Default for RefineParams {
             accept_fraction: 0.6,
             min_points: 12,
             reassign: 2,
-            adjacency_distance: 0.012,
+            adjacency_distance: 0.015,
             duplicate_distance: 0.5,
             merge_rms_ratio: 1.2,
             absorb_fraction: 0.6,
@@ -260,11 +260,56 @@ fn validate(
     Ok(())
 }
 
+/// The cells of the canonical order: those of the default 4 mm voxel grid, metres.
+const ORDER_CELL: f64 = 0.004;
+
+/// The canonical order of the points: by their cell of [`ORDER_CELL`] (anchored at the origin;
+/// x, then y, then z: the row order of the voxel grid's output, which it keeps), then by x, y,
+/// z, redness and red share (the values, -0 equal to +0), then by index (only points equal in
+/// every value, which are interchangeable, keep their input order). The order of two points
+/// depends on those two only, so a subset of the points (a tile of the scan) keeps its
+/// relative order, and a shift by whole cells keeps it too; every evenly strided subset of a
+/// group (the fits' bounded subsets) takes every k-th cell row by row.
+fn canonical_order(
+    xyz: &[Point],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+) -> Vec<usize> {
+    use rayon::prelude::*;
+    use std::cmp::Ordering;
+    // (as the voxel grid computes its keys; a saturating cast far out: still a total order)
+    let cell = |v: f64| (v / ORDER_CELL).floor() as i64;
+    let cells: Vec<[i64; 3]> = xyz
+        .par_iter()
+        .map(|q| [cell(q[0]), cell(q[1]), cell(q[2])])
+        .collect();
+    let value = |v: Option<&[f64]>, i: usize| v.map_or(0.0, |v| v[i]);
+    // the values are finite (checked): partial_cmp is a total order on them
+    let cmp = |a: f64, b: f64| a.partial_cmp(&b).unwrap_or(Ordering::Equal);
+    let mut order: Vec<usize> = (0..xyz.len()).collect();
+    order.par_sort_unstable_by(|&i, &j| {
+        cells[i].cmp(&cells[j]).then_with(|| {
+            let (p, q) = (&xyz[i], &xyz[j]);
+            cmp(p[0], q[0])
+                .then(cmp(p[1], q[1]))
+                .then(cmp(p[2], q[2]))
+                .then(cmp(value(redness, i), value(redness, j)))
+                .then(cmp(value(red_ratio, i), value(red_ratio, j)))
+                .then(i.cmp(&j))
+        })
+    });
+    order
+}
+
 /// Refines cluster `centers` (C) with `potentials` (C) over the points `xyz` (M) they came
 /// from. `redness` (M), when given, is each point's R - G (0..255 scale), for the
 /// `min_redness` test; `red_ratio` (M) its red share (R - G) / R, for the `min_red_ratio`
 /// test (a chromaticity: the same on the lit and the shaded side of a fruit, unlike R - G).
 /// `interrupt` is checked between steps and every few dozen merges or absorptions.
+///
+/// The result does not depend on the order of the points: they are refined in a canonical
+/// order ([`canonical_order`]: the evenly strided subsets of the fits and every sum then
+/// see the same points in the same order), the labels mapped back.
 pub fn refine(
     xyz: &[Point],
     centers: &[Point],
@@ -281,6 +326,37 @@ pub fn refine(
             format!("must have one row per point ({})", xyz.len()),
         ));
     }
+    let order = canonical_order(xyz, redness, red_ratio);
+    let pick = |v: &[f64]| -> Vec<f64> { order.iter().map(|&i| v[i]).collect() };
+    let sorted: Vec<Point> = order.iter().map(|&i| xyz[i]).collect();
+    let (red, ratio) = (redness.map(pick), red_ratio.map(pick));
+    let mut out = refine_canonical(
+        &sorted,
+        centers,
+        potentials,
+        red.as_deref(),
+        ratio.as_deref(),
+        prm,
+        interrupt,
+    )?;
+    let mut labels = vec![-1i64; xyz.len()];
+    for (&i, &l) in order.iter().zip(&out.labels) {
+        labels[i] = l;
+    }
+    out.labels = labels;
+    Ok(out)
+}
+
+/// [`refine`] on points in canonical order (arguments checked).
+fn refine_canonical(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+    prm: &RefineParams,
+    interrupt: Interrupt,
+) -> Result<Refined> {
     let (n_c, m) = (centers.len(), xyz.len());
     let empty = Refined {
         centers: vec![],
@@ -373,20 +449,12 @@ pub fn refine(
                 })
                 .collect();
             let bridge = BRIDGE_FACTOR * prm.adjacency_distance;
+            // (exact distances: the pairs with two points within the bridge)
             let near: Vec<(usize, usize)> = segments::adjacent_pairs(xyz, &group_of, bridge)
                 .into_iter()
                 .filter(|pair| !touching.contains(pair))
                 .collect();
-            // the cells hold pairs up to 2 sqrt(3) times their size apart: only those within
-            // the bridge (an exact test, far cheaper than the common fit it saves)
-            let close: Vec<bool> = near
-                .par_iter()
-                .map(|(a, b)| match (groups.get(a), groups.get(b)) {
-                    (Some(ga), Some(gb)) => merge::within(xyz, &ga.idx, &gb.idx, bridge),
-                    _ => false,
-                })
-                .collect();
-            touching.extend(near.into_iter().zip(close).filter(|x| x.1).map(|x| x.0));
+            touching.extend(near);
             // the groups keep their sphere fits until they merge or are re-assigned: the
             // ellipsoid test of a pair compares the common body's RMS with theirs (a sphere's,
             // no lower than the ellipsoid's; on the tuning families the same scores as with
@@ -658,6 +726,53 @@ mod tests {
             ..ellipsoid_prm()
         };
         assert!(refine(&flat, &[flat[450]], &[1.0], None, None, &bad, &never).is_err());
+    }
+
+    #[test]
+    fn the_result_does_not_depend_on_the_order_of_the_points() {
+        // two touching fruits, a long one and scattered points, with colours (so that the
+        // strided fit subsets, the merges and the colour means all take part)
+        let mut pts = spheres(&[([0.0, 0.0, 0.0], 0.04), ([0.079, 0.0, 0.0], 0.04)], 700);
+        pts.extend(spheroid([0.1, 0.25, 0.0], 0.09, 0.035, 1500, 0.04));
+        let mut u = crate::test_rng::uniform(0x2545_f491_4f6c_dd1d);
+        for _ in 0..200 {
+            pts.push([0.4 * u() - 0.1, 0.4 * u(), 0.2 * u() - 0.1]);
+        }
+        let red: Vec<f64> = (0..pts.len()).map(|_| 60.0 + 80.0 * u()).collect();
+        let ratio: Vec<f64> = red.iter().map(|r| r / 160.0).collect();
+        let centres: Vec<Point> = [5, 300, 900, 1200, 1500, 2100, 2600, 2850]
+            .iter()
+            .map(|&i| pts[i])
+            .collect();
+        let pot: Vec<f64> = (0..centres.len()).map(|k| 8.0 - k as f64).collect();
+        for prm in [ellipsoid_prm(), sphere_prm()] {
+            let run = |order: &[usize]| {
+                let p: Vec<Point> = order.iter().map(|&i| pts[i]).collect();
+                let r: Vec<f64> = order.iter().map(|&i| red[i]).collect();
+                let q: Vec<f64> = order.iter().map(|&i| ratio[i]).collect();
+                let mut out = refine(&p, &centres, &pot, Some(&r), Some(&q), &prm, &never).unwrap();
+                // the labels back in the original order
+                let mut labels = vec![0; pts.len()];
+                for (k, &i) in order.iter().enumerate() {
+                    labels[i] = out.labels[k];
+                }
+                out.labels = labels;
+                out
+            };
+            let ident: Vec<usize> = (0..pts.len()).collect();
+            let base = run(&ident);
+            assert!(base.centers.len() >= 3, "{base:?}");
+            let reversed: Vec<usize> = ident.iter().rev().copied().collect();
+            let mut shuffled = ident.clone();
+            for k in (1..shuffled.len()).rev() {
+                shuffled.swap(k, (u() * (k + 1) as f64) as usize);
+            }
+            for order in [reversed, shuffled] {
+                // bit for bit (as printed: the sphere's axes are NaN): every fit saw the same
+                // points in the same order
+                assert_eq!(format!("{:?}", run(&order)), format!("{base:?}"));
+            }
+        }
     }
 
     #[test]
