@@ -79,19 +79,30 @@ def _body(rng: np.random.Generator, c: np.ndarray, semi: np.ndarray, taper: floa
 
 
 def _reference_residual(f: fr.EllipsoidFit, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance of each point to the body's surface point on its undeformed ray, and
-    that surface point's distance from the centre (plain NumPy, from the definition)."""
+    """Signed distance of each point from the body's surface: the offset to its surface point
+    on its undeformed ray projected on the normal there (the gradient of the scaled norm s at
+    the point; the cosine at least 0.2), and that surface point's distance from the centre
+    (plain NumPy, from the definition)."""
     u = (p - f.center) @ f.rotation.T
     a0, a1, a2 = f.semi_axes
     k = f.rotation[1:] @ f.bend  # end slopes along the two equatorial axes
     z = u[:, 0]
     offset = np.outer(z * z / (2 * a0), k)
-    fz = np.maximum(1 + f.taper * z / a0, 0.05)
+    raw = 1 + f.taper * z / a0
+    fz = np.maximum(raw, 0.05)
     w = (u[:, 1:] - offset) / fz[:, None]
     s = np.sqrt((z / a0) ** 2 + (w[:, 0] / a1) ** 2 + (w[:, 1] / a2) ** 2)
     zs = z / s
     surf_pt = np.column_stack([zs, np.outer(zs * zs / (2 * a0), k) + (1 + f.taper * zs / a0)[:, None] * w / s[:, None]])
-    return np.sign(s - 1) * np.linalg.norm(u - surf_pt, axis=1), np.linalg.norm(surf_pt, axis=1)
+    d = u - surf_pt
+    # s ds/du: s^2 = (z / a0)^2 + |w / a|^2, w = (u_eq - k z^2 / (2 a0)) / f(z)
+    wa2 = w / np.array([a1, a2]) ** 2
+    dfz = np.where(raw > 0.05, f.taper / a0, 0.0)
+    dw_dz = -(np.outer(z / a0, k) + w * dfz[:, None]) / fz[:, None]
+    grad = np.column_stack([z / a0**2 + np.sum(wa2 * dw_dz, axis=1), wa2 / fz[:, None]])
+    dn = np.linalg.norm(d, axis=1)
+    cos = np.abs(np.sum(d * grad, axis=1)) / (dn * np.linalg.norm(grad, axis=1))
+    return np.sign(s - 1) * dn * np.clip(np.nan_to_num(cos, nan=1.0), 0.2, 1.0), np.linalg.norm(surf_pt, axis=1)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -120,7 +131,7 @@ def test_fit_ellipsoid_recovers_bent_tapered_fruit(seed: int) -> None:
         assert abs(f.width / (width * g) - 1) < 0.1
         assert f.bend_angle == pytest.approx(np.degrees(np.arctan(np.linalg.norm(f.bend))))
         assert f.arc_length >= f.length
-        # the residual the fit reports on is the reference's
+        # the distance the fit reports on is the reference's
         e, surf = _reference_residual(f, p)
         np.testing.assert_allclose(f.rms, np.sqrt(np.mean(np.minimum(e * e, 0.009**2))), rtol=1e-9)
         assert f.inlier_fraction == pytest.approx(np.mean(np.abs(e) <= 0.25 * surf), abs=2 / len(p))

@@ -73,7 +73,7 @@ def test_defaults_and_extent() -> None:
     e = fr.RefineOptions(fruit_model="ellipsoid")
     assert e.native()["accept_rms"] == 0.007 and e.native()["merge_max_rms"] == 0.0045
     assert o.native()["merge_fraction"] == 0.8 and e.native()["merge_fraction"] == 0.9
-    assert o.native()["merge_rms_ratio"] == 1.6 and e.native()["merge_rms_ratio"] == 1.2
+    assert o.native()["merge_rms_ratio"] == 1.6 and e.native()["merge_rms_ratio"] == 1.1
     assert e.native()["reassign"] == 1 and fr.RefineOptions(reassign=3).native()["reassign"] == 3
     assert e.native()["model"] == "ellipsoid" and "fruit_model" not in e.native()
     assert o.max_extent == o.r_max and e.max_extent == max(e.max_axis, e.r_max)

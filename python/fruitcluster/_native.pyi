@@ -90,6 +90,7 @@ def fit_ellipsoid(
     iterations: int,
     tol: Optional[float],
     max_points: int,
+    mean_size_prior: bool = ...,
 ) -> tuple[
     tuple[
         tuple[float, float, float],

@@ -138,7 +138,7 @@ def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: fl
                   max_aspect: float = 5.0, max_taper: float = 0.9, max_bend: float = 0.5,
                   taper_weight: float = 0.004, bend_weight: float = 0.003, huber: float = 0.003,
                   iterations: int = 40, tol: Optional[float] = None,
-                  max_points: int = 0) -> EllipsoidFit:
+                  max_points: int = 0, size_prior: str = "axes") -> EllipsoidFit:
     """Robust fit of the fruit body to points ``xyz`` (n, 3), metres (rust/core/src/ellipsoid/).
 
     The body: an ellipsoid (centre, semi-axes ``a``, orientation) with the global deformations
@@ -158,9 +158,15 @@ def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: fl
     end slope of ``max_bend`` (0.5: 27 degrees). ``max_taper=0`` / ``max_bend=0`` fix that
     deformation at 0 (both: the plain ellipsoid). Starts from the best of the robust sphere
     fit, a quadric of the cap's height field and the points' principal spread. ``ok`` is
-    False for fewer than 10 points or a degenerate fit; ``inlier_fraction`` counts points
-    within ``tol`` of the surface (default a quarter of the surface point's distance from the
-    centre).
+    False for fewer than 10 points or a degenerate fit. ``rms`` and ``inlier_fraction`` read
+    each point's distance from the surface: that offset projected on the body's normal (to
+    first order the distance; the offset itself overstates it up to 2x on the sides of a long
+    body); ``inlier_fraction`` counts points within ``tol`` of the surface (default a quarter
+    of the surface point's distance from the centre). ``size_prior="mean"`` pulls only the
+    body's scale, the geometric mean of its semi-axes, toward ``axis_prior`` (with the full
+    ``prior_weight``) instead of each semi-axis: it fixes a small cap's size but not its
+    proportions, so a narrow pointed fruit seen from one side is not widened toward
+    ``axis_prior`` (what ``detect()`` reports per fruit, docs/ACCURACY.md).
     """
     p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     reals = {name: _checks.real(v, name, minimum=0.0) for name, v in dict(
@@ -170,13 +176,16 @@ def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: fl
         reals[name] = _checks.real(v, name, positive=True)
     reals["max_aspect"] = _checks.real(max_aspect, "max_aspect", minimum=1.0)
     reals["max_taper"] = _checks.real(max_taper, "max_taper", minimum=0.0)
+    if size_prior not in ("axes", "mean"):
+        raise ValueError(f"size_prior: expected 'axes' or 'mean', got {size_prior!r}")
     if reals["max_taper"] > 0.99:
         raise ValueError(f"max_taper: expected a number in [0, 0.99], got {reals['max_taper']}")
     (center, axes, rot, taper, bend), (length, width, arc, volume, extent), (rms, frac, n, ok) = (
         _native.fit_ellipsoid(
             p, iterations=_checks.integer(iterations, "iterations", minimum=0),
             tol=None if tol is None else _checks.real(tol, "tol", minimum=0.0),
-            max_points=_checks.integer(max_points, "max_points", minimum=0), **reals))
+            max_points=_checks.integer(max_points, "max_points", minimum=0),
+            mean_size_prior=size_prior == "mean", **reals))
     if not ok:
         return EllipsoidFit(np.full(3, np.nan), np.full(3, np.nan), np.full((3, 3), np.nan),
                             float("inf"), 0.0, 0, False)
@@ -252,7 +261,7 @@ class RefineOptions:
         merge_rms_ratio: ... and when the common body's residual RMS is at most this times
             the worse of the two groups' own RMS (at least 1.5 mm; with the ellipsoid the groups
             keep their sphere fits until they merge, so one body must explain the pair about
-            as well as two spheres do). None: 1.6 with the sphere, 1.2 with the ellipsoid
+            as well as two spheres do). None: 1.6 with the sphere, 1.1 with the ellipsoid
             (chosen on the tuning families and the legacy tuning plants, docs/ACCURACY.md).
         absorb_fraction: a group with at least this share of its points inside a bigger group's
             sphere (radius times 1 + ``inlier_tol``) is a fragment of that fruit (edges, flying
@@ -279,8 +288,14 @@ class RefineOptions:
             ellipsoid decides between those groups) or ``"sphere"`` (the first refinement,
             :func:`fit_sphere`). With the ellipsoid,
             "radius" in the tests above means the surface's distance from the centre along
-            each point's ray, ``r_min`` bounds every semi-axis, ``r_max`` the equatorial ones,
-            ``max_axis`` the main one.
+            each point's ray, a point's "residual" its distance from the surface (the offset
+            to the surface on its ray projected on the body's normal), ``r_min`` bounds every
+            semi-axis, ``r_max`` the equatorial ones, ``max_axis`` the main one. The reported
+            body of each fruit (``semi_axes``, ``widths``, ``axes``, ``volumes``) is a refit of
+            its points with the size prior on the body's scale only (``size_prior="mean"`` of
+            :func:`fit_ellipsoid`): the per-axis prior that keeps two touching fruits apart in
+            the decisions widens narrow pointed fruit; its centre and length are the fruit's
+            extent along the main axis (points up to 1.2 main semi-axes out) and its midpoint.
         max_axis, max_aspect, symmetry_weight, axis_prior_weight: the ellipsoid's shape law:
             largest main semi-axis (metres), largest ratio of the main semi-axis to the mean
             equatorial one (either way), and the weights of its symmetry and size priors (see
@@ -338,7 +353,7 @@ class RefineOptions:
         if kw["merge_max_rms"] is None:
             kw["merge_max_rms"] = 0.0045
         if kw["merge_rms_ratio"] is None:
-            kw["merge_rms_ratio"] = 1.2 if model == "ellipsoid" else 1.6
+            kw["merge_rms_ratio"] = 1.1 if model == "ellipsoid" else 1.6
         if kw["merge_fraction"] is None:
             kw["merge_fraction"] = 0.9 if model == "ellipsoid" else 0.8
         if kw["reassign"] is None:

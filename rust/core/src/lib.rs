@@ -41,7 +41,7 @@ mod voxel;
 
 pub use check::{extent, Extent};
 pub use density::density;
-pub use ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
+pub use ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams, SizePrior};
 pub use error::{Error, Result};
 pub use exact::Precision;
 pub use grid::cell_block_pairs;

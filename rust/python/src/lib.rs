@@ -470,7 +470,7 @@ fn fit_sphere(
 #[pyfunction]
 #[pyo3(signature = (xyz, *, axis_prior, prior_weight, symmetry_weight, min_axis, max_axis,
     max_aspect, max_taper, max_bend, taper_weight, bend_weight, huber, iterations, tol,
-    max_points))]
+    max_points, mean_size_prior=false))]
 #[allow(clippy::too_many_arguments)]
 fn fit_ellipsoid(
     py: Python<'_>,
@@ -489,6 +489,7 @@ fn fit_ellipsoid(
     iterations: usize,
     tol: Option<f64>,
     max_points: usize,
+    mean_size_prior: bool,
 ) -> PyResult<EllipsoidTuple> {
     let pts = points(xyz, "xyz")?;
     let pts = pts.rows()?;
@@ -508,6 +509,11 @@ fn fit_ellipsoid(
         iterations,
         tol,
         max_points,
+        size_prior: if mean_size_prior {
+            fc::SizePrior::Mean
+        } else {
+            fc::SizePrior::Axes
+        },
     };
     let f = py.detach(|| fc::fit_ellipsoid(pts, &params));
     let (length, width) = f.length_width();

@@ -87,6 +87,22 @@ pub struct EllipsoidParams {
     pub tol: Option<f64>,
     /// Fit an evenly strided subset of at most this many points (0: all).
     pub max_points: usize,
+    /// What the size prior pulls toward `axis_prior`.
+    pub size_prior: SizePrior,
+}
+
+/// What the size prior of [`fit_ellipsoid`] pulls toward the typical fruit semi-axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SizePrior {
+    /// Each semi-axis (a tenth of the weight on the main one): keeps small caps round.
+    Axes,
+    /// The body's scale, the mean log semi-axis (the geometric mean radius
+    /// `(a0 a1 a2)^(1/3)`), instead of each equatorial semi-axis (the main one keeps its
+    /// tenth-weight pull: a cap seen end-on does not show its depth along the axis): a
+    /// pointed 20 x 4.5 cm fruit (3.7 cm), a 9 cm bell (4.5 cm) and a 15 x 8 cm lamuyo
+    /// (4.9 cm) are all near 4 cm, while the per-axis pull widens the narrow fruit's unseen
+    /// depth toward 4 cm.
+    Mean,
 }
 
 impl Default for EllipsoidParams {
@@ -112,6 +128,7 @@ impl Default for EllipsoidParams {
             iterations: 40,
             tol: None,
             max_points: 0,
+            size_prior: SizePrior::Axes,
         }
     }
 }
@@ -198,7 +215,7 @@ impl EllipsoidFit {
     /// distance from the centre.
     #[inline]
     pub fn residual(&self, p: &Point) -> (f64, f64) {
-        match model::residual(&self.local(p), &self.shape()) {
+        match model::distance(&self.local(p), &self.shape()) {
             Some((e, surf, _)) => (e, surf),
             None => {
                 let a = self.axes[0].min(self.axes[1]).min(self.axes[2]);
@@ -219,6 +236,45 @@ impl EllipsoidFit {
     pub fn length_width(&self) -> (f64, f64) {
         let (g, _) = model::widest(self.taper);
         (2.0 * self.axes[0], 2.0 * self.axes[1].max(self.axes[2]) * g)
+    }
+
+    /// The fruit's extent along its main axis from its points `pts`: on each side of the
+    /// centre the farthest point on that side, but no farther than `clip` times the main
+    /// semi-axis (a pointed tip reaches a little beyond the body, a neighbour's or a stalk's
+    /// stray points do not count), and the body's end where the points stop short of
+    /// `seen` times the semi-axis (that end is hidden: a fruit seen end-on, an occluded
+    /// tip). Between the two a blocky fruit ends before the body that fits its sides.
+    /// Returns that length and the point of the bent axis half way between the two ends
+    /// (metres): the fruit's centre along its length, where the body's own centre can sit
+    /// a centimetre toward the wide end of a pointed fruit (docs/ACCURACY.md).
+    pub fn observed_extent<'a>(
+        &self,
+        pts: impl Iterator<Item = &'a Point>,
+        clip: f64,
+        seen: f64,
+    ) -> (f64, Point) {
+        let (mut lo, mut hi) = (0.0f64, 0.0f64);
+        for p in pts {
+            let t = self.axial(p);
+            lo = lo.min(t);
+            hi = hi.max(t);
+        }
+        let a0 = self.axes[0];
+        let end = |reach: f64| {
+            if reach < seen * a0 {
+                a0
+            } else {
+                reach.min(clip * a0)
+            }
+        };
+        let (top, bottom) = (end(hi), -end(-lo));
+        let z = 0.5 * (top + bottom);
+        let off = 0.5 * z * z / a0;
+        let r = &self.rotation;
+        let c = std::array::from_fn(|i| {
+            self.center[i] + z * r[0][i] + off * (self.bend[0] * r[1][i] + self.bend[1] * r[2][i])
+        });
+        (top - bottom, c)
     }
 
     /// Length along the bent main axis (arc length of the centreline), metres.

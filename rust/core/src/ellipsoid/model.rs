@@ -41,15 +41,53 @@ pub(super) struct Shape {
     pub k: [f64; 2],
 }
 
-/// Residual `e` (metres, > 0 outside), distance `|D(w / s)|` of the surface point from the
-/// centre, and the scaled norm `s` of the point `u` (local coordinates). `None` at the
-/// centre (`s` or `|m|` zero) or for non-finite values.
+/// Smallest factor of [`normal_cosine`] (a ray at most about 78 degrees off the normal).
+const COS_MIN: f64 = 0.2;
+
+/// The cosine between the offset `m` (the point's offset from its surface point, up to the
+/// factor `1 - 1/s`) and the body's normal there, `|m . g| / (|m| |g|)` with `g` the gradient
+/// of the scaled norm `s` at the point (local coordinates), at least [`COS_MIN`]; 1 for the
+/// sphere. Inputs: the intermediates of [`radial`].
+#[allow(clippy::too_many_arguments)]
 #[inline]
-pub(super) fn residual(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64)> {
+fn normal_cosine(
+    sh: &Shape,
+    zeta: f64,
+    f: f64,
+    clamped: bool,
+    r: [f64; 2],
+    m: [f64; 3],
+    mm: f64,
+) -> f64 {
+    let [a0, a1, a2] = sh.a;
+    // d s / d u: s = |(zeta, r1, r2)|, r_i = (u_i - k_i z^2 / (2 a0)) / (f a_i)
+    let fp = if clamped { 0.0 } else { sh.t / (a0 * f) };
+    let dr1 = -(sh.k[0] * zeta / f + r[0] * a1 * fp) / a1;
+    let dr2 = -(sh.k[1] * zeta / f + r[1] * a2 * fp) / a2;
+    let gz = zeta / a0 + r[0] * dr1 + r[1] * dr2;
+    let g1 = r[0] / (f * a1);
+    let g2 = r[1] / (f * a2);
+    // (the gradient's common factor 1 / s cancels)
+    let gn = (gz * gz + g1 * g1 + g2 * g2).sqrt();
+    let c = (m[0] * gz + m[1] * g1 + m[2] * g2).abs() / (mm * gn);
+    if c.is_finite() {
+        c.clamp(COS_MIN, 1.0)
+    } else {
+        1.0
+    }
+}
+
+/// The radial residual (the distance to the surface point on the point's undeformed ray),
+/// the surface point's distance from the centre, the scaled norm `s`, and with `COS` the
+/// normal cosine (else 1: the fit's cost loop does not pay for it).
+#[inline]
+fn radial<const COS: bool>(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64, f64)> {
     let [a0, a1, a2] = sh.a;
     let z = u[0];
     let zeta = z / a0;
-    let f = (1.0 + sh.t * zeta).max(F_MIN);
+    let f_raw = 1.0 + sh.t * zeta;
+    let clamped = f_raw <= F_MIN;
+    let f = if clamped { F_MIN } else { f_raw };
     let cz = 0.5 * z * zeta;
     let w1 = (u[1] - sh.k[0] * cz) / f;
     let w2 = (u[2] - sh.k[1] * cz) / f;
@@ -72,7 +110,38 @@ pub(super) fn residual(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64)> {
     let fac = 1.0 - sig;
     let (p0, p1, p2) = (z - fac * z, u[1] - fac * m1, u[2] - fac * m2);
     let surf = (p0 * p0 + p1 * p1 + p2 * p2).sqrt();
-    e.is_finite().then_some((e, surf, s))
+    let c = if COS {
+        normal_cosine(sh, zeta, f, clamped, [r1, r2], [z, m1, m2], mm)
+    } else {
+        1.0
+    };
+    e.is_finite().then_some((e, surf, s, c))
+}
+
+/// Distance `e` of the point `u` (local coordinates) from the surface (metres, > 0 outside),
+/// distance `|D(w / s)|` of its surface point from the centre, and its scaled norm `s`.
+/// `None` at the centre (`s` or `|m|` zero) or for non-finite values.
+///
+/// `e` is the offset to the surface point on the undeformed ray (the fit's radial residual,
+/// [`residual`]) projected on the body's normal (times [`normal_cosine`]): to first order
+/// the point's distance to the surface, exact for the sphere. The radial residual overstates
+/// the distance where the ray meets the surface obliquely, by up to `(1 + q^2) / (2 q)` on
+/// the sides of an ellipsoid of aspect `q` (2.1x at 4:1): a long fruit's noise read two times
+/// larger than a round one's, and the tests that compare a body's RMS with spheres' (the
+/// merges) or with a fixed limit failed long fruit that one body explains. The fit keeps
+/// minimising the radial residual: on one-sided caps it fixes the unseen depth better
+/// (the oblique sides pull the centre in; with the distance, a half-seen pointed fruit was
+/// fitted 30 % too wide in the unit tests).
+#[inline]
+pub(super) fn distance(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64)> {
+    radial::<true>(u, sh).map(|(e, surf, s, c)| (e * c, surf, s))
+}
+
+/// The radial residual (the fit's residual), the surface point's distance from the centre
+/// and the scaled norm `s` of the point `u` (local coordinates); `None` as [`distance`].
+#[inline]
+pub(super) fn residual(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64)> {
+    radial::<false>(u, sh).map(|(e, surf, s, _)| (e, surf, s))
 }
 
 /// [`residual`]'s `e` and `s`, and the gradient of `e` with respect to

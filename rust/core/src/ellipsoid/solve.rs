@@ -6,7 +6,7 @@
 //! that do not end the fit.
 
 use super::model::{residual, residual_grad, Shape};
-use super::EllipsoidParams;
+use super::{EllipsoidParams, SizePrior};
 use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
 
 pub(super) const NP: usize = 12;
@@ -98,13 +98,27 @@ impl<'a> Problem<'a> {
         let l0 = prm.axis_prior.ln();
         let (lmin, lmax, lasp) = (prm.min_axis.ln(), prm.max_axis.ln(), prm.max_aspect.ln());
         let wb = self.w_bound;
+        let mean_mode = prm.size_prior == SizePrior::Mean;
+        if mean_mode {
+            // the scale only: the mean log semi-axis
+            let ws = self.w_size;
+            let lm = (l[0] + l[1] + l[2]) / 3.0;
+            each(
+                ws * (lm - l0),
+                &[(L, ws / 3.0), (L + 1, ws / 3.0), (L + 2, ws / 3.0)],
+            );
+        }
         for (k, &lk) in l.iter().enumerate() {
             let ws = if k == 0 {
                 self.w_size * MAIN_SIZE
             } else {
                 self.w_size
             };
-            each(ws * (lk - l0), &[(L + k, ws)]);
+            // (the scale prior keeps the main axis' own pull: a cap seen end-on does not
+            // show its depth along the axis)
+            if !mean_mode || k == 0 {
+                each(ws * (lk - l0), &[(L + k, ws)]);
+            }
             if lk > lmax {
                 each(wb * (lk - lmax), &[(L + k, wb)]);
             } else if lk < lmin {

@@ -332,6 +332,65 @@ fn model_residual_is_zero_on_the_surface_and_signed() {
     let (e, surf, sc) = model::residual(&u, &pl).expect("r");
     assert!((e - rho * (1.0 - 1.0 / s)).abs() < 1e-15 && (surf - rho / s).abs() < 1e-15);
     assert!((sc - s).abs() < 1e-15);
+    // ... and its distance: that offset projected on the normal, (s - 1) / |grad s| (Sampson's
+    // first-order distance) with grad s = (u / a^2) / s
+    let (d, dsurf, ds) = model::distance(&u, &pl).expect("d");
+    let gn = ((0.03f64 / 0.01).powi(2) + (0.02f64 / 0.0025).powi(2) + (0.05f64 / 0.0016).powi(2))
+        .sqrt()
+        / s;
+    assert!((d - (s - 1.0) / gn).abs() < 1e-14, "{d} {}", (s - 1.0) / gn);
+    assert!(d < e && dsurf == surf && ds == sc);
+}
+
+#[test]
+fn distance_is_near_the_geometric_one_on_a_long_bent_tapered_body() {
+    // points 1 mm off the surface along its normal (finite differences of the scaled norm):
+    // on a 4:1 spheroid the radial residual overstates the offset by up to 2.1x on the
+    // sides, the distance stays within 5 % of it (first order: 10 % on a tapered, bent body)
+    let bodies = [
+        Shape {
+            a: [0.1, 0.025, 0.025],
+            t: 0.0,
+            k: [0.0; 2],
+        },
+        Shape {
+            a: [0.1, 0.025, 0.027],
+            t: 0.7,
+            k: [0.35, -0.1],
+        },
+    ];
+    let scaled = |q: &Vector3<f64>, sh: &Shape| model::residual(&[q.x, q.y, q.z], sh).expect("s").2;
+    for (b, sh) in bodies.iter().enumerate() {
+        let mut worst_radial = 0.0f64;
+        for i in 0..300 {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / 300.0;
+            if z.abs() > 0.8 {
+                continue; // the tips: curvature radii of a few mm
+            }
+            let t = i as f64 * 2.399_963;
+            let s = (1.0 - z * z).sqrt();
+            let p = deformed(&Vector3::new(z, s * t.cos(), s * t.sin()), sh);
+            let h = 1e-7;
+            let g = Vector3::new(
+                scaled(&(p + Vector3::x() * h), sh) - scaled(&(p - Vector3::x() * h), sh),
+                scaled(&(p + Vector3::y() * h), sh) - scaled(&(p - Vector3::y() * h), sh),
+                scaled(&(p + Vector3::z() * h), sh) - scaled(&(p - Vector3::z() * h), sh),
+            )
+            .normalize();
+            for off in [0.001, -0.001] {
+                let q = p + g * off;
+                let (d, _, _) = model::distance(&[q.x, q.y, q.z], sh).expect("d");
+                let tol = if b == 0 { 0.05 } else { 0.1 };
+                assert!(
+                    (d / off - 1.0).abs() < tol,
+                    "body {b} at {z}: {d} for {off}"
+                );
+                let (e, _, _) = model::residual(&[q.x, q.y, q.z], sh).expect("r");
+                worst_radial = worst_radial.max(e / off);
+            }
+        }
+        assert!(worst_radial > 1.8, "body {b}: {worst_radial}");
+    }
 }
 
 #[test]
@@ -658,4 +717,118 @@ fn deformed_degenerate_input_does_not_panic() {
     // residuals of a failed fit are not a panic either
     let _ = BAD_ELLIPSOID.residual(&[0.0; 3]);
     let _ = BAD_ELLIPSOID.scaled(&[0.0; 3]);
+}
+
+/// The report body's settings in the refinement (refine/shape.rs `report_fit`).
+fn mean_prior() -> EllipsoidParams {
+    EllipsoidParams {
+        prior_weight: 0.02,
+        taper_weight: 0.001,
+        size_prior: SizePrior::Mean,
+        min_axis: 0.015,
+        max_points: 300,
+        iterations: 15,
+        ..EllipsoidParams::default()
+    }
+}
+
+#[test]
+fn the_scale_prior_recovers_a_narrow_pointed_body_whole_and_from_one_side() {
+    // a pointed pepper 20 x 4.4 cm at its centre, strongly tapered (t = 0.8: the blossom end
+    // keeps a ninth of the width), slightly bent, tilted, far from the origin, 1 mm noise;
+    // whole and the half a camera looking across its axis sees
+    let sh = Shape {
+        a: [0.1, 0.022, 0.022],
+        t: 0.8,
+        k: [0.15, 0.0],
+    };
+    let main = norm([0.2, 1.0, 0.3]);
+    let c = [12.0, -4.0, 30.0];
+    let mut widths = Vec::new();
+    for view in [None, Some([0.0, 0.0, 1.0])] {
+        // (the scale prior's fit: the report body of the refinement)
+        let pts = body_points(c, &sh, main, 3000, 0.001, view);
+        let f = fit_ellipsoid(&pts, &mean_prior());
+        assert!(f.ok, "{f:?}");
+        let (ce, le, we, ang) = errors(&f, c, &sh, main);
+        assert!(
+            ce < 0.004 && le < 0.05 && we < 0.05 && ang < 0.03,
+            "{view:?}: centre {ce} length {le} width {we} angle {ang} {f:?}"
+        );
+        assert!((f.taper - sh.t).abs() < 0.15, "{view:?}: {f:?}");
+        // the per-axis prior (the decisions' body) pulls the unseen depth toward 4 cm and
+        // the taper toward 0 on the one-sided view
+        let g = fit_ellipsoid(
+            &pts,
+            &EllipsoidParams {
+                max_points: 300,
+                iterations: 15,
+                min_axis: 0.015,
+                ..EllipsoidParams::default()
+            },
+        );
+        assert!(g.ok, "{g:?}");
+        let (gce, _, gwe, _) = errors(&g, c, &sh, main);
+        widths.push((ce, we, gce, gwe));
+    }
+    let (ce, we, gce, gwe) = widths[1];
+    assert!(gwe > 0.1 && gwe > 5.0 * we && gce > 3.0 * ce, "{widths:?}");
+}
+
+#[test]
+fn the_scale_prior_keeps_round_and_plain_bodies_untapered() {
+    // a sphere, an oblate bell and a prolate ellipsoid, whole and half seen: taper near 0
+    let cases: [([f64; 3], [f64; 3]); 3] = [
+        ([0.04, 0.04, 0.04], [0.0, 0.0, 1.0]),
+        ([0.04, 0.047, 0.047], norm([1.0, 0.0, 0.2])),
+        ([0.07, 0.035, 0.035], norm([0.3, 0.2, 1.0])),
+    ];
+    for (a, main) in cases {
+        for view in [None, Some([0.0, 1.0, 0.0])] {
+            let c = [0.5, 0.5, 2.0];
+            let pts = ellipsoid_points(c, a, main, 2000, 0.001, view);
+            let f = fit_ellipsoid(&pts, &mean_prior());
+            assert!(f.ok && f.taper < 0.03, "{a:?} {view:?}: {f:?}");
+            // (the oblate bell's half: its short axis taken for the main one, 7 mm off)
+            assert!(dist3(f.center, c) < 0.008, "{a:?} {view:?}: {f:?}");
+        }
+    }
+}
+
+#[test]
+fn observed_extent_is_the_fruit_span_along_the_axis() {
+    // a body of main semi-axis 10 cm along y, bent toward z; the points reach 11 cm toward
+    // +y (a tip beyond the body) and 8 cm toward -y
+    let f = EllipsoidFit {
+        center: [1.0, 2.0, 3.0],
+        axes: [0.1, 0.03, 0.03],
+        rotation: [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]],
+        taper: 0.5,
+        bend: [0.2, 0.0],
+        rms: 0.0,
+        inlier_fraction: 1.0,
+        n: 3,
+        ok: true,
+    };
+    let pts = [[1.0, 2.11, 3.0], [1.01, 1.92, 3.02], [1.0, 2.0, 3.03]];
+    let (len, c) = f.observed_extent(pts.iter(), 1.2, 0.5);
+    assert!((len - 0.19).abs() < 1e-12, "{len}");
+    // half way: 1.5 cm toward +y, on the bent axis (offset 0.2 z^2 / (2 a0) toward +z)
+    let off = 0.2 * 0.015 * 0.015 / 0.2;
+    assert!(dist3(c, [1.0, 2.015, 3.0 + off]) < 1e-12, "{c:?}");
+    // clipped at the body's end (clip 1): the tip beyond it does not count
+    let (len, c) = f.observed_extent(pts.iter(), 1.0, 0.5);
+    assert!(
+        (len - 0.18).abs() < 1e-12 && (c[1] - 2.01).abs() < 1e-12,
+        "{len} {c:?}"
+    );
+    // an end the points do not reach (below 0.9 a0 here): the body's end
+    let (len, c) = f.observed_extent(pts.iter(), 1.2, 0.9);
+    assert!(
+        (len - 0.21).abs() < 1e-12 && (c[1] - 2.005).abs() < 1e-12,
+        "{len} {c:?}"
+    );
+    // no points: both ends hidden, the body itself
+    let (len, c) = f.observed_extent([].iter(), 1.2, 0.5);
+    assert!((len - 0.2).abs() < 1e-12 && dist3(c, f.center) == 0.0);
 }

@@ -2,7 +2,6 @@
 //! redness) and the per-fruit report, strongest first.
 
 use super::{Ctx, Group, Refined};
-use crate::ellipsoid::EllipsoidFit;
 use crate::point::Point;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -26,23 +25,6 @@ fn plane_rms(p: &[Point], idx: &[usize]) -> f64 {
     low.max(0.0).sqrt()
 }
 
-/// The fruit's length along its main axis: on each side of the centre the ellipsoid's
-/// semi-axis, or the farthest point of the fruit on that side when that is nearer (a blocky
-/// or tapered fruit ends before the ellipsoid that fits its sides; chosen on the tuning
-/// families: median length error 16 % -> 7 %, docs/ACCURACY.md).
-fn observed_length(p: &[Point], idx: &[usize], e: &EllipsoidFit) -> f64 {
-    let ax = e.rotation[0];
-    let (mut lo, mut hi) = (0.0f64, 0.0f64);
-    for &i in idx {
-        let t = (p[i][0] - e.center[0]) * ax[0]
-            + (p[i][1] - e.center[1]) * ax[1]
-            + (p[i][2] - e.center[2]) * ax[2];
-        lo = lo.min(t);
-        hi = hi.max(t);
-    }
-    hi.min(e.axes[0]) + (-lo).min(e.axes[0])
-}
-
 /// The per-point colour the acceptance tests read: R - G (0..255 scale) and the red share
 /// (R - G) / R, each of the M points, when given.
 pub(super) struct Colour<'a> {
@@ -62,6 +44,8 @@ struct Det {
     potential: f64,
     frac: f64,
     red: f64,
+    /// The body reported.
+    body: super::shape::Fit,
 }
 
 /// Keeps the groups that are fruit and reports them, strongest (highest potential) first.
@@ -117,6 +101,7 @@ pub(super) fn accept(
                 potential: potentials[lead],
                 frac,
                 red,
+                body: ctx.report_fit(&g.idx, fit),
             })
         })
         .collect();
@@ -132,8 +117,10 @@ pub(super) fn accept(
         for &i in &g.idx {
             out.labels[i] = det as i64;
         }
-        let f = &g.fit;
-        out.centers.push(f.center);
+        // the reported body and its extent along the fruit (shape.rs)
+        let f = &d.body;
+        let (length, centre) = ctx.observed(&g.idx, f);
+        out.centers.push(centre);
         out.radii.push(f.radius);
         out.paper_centers.push(d.paper);
         out.potentials.push(d.potential);
@@ -154,7 +141,7 @@ pub(super) fn accept(
             }
             Some(e) => {
                 let (_, wid) = e.length_width();
-                out.lengths.push(observed_length(ctx.p, &g.idx, e));
+                out.lengths.push(length);
                 out.widths.push(wid);
                 out.axes.push(e.rotation[0]);
                 out.semi_axes.push(e.axes);

@@ -95,7 +95,7 @@ impl Default for RefineParams {
             reassign: 2,
             adjacency_distance: 0.012,
             duplicate_distance: 0.5,
-            merge_rms_ratio: 1.2,
+            merge_rms_ratio: 1.1,
             absorb_fraction: 0.6,
             accept_rms: 0.007,
             min_redness: 0.0,

@@ -5,7 +5,7 @@
 //! from its surface, how deep inside it is a point.
 
 use super::{dist, Ctx};
-use crate::ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams};
+use crate::ellipsoid::{fit_ellipsoid, EllipsoidFit, EllipsoidParams, SizePrior};
 use crate::point::Point;
 use crate::sphere::{fit_sphere, SphereParams};
 
@@ -21,6 +21,21 @@ pub enum FruitModel {
 
 /// At most this many points (evenly strided) go into an ellipsoid fit.
 const ELLIPSOID_POINTS: usize = 300;
+
+/// The reported body's size-prior weight (on its scale, [`SizePrior::Mean`]) and taper-prior
+/// weight; chosen on the tuning families (docs/ACCURACY.md, "Pointed fruit body").
+const REPORT_SIZE_WEIGHT: f64 = 0.02;
+const REPORT_TAPER_WEIGHT: f64 = 0.001;
+
+/// How far beyond the reported body's main semi-axis a fruit's points count toward its
+/// length and centre along the axis (a pointed tip reaches beyond the body; tuning families:
+/// 1.2 against 1.0, median centre error 5.0 -> 4.3 mm).
+const REPORT_CLIP: f64 = 1.2;
+/// ... and the share of the semi-axis the points must reach on a side for that end to count
+/// as seen (else the body's end: a fruit seen end-on shows only its near half).
+const REPORT_SEEN: f64 = 0.5;
+/// ... for bodies at least this elongated (main semi-axis over the mean equatorial one).
+const REPORT_ELONGATED: f64 = 1.25;
 
 /// A fitted fruit body.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -88,6 +103,63 @@ impl Ctx<'_> {
                     FAILED
                 }
             }
+        }
+    }
+
+    /// The body reported for an accepted group of points `idx` whose decision fit is `f`:
+    /// for the ellipsoid a fit with the size prior on the body's scale only
+    /// ([`SizePrior::Mean`], [`REPORT_SIZE_WEIGHT`]) and a weaker taper prior
+    /// ([`REPORT_TAPER_WEIGHT`]) when `f` is narrower than the size prior's target (whose
+    /// per-axis pull widens it), `f` itself otherwise or if that fit fails or is not
+    /// plausible; the sphere's `f`. The decisions (merges, acceptance) keep the per-axis prior: it is what
+    /// keeps two touching fruits from reading as one long body (docs/ACCURACY.md, "Pointed
+    /// fruit body").
+    pub(crate) fn report_fit(&self, idx: &[usize], f: &Fit) -> Fit {
+        let Some(e) = &f.ell else {
+            return *f;
+        };
+        if 0.5 * (e.axes[1] + e.axes[2]) >= self.prm.radius_prior {
+            // the per-axis pull narrows nothing wider than its target, and on a round cap
+            // seen end-on it is what fixes the unseen depth along the axis
+            return *f;
+        }
+        let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
+        let prm = EllipsoidParams {
+            prior_weight: REPORT_SIZE_WEIGHT,
+            taper_weight: REPORT_TAPER_WEIGHT,
+            size_prior: SizePrior::Mean,
+            ..self.ellipsoid_params(0)
+        };
+        let e = fit_ellipsoid(&pts, &prm);
+        let r = Fit {
+            center: e.center,
+            radius: e.extent(),
+            rms: e.rms,
+            ok: e.ok,
+            ell: Some(e),
+        };
+        if e.ok && self.plausible(&r) {
+            r
+        } else {
+            *f
+        }
+    }
+
+    /// The reported length and centre of the body `f` fitted to the points `idx`: for the
+    /// ellipsoid the fruit's extent along the main axis and the axis point half way along
+    /// it ([`EllipsoidFit::observed_extent`]) for an elongated body, the body's centre for a
+    /// near-round one; for the sphere its diameter and centre.
+    pub(crate) fn observed(&self, idx: &[usize], f: &Fit) -> (f64, Point) {
+        let pts = || idx.iter().map(|&i| &self.p[i]);
+        match &f.ell {
+            None => (2.0 * f.radius, f.center),
+            Some(e) if e.axes[0] >= REPORT_ELONGATED * 0.5 * (e.axes[1] + e.axes[2]) => {
+                e.observed_extent(pts(), REPORT_CLIP, REPORT_SEEN)
+            }
+            // a near-round body: its main axis is whichever the fit chose, the points'
+            // extent along it says nothing about the centre (the length as before: the
+            // points' reach on each side, at most the semi-axis)
+            Some(e) => (e.observed_extent(pts(), 1.0, 0.0).0, e.center),
         }
     }
 
