@@ -7,6 +7,10 @@
 //! ellipsoid cannot follow a bent or tapered one (it splits it in two and gets its axes
 //! wrong).
 //!
+//! The residual the fit minimises is the offset to the surface point on the point's ray from
+//! the centre; what the fit reports and the refinement tests read ([`EllipsoidFit::residual`])
+//! is that offset projected on the body's normal, to first order the distance.
+//!
 //! Model: centre `c`, orientation `R` (columns: the fruit's main axis, then two equatorial
 //! axes), semi-axes `a = (a0, a1, a2)` (a0 along the main axis), taper `t` and bend
 //! `k = (k1, k2)`; the geometry and the residual are in [`model`]. The centre is the bent
@@ -17,7 +21,9 @@
 //! priors, by Levenberg-Marquardt ([`solve`]):
 //! - a weak pull of every semi-axis toward a typical fruit radius (as the sphere fit's radius
 //!   prior; a tenth of the weight on the main one, whose length a cap's side shows), which
-//!   keeps small caps well posed;
+//!   keeps small caps well posed; or ([`SizePrior::Mean`]) of the body's scale only, the
+//!   geometric mean of its semi-axes (with the main one's tenth): it does not widen a narrow
+//!   fruit's unseen depth toward the typical radius (the refinement's reported body);
 //! - axial symmetry: the two equatorial semi-axes pulled together (a pepper's cross-section is
 //!   near round), so a cap seen from one side still has a depth;
 //! - hinges (zero inside the plausible range, steep outside) on each semi-axis' range, on

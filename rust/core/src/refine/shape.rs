@@ -26,6 +26,8 @@ const ELLIPSOID_POINTS: usize = 300;
 /// weight; chosen on the tuning families (docs/ACCURACY.md, "Pointed fruit body").
 const REPORT_SIZE_WEIGHT: f64 = 0.02;
 const REPORT_TAPER_WEIGHT: f64 = 0.001;
+/// ... and its points at most (evenly strided; as the ellipsoid pass' merge fits).
+const REPORT_POINTS: usize = 150;
 
 /// How far beyond the reported body's main semi-axis a fruit's points count toward its
 /// length and centre along the axis (a pointed tip reaches beyond the body; tuning families:
@@ -111,7 +113,7 @@ impl Ctx<'_> {
     /// ([`SizePrior::Mean`], [`REPORT_SIZE_WEIGHT`]) and a weaker taper prior
     /// ([`REPORT_TAPER_WEIGHT`]) when `f` is narrower than the size prior's target (whose
     /// per-axis pull widens it), `f` itself otherwise or if that fit fails or is not
-    /// plausible; the sphere's `f`. The decisions (merges, acceptance) keep the per-axis prior: it is what
+    /// plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges, acceptance) keep the per-axis prior: it is what
     /// keeps two touching fruits from reading as one long body (docs/ACCURACY.md, "Pointed
     /// fruit body").
     pub(crate) fn report_fit(&self, idx: &[usize], f: &Fit) -> Fit {
@@ -128,7 +130,7 @@ impl Ctx<'_> {
             prior_weight: REPORT_SIZE_WEIGHT,
             taper_weight: REPORT_TAPER_WEIGHT,
             size_prior: SizePrior::Mean,
-            ..self.ellipsoid_params(0)
+            ..self.ellipsoid_params(REPORT_POINTS)
         };
         let e = fit_ellipsoid(&pts, &prm);
         let r = Fit {
