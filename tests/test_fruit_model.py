@@ -223,3 +223,39 @@ def test_ellipsoid_detect_is_bit_identical_for_any_thread_count() -> None:
         out.append(proc.stdout.strip().splitlines()[-1])
     assert int(out[0].split()[0]) > 0
     assert out[0] == out[1]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_scale_prior_keeps_a_narrow_pointed_fruit_narrow(seed: int) -> None:
+    # a pointed fruit 20 x 4.4 cm at its centre, strongly tapered, seen from one side across
+    # its axis: the per-axis size prior pulls its unseen depth toward 4 cm, the scale prior
+    # (the body detect() reports for narrow fruit) does not
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-3, 3, 3)
+    semi, taper = np.array([0.1, 0.022, 0.022]), 0.8
+    axis = np.array([0.2, 1.0, 0.3])
+    rot = _rotation(axis)
+    view = np.cross(rot[0], rot[1])  # across the axis
+    p = _body(rng, c, semi, taper, np.zeros(2), axis, 4000, 0.001, view=view)
+    kw = dict(min_axis=0.015, max_points=300, iterations=15)
+    mean = fr.fit_ellipsoid(p, size_prior="mean", prior_weight=0.02, taper_weight=0.001, **kw)
+    axes = fr.fit_ellipsoid(p, **kw)
+    assert mean.ok and axes.ok
+    truth_width = 2 * semi[1] * _widest(taper)
+    assert abs(mean.width / truth_width - 1) < 0.06
+    assert np.linalg.norm(mean.center - c) < 0.005
+    assert abs(mean.taper - taper) < 0.2
+    assert axes.width / truth_width - 1 > 2 * abs(mean.width / truth_width - 1)
+
+
+def _widest(t: float) -> float:
+    """max over |zeta| <= 1 of sqrt(1 - zeta^2) (1 + t zeta) (the taper's widest section)."""
+    z = np.linspace(-1, 1, 200001)
+    return float(np.max(np.sqrt(1 - z**2) * (1 + t * z)))
+
+
+def test_size_prior_argument() -> None:
+    p = _ellipsoid(np.random.default_rng(0), np.zeros(3), np.array([0.04, 0.04, 0.04]), np.ones(3), 300, 0.0)
+    assert fr.fit_ellipsoid(p, size_prior="mean").ok
+    with pytest.raises(ValueError, match="size_prior"):
+        fr.fit_ellipsoid(p, size_prior="each")
