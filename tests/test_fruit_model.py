@@ -79,19 +79,30 @@ def _body(rng: np.random.Generator, c: np.ndarray, semi: np.ndarray, taper: floa
 
 
 def _reference_residual(f: fr.EllipsoidFit, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance of each point to the body's surface point on its undeformed ray, and
-    that surface point's distance from the centre (plain NumPy, from the definition)."""
+    """Signed distance of each point from the body's surface: the offset to its surface point
+    on its undeformed ray projected on the normal there (the gradient of the scaled norm s at
+    the point; the cosine at least 0.2), and that surface point's distance from the centre
+    (plain NumPy, from the definition)."""
     u = (p - f.center) @ f.rotation.T
     a0, a1, a2 = f.semi_axes
     k = f.rotation[1:] @ f.bend  # end slopes along the two equatorial axes
     z = u[:, 0]
     offset = np.outer(z * z / (2 * a0), k)
-    fz = np.maximum(1 + f.taper * z / a0, 0.05)
+    raw = 1 + f.taper * z / a0
+    fz = np.maximum(raw, 0.05)
     w = (u[:, 1:] - offset) / fz[:, None]
     s = np.sqrt((z / a0) ** 2 + (w[:, 0] / a1) ** 2 + (w[:, 1] / a2) ** 2)
     zs = z / s
     surf_pt = np.column_stack([zs, np.outer(zs * zs / (2 * a0), k) + (1 + f.taper * zs / a0)[:, None] * w / s[:, None]])
-    return np.sign(s - 1) * np.linalg.norm(u - surf_pt, axis=1), np.linalg.norm(surf_pt, axis=1)
+    d = u - surf_pt
+    # s ds/du: s^2 = (z / a0)^2 + |w / a|^2, w = (u_eq - k z^2 / (2 a0)) / f(z)
+    wa2 = w / np.array([a1, a2]) ** 2
+    dfz = np.where(raw > 0.05, f.taper / a0, 0.0)
+    dw_dz = -(np.outer(z / a0, k) + w * dfz[:, None]) / fz[:, None]
+    grad = np.column_stack([z / a0**2 + np.sum(wa2 * dw_dz, axis=1), wa2 / fz[:, None]])
+    dn = np.linalg.norm(d, axis=1)
+    cos = np.abs(np.sum(d * grad, axis=1)) / (dn * np.linalg.norm(grad, axis=1))
+    return np.sign(s - 1) * dn * np.clip(np.nan_to_num(cos, nan=1.0), 0.2, 1.0), np.linalg.norm(surf_pt, axis=1)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -120,7 +131,7 @@ def test_fit_ellipsoid_recovers_bent_tapered_fruit(seed: int) -> None:
         assert abs(f.width / (width * g) - 1) < 0.1
         assert f.bend_angle == pytest.approx(np.degrees(np.arctan(np.linalg.norm(f.bend))))
         assert f.arc_length >= f.length
-        # the residual the fit reports on is the reference's
+        # the distance the fit reports on is the reference's
         e, surf = _reference_residual(f, p)
         np.testing.assert_allclose(f.rms, np.sqrt(np.mean(np.minimum(e * e, 0.009**2))), rtol=1e-9)
         assert f.inlier_fraction == pytest.approx(np.mean(np.abs(e) <= 0.25 * surf), abs=2 / len(p))
@@ -212,3 +223,39 @@ def test_ellipsoid_detect_is_bit_identical_for_any_thread_count() -> None:
         out.append(proc.stdout.strip().splitlines()[-1])
     assert int(out[0].split()[0]) > 0
     assert out[0] == out[1]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_scale_prior_keeps_a_narrow_pointed_fruit_narrow(seed: int) -> None:
+    # a pointed fruit 20 x 4.4 cm at its centre, strongly tapered, seen from one side across
+    # its axis: the per-axis size prior pulls its unseen depth toward 4 cm, the scale prior
+    # (the body detect() reports for narrow fruit) does not
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-3, 3, 3)
+    semi, taper = np.array([0.1, 0.022, 0.022]), 0.8
+    axis = np.array([0.2, 1.0, 0.3])
+    rot = _rotation(axis)
+    view = np.cross(rot[0], rot[1])  # across the axis
+    p = _body(rng, c, semi, taper, np.zeros(2), axis, 4000, 0.001, view=view)
+    kw = dict(min_axis=0.015, max_points=300, iterations=15)
+    mean = fr.fit_ellipsoid(p, size_prior="mean", prior_weight=0.02, taper_weight=0.001, **kw)
+    axes = fr.fit_ellipsoid(p, **kw)
+    assert mean.ok and axes.ok
+    truth_width = 2 * semi[1] * _widest(taper)
+    assert abs(mean.width / truth_width - 1) < 0.06
+    assert np.linalg.norm(mean.center - c) < 0.005
+    assert abs(mean.taper - taper) < 0.2
+    assert axes.width / truth_width - 1 > 2 * abs(mean.width / truth_width - 1)
+
+
+def _widest(t: float) -> float:
+    """max over |zeta| <= 1 of sqrt(1 - zeta^2) (1 + t zeta) (the taper's widest section)."""
+    z = np.linspace(-1, 1, 200001)
+    return float(np.max(np.sqrt(1 - z**2) * (1 + t * z)))
+
+
+def test_size_prior_argument() -> None:
+    p = _ellipsoid(np.random.default_rng(0), np.zeros(3), np.array([0.04, 0.04, 0.04]), np.ones(3), 300, 0.0)
+    assert fr.fit_ellipsoid(p, size_prior="mean").ok
+    with pytest.raises(ValueError, match="size_prior"):
+        fr.fit_ellipsoid(p, size_prior="each")
