@@ -23,7 +23,7 @@ def best_peer_ratio(cell: dict[str, Any], project: str, prefix: str) -> tuple[st
 
 
 def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
-    """The done-means of issue 5, checked on this run's figures."""
+    """The done-means of issues 5 and 14, checked on this run's figures."""
     out: list[dict[str, Any]] = []
     cells = res["cells"]
     lim = res.get("hardware_limit", {})
@@ -35,9 +35,9 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     if c and "open3d.remove_statistical_outlier(16, 0.6)" in c["impls"]:
         r = c["ratio_project_over_peer"]["fruitcluster.remove_outliers"][
             "open3d.remove_statistical_outlier(16, 0.6)"]
-        out.append({"target": "outliers 1e6 <= 0.25x Open3D", "value": r, "met": r <= 0.25})
+        out.append({"target": "outliers 1e6 <= 0.15x Open3D", "value": r, "met": r <= 0.15})
     else:
-        out.append({"target": "outliers 1e6 <= 0.25x Open3D", "value": None, "met": None})
+        out.append({"target": "outliers 1e6 <= 0.15x Open3D", "value": None, "met": None})
     c = cell("density_exact", 20_000)
     for prec, need in (("float32", 20.0), ("float64", 8.0)):
         name = f"fruitcluster.density(cutoff=None) {prec}"
