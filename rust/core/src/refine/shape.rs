@@ -62,6 +62,22 @@ pub(crate) const FAILED: Fit = Fit {
     ell: None,
 };
 
+/// The ellipsoid fit of `pts` as a [`Fit`] (its radius the body's extent), FAILED unless ok.
+fn ellipsoid_fit(pts: &[Point], prm: &EllipsoidParams) -> Fit {
+    let f = fit_ellipsoid(pts, prm);
+    if f.ok {
+        Fit {
+            center: f.center,
+            radius: f.extent(),
+            rms: f.rms,
+            ok: true,
+            ell: Some(f),
+        }
+    } else {
+        FAILED
+    }
+}
+
 impl Ctx<'_> {
     /// The fit of the points `idx` (in that order), FAILED unless ok. `init` (the group's
     /// previous fit) seeds the sphere; the ellipsoid always starts afresh.
@@ -91,20 +107,7 @@ impl Ctx<'_> {
                     FAILED
                 }
             }
-            FruitModel::Ellipsoid => {
-                let f = fit_ellipsoid(&pts, &self.ellipsoid_params(max_points));
-                if f.ok {
-                    Fit {
-                        center: f.center,
-                        radius: f.extent(),
-                        rms: f.rms,
-                        ok: true,
-                        ell: Some(f),
-                    }
-                } else {
-                    FAILED
-                }
-            }
+            FruitModel::Ellipsoid => ellipsoid_fit(&pts, &self.ellipsoid_params(max_points)),
         }
     }
 
@@ -113,9 +116,9 @@ impl Ctx<'_> {
     /// ([`SizePrior::Mean`], [`REPORT_SIZE_WEIGHT`]) and a weaker taper prior
     /// ([`REPORT_TAPER_WEIGHT`]) when `f` is narrower than the size prior's target (whose
     /// per-axis pull widens it), `f` itself otherwise or if that fit fails or is not
-    /// plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges, acceptance) keep the per-axis prior: it is what
-    /// keeps two touching fruits from reading as one long body (docs/ACCURACY.md, "Pointed
-    /// fruit body").
+    /// plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges,
+    /// acceptance) keep the per-axis prior: it is what keeps two touching fruits from reading
+    /// as one long body (docs/ACCURACY.md, "Pointed fruit body").
     pub(crate) fn report_fit(&self, idx: &[usize], f: &Fit) -> Fit {
         let Some(e) = &f.ell else {
             return *f;
@@ -132,15 +135,8 @@ impl Ctx<'_> {
             size_prior: SizePrior::Mean,
             ..self.ellipsoid_params(REPORT_POINTS)
         };
-        let e = fit_ellipsoid(&pts, &prm);
-        let r = Fit {
-            center: e.center,
-            radius: e.extent(),
-            rms: e.rms,
-            ok: e.ok,
-            ell: Some(e),
-        };
-        if e.ok && self.plausible(&r) {
+        let r = ellipsoid_fit(&pts, &prm);
+        if r.ok && self.plausible(&r) {
             r
         } else {
             *f
