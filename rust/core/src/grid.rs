@@ -957,11 +957,9 @@ mod tests {
         let pts = cloud(6000, 31);
         let ra = [0.02, 0.03, 0.025];
         let run = |threads: usize| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap()
-                .install(|| density_at(&pts, ra, 1.0, crate::isa::detected()))
+            crate::test_pool::with_threads(threads, || {
+                density_at(&pts, ra, 1.0, crate::isa::detected())
+            })
         };
         let one = run(1);
         for threads in [2, 3, 5] {

@@ -36,6 +36,8 @@ mod spatial;
 mod sphere;
 mod subtractive;
 #[cfg(test)]
+mod test_pool;
+#[cfg(test)]
 mod test_rng;
 mod voxel;
 

@@ -559,11 +559,9 @@ mod tests {
             slot[i] = order.len() - 1;
         }
         for threads in [1, 2, 5] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let cloud = pool.install(|| SortedCloud::new(&pts, [2.0, 1.0, 0.5]).unwrap());
+            let cloud = crate::test_pool::with_threads(threads, || {
+                SortedCloud::new(&pts, [2.0, 1.0, 0.5]).unwrap()
+            });
             assert_eq!(cloud.order, order, "{threads} threads");
             assert_eq!(cloud.weight, weight);
             assert_eq!(cloud.slot, slot);

@@ -99,15 +99,10 @@ fn same_bits_for_any_thread_count_and_rounds() {
     let cloud = SortedCloud::new(&pts, ra.map(|r| 1.0 / r)).unwrap();
     for precision in [Precision::Double, Precision::Single] {
         let bits = |threads: usize, round_pairs: u64| -> Vec<u64> {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let d = pool
-                .install(|| {
-                    sorted_sums(&cloud, ra, isa::detected(), precision, round_pairs, &never)
-                })
-                .unwrap();
+            let d = crate::test_pool::with_threads(threads, || {
+                sorted_sums(&cloud, ra, isa::detected(), precision, round_pairs, &never)
+            })
+            .unwrap();
             d.iter().map(|v| v.to_bits()).collect()
         };
         let reference = bits(1, ROUND_PAIRS);

@@ -190,11 +190,7 @@ fn fallbacks_match_the_definition() {
 fn same_bits_whatever_the_thread_count() {
     let pts = scan_like(10_000, 3);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| knn_mean_distance(&pts, 16, &never).unwrap())
+        crate::test_pool::with_threads(threads, || knn_mean_distance(&pts, 16, &never).unwrap())
     };
     let one = run(1);
     for threads in [2, 3, 8] {
