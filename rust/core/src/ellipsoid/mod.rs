@@ -43,6 +43,7 @@
 //! and the damping follows Nielsen's rule. The reported frame is turned so that the main
 //! axis points to the wider end (`taper >= 0`: the stalk end of a tapered pepper).
 
+mod lanes;
 mod model;
 mod solve;
 mod start;

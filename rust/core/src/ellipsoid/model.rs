@@ -33,6 +33,8 @@
 /// Smallest taper factor `f(z)` used in the inverse map (points beyond a sharp tip).
 const F_MIN: f64 = 0.05;
 
+use super::lanes::Real;
+
 /// The deformed body's shape (not its pose).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Shape {
@@ -77,45 +79,90 @@ fn normal_cosine(
     }
 }
 
+/// The forward pass of [`radial`] that the fit's cost needs (also on lanes of points): the
+/// residual `e`, whether it is defined (`s` and `|m|` nonzero and finite, `e` finite), and the
+/// intermediates the rest of [`radial`] reads.
+struct Forward<R: Real> {
+    e: R,
+    valid: R::Mask,
+    zeta: R,
+    f: R,
+    clamped: R::Mask,
+    r: [R; 2],
+    m: [R; 3],
+    mm: R,
+    s: R,
+    sig: R,
+}
+
+#[inline(always)]
+fn forward<R: Real>(u: [R; 3], sh: &Shape) -> Forward<R> {
+    let [a0, a1, a2] = sh.a.map(R::splat);
+    let (t, k0, k1) = (R::splat(sh.t), R::splat(sh.k[0]), R::splat(sh.k[1]));
+    let one = R::splat(1.0);
+    let z = u[0];
+    let zeta = z / a0;
+    let f_raw = one + t * zeta;
+    let clamped = f_raw.le(R::splat(F_MIN));
+    let f = R::select(clamped, R::splat(F_MIN), f_raw);
+    let cz = R::splat(0.5) * z * zeta;
+    let w1 = (u[1] - k0 * cz) / f;
+    let w2 = (u[2] - k1 * cz) / f;
+    let (r1, r2) = (w1 / a1, w2 / a2);
+    let s = (zeta * zeta + r1 * r1 + r2 * r2).sqrt();
+    let bad_s = R::or(s.is_nan(), s.le(R::splat(1e-12)));
+    let sig = one / s;
+    let g = one + sig;
+    let kk = one + t * zeta * g;
+    let m1 = k0 * cz * g + w1 * kk;
+    let m2 = k1 * cz * g + w2 * kk;
+    let mm = (z * z + m1 * m1 + m2 * m2).sqrt();
+    let bad_m = R::or(mm.is_nan(), mm.le(R::splat(1e-15)));
+    let e = (one - sig) * mm;
+    let valid = R::and(R::not(R::or(bad_s, bad_m)), e.is_finite());
+    Forward {
+        e,
+        valid,
+        zeta,
+        f,
+        clamped,
+        r: [r1, r2],
+        m: [z, m1, m2],
+        mm,
+        s,
+        sig,
+    }
+}
+
+/// The fit's radial residual ([`residual`]'s `e`) of [`LANES`](super::lanes::LANES) points
+/// (or one), and whether it is defined (else [`residual`] is `None`), bit for bit
+/// [`residual`]'s.
+#[inline(always)]
+pub(super) fn residual_e<R: Real>(u: [R; 3], sh: &Shape) -> (R, R::Mask) {
+    let fw = forward(u, sh);
+    (fw.e, fw.valid)
+}
+
 /// The radial residual (the distance to the surface point on the point's undeformed ray),
 /// the surface point's distance from the centre, the scaled norm `s`, and with `COS` the
 /// normal cosine (else 1: the fit's cost loop does not pay for it).
 #[inline]
 fn radial<const COS: bool>(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64, f64)> {
-    let [a0, a1, a2] = sh.a;
-    let z = u[0];
-    let zeta = z / a0;
-    let f_raw = 1.0 + sh.t * zeta;
-    let clamped = f_raw <= F_MIN;
-    let f = if clamped { F_MIN } else { f_raw };
-    let cz = 0.5 * z * zeta;
-    let w1 = (u[1] - sh.k[0] * cz) / f;
-    let w2 = (u[2] - sh.k[1] * cz) / f;
-    let (r1, r2) = (w1 / a1, w2 / a2);
-    let s = (zeta * zeta + r1 * r1 + r2 * r2).sqrt();
-    if s.is_nan() || s <= 1e-12 {
+    let fw = forward::<f64>(*u, sh);
+    if !fw.valid {
         return None;
     }
-    let sig = 1.0 / s;
-    let g = 1.0 + sig;
-    let kk = 1.0 + sh.t * zeta * g;
-    let m1 = sh.k[0] * cz * g + w1 * kk;
-    let m2 = sh.k[1] * cz * g + w2 * kk;
-    let mm = (z * z + m1 * m1 + m2 * m2).sqrt();
-    if mm.is_nan() || mm <= 1e-15 {
-        return None;
-    }
-    let e = (1.0 - sig) * mm;
+    let [z, m1, m2] = fw.m;
     // the surface point D(w / s) = u - (1 - 1/s) m
-    let fac = 1.0 - sig;
+    let fac = 1.0 - fw.sig;
     let (p0, p1, p2) = (z - fac * z, u[1] - fac * m1, u[2] - fac * m2);
     let surf = (p0 * p0 + p1 * p1 + p2 * p2).sqrt();
     let c = if COS {
-        normal_cosine(sh, zeta, f, clamped, [r1, r2], [z, m1, m2], mm)
+        normal_cosine(sh, fw.zeta, fw.f, fw.clamped, fw.r, fw.m, fw.mm)
     } else {
         1.0
     };
-    e.is_finite().then_some((e, surf, s, c))
+    Some((fw.e, surf, fw.s, c))
 }
 
 /// Distance `e` of the point `u` (local coordinates) from the surface (metres, > 0 outside),
@@ -148,44 +195,54 @@ pub(super) fn residual(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64)> {
 /// `(z, x, y, ln a0, ln a1, ln a2, t, kx, ky)` into `grad`: the forward pass of
 /// [`residual`], then its adjoints in reverse order (one scalar output: a reverse sweep costs
 /// about as much as the forward one, against nine tangents for forward differentiation).
-#[inline]
+#[cfg(test)]
 pub(super) fn residual_grad(u: &[f64; 3], sh: &Shape, grad: &mut [f64; 9]) -> Option<(f64, f64)> {
-    let [a0, a1, a2] = sh.a;
-    let [k1, k2] = sh.k;
-    let t = sh.t;
+    let (e, s, valid, g) = residual_grad_l::<f64>(*u, sh);
+    if !valid {
+        return None;
+    }
+    *grad = g;
+    Some((e, s))
+}
+
+/// [`residual_grad`] of [`LANES`](super::lanes::LANES) points (or one): `e`, `s`, whether
+/// they are defined (else [`residual_grad`] is `None`, and the other values are anything),
+/// and the gradient, bit for bit [`residual_grad`]'s.
+#[inline(always)]
+pub(super) fn residual_grad_l<R: Real>(u: [R; 3], sh: &Shape) -> (R, R, R::Mask, [R; 9]) {
+    let sp = R::splat;
+    let [a0, a1, a2] = sh.a.map(sp);
+    let [k1, k2] = sh.k.map(sp);
+    let t = sp(sh.t);
+    let one = sp(1.0);
+    let half = sp(0.5);
     // forward
     let z = u[0];
-    let inv_a0 = 1.0 / a0;
+    let inv_a0 = one / a0;
     let zeta = z * inv_a0;
-    let cz = 0.5 * z * zeta;
-    let f_raw = 1.0 + t * zeta;
-    let clamped = f_raw <= F_MIN;
-    let f = if clamped { F_MIN } else { f_raw };
-    let inv_f = 1.0 / f;
+    let cz = half * z * zeta;
+    let f_raw = one + t * zeta;
+    let clamped = f_raw.le(sp(F_MIN));
+    let f = R::select(clamped, sp(F_MIN), f_raw);
+    let inv_f = one / f;
     let h1 = u[1] - k1 * cz;
     let h2 = u[2] - k2 * cz;
     let w1 = h1 * inv_f;
     let w2 = h2 * inv_f;
     let (r1, r2) = (w1 / a1, w2 / a2);
     let s = (zeta * zeta + r1 * r1 + r2 * r2).sqrt();
-    if s.is_nan() || s <= 1e-12 {
-        return None;
-    }
-    let sig = 1.0 / s;
-    let g = 1.0 + sig;
-    let kk = 1.0 + t * zeta * g;
+    let bad_s = R::or(s.is_nan(), s.le(sp(1e-12)));
+    let sig = one / s;
+    let g = one + sig;
+    let kk = one + t * zeta * g;
     let m1 = k1 * cz * g + w1 * kk;
     let m2 = k2 * cz * g + w2 * kk;
     let mm = (z * z + m1 * m1 + m2 * m2).sqrt();
-    if mm.is_nan() || mm <= 1e-15 {
-        return None;
-    }
-    let e = (1.0 - sig) * mm;
-    if !e.is_finite() {
-        return None;
-    }
+    let bad_m = R::or(mm.is_nan(), mm.le(sp(1e-15)));
+    let e = (one - sig) * mm;
+    let valid = R::and(R::not(R::or(bad_s, bad_m)), e.is_finite());
     // reverse: e = (1 - sig) mm
-    let mm_b = 1.0 - sig;
+    let mm_b = one - sig;
     let mut sig_b = -mm;
     let q = mm_b / mm;
     let mut z_b = q * z;
@@ -201,17 +258,17 @@ pub(super) fn residual_grad(u: &[f64; 3], sh: &Shape, grad: &mut [f64; 9]) -> Op
     // kk = 1 + t zeta g
     let mut t_b = kk_b * zeta * g;
     let mut zeta_b = kk_b * t * g;
-    g_b += kk_b * t * zeta;
+    g_b = g_b + kk_b * t * zeta;
     // g = 1 + sig, sig = 1 / s
-    sig_b += g_b;
+    sig_b = sig_b + g_b;
     let s_b = -sig_b * sig * sig;
     // s = |(zeta, r1, r2)|
     let ss = s_b * sig;
-    zeta_b += ss * zeta;
+    zeta_b = zeta_b + ss * zeta;
     let (r1_b, r2_b) = (ss * r1, ss * r2);
     // r_i = w_i / a_i
-    w1_b += r1_b / a1;
-    w2_b += r2_b / a2;
+    w1_b = w1_b + r1_b / a1;
+    w2_b = w2_b + r2_b / a2;
     let l1_b = -r1_b * r1;
     let l2_b = -r2_b * r2;
     // w_i = h_i / f
@@ -221,22 +278,24 @@ pub(super) fn residual_grad(u: &[f64; 3], sh: &Shape, grad: &mut [f64; 9]) -> Op
     // h_i = x_i - k_i cz
     let x1_b = h1_b;
     let x2_b = h2_b;
-    k1_b -= h1_b * cz;
-    k2_b -= h2_b * cz;
-    cz_b -= h1_b * k1 + h2_b * k2;
-    // f = 1 + t zeta
-    if !clamped {
-        t_b += f_b * zeta;
-        zeta_b += f_b * t;
-    }
+    k1_b = k1_b - h1_b * cz;
+    k2_b = k2_b - h2_b * cz;
+    cz_b = cz_b - (h1_b * k1 + h2_b * k2);
+    // f = 1 + t zeta (a constant where clamped)
+    t_b = R::select(clamped, t_b, t_b + f_b * zeta);
+    zeta_b = R::select(clamped, zeta_b, zeta_b + f_b * t);
     // cz = z zeta / 2
-    z_b += 0.5 * cz_b * zeta;
-    zeta_b += 0.5 * cz_b * z;
+    z_b = z_b + half * cz_b * zeta;
+    zeta_b = zeta_b + half * cz_b * z;
     // zeta = z / a0
-    z_b += zeta_b * inv_a0;
+    z_b = z_b + zeta_b * inv_a0;
     let l0_b = -zeta_b * zeta;
-    *grad = [z_b, x1_b, x2_b, l0_b, l1_b, l2_b, t_b, k1_b, k2_b];
-    Some((e, s))
+    (
+        e,
+        s,
+        valid,
+        [z_b, x1_b, x2_b, l0_b, l1_b, l2_b, t_b, k1_b, k2_b],
+    )
 }
 
 /// Largest relative cross-section of the tapered profile, `max over |zeta| <= 1 of

@@ -1,12 +1,20 @@
 //! Levenberg-Marquardt on the Huber loss of the residuals plus the shape priors, over 12
 //! parameters: centre (3), a rotation increment (3, applied on the right; the turn about the
 //! main axis held at 0), log semi-axes (3), taper (1), bend (2). The normal equations are accumulated in one pass over the points
-//! (analytic Jacobian, [`super::model::residual_grad`]); candidate steps are judged on the
+//! (analytic Jacobian, [`super::model::residual_grad_l`]); candidate steps are judged on the
 //! cost alone (a cheaper pass), and the normal equations are rebuilt only at accepted steps
 //! that do not end the fit.
+//!
+//! Both passes run on lanes of four points ([`super::lanes`], compiled per instruction-set
+//! level through [`crate::isa`]): the residuals and Jacobians of four points side by side,
+//! then each sum taken over the points in their order, and of `J^T W J` only the lower
+//! triangle, a row's chunk of four columns at once. Every sum is therefore the one of a
+//! per-point loop bit for bit, at every level (the unit test below holds the per-point loop).
 
-use super::model::{residual, residual_grad, Shape};
+use super::lanes::{Real, F4, LANES};
+use super::model::{residual_e, residual_grad_l, Shape};
 use super::{EllipsoidParams, SizePrior};
+use crate::isa::{self, Isa, Kernel};
 use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
 
 pub(super) const NP: usize = 12;
@@ -47,7 +55,10 @@ impl State {
 }
 
 pub(super) struct Problem<'a> {
-    pub q: &'a [Vector3<f64>],
+    pts: Soa,
+    /// The instruction-set level the passes over the points run at (the results are the
+    /// same at every level).
+    level: Isa,
     pub prm: &'a EllipsoidParams,
     /// sqrt(weight * n) * axis_prior: the scale of each prior residual.
     pub w_size: f64,
@@ -57,13 +68,198 @@ pub(super) struct Problem<'a> {
     pub w_bend: f64,
 }
 
-#[inline]
-fn huber(e: f64, k: f64) -> f64 {
+#[inline(always)]
+fn huber<R: Real>(e: R, k: f64) -> R {
     let ae = e.abs();
-    if ae <= k {
-        0.5 * e * e
-    } else {
-        k * ae - 0.5 * k * k
+    let kk = R::splat(k);
+    R::select(
+        ae.le(kk),
+        R::splat(0.5) * e * e,
+        kk * ae - R::splat(0.5 * k * k),
+    )
+}
+
+/// The points (centred) in lanes: `x`, `y`, `z` each padded with zeros to whole lane
+/// vectors; `n` of them are real.
+struct Soa {
+    x: Vec<F4>,
+    y: Vec<F4>,
+    z: Vec<F4>,
+    n: usize,
+}
+
+impl Soa {
+    fn new(q: &[Vector3<f64>]) -> Soa {
+        let lanes = |k: usize| -> Vec<F4> {
+            q.chunks(LANES)
+                .map(|c| F4(std::array::from_fn(|l| c.get(l).map_or(0.0, |v| v[k]))))
+                .collect()
+        };
+        Soa {
+            x: lanes(0),
+            y: lanes(1),
+            z: lanes(2),
+            n: q.len(),
+        }
+    }
+
+    /// The real lanes of block `b`.
+    #[inline(always)]
+    fn real(&self, b: usize) -> usize {
+        (self.n - b * LANES).min(LANES)
+    }
+}
+
+/// A state's pose as plain numbers: the rotation `r` (`r[i][j]`, row i, column j) and the
+/// centre.
+#[derive(Clone, Copy)]
+struct Pose {
+    r: [[f64; 3]; 3],
+    c: [f64; 3],
+}
+
+impl Pose {
+    fn of(st: &State) -> Pose {
+        let m = st.rot.matrix();
+        Pose {
+            r: std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)])),
+            c: [st.c.x, st.c.y, st.c.z],
+        }
+    }
+
+    /// Local coordinates `R^T (v - c)` of block `b`, as nalgebra's product sums them
+    /// (column by column), so that the fit is the scalar one's bit for bit.
+    #[inline(always)]
+    fn local(&self, pts: &Soa, b: usize) -> [F4; 3] {
+        let sp = F4::splat;
+        let d = [
+            pts.x[b] - sp(self.c[0]),
+            pts.y[b] - sp(self.c[1]),
+            pts.z[b] - sp(self.c[2]),
+        ];
+        let r = &self.r;
+        std::array::from_fn(|i| sp(r[0][i]) * d[0] + sp(r[1][i]) * d[1] + sp(r[2][i]) * d[2])
+    }
+}
+
+/// The Huber cost of the residuals of a pose and shape (without the priors): the points'
+/// terms added in their order.
+struct CostKernel<'a> {
+    pts: &'a Soa,
+    pose: Pose,
+    sh: Shape,
+    k: f64,
+}
+
+impl Kernel for CostKernel<'_> {
+    type Output = f64;
+    #[inline(always)]
+    fn run<const FMA: bool>(self) -> f64 {
+        // (no fused multiply-adds at any level: the cost is the same everywhere)
+        let at_centre = huber(Problem::at_centre(&self.sh), self.k);
+        let mut cost = 0.0;
+        for b in 0..self.pts.x.len() {
+            let u = self.pose.local(self.pts, b);
+            let (e, valid) = residual_e(u, &self.sh);
+            let hub = huber(e, self.k);
+            for (&ok, &hl) in valid.iter().zip(&hub.0).take(self.pts.real(b)) {
+                cost += if ok { hl } else { at_centre };
+            }
+        }
+        cost
+    }
+}
+
+/// The data term's normal equations: the cost, the lower triangle of `J^T W J` as rows
+/// of lane-wide chunks (`h[a][c]` holds columns `4c .. 4c + 4` of row `a`; the entries
+/// right of the diagonal are not meaningful) and `J^T W e` in chunks. Each entry is summed
+/// over the points in their order (the lanes of a block one after the other), so it is the
+/// per-point loop's bit for bit; the lanes only compute the points' Jacobians side by side
+/// and add a row's chunk of columns at once.
+struct NormalKernel<'a> {
+    pts: &'a Soa,
+    pose: Pose,
+    sh: Shape,
+    k: f64,
+}
+
+/// Lane chunks per row of the normal equations.
+const CH: usize = NP.div_ceil(LANES);
+
+type Chunks = [[f64; LANES]; CH];
+
+impl Kernel for NormalKernel<'_> {
+    type Output = (f64, [Chunks; NP], Chunks);
+    #[inline(always)]
+    fn run<const FMA: bool>(self) -> Self::Output {
+        let sp = F4::splat;
+        let zero = sp(0.0);
+        let k = self.k;
+        let at_centre = huber(Problem::at_centre(&self.sh), k);
+        let r = &self.pose.r;
+        let mut cost = 0.0;
+        let mut h = [[[0.0f64; LANES]; CH]; NP];
+        let mut g = [[0.0f64; LANES]; CH];
+        for b in 0..self.pts.x.len() {
+            let real = self.pts.real(b);
+            let u = self.pose.local(self.pts, b);
+            let (e, _, valid, grad) = residual_grad_l(u, &self.sh);
+            let hub = huber(e, k);
+            let mut on = valid;
+            for (l, o) in on.iter_mut().enumerate() {
+                *o &= l < real;
+                if l < real {
+                    cost += if valid[l] { hub.0[l] } else { at_centre };
+                }
+            }
+            let ae = e.abs();
+            let w0 = sp(k) / F4::select(ae.le(sp(1e-12)), sp(1e-12), ae);
+            let w = F4::select(on, F4::select(w0.le(sp(1.0)), w0, sp(1.0)), zero);
+            let we = F4::select(on, w * e, zero);
+            let gu = [grad[0], grad[1], grad[2]];
+            // d e / d centre = -R gu; d e / d turn = gu x u
+            let gc: [F4; 3] = std::array::from_fn(|i| {
+                -(sp(r[i][0]) * gu[0] + sp(r[i][1]) * gu[1] + sp(r[i][2]) * gu[2])
+            });
+            let gw = [
+                gu[1] * u[2] - gu[2] * u[1],
+                gu[2] * u[0] - gu[0] * u[2],
+                gu[0] * u[1] - gu[1] * u[0],
+            ];
+            let j = [
+                gc[0], gc[1], gc[2], gw[0], gw[1], gw[2], grad[3], grad[4], grad[5], grad[6],
+                grad[7], grad[8],
+            ]
+            .map(|v| F4::select(on, v, zero));
+            // point-major copies: the lanes' rows of J and of w J
+            let mut jt = [[0.0f64; CH * LANES]; LANES];
+            let mut wjt = [[0.0f64; NP]; LANES];
+            for a in 0..NP {
+                let wj = w * j[a];
+                for l in 0..LANES {
+                    jt[l][a] = j[a].0[l];
+                    wjt[l][a] = wj.0[l];
+                }
+            }
+            for (a, row) in h.iter_mut().enumerate() {
+                for (c, acc) in row.iter_mut().enumerate().take(a / LANES + 1) {
+                    for (wl, jl) in wjt.iter().zip(&jt) {
+                        let wa = wl[a];
+                        for (x, jb) in acc.iter_mut().zip(&jl[c * LANES..(c + 1) * LANES]) {
+                            *x += wa * jb;
+                        }
+                    }
+                }
+            }
+            for (c, acc) in g.iter_mut().enumerate() {
+                for (&wel, jl) in we.0.iter().zip(&jt) {
+                    for (x, ja) in acc.iter_mut().zip(&jl[c * LANES..(c + 1) * LANES]) {
+                        *x += wel * ja;
+                    }
+                }
+            }
+        }
+        (cost, h, g)
     }
 }
 
@@ -73,7 +269,8 @@ impl<'a> Problem<'a> {
     pub fn new(q: &'a [Vector3<f64>], prm: &'a EllipsoidParams) -> Problem<'a> {
         let scale_of = |w: f64| (w * q.len() as f64).max(0.0).sqrt() * prm.axis_prior;
         Problem {
-            q,
+            pts: Soa::new(q),
+            level: isa::detected(),
             prm,
             w_size: scale_of(prm.prior_weight),
             w_sym: scale_of(prm.symmetry_weight),
@@ -81,6 +278,13 @@ impl<'a> Problem<'a> {
             w_taper: scale_of(prm.taper_weight),
             w_bend: scale_of(prm.bend_weight),
         }
+    }
+
+    /// The same problem, its passes run at `level` (tests).
+    #[cfg(test)]
+    pub fn at_level(mut self, level: Isa) -> Problem<'a> {
+        self.level = level;
+        self
     }
 
     fn taper_free(&self) -> bool {
@@ -167,18 +371,15 @@ impl<'a> Problem<'a> {
 
     /// Total cost (Huber data term plus half the squared priors) at `st`.
     pub fn cost(&self, st: &State) -> f64 {
-        let k = self.prm.huber;
-        let rt = st.rot.matrix().transpose();
-        let sh = st.shape();
-        let mut cost = 0.0;
-        for v in self.q {
-            let u = rt * (v - st.c);
-            let e = match residual(&[u.x, u.y, u.z], &sh) {
-                Some((e, _, _)) => e,
-                None => Self::at_centre(&sh),
-            };
-            cost += huber(e, k);
-        }
+        let mut cost = isa::run(
+            self.level,
+            CostKernel {
+                pts: &self.pts,
+                pose: Pose::of(st),
+                sh: st.shape(),
+                k: self.prm.huber,
+            },
+        );
         self.priors(st, |r, _| cost += 0.5 * r * r);
         cost
     }
@@ -186,43 +387,23 @@ impl<'a> Problem<'a> {
     /// The cost at `st` and the Gauss-Newton normal equations there (IRLS Huber weights),
     /// in one pass over the points.
     pub fn normal(&self, st: &State) -> (f64, Mat, Vec12) {
-        let k = self.prm.huber;
-        let r = *st.rot.matrix();
-        let rt = r.transpose();
-        let sh = st.shape();
+        let (mut cost, hl, gl) = isa::run(
+            self.level,
+            NormalKernel {
+                pts: &self.pts,
+                pose: Pose::of(st),
+                sh: st.shape(),
+                k: self.prm.huber,
+            },
+        );
+        // the lower triangle (h[a][b], b <= a) of the data term's J^T W J
         let mut h = [[0.0f64; NP]; NP];
-        let mut g = [0.0f64; NP];
-        let mut cost = 0.0;
-        let mut grad = [0.0; 9];
-        let mut j = [0.0f64; NP];
-        for v in self.q {
-            let u = rt * (v - st.c);
-            let Some((e, _)) = residual_grad(&[u.x, u.y, u.z], &sh, &mut grad) else {
-                cost += huber(Self::at_centre(&sh), k);
-                continue;
-            };
-            let ae = e.abs();
-            cost += huber(e, k);
-            let w = (k / ae.max(1e-12)).min(1.0);
-            let gu = Vector3::new(grad[0], grad[1], grad[2]);
-            let gc = -(r * gu);
-            let gw = gu.cross(&u);
-            j[0] = gc.x;
-            j[1] = gc.y;
-            j[2] = gc.z;
-            j[3] = gw.x;
-            j[4] = gw.y;
-            j[5] = gw.z;
-            j[6..12].copy_from_slice(&grad[3..9]);
-            let we = w * e;
-            for a in 0..NP {
-                let wa = w * j[a];
-                for (hb, jb) in h[a].iter_mut().zip(j.iter()) {
-                    *hb += wa * jb;
-                }
-                g[a] += we * j[a];
+        for a in 0..NP {
+            for b in 0..=a {
+                h[a][b] = hl[a][b / LANES][b % LANES];
             }
         }
+        let mut g: [f64; NP] = std::array::from_fn(|a| gl[a / LANES][a % LANES]);
         self.priors(st, |res, jr| {
             cost += 0.5 * res * res;
             for &(a, va) in jr {
@@ -241,7 +422,7 @@ impl<'a> Problem<'a> {
                 hm[(b, a)] = h[a][b];
             }
         }
-        // (the data term filled every entry; the priors only the lower triangle)
+        // (the data term and the priors filled the lower triangle)
         // the turn about the main axis is fixed (the frame's equatorial axes stay those of
         // the start): for a near-round cross-section it and a turn of the bend's
         // components are one flat direction, along which the steps ran back and forth
@@ -350,5 +531,120 @@ impl<'a> Problem<'a> {
             (_, h, g) = self.normal(&st);
         }
         Some((st, cost, mu))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ellipsoid::model::{residual, residual_grad};
+    use crate::isa::supported_levels;
+    use crate::test_rng::uniform;
+
+    /// The data term's cost and normal equations one point at a time with nalgebra's
+    /// operators: the form the lane kernels replace (and must equal bit for bit).
+    fn reference(q: &[Vector3<f64>], st: &State, k: f64) -> (f64, f64, [[f64; NP]; NP], [f64; NP]) {
+        let r = *st.rot.matrix();
+        let rt = r.transpose();
+        let sh = st.shape();
+        let mut h = [[0.0f64; NP]; NP];
+        let mut g = [0.0f64; NP];
+        let (mut cost, mut cost_only) = (0.0, 0.0);
+        let mut grad = [0.0; 9];
+        let mut j = [0.0f64; NP];
+        let hub = |e: f64| huber::<f64>(e, k);
+        for v in q {
+            let u = rt * (v - st.c);
+            cost_only += match residual(&[u.x, u.y, u.z], &sh) {
+                Some((e, _, _)) => hub(e),
+                None => hub(Problem::at_centre(&sh)),
+            };
+            let Some((e, _)) = residual_grad(&[u.x, u.y, u.z], &sh, &mut grad) else {
+                cost += hub(Problem::at_centre(&sh));
+                continue;
+            };
+            cost += hub(e);
+            let w = (k / e.abs().max(1e-12)).min(1.0);
+            let gu = Vector3::new(grad[0], grad[1], grad[2]);
+            let gc = -(r * gu);
+            let gw = gu.cross(&u);
+            j[..3].copy_from_slice(gc.as_slice());
+            j[3..6].copy_from_slice(gw.as_slice());
+            j[6..12].copy_from_slice(&grad[3..9]);
+            for a in 0..NP {
+                let wa = w * j[a];
+                for (hb, jb) in h[a].iter_mut().zip(j.iter()) {
+                    *hb += wa * jb;
+                }
+                g[a] += w * e * j[a];
+            }
+        }
+        (cost_only, cost, h, g)
+    }
+
+    #[test]
+    fn lane_kernels_are_the_per_point_loop_bit_for_bit_at_every_level() {
+        let mut u = uniform(0x5eed_e111);
+        let mut cases = 0;
+        for trial in 0..60 {
+            let n = 1 + trial % 23;
+            let st = State {
+                c: Vector3::new(u() - 0.5, u() - 0.5, u() - 0.5) * 0.02,
+                rot: Rotation3::new(Vector3::new(u() - 0.5, u() - 0.5, u() - 0.5) * 6.0),
+                l: [
+                    0.03f64.ln() + u() - 0.5,
+                    0.02f64.ln() + u() - 0.5,
+                    0.025f64.ln(),
+                ],
+                // beyond +-1 the taper factor clamps at the tips
+                t: 2.5 * (u() - 0.5),
+                k: [u() - 0.5, u() - 0.5],
+            };
+            let mut q: Vec<Vector3<f64>> = (0..n)
+                .map(|_| Vector3::new(u() - 0.5, u() - 0.5, u() - 0.5) * 0.12)
+                .collect();
+            if trial % 5 == 0 {
+                q[n / 2] = st.c; // a point at the centre: no residual
+            }
+            let k = [0.003, 0.03, 1.0][trial % 3];
+            let prm = EllipsoidParams {
+                huber: k,
+                ..EllipsoidParams::default()
+            };
+            let (cost_only, cost, h, g) = reference(&q, &st, k);
+            for level in supported_levels() {
+                let prob = Problem::new(&q, &prm).at_level(level);
+                let kern = NormalKernel {
+                    pts: &prob.pts,
+                    pose: Pose::of(&st),
+                    sh: st.shape(),
+                    k,
+                };
+                let (c2, hl, gl) = isa::run(level, kern);
+                assert_eq!(c2.to_bits(), cost.to_bits(), "{level:?} n={n}");
+                for a in 0..NP {
+                    assert_eq!(gl[a / LANES][a % LANES].to_bits(), g[a].to_bits());
+                    for b in 0..=a {
+                        assert_eq!(
+                            hl[a][b / LANES][b % LANES].to_bits(),
+                            h[a][b].to_bits(),
+                            "{level:?} n={n} h[{a}][{b}]"
+                        );
+                    }
+                }
+                let c3 = isa::run(
+                    level,
+                    CostKernel {
+                        pts: &prob.pts,
+                        pose: Pose::of(&st),
+                        sh: st.shape(),
+                        k,
+                    },
+                );
+                assert_eq!(c3.to_bits(), cost_only.to_bits(), "{level:?} n={n}");
+                cases += 1;
+            }
+        }
+        assert!(cases >= 60);
     }
 }
