@@ -6,6 +6,7 @@
 //!     cargo bench -p fruitcluster-core --bench kernels -- fma     # only the FMA probe
 //!     cargo bench -p fruitcluster-core --bench kernels -- kernels # only the kernels
 //!     cargo bench -p fruitcluster-core --bench kernels -- roofline # a minimal AVX-512 exact density
+//!     cargo bench -p fruitcluster-core --bench kernels -- ellipsoid # the fruit-body fit
 //!     FC_BENCH_MAX_N=1e7 cargo bench ...                          # kernels up to 1e7 (default 1e6)
 //!
 //! Every figure is printed as a human line and as one `BENCH {json}` line, which
@@ -182,8 +183,8 @@ fn fma_probe() {
 
 // ------------------------------------------------------------------------------ kernels
 use fruitcluster_core::{
-    density, knn_mean_distance, never, remove_outliers, subtractive_clustering, voxel_downsample,
-    Params, Point, Precision,
+    density, fit_ellipsoid, knn_mean_distance, never, remove_outliers, subtractive_clustering,
+    voxel_downsample, EllipsoidParams, Params, Point, Precision,
 };
 
 /// xorshift64*: a small deterministic generator so the bench needs no dependency.
@@ -396,6 +397,119 @@ fn kernels() {
         report("voxel_downsample", n, t, r, "");
         n *= 10;
     }
+}
+
+// ------------------------------------------------------------------------------ ellipsoid
+/// `count` fruit bodies as a camera sees them: an ellipsoid (main semi-axis 3-8 cm,
+/// equatorial 2.5-4.5 cm) in a random orientation, the points of its half facing +z on a
+/// jittered grid of the parameter sphere, 1 mm noise, 2 % outliers within 5 cm; 60-400
+/// points each.
+fn fruit_caps(count: usize, seed: u64) -> Vec<Vec<Point>> {
+    let mut rng = Rng(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1);
+    (0..count)
+        .map(|_| {
+            let a = [
+                0.03 + 0.05 * rng.uniform(),
+                0.025 + 0.02 * rng.uniform(),
+                0.025 + 0.02 * rng.uniform(),
+            ];
+            // a random frame: Gram-Schmidt on two normal vectors
+            let mut e0 = [rng.normal(), rng.normal(), rng.normal()];
+            let n0 = (e0[0] * e0[0] + e0[1] * e0[1] + e0[2] * e0[2]).sqrt();
+            e0 = e0.map(|x| x / n0);
+            let mut e1 = [rng.normal(), rng.normal(), rng.normal()];
+            let d = e0[0] * e1[0] + e0[1] * e1[1] + e0[2] * e1[2];
+            e1 = std::array::from_fn(|i| e1[i] - d * e0[i]);
+            let n1 = (e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]).sqrt();
+            e1 = e1.map(|x| x / n1);
+            let e2 = [
+                e0[1] * e1[2] - e0[2] * e1[1],
+                e0[2] * e1[0] - e0[0] * e1[2],
+                e0[0] * e1[1] - e0[1] * e1[0],
+            ];
+            let c = [rng.uniform(), rng.uniform(), 0.8 + 0.4 * rng.uniform()];
+            let want = 60 + (rng.uniform() * 340.0) as usize;
+            let mut pts = Vec::with_capacity(want);
+            while pts.len() < want {
+                let (th, ph) = (
+                    (2.0 * rng.uniform() - 1.0).acos(),
+                    std::f64::consts::TAU * rng.uniform(),
+                );
+                let w = [
+                    th.cos() * a[0],
+                    th.sin() * ph.cos() * a[1],
+                    th.sin() * ph.sin() * a[2],
+                ];
+                let p: Point =
+                    std::array::from_fn(|i| c[i] + w[0] * e0[i] + w[1] * e1[i] + w[2] * e2[i]);
+                // the outward normal's z: seen from a camera at -z
+                let nz = w[0] / (a[0] * a[0]) * e0[2]
+                    + w[1] / (a[1] * a[1]) * e1[2]
+                    + w[2] / (a[2] * a[2]) * e2[2];
+                if nz > 0.0 {
+                    continue;
+                }
+                let p = if rng.uniform() < 0.02 {
+                    p.map(|x| x + 0.05 * (rng.uniform() - 0.5))
+                } else {
+                    p.map(|x| x + 0.001 * rng.normal())
+                };
+                pts.push(p);
+            }
+            pts
+        })
+        .collect()
+}
+
+/// The refinement's ellipsoid fits (its parameters: at most 300 points, 15 iterations) of
+/// 200 fruit caps, and a checksum of the fitted bodies (to see that a change keeps the
+/// fits bit for bit).
+fn ellipsoid() {
+    let caps = fruit_caps(200, 7);
+    let n: usize = caps.iter().map(Vec::len).sum();
+    let params = EllipsoidParams {
+        axis_prior: 0.04,
+        prior_weight: 0.005,
+        symmetry_weight: 0.5,
+        min_axis: 0.015,
+        max_axis: 0.16,
+        max_aspect: 5.0,
+        max_points: 300,
+        iterations: 15,
+        ..EllipsoidParams::default()
+    };
+    let fit_all = || {
+        caps.iter()
+            .map(|c| fit_ellipsoid(c, &params))
+            .collect::<Vec<_>>()
+    };
+    let fits = fit_all();
+    let mut sum = 0u64;
+    for f in &fits {
+        for x in f.center.iter().chain(&f.axes).chain(&[f.taper, f.rms]) {
+            sum = sum.rotate_left(5) ^ x.to_bits();
+        }
+    }
+    let ok = fits.iter().filter(|f| f.ok).count();
+    // (the fastest round too: on a shared machine the median moves with the load)
+    let mut fastest = f64::INFINITY;
+    let (t, r) = time_it(25, 10.0, || {
+        let t0 = Instant::now();
+        let f = fit_all();
+        fastest = fastest.min(t0.elapsed().as_secs_f64());
+        f
+    });
+    report(
+        "fit_ellipsoid_x200",
+        n,
+        t,
+        r,
+        &format!(
+            "{:.1} us per fit (fastest round {:.1}), {ok} ok, checksum {sum:016x}",
+            t / 200.0 * 1e6,
+            fastest / 200.0 * 1e6
+        ),
+    );
 }
 
 // ------------------------------------------------------------------------------ roofline
@@ -618,5 +732,8 @@ fn main() {
     }
     if want("kernels") {
         kernels();
+    }
+    if want("ellipsoid") {
+        ellipsoid();
     }
 }

@@ -226,11 +226,13 @@ impl Kernel for NormalKernel<'_> {
                 gu[2] * u[0] - gu[0] * u[2],
                 gu[0] * u[1] - gu[1] * u[0],
             ];
-            let j = [
+            let mut j = [
                 gc[0], gc[1], gc[2], gw[0], gw[1], gw[2], grad[3], grad[4], grad[5], grad[6],
                 grad[7], grad[8],
-            ]
-            .map(|v| F4::select(on, v, zero));
+            ];
+            for v in j.iter_mut() {
+                *v = F4::select(on, *v, zero);
+            }
             // point-major copies: the lanes' rows of J and of w J
             let mut jt = [[0.0f64; CH * LANES]; LANES];
             let mut wjt = [[0.0f64; NP]; LANES];
@@ -486,7 +488,7 @@ impl<'a> Problem<'a> {
         }
         let mut mu = mu0;
         let mut nu = 2.0;
-        for _ in 0..iterations {
+        for it in 0..iterations {
             // Marquardt's scaling with a floor per group (centre; the others, all in square
             // metres): a direction the data hardly see (the turn about the axis of a round
             // cross-section) is damped like the rest instead of taking huge, useless steps
@@ -525,7 +527,9 @@ impl<'a> Problem<'a> {
             let done = (cost - c2) <= rel * cost.max(1e-30);
             st = cand;
             cost = c2;
-            if small || done {
+            if small || done || it + 1 == iterations {
+                // (after the last iteration nothing reads the normal equations: a caller
+                // that goes on from this state builds them again)
                 break;
             }
             (_, h, g) = self.normal(&st);
