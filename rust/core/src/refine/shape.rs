@@ -38,6 +38,12 @@ const REPORT_CLIP: f64 = 1.2;
 const REPORT_SEEN: f64 = 0.5;
 /// ... for bodies at least this elongated (main semi-axis over the mean equatorial one).
 const REPORT_ELONGATED: f64 = 1.25;
+/// A decision body at least this elongated is refitted with the scale prior whatever its
+/// width: its main axis is fixed by the points, and the per-axis pull holds its unseen depth
+/// (and so its width and the centre behind a one-sided cap) near the typical radius; a
+/// near-round body keeps the per-axis fit, which fixes the depth along the axis of a round cap
+/// seen end-on (tuning families, docs/ACCURACY.md "Reported centres on one-sided views").
+const REPORT_REFIT_ELONGATED: f64 = 1.6;
 
 /// A fitted fruit body.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -115,17 +121,20 @@ impl Ctx<'_> {
     /// for the ellipsoid a fit with the size prior on the body's scale only
     /// ([`SizePrior::Mean`], [`REPORT_SIZE_WEIGHT`]) and a weaker taper prior
     /// ([`REPORT_TAPER_WEIGHT`]) when `f` is narrower than the size prior's target (whose
-    /// per-axis pull widens it), `f` itself otherwise or if that fit fails or is not
-    /// plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges,
+    /// per-axis pull widens it) or elongated ([`REPORT_REFIT_ELONGATED`]: its main axis is
+    /// fixed by the points, the per-axis pull holds its unseen depth near the target), `f`
+    /// itself otherwise or if that fit fails or is not plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges,
     /// acceptance) keep the per-axis prior: it is what keeps two touching fruits from reading
     /// as one long body (docs/ACCURACY.md, "Pointed fruit body").
     pub(crate) fn report_fit(&self, idx: &[usize], f: &Fit) -> Fit {
         let Some(e) = &f.ell else {
             return *f;
         };
-        if 0.5 * (e.axes[1] + e.axes[2]) >= self.prm.radius_prior {
-            // the per-axis pull narrows nothing wider than its target, and on a round cap
-            // seen end-on it is what fixes the unseen depth along the axis
+        let eq = 0.5 * (e.axes[1] + e.axes[2]);
+        if eq >= self.prm.radius_prior && e.axes[0] < REPORT_REFIT_ELONGATED * eq {
+            // a wide near-round body: the per-axis pull narrows nothing wider than its
+            // target, and on a round cap seen end-on it is what fixes the unseen depth along
+            // the axis
             return *f;
         }
         let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
