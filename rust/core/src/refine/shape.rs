@@ -264,3 +264,56 @@ impl Ctx<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::{refine, RefineParams};
+    use crate::interrupt::never;
+    use crate::point::Point;
+    use crate::test_rng::uniform;
+
+    /// The half facing a camera at +z of a lobed prolate body (centre `c`, half-length `a`
+    /// along x, half-width `b`), `n` spiral samples before the visibility cut, with depth
+    /// noise of up to `noise` metres along the view ray (z).
+    fn half_seen(c: Point, a: f64, b: f64, n: usize, noise: f64) -> Vec<Point> {
+        let mut rnd = uniform(0x9e37_79b9_7f4a_7c15);
+        (0..n)
+            .filter_map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let t = i as f64 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                let rr = 1.0 + 0.04 * (4.0 * t).cos();
+                let (y, w) = (b * rr * s * t.cos(), b * rr * s * t.sin());
+                let e = noise * (2.0 * rnd() - 1.0);
+                (w > 0.0).then_some([c[0] + a * z, c[1] + y, c[2] + w + e])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_wide_elongated_fruit_seen_from_one_side_is_reported_right() {
+        // a lamuyo 16 x 8.4 cm (half-width 4.2 cm, wider than the size prior's 4 cm target)
+        // seen from one side with 3 mm depth noise: the reported body is the scale-prior
+        // refit (REPORT_REFIT_ELONGATED); its unseen depth, centre, width and length stay
+        // those of the fruit (the per-axis fit of this clean body is as good: the gain on
+        // scans is measured in docs/ACCURACY.md)
+        let c = [0.3, -0.2, 1.1];
+        let pts = half_seen(c, 0.08, 0.042, 3000, 0.003);
+        let r = refine(
+            &pts,
+            &[pts[700]],
+            &[1.0],
+            None,
+            None,
+            &RefineParams::default(),
+            &never,
+        )
+        .unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+        let d = r.centers[0];
+        let err = ((d[0] - c[0]).powi(2) + (d[1] - c[1]).powi(2) + (d[2] - c[2]).powi(2)).sqrt();
+        assert!(err < 0.004, "centre error {err}: {r:?}");
+        assert!((r.widths[0] / 0.084 - 1.0).abs() < 0.06, "{:?}", r.widths);
+        assert!((r.lengths[0] / 0.16 - 1.0).abs() < 0.06, "{:?}", r.lengths);
+    }
+}
