@@ -299,8 +299,11 @@ class RefineOptions:
             semi-axis, ``r_max`` the equatorial ones, ``max_axis`` the main one. The reported
             body of each fruit (``semi_axes``, ``widths``, ``axes``, ``volumes``) is a refit of
             its points with the size prior on the body's scale only (``size_prior="mean"`` of
-            :func:`fit_ellipsoid`): the per-axis prior that keeps two touching fruits apart in
-            the decisions widens narrow pointed fruit; its centre and length are the fruit's
+            :func:`fit_ellipsoid`) when the decision body is narrower than ``radius_prior`` or
+            at least 1.6 times as long as wide (a near-round wide one is reported as fitted):
+            the per-axis prior that keeps two touching fruits apart in the decisions widens
+            narrow pointed fruit and holds the unseen depth of an elongated one seen from one
+            side near ``radius_prior``; its centre and length are the fruit's
             extent along the main axis (points up to 1.2 main semi-axes out) and its midpoint.
         max_axis, max_aspect, symmetry_weight, axis_prior_weight: the ellipsoid's shape law:
             largest main semi-axis (metres), largest ratio of the main semi-axis to the mean
