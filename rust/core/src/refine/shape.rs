@@ -38,6 +38,12 @@ const REPORT_CLIP: f64 = 1.2;
 const REPORT_SEEN: f64 = 0.5;
 /// ... for bodies at least this elongated (main semi-axis over the mean equatorial one).
 const REPORT_ELONGATED: f64 = 1.25;
+/// A decision body at least this elongated is refitted with the scale prior whatever its
+/// width: its main axis is fixed by the points, and the per-axis pull holds its unseen depth
+/// (and so its width and the centre behind a one-sided cap) near the typical radius; a
+/// near-round body keeps the per-axis fit, which fixes the depth along the axis of a round cap
+/// seen end-on (tuning families, docs/ACCURACY.md "Reported centres on one-sided views").
+const REPORT_REFIT_ELONGATED: f64 = 1.6;
 
 /// A fitted fruit body.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -115,17 +121,20 @@ impl Ctx<'_> {
     /// for the ellipsoid a fit with the size prior on the body's scale only
     /// ([`SizePrior::Mean`], [`REPORT_SIZE_WEIGHT`]) and a weaker taper prior
     /// ([`REPORT_TAPER_WEIGHT`]) when `f` is narrower than the size prior's target (whose
-    /// per-axis pull widens it), `f` itself otherwise or if that fit fails or is not
-    /// plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges,
+    /// per-axis pull widens it) or elongated ([`REPORT_REFIT_ELONGATED`]: its main axis is
+    /// fixed by the points, the per-axis pull holds its unseen depth near the target), `f`
+    /// itself otherwise or if that fit fails or is not plausible; the sphere's `f`. At most [`REPORT_POINTS`] points. The decisions (merges,
     /// acceptance) keep the per-axis prior: it is what keeps two touching fruits from reading
     /// as one long body (docs/ACCURACY.md, "Pointed fruit body").
     pub(crate) fn report_fit(&self, idx: &[usize], f: &Fit) -> Fit {
         let Some(e) = &f.ell else {
             return *f;
         };
-        if 0.5 * (e.axes[1] + e.axes[2]) >= self.prm.radius_prior {
-            // the per-axis pull narrows nothing wider than its target, and on a round cap
-            // seen end-on it is what fixes the unseen depth along the axis
+        let eq = 0.5 * (e.axes[1] + e.axes[2]);
+        if eq >= self.prm.radius_prior && e.axes[0] < REPORT_REFIT_ELONGATED * eq {
+            // a wide near-round body: the per-axis pull narrows nothing wider than its
+            // target, and on a round cap seen end-on it is what fixes the unseen depth along
+            // the axis
             return *f;
         }
         let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
@@ -253,5 +262,58 @@ impl Ctx<'_> {
                 .extent_bound(self.prm.max_axis, self.prm.r_max)
                 .max(self.prm.r_max),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{refine, RefineParams};
+    use crate::interrupt::never;
+    use crate::point::Point;
+    use crate::test_rng::uniform;
+
+    /// The half facing a camera at +z of a lobed prolate body (centre `c`, half-length `a`
+    /// along x, half-width `b`), `n` spiral samples before the visibility cut, with depth
+    /// noise of up to `noise` metres along the view ray (z).
+    fn half_seen(c: Point, a: f64, b: f64, n: usize, noise: f64) -> Vec<Point> {
+        let mut rnd = uniform(0x9e37_79b9_7f4a_7c15);
+        (0..n)
+            .filter_map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let t = i as f64 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                let rr = 1.0 + 0.04 * (4.0 * t).cos();
+                let (y, w) = (b * rr * s * t.cos(), b * rr * s * t.sin());
+                let e = noise * (2.0 * rnd() - 1.0);
+                (w > 0.0).then_some([c[0] + a * z, c[1] + y, c[2] + w + e])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_wide_elongated_fruit_seen_from_one_side_is_reported_right() {
+        // a lamuyo 16 x 8.4 cm (half-width 4.2 cm, wider than the size prior's 4 cm target)
+        // seen from one side with 3 mm depth noise: the reported body is the scale-prior
+        // refit (REPORT_REFIT_ELONGATED); its unseen depth, centre, width and length stay
+        // those of the fruit (the per-axis fit of this clean body is as good: the gain on
+        // scans is measured in docs/ACCURACY.md)
+        let c = [0.3, -0.2, 1.1];
+        let pts = half_seen(c, 0.08, 0.042, 3000, 0.003);
+        let r = refine(
+            &pts,
+            &[pts[700]],
+            &[1.0],
+            None,
+            None,
+            &RefineParams::default(),
+            &never,
+        )
+        .unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+        let d = r.centers[0];
+        let err = ((d[0] - c[0]).powi(2) + (d[1] - c[1]).powi(2) + (d[2] - c[2]).powi(2)).sqrt();
+        assert!(err < 0.004, "centre error {err}: {r:?}");
+        assert!((r.widths[0] / 0.084 - 1.0).abs() < 0.06, "{:?}", r.widths);
+        assert!((r.lengths[0] / 0.16 - 1.0).abs() < 0.06, "{:?}", r.lengths);
     }
 }
