@@ -10,6 +10,10 @@ use crate::isa::{self, Isa, Kernel};
 use crate::spatial::SortedCloud;
 use rayon::prelude::*;
 
+/// The candidates' coordinates are NaN-padded to a multiple of this (whole vectors of the
+/// widest ISA level): the distance pass has no scalar tail.
+const PAD: usize = 8;
+
 /// Points per task when [`Soa`] is built.
 const SOA_CHUNK: usize = 1 << 14;
 
@@ -23,8 +27,11 @@ pub(super) struct Scratch {
     bz: Vec<f64>,
     bw: Vec<u32>,
     /// Every candidate holds a single copy (no duplicates): counts are popcounts, and `bw`
-    /// is left empty when the whole cloud has no duplicates (`bx.len()` counts them).
+    /// is left empty when the whole cloud has no duplicates.
     unit: bool,
+    /// How many candidates were gathered (`bx`, `by`, `bz` are NaN-padded beyond, to a
+    /// multiple of [`PAD`]).
+    total: usize,
     /// Squared distances from the current point to every candidate, NaN-padded to whole
     /// masks of 64.
     d2: Vec<f64>,
@@ -113,12 +120,19 @@ pub(super) fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
         }
     }
     let total = s.bx.len();
+    s.total = total;
     // (A fold rather than `all`, which stops early and so is not vectorised.)
     s.unit = soa.unit || s.bw.iter().fold(true, |all, &w| all & (w == 1));
-    // Every distance is written before it is read; only the padding to whole masks of 64
-    // needs its NaN.
+    // NaN coordinates beyond the candidates, to whole vectors: their distances are NaN,
+    // which passes no threshold.
+    let padded = total.div_ceil(PAD) * PAD;
+    s.bx.resize(padded, f64::NAN);
+    s.by.resize(padded, f64::NAN);
+    s.bz.resize(padded, f64::NAN);
+    // Every distance up to `padded` is written before it is read; the padding beyond, to
+    // whole masks of 64, needs its NaN.
     s.d2.resize(total.div_ceil(64) * 64, f64::NAN);
-    s.d2[total..].fill(f64::NAN);
+    s.d2[padded..].fill(f64::NAN);
     s.sel.resize(total, 0);
     s.sd.resize(total, 0.0);
 }
@@ -142,7 +156,8 @@ pub(super) fn answer(
         return 0.0;
     }
     let q = cloud.points()[p];
-    // Same formula and operand order as `euclidean_sq(q, candidate)`.
+    // Same formula and operand order as `euclidean_sq(q, candidate)`; over whole vectors
+    // (the padding's distances are NaN).
     for (((d, &x), &y), &z) in s.d2.iter_mut().zip(&s.bx).zip(&s.by).zip(&s.bz) {
         let dx = q[0] - x;
         let dy = q[1] - y;
@@ -181,8 +196,9 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     // Thresholds to try: around the previous answer, then the certified radius itself.
     let mut limits = [f64::NAN; 3];
     if s.guess2 > 0.0 {
-        // (Distance factors 1.15 and 1.6, squared.)
-        for (l, factor2) in limits.iter_mut().zip([1.3225, 2.56]) {
+        // (Distance factors 1.1 and 1.41, squared. Callgrind, one thread, the 1e6 scene:
+        // 0.7 % fewer instructions than 1.15 and 1.6; 1.05 and 1.3 about the same.)
+        for (l, factor2) in limits.iter_mut().zip([1.21, 2.0]) {
             let g2 = s.guess2 * factor2;
             if g2 < cert2 {
                 *l = g2;
@@ -389,7 +405,7 @@ pub(super) fn rank_lanes<const L: usize>(of: &[f32], all: &[f32], rank: &mut [u3
 /// compares vectorise) and returns how many copies they hold (also left in `s.copies`).
 #[inline(always)]
 pub(super) fn threshold(s: &mut Scratch, limit: f64) -> u64 {
-    let total = s.bx.len();
+    let total = s.total;
     s.masks.clear();
     s.masks.extend(s.d2.chunks_exact(64).map(|chunk| {
         let mut mask = 0u64;
@@ -506,14 +522,14 @@ pub(super) fn cell_knn(
         // one of the block's ranges, at every level).
         let own = place_in(&s.ranges, cell.start);
         // The whole cloud is in the block: nothing lies outside.
-        let everything = s.bx.len() == cloud.len();
+        let everything = s.total == cloud.len();
         let cell_box = lv.cell_box(around);
         for (o, p) in out.iter_mut().zip(cell.start..cell.end) {
             if li > 0 && *o >= 0.0 {
                 continue;
             }
             // (Stopped: the caller discards every value.)
-            if poll.tick(&mut s.ticks, s.bx.len()) {
+            if poll.tick(&mut s.ticks, s.total) {
                 return;
             }
             let cert = if everything {
