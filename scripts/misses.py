@@ -122,7 +122,7 @@ def classify(scene: Any, params: DetectParams) -> list[dict[str, Any]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--split", default="tuning")
+    ap.add_argument("--split", default="tuning", help="tuning, validation, heldout or none (then give --families and --seeds)")
     ap.add_argument("--families", default=None, help="comma-separated")
     ap.add_argument("--seeds", default=None, help="comma-separated")
     ap.add_argument("--params", default="{}", help="detect() keywords as JSON")
@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else None
     params = DetectParams.from_kwargs(**json.loads(a.params))
     recs = []
-    for fam, seed in select(a.split, fams, seeds):
+    split = None if a.split == "none" else a.split
+    for fam, seed in select(split, fams, seeds):
         for r in classify(cached_scene(fam, seed), params):
             r.update(family=fam, seed=seed)
             recs.append(r)
