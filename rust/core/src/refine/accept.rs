@@ -1,6 +1,7 @@
 //! Stage 6: acceptance tests (size, shape, residual, share on the surface, flatness,
-//! redness) and the per-fruit report, strongest first.
+//! redness; a narrow fruit by its narrow body) and the per-fruit report, strongest first.
 
+use super::shape::Fit;
 use super::{Ctx, Group, Refined};
 use crate::point::Point;
 use rayon::prelude::*;
@@ -37,6 +38,24 @@ fn mean_over(v: &[f64], idx: &[usize]) -> f64 {
     idx.iter().map(|&i| v[i]).sum::<f64>() / idx.len().max(1) as f64
 }
 
+/// The shape tests of the body `fit` of the points `idx`: a plausible body with at least
+/// accept_fraction of the points on its surface, RMS at most accept_rms, and no plane that
+/// explains the points better (flat_ratio); the share on the surface if it passes.
+fn body_tests(ctx: &Ctx, idx: &[usize], fit: &Fit) -> Option<f64> {
+    let prm = &ctx.prm;
+    if !ctx.plausible(fit) {
+        return None;
+    }
+    let frac = ctx.share_on_surface(idx, fit);
+    if frac < prm.accept_fraction || fit.rms > prm.accept_rms {
+        return None;
+    }
+    if prm.flat_ratio > 0.0 && plane_rms(ctx.p, idx) < prm.flat_ratio * fit.rms {
+        return None; // a plane explains the points better than the body: not a fruit
+    }
+    Some(frac)
+}
+
 /// One accepted fruit.
 struct Det {
     key: usize,
@@ -45,7 +64,7 @@ struct Det {
     frac: f64,
     red: f64,
     /// The body reported.
-    body: super::shape::Fit,
+    body: Fit,
 }
 
 /// Keeps the groups that are fruit and reports them, strongest (highest potential) first.
@@ -64,17 +83,24 @@ pub(super) fn accept(
     let checked: Vec<Option<Det>> = final_groups
         .par_iter()
         .map(|&(key, g)| {
-            let fit = &g.fit;
-            if g.idx.len() < prm.min_points || !ctx.plausible(fit) {
+            if g.idx.len() < prm.min_points {
                 return None;
             }
-            let frac = ctx.share_on_surface(&g.idx, fit);
-            if frac < prm.accept_fraction || fit.rms > prm.accept_rms {
-                return None;
-            }
-            if prm.flat_ratio > 0.0 && plane_rms(ctx.p, &g.idx) < prm.flat_ratio * fit.rms {
-                return None; // a plane explains the points better than the body: not a fruit
-            }
+            let (fit, frac) = match body_tests(ctx, &g.idx, &g.fit) {
+                Some(frac) => (g.fit, frac),
+                // a narrow fruit whose per-axis body the size prior widened or lengthened past
+                // the tests (a 24 cm pointed fruit fitted 32 cm long): its narrow body decides
+                // (the ellipsoid pass merges its parts by that body, merge.rs)
+                None if ctx.may_be_narrow(&g.fit) => {
+                    let narrow = ctx.narrow_fit(&g.idx, ctx.fit_points);
+                    if !ctx.is_narrow(&narrow) {
+                        return None;
+                    }
+                    (narrow, body_tests(ctx, &g.idx, &narrow)?)
+                }
+                None => return None,
+            };
+            let fit = &fit;
             let red = match redness {
                 Some(r) => mean_over(r, &g.idx),
                 None => f64::NAN,
@@ -200,5 +226,57 @@ mod tests {
         // one ratio per point
         let short = vec![0.9; 3];
         assert!(refine(&pts, &[pts[7]], &[1.0], None, Some(&short), &prm, &never).is_err());
+    }
+
+    #[test]
+    fn a_narrow_fruit_is_accepted_by_its_narrow_body() {
+        // one side of a pointed fruit 20 x 5 cm (tapered, curved); a strong per-axis size
+        // prior and a tight RMS limit: its per-axis body is widened past the limit
+        let (n_s, n_phi) = (100, 36);
+        let mut pts = Vec::new();
+        for i in 0..n_s {
+            let s = -0.1 + (i as f64 + 0.5) * 0.2 / n_s as f64;
+            let z = s / 0.1;
+            let r = 0.025 * (1.0 - z * z).max(0.0).sqrt() * (1.0 + 0.7 * z);
+            for j in 0..n_phi {
+                let ph = std::f64::consts::TAU * (j as f64 + 0.5 * (i % 2) as f64) / n_phi as f64;
+                if ph.sin() >= 0.0 {
+                    pts.push([s, 0.2 * s * z + r * ph.cos(), r * ph.sin()]);
+                }
+            }
+        }
+        let prm = RefineParams {
+            axis_prior_weight: 0.5,
+            accept_rms: 0.003,
+            ..RefineParams::default()
+        };
+        let ctx = super::super::Ctx {
+            p: &pts,
+            prm,
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: None,
+        };
+        let all: Vec<usize> = (0..pts.len()).collect();
+        let wide = ctx.fit(&all, None, 150);
+        assert!(
+            wide.ok && super::body_tests(&ctx, &all, &wide).is_none(),
+            "{wide:?}"
+        );
+        let r = refine(&pts, &[pts[900]], &[1.0], None, None, &prm, &never).unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+        assert!((r.widths[0] - 0.05).abs() < 0.01, "{:?}", r.widths);
+        // a round fruit's body is not narrow: the limit still rejects a rough one (+-1.2 mm)
+        let ball: Vec<Point> = ball(400)
+            .iter()
+            .enumerate()
+            .map(|(i, q)| q.map(|v| v * (1.0 + 0.03 * (((i * 7919) % 13) as f64 / 6.0 - 1.0))))
+            .collect();
+        let rough = RefineParams {
+            accept_rms: 0.0003,
+            ..RefineParams::default()
+        };
+        let r = refine(&ball, &[ball[7]], &[1.0], None, None, &rough, &never).unwrap();
+        assert!(r.centers.is_empty(), "{r:?}");
     }
 }

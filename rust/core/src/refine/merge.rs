@@ -2,8 +2,9 @@
 //! common fit first, a heap of candidates re-tested only around a merge), and merging of
 //! bodies whose centres nearly coincide.
 
-use super::shape::Fit;
-use super::{dist, Ctx, Group, Stop};
+use super::shape::{ellipsoid_fit, Fit};
+use super::{dist, Ctx, FruitModel, Group, Stop};
+use crate::ellipsoid::{EllipsoidParams, SizePrior};
 use crate::error::Result;
 use crate::point::Point;
 use rayon::prelude::*;
@@ -146,6 +147,17 @@ fn near_points(
 /// concave waist where they meet), never one fruit.
 pub(super) const WAIST_DEPTH: f64 = 1.5;
 
+/// The narrow body (see [`Ctx::try_merge`]): the per-axis body at least this elongated
+/// (main semi-axis over the mean equatorial one) is also fitted as a narrow fruit, which
+/// must be as elongated (a pointed fruit 15-25 x 4-6 cm: 3-5).
+const NARROW_ASPECT: f64 = 1.5;
+/// ... the narrow body's RMS at most this share of a per-axis body that failed the fit tests.
+const NARROW_GAIN: f64 = 0.9;
+/// ... its size-prior weight (on its scale) and taper-prior weight: the reported body's
+/// (refine/shape.rs).
+const NARROW_SIZE_WEIGHT: f64 = 0.02;
+const NARROW_TAPER_WEIGHT: f64 = 0.001;
+
 /// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
 const CONTACT_SAMPLES: usize = 32;
 
@@ -253,20 +265,58 @@ impl Ctx<'_> {
 
     /// The common body of groups a and b if they should merge: plausible, holding at least
     /// merge_fraction of each on its surface, its RMS not much worse than either part's own
-    /// and at most merge_max_rms; with `crease_reach` also no concave crease between them and
-    /// their contact not deep inside the body (a waist).
+    /// and at most merge_max_rms; with `crease_reach` (the ellipsoid pass) also no concave
+    /// crease between them and their contact not deep inside the body (a waist).
+    ///
+    /// The ellipsoid pass also tries the body of a narrow fruit ([`Ctx::narrow_fit`]) when the
+    /// per-axis body is elongated and failed its fit tests or only the crease test: the
+    /// per-axis size prior pulls each equatorial semi-axis toward radius_prior, about twice a
+    /// pointed fruit's, and the widened common body of two parts of one long thin fruit
+    /// explains neither. The narrow body merges them if it is narrow and elongated itself,
+    /// passes the same fit tests (and, instead of a per-axis body that failed them, lowers
+    /// the RMS by NARROW_GAIN) and the waist test. It skips the crease test: a curved thin
+    /// fruit is concave along its inner side and its parts' centroids lie near their
+    /// surface, which turns the test's normals (on the tuning families a crease was what
+    /// kept 8 of 35 second detections on pointed fruit); two touching fruits side by side
+    /// make a wide body, which is not narrow, and end to end a waist.
     fn try_merge(&self, a: &Group, b: &Group) -> Option<Fit> {
         let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
         let fit = self.fit(&union, None, self.merge_points);
-        if !self.plausible(&fit) {
+        let fitted = self.explains_both(a, b, &fit);
+        let Some(reach) = self.crease_reach else {
+            return fitted.then_some(fit);
+        };
+        // the cheap tests and the fit decide first, the contact tests last
+        let waist = fitted && self.waist_allows(a, b, &fit, reach);
+        if waist && self.crease_allows(a, b, reach) {
+            return Some(fit);
+        }
+        if (fitted && !waist) || !self.may_be_narrow(&fit) {
             return None;
         }
+        let narrow = self.narrow_fit(&union, self.merge_points);
+        if !self.is_narrow(&narrow) || !self.explains_both(a, b, &narrow) {
+            return None;
+        }
+        if !fitted && fit.ok && narrow.rms > NARROW_GAIN * fit.rms {
+            return None; // no better explanation than the body that failed
+        }
+        self.waist_allows(a, b, &narrow, reach).then_some(narrow)
+    }
+
+    /// The fit tests of a common body `fit` of groups a and b: plausible, holding at least
+    /// merge_fraction of each on its surface, its RMS not much worse than either part's own
+    /// and at most merge_max_rms.
+    fn explains_both(&self, a: &Group, b: &Group, fit: &Fit) -> bool {
+        if !self.plausible(fit) {
+            return false;
+        }
         if self
-            .share_on_surface(&a.idx, &fit)
-            .min(self.share_on_surface(&b.idx, &fit))
+            .share_on_surface(&a.idx, fit)
+            .min(self.share_on_surface(&b.idx, fit))
             < self.prm.merge_fraction
         {
-            return None;
+            return false;
         }
         let own = [a.fit, b.fit]
             .iter()
@@ -275,29 +325,59 @@ impl Ctx<'_> {
             .fold(None, |m: Option<f64>, r| Some(m.map_or(r, |m| m.max(r))));
         if let Some(own) = own {
             if fit.rms > self.prm.merge_rms_ratio * own.max(0.0015) {
-                return None;
+                return false;
             }
         }
-        if fit.rms > self.prm.merge_max_rms {
-            return None; // never merge into a group that would then be rejected
+        // never merge into a group that would then be rejected
+        fit.rms <= self.prm.merge_max_rms
+    }
+
+    /// The crease test: no concave crease between groups a and b.
+    fn crease_allows(&self, a: &Group, b: &Group, reach: f64) -> bool {
+        !self
+            .contact_normals(a, b, reach)
+            .is_some_and(|d| d < CREASE_MIN_DOT)
+    }
+
+    /// The waist test: the contact of groups a and b not deep inside their common body `fit`.
+    fn waist_allows(&self, a: &Group, b: &Group, fit: &Fit, reach: f64) -> bool {
+        !self
+            .contact_depth(a, b, fit, reach)
+            .is_some_and(|d| d < -WAIST_DEPTH)
+    }
+
+    /// Whether `fit` (a per-axis size prior body, ellipsoid model) could be a narrow fruit's
+    /// body widened by that prior: a failed fit, or a body at least NARROW_ASPECT times as
+    /// long as wide (main semi-axis over the mean equatorial one).
+    pub(super) fn may_be_narrow(&self, fit: &Fit) -> bool {
+        match &fit.ell {
+            None => !fit.ok && self.prm.model == FruitModel::Ellipsoid,
+            Some(e) => e.axes[0] >= NARROW_ASPECT * 0.5 * (e.axes[1] + e.axes[2]),
         }
-        // the crease and waist tests (the ellipsoid pass): last, the cheap tests and the fit
-        // decide first
-        if let Some(reach) = self.crease_reach {
-            if self
-                .contact_normals(a, b, reach)
-                .is_some_and(|d| d < CREASE_MIN_DOT)
-            {
-                return None;
-            }
-            if self
-                .contact_depth(a, b, &fit, reach)
-                .is_some_and(|d| d < -WAIST_DEPTH)
-            {
-                return None;
-            }
-        }
-        Some(fit)
+    }
+
+    /// The body of the points `idx` as a narrow fruit: the size prior on the body's scale
+    /// only ([`SizePrior::Mean`], with the reported body's weights, refine/shape.rs), which
+    /// leaves the width to the points; at most `max_points` of them.
+    pub(super) fn narrow_fit(&self, idx: &[usize], max_points: usize) -> Fit {
+        let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
+        let prm = EllipsoidParams {
+            prior_weight: NARROW_SIZE_WEIGHT,
+            taper_weight: NARROW_TAPER_WEIGHT,
+            size_prior: SizePrior::Mean,
+            ..self.ellipsoid_params(max_points)
+        };
+        ellipsoid_fit(&pts, &prm)
+    }
+
+    /// A plausible narrow, elongated body: mean equatorial semi-axis below radius_prior (a
+    /// body the per-axis prior widens), main semi-axis at least NARROW_ASPECT times it.
+    pub(super) fn is_narrow(&self, f: &Fit) -> bool {
+        self.plausible(f)
+            && f.ell.is_some_and(|e| {
+                let eq = 0.5 * (e.axes[1] + e.axes[2]);
+                eq < self.prm.radius_prior && e.axes[0] >= NARROW_ASPECT * eq
+            })
     }
 }
 
@@ -580,5 +660,97 @@ mod tests {
         pts.extend(sphere([0.095, 0.0, 0.0], 0.04, 3000));
         let d = crease(&pts, |q| Some(q[0] > 0.0475), 0.024).unwrap();
         assert!(d < CREASE_MIN_DOT, "{d}");
+    }
+
+    /// One side (normals toward +z) of a curved, tapered thin fruit: main semi-axis a0 along
+    /// x from `c`, radius b at the centre times `1 + t x / a0`, the centreline bent toward +y
+    /// by `k x^2 / (2 a0)`; 0.5 mm of deterministic noise.
+    fn thin_fruit(c: Point, a0: f64, b: f64, t: f64, k: f64) -> Vec<Point> {
+        let (n_s, n_phi) = (100, 36);
+        let mut out = Vec::new();
+        for i in 0..n_s {
+            let s = -a0 + (i as f64 + 0.5) * 2.0 * a0 / n_s as f64;
+            let z = s / a0;
+            let r = b * (1.0 - z * z).max(0.0).sqrt() * (1.0 + t * z);
+            for j in 0..n_phi {
+                let ph = std::f64::consts::TAU * (j as f64 + 0.5 * (i % 2) as f64) / n_phi as f64;
+                if ph.sin() < 0.0 {
+                    continue;
+                }
+                let jit = 0.0005 * (((i * 31 + j * 7) % 13) as f64 / 6.0 - 1.0);
+                out.push([
+                    c[0] + s,
+                    c[1] + 0.5 * k * s * z + (r + jit) * ph.cos(),
+                    c[2] + (r + jit) * ph.sin(),
+                ]);
+            }
+        }
+        out
+    }
+
+    /// The ellipsoid pass' context with a strong per-axis size prior (the widening a noisy
+    /// scan shows on the tuning families, on clean synthetic points), and the groups `sides`
+    /// of the points `pts` with the sphere pass' fits.
+    fn narrow_case(pts: &[Point], side: impl Fn(&Point) -> bool) -> Option<super::Fit> {
+        let prm = RefineParams {
+            axis_prior_weight: 0.5,
+            ..RefineParams::default()
+        };
+        let ctx = Ctx {
+            p: pts,
+            prm,
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(2.0 * prm.adjacency_distance),
+        };
+        let sphere = Ctx {
+            prm: RefineParams {
+                model: super::FruitModel::Sphere,
+                ..prm
+            },
+            crease_reach: None,
+            merge_points: 200,
+            fit_points: 0,
+            ..ctx
+        };
+        let group = |want: bool| {
+            let idx: Vec<usize> = (0..pts.len()).filter(|&i| side(&pts[i]) == want).collect();
+            let fit = sphere.fit(&idx, None, 200);
+            Group {
+                ids: vec![usize::from(want)],
+                idx,
+                fit,
+            }
+        };
+        let (a, b) = (group(false), group(true));
+        // the premise: the per-axis common body does not explain the two parts
+        let all: Vec<usize> = (0..pts.len()).collect();
+        assert!(!ctx.explains_both(&a, &b, &ctx.fit(&all, None, 150)));
+        ctx.try_merge(&a, &b)
+    }
+
+    #[test]
+    fn two_parts_of_a_curved_thin_fruit_merge_by_its_narrow_body() {
+        // a pointed fruit 20 x 5 cm, tapered and curved, seen from one side, in two parts
+        let pts = thin_fruit([0.3, -0.2, 1.1], 0.1, 0.025, 0.7, 0.4);
+        let f = narrow_case(&pts, |q| q[0] > 0.31).expect("one fruit");
+        let e = f.ell.expect("an ellipsoid");
+        let eq = 0.5 * (e.axes[1] + e.axes[2]);
+        assert!(
+            (eq - 0.025).abs() < 0.004 && (e.axes[0] - 0.1).abs() < 0.01,
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn touching_thin_fruits_stay_two_under_the_narrow_body() {
+        // two pointed fruits hanging side by side, touching: their common body is wide
+        let mut pts = thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.0);
+        pts.extend(thin_fruit([0.0, 0.05, 0.0], 0.1, 0.025, 0.7, 0.0));
+        assert!(narrow_case(&pts, |q| q[1] > 0.025).is_none());
+        // ... and end to end, tip to tip (the second one mirrored): a waist between them
+        let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.025, -0.7, 0.0);
+        pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.025, 0.7, 0.0));
+        assert!(narrow_case(&pts, |q| q[0] > 0.0).is_none());
     }
 }

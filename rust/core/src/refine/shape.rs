@@ -63,7 +63,7 @@ pub(crate) const FAILED: Fit = Fit {
 };
 
 /// The ellipsoid fit of `pts` as a [`Fit`] (its radius the body's extent), FAILED unless ok.
-fn ellipsoid_fit(pts: &[Point], prm: &EllipsoidParams) -> Fit {
+pub(super) fn ellipsoid_fit(pts: &[Point], prm: &EllipsoidParams) -> Fit {
     let f = fit_ellipsoid(pts, prm);
     if f.ok {
         Fit {
@@ -161,7 +161,7 @@ impl Ctx<'_> {
         }
     }
 
-    fn ellipsoid_params(&self, max_points: usize) -> EllipsoidParams {
+    pub(super) fn ellipsoid_params(&self, max_points: usize) -> EllipsoidParams {
         EllipsoidParams {
             axis_prior: self.prm.radius_prior,
             prior_weight: self.prm.axis_prior_weight,
