@@ -269,7 +269,9 @@ impl Ctx<'_> {
     /// crease between them and their contact not deep inside the body (a waist).
     ///
     /// The ellipsoid pass also tries the body of a narrow fruit ([`Ctx::narrow_fit`]) when the
-    /// per-axis body is elongated and failed its fit tests or only the crease test: the
+    /// per-axis body is elongated and failed its RMS tests (or is implausible), or only the
+    /// crease test (not when it does not hold the parts on its surface: on the tuning
+    /// families 2 % of those narrow bodies merged, 16 % of the others): the
     /// per-axis size prior pulls each equatorial semi-axis toward radius_prior, about twice a
     /// pointed fruit's, and the widened common body of two parts of one long thin fruit
     /// explains neither. The narrow body merges them if it is narrow and elongated itself,
@@ -294,6 +296,9 @@ impl Ctx<'_> {
         if (fitted && !waist) || !self.may_be_narrow(&fit) {
             return None;
         }
+        if !fitted && self.plausible(&fit) && !self.holds_both(a, b, &fit) {
+            return None; // the parts lie off the body: not a body too wide for them
+        }
         let narrow = self.narrow_fit(&union, self.merge_points);
         if !self.is_narrow(&narrow) || !self.explains_both(a, b, &narrow) {
             return None;
@@ -308,14 +313,7 @@ impl Ctx<'_> {
     /// merge_fraction of each on its surface, its RMS not much worse than either part's own
     /// and at most merge_max_rms.
     fn explains_both(&self, a: &Group, b: &Group, fit: &Fit) -> bool {
-        if !self.plausible(fit) {
-            return false;
-        }
-        if self
-            .share_on_surface(&a.idx, fit)
-            .min(self.share_on_surface(&b.idx, fit))
-            < self.prm.merge_fraction
-        {
+        if !self.plausible(fit) || !self.holds_both(a, b, fit) {
             return false;
         }
         let own = [a.fit, b.fit]
@@ -330,6 +328,14 @@ impl Ctx<'_> {
         }
         // never merge into a group that would then be rejected
         fit.rms <= self.prm.merge_max_rms
+    }
+
+    /// Whether the body `fit` holds at least merge_fraction of each of groups a and b on its
+    /// surface.
+    fn holds_both(&self, a: &Group, b: &Group, fit: &Fit) -> bool {
+        self.share_on_surface(&a.idx, fit)
+            .min(self.share_on_surface(&b.idx, fit))
+            >= self.prm.merge_fraction
     }
 
     /// The crease test: no concave crease between groups a and b.
