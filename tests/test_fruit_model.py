@@ -259,3 +259,30 @@ def test_size_prior_argument() -> None:
     assert fr.fit_ellipsoid(p, size_prior="mean").ok
     with pytest.raises(ValueError, match="size_prior"):
         fr.fit_ellipsoid(p, size_prior="each")
+
+
+def _thin_fruit_parts(rng: np.random.Generator, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """One side of a pointed fruit 20 x 5 cm (tapered, curved) along x, moved by ``shift``
+    along y, and two cluster centres: the points nearest to +-6 cm along its axis."""
+    axis, c = np.array([1.0, 0.0, 0.0]), np.array([0.0, shift, 1.0])
+    view = np.cross(_rotation(axis)[0], _rotation(axis)[1])
+    p = _body(rng, c, np.array([0.1, 0.025, 0.025]), 0.7, np.array([0.3, 0.0]), axis, 3000, 0.0005, view=view)
+    pick = [int(np.argmin(np.linalg.norm(p - (c + t * axis), axis=1))) for t in (-0.06, 0.06)]
+    return p, p[pick]
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_refine_keeps_a_thin_fruit_one_and_touching_thin_fruits_two(seed: int) -> None:
+    # a pointed fruit's two halves are one detection, two such fruits hanging side by side,
+    # touching, stay two: the narrow body the ellipsoid pass also tries (merge.rs) is not
+    # narrow for the pair (the Rust tests of refine/merge.rs drive that body's own branch)
+    rng = np.random.default_rng(seed)
+    p, centres = _thin_fruit_parts(rng)
+    one = fr.refine_detections(p, centers=centres, potentials=np.array([2.0, 1.0]))
+    assert len(one) == 1
+    assert abs(one.widths[0] / 0.05 - 1) < 0.2 and abs(one.lengths[0] / 0.2 - 1) < 0.15
+    q, more = _thin_fruit_parts(rng, shift=0.052)
+    two = fr.refine_detections(np.vstack([p, q]), centers=np.vstack([centres, more]),
+                               potentials=np.array([4.0, 3.0, 2.0, 1.0]))
+    assert len(two) == 2
+    assert sorted(np.round(two.centers[:, 1] / 0.052).astype(int).tolist()) == [0, 1]

@@ -16,7 +16,12 @@ pixels) get centres too. This module turns those centres into one detection per 
    and never merges two groups whose surface normals meet concavely across their contact
    (two touching convex fruits; median normal dot product below -0.2) or whose contact lies
    deep inside the common body (the waist between two convex fruits one body spans: on
-   average more than 1.5 times the body's residual RMS inside).
+   average more than 1.5 times the body's residual RMS inside). The per-axis size prior of
+   that body widens a long thin (pointed) fruit toward ``radius_prior``; so an elongated
+   common body that holds both groups but fits them too roughly, or that only the crease
+   test refused, is fitted again with the size prior on the body's scale only, and that
+   narrow body (mean equatorial semi-axis below ``radius_prior``) merges them if it passes
+   the same tests but the crease (a curved thin fruit is concave along its inner side).
 3. **Re-assignment**: points are handed to the fruit sphere they fit best, and the spheres are
    re-fitted.
 4. **Refined centre and radius** per detection: a robust geometric sphere fit (algebraic start,
