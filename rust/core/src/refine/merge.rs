@@ -158,23 +158,6 @@ const NARROW_GAIN: f64 = 0.9;
 const NARROW_SIZE_WEIGHT: f64 = 0.02;
 const NARROW_TAPER_WEIGHT: f64 = 0.001;
 
-/// Groups farther apart than the bridge along one narrow body ([`axial_pairs`],
-/// [`Ctx::try_merge_along`]): the largest gap between their extents along the elongated
-/// one's principal axis, metres (an occluder across a pointed fruit: a leaf, a stalk) ...
-pub(super) const ALONG_GAP: f64 = 0.06;
-/// ... the largest distance of the other's centroid from that axis, metres ...
-pub(super) const ALONG_OFFSET: f64 = 0.03;
-/// ... the largest length of both along it, metres (a pointed fruit: 15-25 cm).
-pub(super) const ALONG_LENGTH: f64 = 0.25;
-/// The narrow body of such a pair: the line between the groups' centroids within
-/// acos(this) of its main axis ...
-const ALONG_MIN_COS: f64 = 0.9;
-/// ... and each centroid within this many mean equatorial semi-axes of that axis (a patch
-/// of one tube has its centroid inside it, 2/pi of the radius for a half-tube; parts of two
-/// fruits side by side lie off the axis of a body spanning both; on the tuning split 1.0
-/// let one such pair merge, 0.8 kept a second detection).
-const ALONG_MAX_OFF_AXIS: f64 = 0.9;
-
 /// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
 const CONTACT_SAMPLES: usize = 32;
 
@@ -300,11 +283,6 @@ impl Ctx<'_> {
     /// make a wide body, which is not narrow, and end to end a waist.
     fn try_merge(&self, a: &Group, b: &Group) -> Option<Fit> {
         let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
-        if let Some(reach) = self.crease_reach {
-            if self.apart(a, b, reach) {
-                return self.try_merge_along(a, b, &union);
-            }
-        }
         let fit = self.fit(&union, None, self.merge_points);
         let fitted = self.explains_both(a, b, &fit);
         let Some(reach) = self.crease_reach else {
@@ -329,104 +307,6 @@ impl Ctx<'_> {
             return None; // no better explanation than the body that failed
         }
         self.waist_allows(a, b, &narrow, reach).then_some(narrow)
-    }
-
-    /// Groups a and b farther apart than `reach` (no point of one within it of the other):
-    /// the candidates [`axial_pairs`] adds.
-    pub(super) fn apart(&self, a: &Group, b: &Group, reach: f64) -> bool {
-        let (small, big) = if a.idx.len() <= b.idx.len() {
-            (a, b)
-        } else {
-            (b, a)
-        };
-        let cells = cell_map(self.p, &big.idx, reach);
-        !small.idx.iter().any(|&i| {
-            let mut near = false;
-            for_near(&cells, &self.p[i], reach, |j| {
-                near |= dist(&self.p[i], &self.p[j]) <= reach
-            });
-            near
-        })
-    }
-
-    /// The merge test of two groups farther apart than the bridge along one narrow body
-    /// (an occluder across a pointed fruit): only the narrow body of the union
-    /// ([`Ctx::narrow_fit`]) may join them; it must be narrow and elongated, pass the fit
-    /// tests and the waist test at the groups' facing ends ([`Ctx::end_depth`]): two fruits
-    /// hanging end to end leave their tips inside a body spanning both.
-    fn try_merge_along(&self, a: &Group, b: &Group, union: &[usize]) -> Option<Fit> {
-        let narrow = self.narrow_fit(union, self.merge_points);
-        if !self.is_narrow(&narrow) || !self.explains_both(a, b, &narrow) {
-            return None;
-        }
-        // the parts one after the other along the body's axis, not side by side
-        let e = narrow.ell?;
-        let (ca, cb) = (centroid(self.p, &a.idx), centroid(self.p, &b.idx));
-        let d = [cb[0] - ca[0], cb[1] - ca[1], cb[2] - ca[2]];
-        let u = e.rotation[0];
-        let s = d[0] * u[0] + d[1] * u[1] + d[2] * u[2];
-        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        if s.abs() < ALONG_MIN_COS * n {
-            return None;
-        }
-        // ... both parts' centroids inside the body, near its axis (a patch of a thin tube)
-        let eq = 0.5 * (e.axes[1] + e.axes[2]);
-        let inside = |q: &Point| {
-            let v = [q[0] - e.center[0], q[1] - e.center[1], q[2] - e.center[2]];
-            let t = v[0] * u[0] + v[1] * u[1] + v[2] * u[2];
-            let r2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] - t * t;
-            r2.max(0.0).sqrt() / eq
-        };
-        let (ia, ib) = (inside(&ca), inside(&cb));
-        if ia.max(ib) > ALONG_MAX_OFF_AXIS {
-            return None;
-        }
-        let deep = self
-            .end_depth(a, b, &narrow)
-            .is_some_and(|d| d < -WAIST_DEPTH);
-        (!deep).then_some(narrow)
-    }
-
-    /// The waist statistic of [`Ctx::contact_depth`] over the groups' facing ends: the
-    /// points of each within adjacency_distance (along the line between the groups'
-    /// centroids) of its end toward the other.
-    fn end_depth(&self, a: &Group, b: &Group, f: &Fit) -> Option<f64> {
-        let p = self.p;
-        let (ca, cb) = (centroid(p, &a.idx), centroid(p, &b.idx));
-        let d = [cb[0] - ca[0], cb[1] - ca[1], cb[2] - ca[2]];
-        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        if n <= 0.0 || !f.rms.is_finite() {
-            return None;
-        }
-        let t =
-            |q: &Point| ((q[0] - ca[0]) * d[0] + (q[1] - ca[1]) * d[1] + (q[2] - ca[2]) * d[2]) / n;
-        let h = self.prm.adjacency_distance;
-        let a_end = a
-            .idx
-            .iter()
-            .map(|&i| t(&p[i]))
-            .fold(f64::NEG_INFINITY, f64::max);
-        let b_end = b
-            .idx
-            .iter()
-            .map(|&i| t(&p[i]))
-            .fold(f64::INFINITY, f64::min);
-        let c: Vec<usize> = a
-            .idx
-            .iter()
-            .filter(|&&i| t(&p[i]) >= a_end - h)
-            .chain(b.idx.iter().filter(|&&i| t(&p[i]) <= b_end + h))
-            .copied()
-            .collect();
-        if c.len() < 3 {
-            return None;
-        }
-        let signed = |q: &Point| match &f.ell {
-            Some(e) => e.residual(q).0,
-            None => dist(q, &f.center) - f.radius,
-        };
-        let mean = c.iter().map(|&i| signed(&p[i])).sum::<f64>() / c.len() as f64;
-        Some(mean / f.rms.max(0.0015))
     }
 
     /// The fit tests of a common body `fit` of groups a and b: plausible, holding at least
@@ -505,77 +385,6 @@ impl Ctx<'_> {
                 eq < self.prm.radius_prior && e.axes[0] >= NARROW_ASPECT * eq
             })
     }
-}
-
-/// The pairs of groups (keys, ascending) farther apart than `bridge` that may be parts of
-/// one narrow fruit: one of them elongated (its principal spread at least NARROW_ASPECT
-/// times its second), the other's centroid within `offset` of its principal axis, the gap
-/// between their extents along that axis under `gap` and both within `length` along it.
-pub(super) fn axial_pairs(
-    p: &[Point],
-    groups: &BTreeMap<usize, Group>,
-    gap: f64,
-    offset: f64,
-    length: f64,
-) -> Vec<(usize, usize)> {
-    // (key, centroid, unit principal axis if elongated)
-    let info: Vec<(usize, Point, Option<[f64; 3]>)> = groups
-        .iter()
-        .map(|(&k, g)| {
-            let c = centroid(p, &g.idx);
-            let mut cov = nalgebra::Matrix3::<f64>::zeros();
-            for &i in &g.idx {
-                let q = nalgebra::Vector3::new(p[i][0] - c[0], p[i][1] - c[1], p[i][2] - c[2]);
-                cov += q * q.transpose();
-            }
-            let eig = nalgebra::SymmetricEigen::new(cov);
-            let mut ord = [0usize, 1, 2];
-            ord.sort_by(|&x, &y| eig.eigenvalues[y].total_cmp(&eig.eigenvalues[x]));
-            let (l0, l1) = (eig.eigenvalues[ord[0]], eig.eigenvalues[ord[1]].max(0.0));
-            let elongated = g.idx.len() >= 10 && l0 >= NARROW_ASPECT * NARROW_ASPECT * l1;
-            let v = eig.eigenvectors.column(ord[0]);
-            (k, c, elongated.then_some([v[0], v[1], v[2]]))
-        })
-        .collect();
-    let along = |ia: usize, ib: usize| {
-        let (ka, ca, Some(u)) = info[ia] else {
-            return false;
-        };
-        let (kb, cb, _) = info[ib];
-        let d = [cb[0] - ca[0], cb[1] - ca[1], cb[2] - ca[2]];
-        let s = d[0] * u[0] + d[1] * u[1] + d[2] * u[2];
-        let perp2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - s * s;
-        if perp2 > offset * offset {
-            return false;
-        }
-        let ext = |k: usize| {
-            groups[&k]
-                .idx
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
-                    let t = (p[i][0] - ca[0]) * u[0]
-                        + (p[i][1] - ca[1]) * u[1]
-                        + (p[i][2] - ca[2]) * u[2];
-                    (lo.min(t), hi.max(t))
-                })
-        };
-        let ((alo, ahi), (blo, bhi)) = (ext(ka), ext(kb));
-        let g = (blo - ahi).max(alo - bhi);
-        g < gap && ahi.max(bhi) - alo.min(blo) < length
-    };
-    let mut out = Vec::new();
-    for ia in 0..info.len() {
-        for ib in ia + 1..info.len() {
-            let (ca, cb) = (info[ia].1, info[ib].1);
-            if dist(&ca, &cb) > length {
-                continue;
-            }
-            if along(ia, ib) || along(ib, ia) {
-                out.push((info[ia].0, info[ib].0));
-            }
-        }
-    }
-    out
 }
 
 /// Stage 2: touching groups (keys, `touching`: pairs whose points come within

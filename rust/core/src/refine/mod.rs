@@ -455,34 +455,11 @@ fn refine_canonical(
                 .filter(|pair| !touching.contains(pair))
                 .collect();
             touching.extend(near);
-            // ... and the groups farther apart along one narrow body's axis (an occluder
-            // across a pointed fruit): only a narrow common body may join those
-            let far = merge::axial_pairs(
-                xyz,
-                &groups,
-                merge::ALONG_GAP,
-                merge::ALONG_OFFSET,
-                merge::ALONG_LENGTH,
-            );
-            touching.extend(far);
             // the groups keep their sphere fits until they merge or are re-assigned: the
             // ellipsoid test of a pair compares the common body's RMS with theirs (a sphere's,
             // no lower than the ellipsoid's; on the tuning families the same scores as with
             // ellipsoid refits, with a third fewer ellipsoid fits)
             merge::merge_touching(&ctx, &touching, n_c, &mut groups, &mut stop)?;
-            // the merged groups' own far pairs along one axis (a fruit's parts cut by an
-            // occluder, each merged of several segments first)
-            let far: BTreeSet<(usize, usize)> = merge::axial_pairs(
-                xyz,
-                &groups,
-                merge::ALONG_GAP,
-                merge::ALONG_OFFSET,
-                merge::ALONG_LENGTH,
-            )
-            .into_iter()
-            .filter(|(a, b)| ctx.apart(&groups[a], &groups[b], bridge))
-            .collect();
-            merge::merge_touching(&ctx, &far, n_c, &mut groups, &mut stop)?;
             groups
         }
     };
@@ -726,52 +703,6 @@ mod tests {
         .collect();
         let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
         assert_eq!(r.centers.len(), 2, "{r:?}");
-    }
-
-    /// The point of `pts` nearest `t`.
-    fn nearest(pts: &[Point], t: &Point) -> Point {
-        *pts.iter()
-            .min_by(|a, b| dist(a, t).total_cmp(&dist(b, t)))
-            .unwrap_or(&pts[0])
-    }
-
-    #[test]
-    fn a_thin_fruit_cut_wider_than_the_bridge_is_one_detection() {
-        // a 20 x 5 cm pointed fruit with a 44 mm band across its middle hidden, wider than the
-        // ellipsoid pass' 30 mm bridge: its parts lie along one narrow body
-        let pts: Vec<Point> = spheroid([0.0, 0.0, 0.0], 0.10, 0.025, 5000, 0.0)
-            .into_iter()
-            .filter(|q| q[0].abs() > 0.022)
-            .collect();
-        let centres: Vec<Point> = [-0.07, -0.04, 0.04, 0.07]
-            .iter()
-            .map(|&x| nearest(&pts, &[x, 0.0, 0.0]))
-            .collect();
-        let pot = vec![4.0, 3.0, 2.0, 1.0];
-        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
-        assert_eq!(r.centers.len(), 1, "{:?}", r.centers);
-        assert!(dist(&r.centers[0], &[0.0; 3]) < 0.01, "{:?}", r.centers);
-    }
-
-    #[test]
-    fn thin_fruits_hanging_end_to_end_stay_two_across_a_gap() {
-        // two 11 x 4 cm thin fruits on one axis, tip to tip 35 mm apart: one narrow body
-        // through both would hold their tips inside it (a waist across the gap)
-        let mut pts = spheroid([-0.0725, 0.0, 0.0], 0.055, 0.02, 2500, 0.0);
-        pts.extend(spheroid([0.0725, 0.0, 0.0], 0.055, 0.02, 2500, 0.0));
-        let centres: Vec<Point> = [-0.1, -0.05, 0.05, 0.1]
-            .iter()
-            .map(|&x| nearest(&pts, &[x, 0.0, 0.0]))
-            .collect();
-        let pot = vec![4.0, 3.0, 2.0, 1.0];
-        let r = refine(&pts, &centres, &pot, None, None, &ellipsoid_prm(), &never).unwrap();
-        assert_eq!(r.centers.len(), 2, "{:?}", r.centers);
-        let mut xs: Vec<f64> = r.centers.iter().map(|c| c[0]).collect();
-        xs.sort_by(f64::total_cmp);
-        assert!(
-            (xs[0] + 0.0725).abs() < 0.005 && (xs[1] - 0.0725).abs() < 0.005,
-            "{xs:?}"
-        );
     }
 
     #[test]
