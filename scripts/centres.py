@@ -37,8 +37,12 @@ from fruitcluster.validation import cached_scene, detection_sizes, select
 FAMILIES = "bell/rgbd-single,lamuyo/rgbd-single,conical/rgbd-single"
 
 
-def fruit_rows(fam: str, seed: int) -> list[dict[str, Any]]:
-    """One row per sized fruit of one scene (millimetres, degrees)."""
+def detect_seen(fam: str, seed: int) -> tuple[Any, Any, Any, np.ndarray]:
+    """detect() with its defaults on one cached scene, and what its refinement saw.
+
+    Returns (scene, detection, the refinement's result, the refinement's input points (M, 3),
+    metres). Shared with scripts/colour_cut.py.
+    """
     seen: dict[str, Any] = {}
     original = fr.refine_detections
 
@@ -53,7 +57,13 @@ def fruit_rows(fam: str, seed: int) -> list[dict[str, Any]]:
         det = detect(sc.xyz, sc.rgb)
     finally:
         fr.refine_detections = original
-    ref, pts, f = seen["refined"], seen["points"], sc.fruits
+    return sc, det, seen["refined"], seen["points"]
+
+
+def fruit_rows(fam: str, seed: int) -> list[dict[str, Any]]:
+    """One row per sized fruit of one scene (millimetres, degrees)."""
+    sc, det, ref, pts = detect_seen(fam, seed)
+    f = sc.fruits
     g = np.flatnonzero(sc.gt_mask())
     score = evaluate(det.centers, f.centers[g], f.radii[g])
     lengths, widths = detection_sizes(det)

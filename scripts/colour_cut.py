@@ -48,10 +48,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import fruitcluster.refine as fr
-from fruitcluster import detect
 from fruitcluster.evaluate import evaluate
 from fruitcluster.scenes._model import PART_NAMES
-from fruitcluster.validation import cached_scene, detection_sizes, select
+from fruitcluster.validation import detection_sizes, select
+
+from centres import detect_seen  # scripts/centres.py (run as python scripts/colour_cut.py)
 
 TUNING = ("bell/rgbd-multi,bell/rgbd-single,bell/photo,lamuyo/rgbd-multi,lamuyo/rgbd-single,lamuyo/photo,"
           "pointed/rgbd-multi,pointed/photo,conical/rgbd-multi,conical/rgbd-single")
@@ -169,21 +170,8 @@ def complete(xyz: np.ndarray, rg: np.ndarray, own: np.ndarray, rule: Rule) -> Op
 
 
 def scene_rows(fam: str, seed: int, rule: Rule) -> list[dict[str, Any]]:
-    seen: dict[str, Any] = {}
-    original = fr.refine_detections
-
-    def keep(points: Any, clusters: Any = None, **kw: Any) -> Any:
-        r = original(points, clusters, **kw)
-        seen["points"], seen["refined"] = np.asarray(points, np.float64), r
-        return r
-
-    fr.refine_detections = keep
-    try:
-        sc = cached_scene(fam, seed)
-        det = detect(sc.xyz, sc.rgb)
-    finally:
-        fr.refine_detections = original
-    ref, pts, f = seen["refined"], seen["points"], sc.fruits
+    sc, det, ref, pts = detect_seen(fam, seed)
+    f = sc.fruits
     rg = sc.rgb[:, 0].astype(np.float64) - sc.rgb[:, 1].astype(np.float64)
     g = np.flatnonzero(sc.gt_mask())
     score = evaluate(det.centers, f.centers[g], f.radii[g])
