@@ -2,9 +2,8 @@
 //! common fit first, a heap of candidates re-tested only around a merge), and merging of
 //! bodies whose centres nearly coincide.
 
-use super::shape::{ellipsoid_fit, Fit};
+use super::shape::Fit;
 use super::{dist, Ctx, FruitModel, Group, Stop};
-use crate::ellipsoid::{EllipsoidParams, SizePrior};
 use crate::error::Result;
 use crate::point::Point;
 use rayon::prelude::*;
@@ -153,10 +152,6 @@ pub(super) const WAIST_DEPTH: f64 = 1.5;
 const NARROW_ASPECT: f64 = 1.5;
 /// ... the narrow body's RMS at most this share of a per-axis body that failed the fit tests.
 const NARROW_GAIN: f64 = 0.9;
-/// ... its size-prior weight (on its scale) and taper-prior weight: the reported body's
-/// (refine/shape.rs).
-const NARROW_SIZE_WEIGHT: f64 = 0.02;
-const NARROW_TAPER_WEIGHT: f64 = 0.001;
 
 /// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
 const CONTACT_SAMPLES: usize = 32;
@@ -360,20 +355,6 @@ impl Ctx<'_> {
             None => !fit.ok && self.prm.model == FruitModel::Ellipsoid,
             Some(e) => e.axes[0] >= NARROW_ASPECT * 0.5 * (e.axes[1] + e.axes[2]),
         }
-    }
-
-    /// The body of the points `idx` as a narrow fruit: the size prior on the body's scale
-    /// only ([`SizePrior::Mean`], with the reported body's weights, refine/shape.rs), which
-    /// leaves the width to the points; at most `max_points` of them.
-    pub(super) fn narrow_fit(&self, idx: &[usize], max_points: usize) -> Fit {
-        let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
-        let prm = EllipsoidParams {
-            prior_weight: NARROW_SIZE_WEIGHT,
-            taper_weight: NARROW_TAPER_WEIGHT,
-            size_prior: SizePrior::Mean,
-            ..self.ellipsoid_params(max_points)
-        };
-        ellipsoid_fit(&pts, &prm)
     }
 
     /// A plausible narrow, elongated body: mean equatorial semi-axis below radius_prior (a

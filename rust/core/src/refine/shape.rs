@@ -69,7 +69,7 @@ pub(crate) const FAILED: Fit = Fit {
 };
 
 /// The ellipsoid fit of `pts` as a [`Fit`] (its radius the body's extent), FAILED unless ok.
-pub(super) fn ellipsoid_fit(pts: &[Point], prm: &EllipsoidParams) -> Fit {
+fn ellipsoid_fit(pts: &[Point], prm: &EllipsoidParams) -> Fit {
     let f = fit_ellipsoid(pts, prm);
     if f.ok {
         Fit {
@@ -137,14 +137,7 @@ impl Ctx<'_> {
             // the axis
             return *f;
         }
-        let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
-        let prm = EllipsoidParams {
-            prior_weight: REPORT_SIZE_WEIGHT,
-            taper_weight: REPORT_TAPER_WEIGHT,
-            size_prior: SizePrior::Mean,
-            ..self.ellipsoid_params(REPORT_POINTS)
-        };
-        let r = ellipsoid_fit(&pts, &prm);
+        let r = self.narrow_fit(idx, REPORT_POINTS);
         if r.ok && self.plausible(&r) {
             r
         } else {
@@ -170,7 +163,23 @@ impl Ctx<'_> {
         }
     }
 
-    pub(super) fn ellipsoid_params(&self, max_points: usize) -> EllipsoidParams {
+    /// The body of the points `idx` as a narrow fruit: the size prior on the body's scale
+    /// only ([`SizePrior::Mean`], [`REPORT_SIZE_WEIGHT`]) and the weaker taper prior
+    /// ([`REPORT_TAPER_WEIGHT`]), which leave the width to the points; at most `max_points`
+    /// of them. The reported body ([`Ctx::report_fit`]) and the ellipsoid pass' narrow-fruit
+    /// decisions (refine/merge.rs, accept.rs) share it.
+    pub(super) fn narrow_fit(&self, idx: &[usize], max_points: usize) -> Fit {
+        let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
+        let prm = EllipsoidParams {
+            prior_weight: REPORT_SIZE_WEIGHT,
+            taper_weight: REPORT_TAPER_WEIGHT,
+            size_prior: SizePrior::Mean,
+            ..self.ellipsoid_params(max_points)
+        };
+        ellipsoid_fit(&pts, &prm)
+    }
+
+    fn ellipsoid_params(&self, max_points: usize) -> EllipsoidParams {
         EllipsoidParams {
             axis_prior: self.prm.radius_prior,
             prior_weight: self.prm.axis_prior_weight,
