@@ -956,21 +956,9 @@ mod tests {
     fn bits_do_not_depend_on_the_threads() {
         let pts = cloud(6000, 31);
         let ra = [0.02, 0.03, 0.025];
-        let run = |threads: usize| {
-            crate::test_pool::with_threads(threads, || {
-                density_at(&pts, ra, 1.0, crate::isa::detected())
-            })
-        };
-        let one = run(1);
-        for threads in [2, 3, 5] {
-            let other = run(threads);
-            assert!(
-                one.iter()
-                    .zip(&other)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "{threads} threads"
-            );
-        }
+        crate::test_pool::assert_same_bits(&[2, 3, 5], || {
+            density_at(&pts, ra, 1.0, crate::isa::detected())
+        });
     }
 
     #[test]

@@ -9,3 +9,19 @@ pub(crate) fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send
         .expect("a rayon pool for the test")
         .install(f)
 }
+
+/// Asserts that `run` gives the same bits on a pool of one thread as on each of `threads`.
+pub(crate) fn assert_same_bits(threads: &[usize], run: impl Fn() -> Vec<f64> + Sync) {
+    let one = with_threads(1, &run);
+    for &n in threads {
+        let other = with_threads(n, &run);
+        assert!(
+            one.len() == other.len()
+                && one
+                    .iter()
+                    .zip(&other)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{n} threads"
+        );
+    }
+}

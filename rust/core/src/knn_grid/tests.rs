@@ -189,19 +189,7 @@ fn fallbacks_match_the_definition() {
 #[test]
 fn same_bits_whatever_the_thread_count() {
     let pts = scan_like(10_000, 3);
-    let run = |threads: usize| {
-        crate::test_pool::with_threads(threads, || knn_mean_distance(&pts, 16, &never).unwrap())
-    };
-    let one = run(1);
-    for threads in [2, 3, 8] {
-        let other = run(threads);
-        assert!(
-            one.iter()
-                .zip(&other)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{threads} threads"
-        );
-    }
+    crate::test_pool::assert_same_bits(&[2, 3, 8], || knn_mean_distance(&pts, 16, &never).unwrap());
 }
 
 #[test]
