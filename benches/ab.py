@@ -19,6 +19,7 @@ import importlib.util
 import statistics
 import time
 from types import ModuleType
+from typing import Any, Callable, List, Sequence
 
 import numpy as np
 
@@ -33,6 +34,25 @@ def load(path: str) -> ModuleType:
     return module
 
 
+def alternate(calls: Sequence[Callable[[], Any]], rounds: int) -> List[List[float]]:
+    """Seconds of each of the two calls per round, the one that goes first alternating."""
+    times: List[List[float]] = [[], []]
+    for r in range(rounds):
+        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
+            t = time.perf_counter()
+            calls[i]()
+            times[i].append(time.perf_counter() - t)
+    return times
+
+
+def summary(times: List[List[float]], what: str = "") -> str:
+    """Both medians and the median, min and max of the per-round ratio B/A."""
+    ratios = [b / a for a, b in zip(*times)]
+    return (f"A {statistics.median(times[0]) * 1e3:.1f} ms  B {statistics.median(times[1]) * 1e3:.1f} ms  "
+            f"B/A median {statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f}, "
+            f"{len(ratios)} rounds{what})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("a")
@@ -43,22 +63,11 @@ def main() -> None:
     args = ap.parse_args()
     mods = [load(args.a), load(args.b)]
     xyz = np.ascontiguousarray(np.load(args.scene)["xyz"], dtype=np.float64)
-    calls = [m.knn_mean_distance for m in mods]
-    first = [np.asarray(c(xyz, args.k)) for c in calls]   # warm-up, and a check
+    calls = [lambda m=m: m.knn_mean_distance(xyz, args.k) for m in mods]
+    first = [np.asarray(c()) for c in calls]   # warm-up, and a check
     if not np.allclose(first[0], first[1], rtol=1e-12, atol=0.0):
         print("note: the two builds' results differ beyond 1e-12 relative")
-    times: list[list[float]] = [[], []]
-    for r in range(args.rounds):
-        order = (0, 1) if r % 2 == 0 else (1, 0)   # alternate which goes first
-        for i in order:
-            t = time.perf_counter()
-            calls[i](xyz, args.k)
-            times[i].append(time.perf_counter() - t)
-    ratios = [b / a for a, b in zip(*times)]
-    print(f"A {statistics.median(times[0]) * 1e3:.1f} ms  B {statistics.median(times[1]) * 1e3:.1f} ms  "
-          f"B/A median {statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f}, "
-          f"{args.rounds} rounds)")
-
+    print(summary(alternate(calls, args.rounds)))
 
 if __name__ == "__main__":
     main()

@@ -14,13 +14,11 @@ medians and the median of B/A over rounds (< 1: B is faster).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-from typing import Any, Callable, List
+from typing import Any, Callable
 
 import numpy as np
 
-from ab import load
+from ab import alternate, load, summary
 
 
 def main() -> None:
@@ -55,17 +53,7 @@ def main() -> None:
         if not same:
             print(f"note: the clusterings differ ({len(a.center_indices)} vs {len(b.center_indices)} centres)")
     print(f"bit-identical: {same}")
-    times: List[List[float]] = [[], []]
-    for r in range(args.rounds):
-        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
-            t = time.perf_counter()
-            calls[i]()
-            times[i].append(time.perf_counter() - t)
-    ratios = [b / a for a, b in zip(*times)]
-    print(f"A {statistics.median(times[0]) * 1e3:.1f} ms  B {statistics.median(times[1]) * 1e3:.1f} ms  "
-          f"B/A median {statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f}, "
-          f"{args.rounds} rounds, {args.call})")
-
+    print(summary(alternate(calls, args.rounds), f", {args.call}"))
 
 if __name__ == "__main__":
     main()

@@ -16,13 +16,11 @@ rounds (< 1: B is faster).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from ab import load
+from ab import alternate, load, summary
 
 
 def refine_call(scene: str) -> Tuple[tuple, Dict[str, Any]]:
@@ -78,17 +76,7 @@ def main() -> None:
         else:
             print(f"note: the results differ ({len(ca)} vs {len(cb)} detections)")
     print(f"bit-identical: {same}, {len(first[0][0])} / {len(first[1][0])} detections")
-    times: List[List[float]] = [[], []]
-    for r in range(args.rounds):
-        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
-            t = time.perf_counter()
-            mods[i].refine(*pos, **kw)
-            times[i].append(time.perf_counter() - t)
-    ratios = [b / a for a, b in zip(*times)]
-    print(f"A {statistics.median(times[0]) * 1e3:.1f} ms  B {statistics.median(times[1]) * 1e3:.1f} ms  "
-          f"B/A median {statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f}, "
-          f"{args.rounds} rounds)")
-
+    print(summary(alternate([lambda m=m: m.refine(*pos, **kw) for m in mods], args.rounds)))
 
 if __name__ == "__main__":
     main()
