@@ -48,6 +48,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import fruitcluster.refine as fr
+from fruitcluster import voxel_downsample
 from fruitcluster.evaluate import evaluate
 from fruitcluster.scenes._model import PART_NAMES
 from fruitcluster.validation import detection_sizes, select
@@ -108,12 +109,9 @@ def observed(f: Any, pts: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 def voxelize(p: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    _, inv = np.unique(np.floor(p / VOXEL).astype(np.int64), axis=0, return_inverse=True)
-    inv = inv.ravel()
-    n = int(inv.max()) + 1
-    cnt = np.bincount(inv, minlength=n)
-    c = np.column_stack([np.bincount(inv, weights=p[:, j], minlength=n) for j in range(3)]) / cnt[:, None]
-    return c, np.bincount(inv, weights=w, minlength=n) / cnt
+    """Voxel centroids of `p` (VOXEL edge, as the front end's grid) and each voxel's mean `w`."""
+    g = voxel_downsample(p, VOXEL)
+    return g.xyz, np.bincount(g.inverse, weights=w, minlength=len(g.counts)) / g.counts
 
 
 def rms(x: np.ndarray) -> float:
