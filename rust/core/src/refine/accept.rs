@@ -232,19 +232,7 @@ mod tests {
     fn a_narrow_fruit_is_accepted_by_its_narrow_body() {
         // one side of a pointed fruit 20 x 5 cm (tapered, curved); a strong per-axis size
         // prior and a tight RMS limit: its per-axis body is widened past the limit
-        let (n_s, n_phi) = (100, 36);
-        let mut pts = Vec::new();
-        for i in 0..n_s {
-            let s = -0.1 + (i as f64 + 0.5) * 0.2 / n_s as f64;
-            let z = s / 0.1;
-            let r = 0.025 * (1.0 - z * z).max(0.0).sqrt() * (1.0 + 0.7 * z);
-            for j in 0..n_phi {
-                let ph = std::f64::consts::TAU * (j as f64 + 0.5 * (i % 2) as f64) / n_phi as f64;
-                if ph.sin() >= 0.0 {
-                    pts.push([s, 0.2 * s * z + r * ph.cos(), r * ph.sin()]);
-                }
-            }
-        }
+        let pts = super::super::merge::tests::thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.4, 0.0);
         let prm = RefineParams {
             axis_prior_weight: 0.5,
             accept_rms: 0.003,

@@ -518,7 +518,7 @@ pub(super) fn merge_duplicates(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::super::shape::FAILED;
     use super::super::{Ctx, Group, RefineParams};
     use super::CREASE_MIN_DOT;
@@ -651,8 +651,16 @@ mod tests {
 
     /// One side (normals toward +z) of a curved, tapered thin fruit: main semi-axis a0 along
     /// x from `c`, radius b at the centre times `1 + t x / a0`, the centreline bent toward +y
-    /// by `k x^2 / (2 a0)`; 0.5 mm of deterministic noise.
-    fn thin_fruit(c: Point, a0: f64, b: f64, t: f64, k: f64) -> Vec<Point> {
+    /// by `k x^2 / (2 a0)`; up to `noise` metres of deterministic noise on the radius (also
+    /// the accept.rs tests' fruit).
+    pub(in crate::refine) fn thin_fruit(
+        c: Point,
+        a0: f64,
+        b: f64,
+        t: f64,
+        k: f64,
+        noise: f64,
+    ) -> Vec<Point> {
         let (n_s, n_phi) = (100, 36);
         let mut out = Vec::new();
         for i in 0..n_s {
@@ -664,7 +672,7 @@ mod tests {
                 if ph.sin() < 0.0 {
                     continue;
                 }
-                let jit = 0.0005 * (((i * 31 + j * 7) % 13) as f64 / 6.0 - 1.0);
+                let jit = noise * (((i * 31 + j * 7) % 13) as f64 / 6.0 - 1.0);
                 out.push([
                     c[0] + s,
                     c[1] + 0.5 * k * s * z + (r + jit) * ph.cos(),
@@ -719,7 +727,7 @@ mod tests {
     #[test]
     fn two_parts_of_a_curved_thin_fruit_merge_by_its_narrow_body() {
         // a pointed fruit 20 x 5 cm, tapered and curved, seen from one side, in two parts
-        let pts = thin_fruit([0.3, -0.2, 1.1], 0.1, 0.025, 0.7, 0.4);
+        let pts = thin_fruit([0.3, -0.2, 1.1], 0.1, 0.025, 0.7, 0.4, 0.0005);
         let f = narrow_case(&pts, |q| q[0] > 0.31).expect("one fruit");
         let e = f.ell.expect("an ellipsoid");
         let eq = 0.5 * (e.axes[1] + e.axes[2]);
@@ -732,12 +740,12 @@ mod tests {
     #[test]
     fn touching_thin_fruits_stay_two_under_the_narrow_body() {
         // two pointed fruits hanging side by side, touching: their common body is wide
-        let mut pts = thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.0);
-        pts.extend(thin_fruit([0.0, 0.05, 0.0], 0.1, 0.025, 0.7, 0.0));
+        let mut pts = thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.0, 0.0005);
+        pts.extend(thin_fruit([0.0, 0.05, 0.0], 0.1, 0.025, 0.7, 0.0, 0.0005));
         assert!(narrow_case(&pts, |q| q[1] > 0.025).is_none());
         // ... and end to end, tip to tip (the second one mirrored): a waist between them
-        let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.025, -0.7, 0.0);
-        pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.025, 0.7, 0.0));
+        let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.025, -0.7, 0.0, 0.0005);
+        pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.025, 0.7, 0.0, 0.0005));
         assert!(narrow_case(&pts, |q| q[0] > 0.0).is_none());
     }
 }
