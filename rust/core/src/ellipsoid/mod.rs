@@ -238,6 +238,13 @@ impl EllipsoidFit {
         self.local(p)[0]
     }
 
+    /// The mean equatorial semi-axis `(a1 + a2) / 2`, metres (the body's radius across its
+    /// main axis).
+    #[inline]
+    pub fn mean_equatorial(&self) -> f64 {
+        0.5 * (self.axes[1] + self.axes[2])
+    }
+
     /// Length (2 a0, the extent along the main axis) and width (the widest cross-section's
     /// largest diameter, `2 max(a1, a2)` times the taper's widest profile), metres.
     pub fn length_width(&self) -> (f64, f64) {

@@ -353,7 +353,7 @@ impl Ctx<'_> {
     pub(super) fn may_be_narrow(&self, fit: &Fit) -> bool {
         match &fit.ell {
             None => !fit.ok && self.prm.model == FruitModel::Ellipsoid,
-            Some(e) => e.axes[0] >= NARROW_ASPECT * 0.5 * (e.axes[1] + e.axes[2]),
+            Some(e) => e.axes[0] >= NARROW_ASPECT * e.mean_equatorial(),
         }
     }
 
@@ -362,7 +362,7 @@ impl Ctx<'_> {
     pub(super) fn is_narrow(&self, f: &Fit) -> bool {
         self.plausible(f)
             && f.ell.is_some_and(|e| {
-                let eq = 0.5 * (e.axes[1] + e.axes[2]);
+                let eq = e.mean_equatorial();
                 eq < self.prm.radius_prior && e.axes[0] >= NARROW_ASPECT * eq
             })
     }
@@ -730,7 +730,7 @@ pub(super) mod tests {
         let pts = thin_fruit([0.3, -0.2, 1.1], 0.1, 0.025, 0.7, 0.4, 0.0005);
         let f = narrow_case(&pts, |q| q[0] > 0.31).expect("one fruit");
         let e = f.ell.expect("an ellipsoid");
-        let eq = 0.5 * (e.axes[1] + e.axes[2]);
+        let eq = e.mean_equatorial();
         assert!(
             (eq - 0.025).abs() < 0.004 && (e.axes[0] - 0.1).abs() < 0.01,
             "{e:?}"

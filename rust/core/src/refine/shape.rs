@@ -130,7 +130,7 @@ impl Ctx<'_> {
         let Some(e) = &f.ell else {
             return *f;
         };
-        let eq = 0.5 * (e.axes[1] + e.axes[2]);
+        let eq = e.mean_equatorial();
         if eq >= self.prm.radius_prior && e.axes[0] < REPORT_REFIT_ELONGATED * eq {
             // a wide near-round body: the per-axis pull narrows nothing wider than its
             // target, and on a round cap seen end-on it is what fixes the unseen depth along
@@ -153,7 +153,7 @@ impl Ctx<'_> {
         let pts = || idx.iter().map(|&i| &self.p[i]);
         match &f.ell {
             None => (2.0 * f.radius, f.center),
-            Some(e) if e.axes[0] >= REPORT_ELONGATED * 0.5 * (e.axes[1] + e.axes[2]) => {
+            Some(e) if e.axes[0] >= REPORT_ELONGATED * e.mean_equatorial() => {
                 e.observed_extent(pts(), REPORT_CLIP, REPORT_SEEN)
             }
             // a near-round body: its main axis is whichever the fit chose, the points'
@@ -258,7 +258,7 @@ impl Ctx<'_> {
     pub(crate) fn duplicate_radius(&self, f: &Fit) -> f64 {
         match &f.ell {
             None => f.radius,
-            Some(e) => 0.5 * (e.axes[1] + e.axes[2]),
+            Some(e) => e.mean_equatorial(),
         }
     }
 
