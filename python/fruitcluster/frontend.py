@@ -13,11 +13,11 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
-from . import _checks, _guards
+from . import _checks, _guards, _native
 from .clustering import red_minus_green_above, remove_outliers, voxel_downsample
 from .params import FrontEndParams
 
@@ -26,6 +26,11 @@ __all__ = ["FrontEnd", "run_front_end"]
 #: What the front end decides is logged here (``logging.getLogger("fruitcluster")`` shows
 #: it): dropped NaN/inf points, skipped stages, stages that leave nothing.
 log = logging.getLogger(__name__)
+
+#: How far from the fruit points the colour-rejected points are kept for the refinement's
+#: completion of colour-cut fruit (metres, at least): the green part of a bicolour fruit up
+#: to about half a long fruit's length (9 cm) beyond its red part.
+REJECTED_REACH = 0.08
 
 
 @dataclass(frozen=True, repr=False)
@@ -44,6 +49,8 @@ class FrontEnd:
         keep: (M,) bool, rows of ``cloud`` kept by outlier removal (Eqs. 2-4).
         points: (P, 3) float64, ``cloud[keep]``: what a method works on, metres.
         voxelized: whether ``cloud`` holds voxel centroids.
+        xyz: (N, 3) float64, the checked input points, metres (for :meth:`rejected_near`).
+        voxel_size: the voxel grid's edge (None: no grid), metres.
     """
 
     n: int
@@ -56,6 +63,8 @@ class FrontEnd:
     keep: np.ndarray
     points: np.ndarray
     voxelized: bool
+    xyz: Optional[np.ndarray] = None
+    voxel_size: Optional[float] = None
 
     def __repr__(self) -> str:
         return (f"FrontEnd(n={self.n}, fruit={self.fruit_idx.size}, cloud={self.cloud.shape[0]}, "
@@ -84,6 +93,19 @@ class FrontEnd:
         else:
             cloud_col = fruit_col
         return np.asarray(cloud_col[self.keep])
+
+    def rejected_near(self, reach: float = REJECTED_REACH) -> tuple[np.ndarray, np.ndarray]:
+        """The valid input points the colour filter rejected within ``reach`` metres (at least;
+        up to twice that) of :attr:`points`, voxelized like the fruit points (4 mm without a
+        grid): (V, 3) float64 centroids, metres, and (V,) float64 mean R - G (0..255). What
+        lets the refinement put a bicolour fruit's green part back into its reported body
+        (docs/ACCURACY.md, "Colour-cut fruit completed in the core")."""
+        if self.xyz is None or self.points.shape[0] == 0:
+            return np.zeros((0, 3)), np.zeros(0)
+        rejected = self.valid & ~self.fruit_mask
+        redness = np.ascontiguousarray(self.colors[:, 0] - self.colors[:, 1])
+        return _native.rejected_near(self.xyz, rejected, redness, self.points, float(reach),
+                                     float(self.voxel_size or 0.004))
 
     def inlier_mask(self) -> np.ndarray:
         """(N,) bool: input points whose voxel survived outlier removal."""
@@ -149,4 +171,5 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
         log.debug("outlier removal skipped (alpha=None)")
     timings["outliers"] = time.perf_counter() - t0
     return FrontEnd(n=n, valid=valid, colors=col, fruit_mask=fruit_mask, fruit_idx=fruit_idx, cloud=cloud,
-                    inverse=inverse, keep=keep, points=cloud[keep], voxelized=params.voxel_size is not None)
+                    inverse=inverse, keep=keep, points=cloud[keep], voxelized=params.voxel_size is not None,
+                    xyz=pts, voxel_size=params.voxel_size)

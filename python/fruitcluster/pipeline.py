@@ -103,8 +103,16 @@ def detect(
     return run_detect(xyz, rgb, params)
 
 
-def run_detect(xyz: Any, rgb: Any, params: DetectParams) -> Detection:
-    """:func:`detect` with its parameters already grouped (:class:`fruitcluster.params.DetectParams`)."""
+def run_detect(xyz: Any, rgb: Any, params: DetectParams, *, complete_cut: bool = False) -> Detection:
+    """:func:`detect` with its parameters already grouped (:class:`fruitcluster.params.DetectParams`).
+
+    ``complete_cut``: with the ellipsoid refinement, pass the colour-rejected points near the
+    fruit (:meth:`fruitcluster.frontend.FrontEnd.rejected_near`) to the refinement, which
+    completes a colour-cut fruit's reported body with its green part (report only: the
+    detections, counts and labels do not change; docs/ACCURACY.md, "Colour-cut fruit
+    completed in the core"). Off in :func:`detect` until the tiled path
+    (:mod:`fruitcluster.tiling`) carries those points too: its centres must match the
+    in-memory run's."""
     if params.method == "ransac":
         return ransac.run_ransac(xyz, rgb, params.front_end, params.ransac())
     timings: dict[str, float] = {}
@@ -121,7 +129,9 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams) -> Detection:
     if params.refine:
         t0 = time.perf_counter()
         # looked up at call time (not imported by name), so that a wrapped refine_detections is used
-        ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), **params.refinement.kwargs())
+        rejected = fe.rejected_near() if complete_cut and params.refinement.fruit_model == "ellipsoid" else None
+        ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), rejected=rejected,
+                                       **params.refinement.kwargs())
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
         fruits = FruitModels(centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
                              paper_centers=ref.paper_centers, lengths=ref.lengths, widths=ref.widths,

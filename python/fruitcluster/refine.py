@@ -381,7 +381,8 @@ _INTEGERS = ("min_points", "reassign")
 
 def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optional[np.ndarray] = None,
                       potentials: Optional[np.ndarray] = None, rgb: Optional[np.ndarray] = None,
-                      options: Optional[RefineOptions] = None, **settings: Any) -> Refined:
+                      options: Optional[RefineOptions] = None,
+                      rejected: Optional[tuple[np.ndarray, np.ndarray]] = None, **settings: Any) -> Refined:
     """Merge cluster centres into fruits and fit a body to each (see the module docstring).
 
     Parameters
@@ -396,6 +397,14 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
         for the ``min_redness`` and ``min_red_ratio`` tests.
     options:
         The settings (:class:`RefineOptions`; default: its defaults).
+    rejected:
+        Optional ``(points, redness)``: (V, 3) points the colour filter rejected near the
+        fruit (metres; :meth:`fruitcluster.frontend.FrontEnd.rejected_near` makes them,
+        voxel centroids) and (V,) their R - G (0..255). With the ellipsoid model the reported
+        body of a fruit (centre, semi-axes, axis, length, width, volume, radius, RMS) is then
+        completed with those that continue its surface from a fading seam (a bicolour
+        fruit's green part, which the colour filter removed); nothing else changes
+        (rust/core/src/refine/complete.rs, docs/ACCURACY.md).
     **settings:
         Single settings by name (``fruit_model="ellipsoid"``, ``r_max=0.08``, ...: the fields
         of :class:`RefineOptions`), replacing those of ``options``; another name raises
@@ -425,8 +434,16 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
             raise ValueError(f"rgb: expected shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
         red_ratio = redness / np.maximum(col[:, 0], 1.0)
+    rej = rej_red = None
+    if rejected is not None:
+        rp, rr = rejected
+        rej = np.ascontiguousarray(np.asarray(rp, dtype=np.float64)).reshape(-1, 3)
+        rej_red = np.ascontiguousarray(np.asarray(rr, dtype=np.float64)).reshape(-1)
+        if rej_red.shape[0] != rej.shape[0]:
+            raise ValueError(f"rejected: expected one R - G per point ({rej.shape[0]}), got {rej_red.shape[0]}")
     (cen, radii, paper, pot, n_points, rms, frac, group, labels, red,
      (lengths, widths, axes, semi, volumes)) = _native.refine(p, centers, potentials, redness, red_ratio,
+                                                                 rejected=rej, rejected_redness=rej_red,
                                                                  **opts.native())
     return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
                    rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red,

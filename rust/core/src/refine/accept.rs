@@ -31,6 +31,9 @@ fn plane_rms(p: &[Point], idx: &[usize]) -> f64 {
 pub(super) struct Colour<'a> {
     pub(super) redness: Option<&'a [f64]>,
     pub(super) red_ratio: Option<&'a [f64]>,
+    /// The colour-rejected points near the fruit, which complete a colour-cut fruit's
+    /// reported body (complete.rs).
+    pub(super) rejected: Option<&'a super::complete::Rejected>,
 }
 
 /// Mean of `v` over the points `idx`.
@@ -63,8 +66,10 @@ struct Det {
     potential: f64,
     frac: f64,
     red: f64,
-    /// The body reported.
+    /// The body reported, its length and centre along the fruit.
     body: Fit,
+    length: f64,
+    centre: Point,
 }
 
 /// Keeps the groups that are fruit and reports them, strongest (highest potential) first.
@@ -121,13 +126,31 @@ pub(super) fn accept(
                     lead = id;
                 }
             }
+            let body = ctx.report_fit(&g.idx, fit);
+            // (completed with the green part of a colour-cut fruit, complete.rs)
+            let done = colour
+                .rejected
+                .and_then(|rej| ctx.complete(&g.idx, &body, rej, colour.red_ratio));
+            let (body, (length, centre)) = match done {
+                Some(c) => {
+                    let sub = Ctx {
+                        p: &c.points,
+                        ..*ctx
+                    };
+                    let all: Vec<usize> = (0..c.points.len()).collect();
+                    (c.body, sub.observed(&all, &c.body))
+                }
+                None => (body, ctx.observed(&g.idx, &body)),
+            };
             Some(Det {
                 key,
                 paper: centers[lead],
                 potential: potentials[lead],
                 frac,
                 red,
-                body: ctx.report_fit(&g.idx, fit),
+                body,
+                length,
+                centre,
             })
         })
         .collect();
@@ -144,8 +167,7 @@ pub(super) fn accept(
             out.labels[i] = det as i64;
         }
         // the reported body and its extent along the fruit (shape.rs)
-        let f = &d.body;
-        let (length, centre) = ctx.observed(&g.idx, f);
+        let (f, length, centre) = (&d.body, d.length, d.centre);
         out.centers.push(centre);
         out.radii.push(f.radius);
         out.paper_centers.push(d.paper);

@@ -27,10 +27,12 @@
 
 mod absorb;
 mod accept;
+mod complete;
 mod merge;
 mod segments;
 mod shape;
 
+pub use complete::rejected_near;
 pub use shape::FruitModel;
 
 use crate::check::{check_finite, check_positive};
@@ -319,7 +321,37 @@ pub fn refine(
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
+    refine_completed(
+        xyz, centers, potentials, redness, red_ratio, None, prm, interrupt,
+    )
+}
+
+/// [`refine`], with the colour-rejected points near the fruit (`rejected`: voxel centroids,
+/// metres, and their mean R - G, 0..255; [`rejected_near`] makes them): with the ellipsoid
+/// model each accepted fruit's reported body (centre, semi-axes, axis, length, width,
+/// volume, radius, RMS) is then completed with those that continue its surface (a bicolour
+/// fruit's green part, refine/complete.rs). Nothing else changes (the decisions, the counts,
+/// the labels); the result does not depend on the order of the rejected points either.
+#[allow(clippy::too_many_arguments)]
+pub fn refine_completed(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+    rejected: Option<(&[Point], &[f64])>,
+    prm: &RefineParams,
+    interrupt: Interrupt,
+) -> Result<Refined> {
     validate(xyz, centers, potentials, redness, prm)?;
+    let rejected = match rejected {
+        Some((p, r)) if prm.model == FruitModel::Ellipsoid => Some(complete::Rejected::new(p, r)?),
+        Some((p, r)) => {
+            complete::Rejected::new(p, r)?; // checked alike, unused by the sphere
+            None
+        }
+        None => None,
+    };
     if red_ratio.is_some_and(|q| q.len() != xyz.len()) {
         return Err(invalid(
             "rgb",
@@ -336,6 +368,7 @@ pub fn refine(
         potentials,
         red.as_deref(),
         ratio.as_deref(),
+        rejected.as_ref(),
         prm,
         interrupt,
     )?;
@@ -348,12 +381,14 @@ pub fn refine(
 }
 
 /// [`refine`] on points in canonical order (arguments checked).
+#[allow(clippy::too_many_arguments)]
 fn refine_canonical(
     xyz: &[Point],
     centers: &[Point],
     potentials: &[f64],
     redness: Option<&[f64]>,
     red_ratio: Option<&[f64]>,
+    rejected: Option<&complete::Rejected>,
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
@@ -466,7 +501,11 @@ fn refine_canonical(
     segments::reassign(&ctx, &mut groups, interrupt)?;
     absorb::absorb_fragments(&ctx, &mut groups, &mut stop)?;
     merge::merge_duplicates(&ctx, &mut groups, &mut stop)?;
-    let colour = accept::Colour { redness, red_ratio };
+    let colour = accept::Colour {
+        redness,
+        red_ratio,
+        rejected,
+    };
     Ok(accept::accept(
         &ctx, &groups, centers, potentials, colour, empty,
     ))

@@ -1,0 +1,631 @@
+//! Report-only completion of colour-cut fruit: a bicolour fruit's green part fails the colour
+//! filter (Eq. 1) before the refinement sees a point of it, so its body is fitted to the red
+//! part only and its centre slides along the axis to the red part's middle
+//! (docs/ACCURACY.md, "Colour-cut fruit completed in the core"). Given the colour-rejected
+//! points near the fruit ([`Rejected`]: voxel centroids and their mean R - G), the reported
+//! body of each accepted fruit is refitted to its own points plus the rejected points that
+//! continue its surface:
+//!
+//! * on the surface of the current body stretched [`STRETCH`] times along its main axis
+//!   (within [`SURFACE_TOL`]; a cut body closes a little past the cut);
+//! * reached from the fruit's points through steps of at most [`STEP`], the chain starting
+//!   at a *seam* of rejected points whose R - G is above [`SEAM`] (a bicolour fruit's ripening
+//!   gradient; leaves, stems and green neighbours meet a red fruit with R - G well below 0);
+//! * the union's body keeps the fit (its RMS within [`RMS_GROWTH`] of the fruit's own, the
+//!   added points no farther from it than the own points), stays a plausible fruit and
+//!   stays elongated along the fruit's main axis ([`PROLATE`], [`AXIS_COS`]: the green part
+//!   lengthens the fruit; a neighbour beside it widens the body across, on the tuning
+//!   families the one way a touching green fruit got in);
+//! * the contact between the fruit's points and the added ones is neither a concave crease
+//!   (the crease test of refine/merge.rs: a touching green fruit's normals meet the red
+//!   fruit's concavely) nor a waist deep inside the union's body (the waist test: one body
+//!   spanning two convex fruits), and the fruit's red share fades toward it (a bicolour
+//!   fruit's colour boundary is a gradient: the own points at the seam are less red than
+//!   the fruit, [`FADE`]; a leaf or a green neighbour meets fully red points).
+//!
+//! Grown over up to [`ROUNDS`] rounds, each against the last accepted union body. Nothing
+//! else changes: which points are a fruit's, the counts, the decisions.
+
+use super::merge::{CREASE_MIN_DOT, WAIST_DEPTH};
+use super::segments::cell_of;
+use super::shape::Fit;
+use super::{canonical_order, dist, Cells, Ctx, Group};
+use crate::check::{check_finite, check_positive};
+use crate::error::{invalid, Result};
+use crate::point::Point;
+use rayon::prelude::*;
+use std::collections::{HashMap, HashSet};
+
+/// Largest step of the chain from the fruit's points through the added points, metres (two
+/// voxels of the default 4 mm grid).
+pub(super) const STEP: f64 = 0.008;
+/// A rejected point continues the body's surface within this distance, metres.
+const SURFACE_TOL: f64 = 0.005;
+/// The body's main semi-axis stretched this much for the surface test (a cut fruit's true
+/// end lies up to ~1.4 main semi-axes from the centre of the body fitted to its red part).
+const STRETCH: f64 = 1.5;
+/// The chain starts at rejected points with R - G above this (0..255 scale).
+const SEAM: f64 = 0.0;
+/// The union's RMS at most this times the fruit's own (at least 1 mm).
+const RMS_GROWTH: f64 = 1.2;
+/// Rounds of growth at most.
+const ROUNDS: usize = 6;
+/// At least this many added points, else nothing changes.
+const MIN_ADDED: usize = 3;
+/// Bodies at least this elongated (main semi-axis over the mean equatorial one) are
+/// completed: the slide of the centre along the axis is a property of elongated bodies,
+/// whose reported centre is read along the axis (0: every body).
+const ELONGATED: f64 = 1.25;
+/// The union's body at least this elongated (main semi-axis over the mean equatorial one) ...
+const PROLATE: f64 = 1.0;
+/// ... its main axis within about 30 degrees of the fruit's (|cos| at least this).
+const AXIS_COS: f64 = 0.866;
+/// The fruit's points at the seam (within STEP of an added seam point) have a median red
+/// share (R - G) / R at most this times the fruit's median (a fading gradient).
+const FADE: f64 = 0.9;
+
+/// The colour-rejected points near the fruit, in canonical order, hashed by cells of
+/// [`STEP`].
+pub struct Rejected {
+    points: Vec<Point>,
+    redness: Vec<f64>,
+    cells: Cells<Vec<usize>>,
+}
+
+impl Rejected {
+    /// The rejected points (metres) and their R - G (0..255), one per point; checked.
+    pub(super) fn new(points: &[Point], redness: &[f64]) -> Result<Rejected> {
+        check_finite(points, "rejected")?;
+        if redness.len() != points.len() || redness.iter().any(|v| !v.is_finite()) {
+            return Err(invalid(
+                "rejected_redness",
+                format!(
+                    "must hold one finite value per rejected point ({}), got {}",
+                    points.len(),
+                    redness.len()
+                ),
+            ));
+        }
+        let order = canonical_order(points, Some(redness), None);
+        let points: Vec<Point> = order.iter().map(|&i| points[i]).collect();
+        let redness: Vec<f64> = order.iter().map(|&i| redness[i]).collect();
+        let mut cells: Cells<Vec<usize>> = Cells::default();
+        for (j, q) in points.iter().enumerate() {
+            cells.entry(cell_of(q, STEP)).or_default().push(j);
+        }
+        Ok(Rejected {
+            points,
+            redness,
+            cells,
+        })
+    }
+
+    /// Calls `f(j)` for every rejected point j within STEP of `q`.
+    fn near(&self, q: &Point, mut f: impl FnMut(usize)) {
+        let c = cell_of(q, STEP);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(list) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        for &j in list {
+                            if dist(q, &self.points[j]) <= STEP {
+                                f(j);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The completed body of a fruit and the points it was fitted to (the fruit's own, then the
+/// added ones), or None when nothing is added.
+pub(super) struct Completed {
+    pub(super) body: Fit,
+    pub(super) points: Vec<Point>,
+}
+
+/// Radial distance of `q` from the body `f` with its main semi-axis stretched by STRETCH.
+fn stretched_distance(f: &Fit, q: &Point) -> f64 {
+    match &f.ell {
+        Some(e) => {
+            let mut s = *e;
+            s.axes[0] *= STRETCH;
+            s.residual(q).0.abs()
+        }
+        None => (dist(q, &f.center) - f.radius).abs(),
+    }
+}
+
+fn rms_of(v: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v {
+        s += x * x;
+        n += 1;
+    }
+    if n == 0 {
+        0.0
+    } else {
+        (s / n as f64).sqrt()
+    }
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some(v[v.len() / 2])
+}
+
+impl Ctx<'_> {
+    /// The completion of the accepted fruit with points `idx` and reported body `body` (see
+    /// the module docs); `ratio`: the points' red shares (R - G) / R, when given.
+    pub(super) fn complete(
+        &self,
+        idx: &[usize],
+        body: &Fit,
+        rejected: &Rejected,
+        ratio: Option<&[f64]>,
+    ) -> Option<Completed> {
+        let e = body.ell.as_ref()?;
+        if !body.ok || e.axes[0] < ELONGATED * e.mean_equatorial() {
+            return None;
+        }
+        let own: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
+        // the seam's starts: rejected points next to the fruit's points, red enough
+        let mut seam: Vec<usize> = Vec::new();
+        {
+            let mut seen = HashSet::new();
+            for q in &own {
+                rejected.near(q, |j| {
+                    if rejected.redness[j] > SEAM && seen.insert(j) {
+                        seam.push(j);
+                    }
+                });
+            }
+        }
+        if seam.is_empty() {
+            return None;
+        }
+        seam.sort_unstable();
+        let fruit_share = ratio.and_then(|r| median(idx.iter().map(|&i| r[i]).collect()));
+        let own_rms = body.rms.max(0.001);
+        let mut added: Vec<usize> = Vec::new();
+        let mut cur = *body;
+        for _ in 0..ROUNDS {
+            // every rejected point on the stretched surface reached from the seam (or from
+            // the points added before) in steps of at most STEP
+            let mut on: HashMap<usize, bool> = HashMap::new();
+            let mut on_surface = |j: usize| {
+                *on.entry(j)
+                    .or_insert_with(|| stretched_distance(&cur, &rejected.points[j]) < SURFACE_TOL)
+            };
+            let mut reached: HashSet<usize> = HashSet::new();
+            let mut stack: Vec<usize> = seam
+                .iter()
+                .chain(&added)
+                .copied()
+                .filter(|&j| on_surface(j))
+                .collect();
+            reached.extend(stack.iter().copied());
+            while let Some(j) = stack.pop() {
+                rejected.near(&rejected.points[j], |k| {
+                    if !reached.contains(&k) && on_surface(k) {
+                        reached.insert(k);
+                        stack.push(k);
+                    }
+                });
+            }
+            let mut new: Vec<usize> = reached.into_iter().collect();
+            new.sort_unstable();
+            if new.len() < MIN_ADDED || new.iter().all(|j| added.binary_search(j).is_ok()) {
+                break;
+            }
+            let Some(g) = self.test_union(&own, &new, rejected, &added, own_rms, body) else {
+                break;
+            };
+            if let (Some(share), Some(r)) = (fruit_share, ratio) {
+                // the fruit's points at the seam: its red share fades toward the green part
+                let at_seam: Vec<f64> = idx
+                    .iter()
+                    .filter(|&&i| {
+                        let mut near = false;
+                        rejected.near(&self.p[i], |j| near |= new.binary_search(&j).is_ok());
+                        near
+                    })
+                    .map(|&i| r[i])
+                    .collect();
+                if median(at_seam).is_some_and(|s| s > FADE * share) {
+                    break;
+                }
+            }
+            added = new;
+            cur = g;
+        }
+        if added.len() < MIN_ADDED {
+            return None;
+        }
+        let mut points = own;
+        points.extend(added.iter().map(|&j| rejected.points[j]));
+        Some(Completed { body: cur, points })
+    }
+
+    /// The reported body of the fruit's points `own` plus the rejected points `new` if it
+    /// passes the fit and contact tests (`added`: those of `new` the last round kept).
+    fn test_union(
+        &self,
+        own: &[Point],
+        new: &[usize],
+        rejected: &Rejected,
+        added: &[usize],
+        own_rms: f64,
+        base: &Fit,
+    ) -> Option<Fit> {
+        let mut union = own.to_vec();
+        union.extend(new.iter().map(|&j| rejected.points[j]));
+        let sub = Ctx { p: &union, ..*self };
+        let all: Vec<usize> = (0..union.len()).collect();
+        let decision = sub.fit(&all, None, self.fit_points);
+        if !decision.ok {
+            return None;
+        }
+        let g = sub.report_fit(&all, &decision);
+        if !sub.plausible(&g) || g.rms > RMS_GROWTH * own_rms {
+            return None;
+        }
+        // the green part lengthens the fruit along its axis: the union's body stays elongated
+        // along the fruit's main axis (a neighbour beside it widens the body across)
+        let (Some(e), Some(b)) = (g.ell.as_ref(), base.ell.as_ref()) else {
+            return None;
+        };
+        let cos = (0..3)
+            .map(|k| e.rotation[0][k] * b.rotation[0][k])
+            .sum::<f64>()
+            .abs();
+        let el = e.axes[0] / e.mean_equatorial();
+        // (a near-round body's main axis is whichever the fit chose)
+        if el < PROLATE || (el >= ELONGATED && cos < AXIS_COS) {
+            return None;
+        }
+        let n = own.len();
+        let fresh = (n..union.len()).filter(|&k| added.binary_search(&new[k - n]).is_err());
+        let fresh_rms = rms_of(fresh.map(|k| sub.surface_distance(&union[k], &g)));
+        let base_rms = rms_of(own.iter().map(|q| sub.surface_distance(q, &g)));
+        if fresh_rms > base_rms.max(0.001) {
+            return None;
+        }
+        let a = Group {
+            ids: vec![],
+            idx: (0..n).collect(),
+            fit: FAILED_FIT,
+        };
+        let b = Group {
+            ids: vec![],
+            idx: (n..union.len()).collect(),
+            fit: FAILED_FIT,
+        };
+        if sub
+            .contact_normals(&a, &b, STEP)
+            .is_some_and(|d| d < CREASE_MIN_DOT)
+        {
+            return None; // a concave crease: a touching fruit
+        }
+        if sub
+            .contact_depth(&a, &b, &g, STEP)
+            .is_some_and(|d| d < -WAIST_DEPTH)
+        {
+            return None; // a waist inside the union's body: two convex bodies
+        }
+        Some(g)
+    }
+}
+
+const FAILED_FIT: Fit = super::shape::FAILED;
+
+/// The colour-rejected points (`rejected` true) within `reach` of a point of `near` (at least
+/// that, up to twice it: cells of `reach`, the 27 around each of `near`'s), voxelized by
+/// cells of `voxel` (centroids, as [`crate::voxel_downsample`]) with each voxel's mean
+/// `redness`. The input of [`super::refine_completed`] that lets a bicolour fruit's green part
+/// reach the report.
+pub fn rejected_near(
+    xyz: &[Point],
+    rejected: &[bool],
+    redness: &[f64],
+    near: &[Point],
+    reach: f64,
+    voxel: f64,
+) -> Result<(Vec<Point>, Vec<f64>)> {
+    check_positive(reach, "reach")?;
+    check_positive(voxel, "voxel_size")?;
+    check_finite(near, "near")?;
+    if rejected.len() != xyz.len() || redness.len() != xyz.len() {
+        return Err(invalid(
+            "rejected",
+            format!("must have one value per point ({})", xyz.len()),
+        ));
+    }
+    let mut cells: HashSet<[i64; 3], std::hash::BuildHasherDefault<crate::grid::CellHasher>> =
+        HashSet::default();
+    let mut seen: HashSet<[i64; 3], std::hash::BuildHasherDefault<crate::grid::CellHasher>> =
+        HashSet::default();
+    for q in near {
+        let c = cell_of(q, reach);
+        if seen.insert(c) {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        cells.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
+                    }
+                }
+            }
+        }
+    }
+    if cells.is_empty() {
+        return Ok((vec![], vec![]));
+    }
+    let pick: Vec<usize> = (0..xyz.len())
+        .into_par_iter()
+        .filter(|&i| rejected[i] && cells.contains(&cell_of(&xyz[i], reach)))
+        .collect();
+    let pts: Vec<Point> = pick.iter().map(|&i| xyz[i]).collect();
+    check_finite(&pts, "xyz")?;
+    let v = crate::voxel::voxel_downsample(&pts, voxel)?;
+    let mut red = vec![0.0; v.centroids.len()];
+    for (k, &i) in pick.iter().enumerate() {
+        red[v.inverse[k]] += redness[i];
+    }
+    for (r, &c) in red.iter_mut().zip(&v.counts) {
+        *r /= c as f64;
+    }
+    Ok((v.centroids, red))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{refine, refine_completed, RefineParams, Refined};
+    use super::rejected_near;
+    use crate::interrupt::never;
+    use crate::point::Point;
+    use crate::test_rng::uniform;
+
+    /// The half facing a camera at +z of a prolate body (centre `c`, half-length `a` along
+    /// x, half-width `b`), `n` spiral samples before the visibility cut, 1 mm depth noise.
+    fn half_seen(c: Point, a: f64, b: f64, n: usize) -> Vec<Point> {
+        let mut rnd = uniform(0x9e37_79b9_7f4a_7c15);
+        (0..n)
+            .filter_map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let t = i as f64 * 2.399_963;
+                let s = (1.0 - z * z).sqrt();
+                let (y, w) = (b * s * t.cos(), b * s * t.sin());
+                let e = 0.001 * (2.0 * rnd() - 1.0);
+                (w > 0.0).then_some([c[0] + a * z, c[1] + y, c[2] + w + e])
+            })
+            .collect()
+    }
+
+    /// A bicolour fruit's points split by the colour filter at x = `cut` (its green part
+    /// below): the red part's points with their R - G and red share (fading over the 15 mm
+    /// before the cut), and the rejected green part with its R - G (+15 within 8 mm of the
+    /// cut, the ripening gradient, -60 beyond).
+    struct Bicolour {
+        red: Vec<Point>,
+        redness: Vec<f64>,
+        ratio: Vec<f64>,
+        green: Vec<Point>,
+        green_redness: Vec<f64>,
+    }
+
+    fn bicolour(pts: &[Point], cut: f64) -> Bicolour {
+        let (mut b, mut r) = (
+            Bicolour {
+                red: vec![],
+                redness: vec![],
+                ratio: vec![],
+                green: vec![],
+                green_redness: vec![],
+            },
+            0,
+        );
+        for q in pts {
+            let d = q[0] - cut;
+            if d >= 0.0 {
+                let fade = (d / 0.015).min(1.0);
+                b.red.push(*q);
+                b.redness.push(60.0 + 80.0 * fade);
+                b.ratio.push(0.45 + 0.4 * fade);
+            } else {
+                b.green.push(*q);
+                b.green_redness.push(if d > -0.008 { 15.0 } else { -60.0 });
+            }
+            r += 1;
+        }
+        assert_eq!(r, pts.len());
+        b
+    }
+
+    fn run(b: &Bicolour, rejected: Option<(&[Point], &[f64])>) -> Refined {
+        let centre = [b.red[b.red.len() / 2]];
+        refine_completed(
+            &b.red,
+            &centre,
+            &[1.0],
+            Some(&b.redness),
+            Some(&b.ratio),
+            rejected,
+            &RefineParams::default(),
+            &never,
+        )
+        .unwrap()
+    }
+
+    /// Rejected points with R - G above the seam's within STEP of the red points: the
+    /// chain has somewhere to start (the counter-cases test the later tests, not the seam).
+    fn seam_points(b: &Bicolour) -> usize {
+        (0..b.green.len())
+            .filter(|&j| {
+                b.green_redness[j] > super::SEAM
+                    && b.red
+                        .iter()
+                        .any(|q| super::super::dist(q, &b.green[j]) <= super::STEP)
+            })
+            .count()
+    }
+
+    fn err(p: &Point, q: &Point) -> f64 {
+        ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+    }
+
+    #[test]
+    fn a_bicolour_fruits_body_is_completed() {
+        // a lamuyo 16 x 8 cm seen from one side, its last 6 cm green
+        let c = [0.2, -0.1, 0.9];
+        let b = bicolour(&half_seen(c, 0.08, 0.04, 4000), c[0] - 0.02);
+        let cut = run(&b, None);
+        let done = run(&b, Some((&b.green, &b.green_redness)));
+        assert_eq!(cut.centers.len(), 1, "{cut:?}");
+        // the decisions are the same
+        assert_eq!(
+            (&cut.labels, &cut.group, &cut.n_points, &cut.paper_centers),
+            (
+                &done.labels,
+                &done.group,
+                &done.n_points,
+                &done.paper_centers
+            )
+        );
+        let (e0, e1) = (err(&cut.centers[0], &c), err(&done.centers[0], &c));
+        assert!(e0 > 0.015, "the cut body is off: {e0}");
+        assert!(e1 < 0.006, "the completed body: {e1} (cut {e0})");
+        assert!(
+            (done.lengths[0] / 0.16 - 1.0).abs() < 0.08,
+            "{:?}",
+            done.lengths
+        );
+        assert!(
+            (done.widths[0] / 0.08 - 1.0).abs() < 0.1,
+            "{:?}",
+            done.widths
+        );
+        // the input order of the rejected points does not matter, and the sphere is unchanged
+        let (mut g, mut gr) = (b.green.clone(), b.green_redness.clone());
+        g.reverse();
+        gr.reverse();
+        assert_eq!(
+            format!("{:?}", run(&b, Some((&g, &gr)))),
+            format!("{done:?}")
+        );
+        let sphere = RefineParams {
+            model: super::super::FruitModel::Sphere,
+            ..RefineParams::default()
+        };
+        let centre = [b.red[b.red.len() / 2]];
+        let plain = refine(&b.red, &centre, &[1.0], None, None, &sphere, &never).unwrap();
+        let with = refine_completed(
+            &b.red,
+            &centre,
+            &[1.0],
+            None,
+            None,
+            Some((&b.green, &b.green_redness)),
+            &sphere,
+            &never,
+        )
+        .unwrap();
+        assert_eq!(format!("{plain:?}"), format!("{with:?}"));
+    }
+
+    /// The red fruit of the counter-cases: a whole 16 x 8 cm fruit seen from one side, red
+    /// share even (no fading seam).
+    fn red_fruit(c: Point) -> Bicolour {
+        let red = half_seen(c, 0.08, 0.04, 4000);
+        let n = red.len();
+        Bicolour {
+            red,
+            redness: vec![140.0; n],
+            ratio: vec![0.85; n],
+            green: vec![],
+            green_redness: vec![],
+        }
+    }
+
+    #[test]
+    fn a_touching_green_fruit_is_not_pulled_in() {
+        let c = [0.0, 0.0, 1.0];
+        let mut b = red_fruit(c);
+        // a green fruit touching it side by side, and one touching its end (R - G above the
+        // seam's 0 where they touch, as a shaded reddish spot would be)
+        for (gc, a, w) in [
+            ([0.0, 0.079, 1.0], 0.07, 0.04),
+            ([0.149, 0.0, 1.0], 0.07, 0.035),
+        ] {
+            let g = half_seen(gc, a, w, 3000);
+            b.green_redness.extend(g.iter().map(|q| {
+                if super::super::dist(q, &c) < 0.1 {
+                    10.0
+                } else {
+                    -30.0
+                }
+            }));
+            b.green.extend(g);
+        }
+        assert!(seam_points(&b) > 20);
+        let plain = run(&b, None);
+        assert_eq!(plain.centers.len(), 1, "{plain:?}");
+        let with = run(&b, Some((&b.green, &b.green_redness)));
+        assert_eq!(format!("{plain:?}"), format!("{with:?}"));
+    }
+
+    #[test]
+    fn a_leaf_patch_is_not_pulled_in() {
+        let c = [0.0, 0.0, 1.0];
+        let mut b = red_fruit(c);
+        // a leaf (a flat patch 10 x 6 cm) touching the fruit's end at an angle, and one
+        // lying across its side, 8 mm in front of it
+        let mut rnd = uniform(0x2545_f491_4f6c_dd1d);
+        for _ in 0..1500 {
+            let (u, v) = (0.1 * rnd(), 0.06 * rnd() - 0.03);
+            b.green.push([0.078 + 0.7 * u, v, 1.0 + 0.7 * u]);
+            b.green_redness.push(if u < 0.01 { 5.0 } else { -25.0 });
+            let (u, v) = (0.06 * rnd() - 0.03, 0.1 * rnd() - 0.05);
+            b.green.push([u, v, 1.048]);
+            b.green_redness
+                .push(if v.abs() < 0.01 { 5.0 } else { -25.0 });
+        }
+        assert!(seam_points(&b) > 20);
+        let plain = run(&b, None);
+        let with = run(&b, Some((&b.green, &b.green_redness)));
+        assert_eq!(plain.centers.len(), 1);
+        assert!(
+            err(&plain.centers[0], &with.centers[0]) < 0.002,
+            "{:?} {:?}",
+            plain.centers,
+            with.centers
+        );
+        assert!((with.lengths[0] / plain.lengths[0] - 1.0).abs() < 0.05);
+    }
+
+    #[test]
+    fn rejected_near_keeps_the_rejected_points_near_the_fruit_voxelized() {
+        let xyz = [
+            [0.0, 0.0, 0.0],
+            [0.001, 0.001, 0.001], // same 4 mm voxel as the first
+            [0.05, 0.0, 0.0],
+            [0.5, 0.5, 0.5], // far
+            [0.02, 0.0, 0.0],
+        ];
+        let rejected = [true, true, true, true, false];
+        let red = [10.0, 20.0, -5.0, 0.0, 99.0];
+        let (p, r) =
+            rejected_near(&xyz, &rejected, &red, &[[0.02, 0.0, 0.0]], 0.08, 0.004).unwrap();
+        assert_eq!(p.len(), 2);
+        assert_eq!(r, vec![15.0, -5.0]);
+        assert!((p[0][0] - 0.0005).abs() < 1e-12);
+        assert!(rejected_near(&xyz, &rejected[..2], &red, &[], 0.08, 0.004).is_err());
+        assert!(rejected_near(&xyz, &rejected, &red, &[], 0.0, 0.004).is_err());
+        let (p, _) = rejected_near(&xyz, &rejected, &red, &[], 0.08, 0.004).unwrap();
+        assert!(p.is_empty());
+    }
+}
