@@ -133,8 +133,10 @@ def refine(
     symmetry_weight: float,
     axis_prior_weight: float,
     min_red_ratio: float = ...,
-    rejected: Optional[_Points] = ...,
-    rejected_redness: Optional[npt.NDArray[np.float64]] = ...,
+    scan_xyz: Optional[_Points] = ...,
+    scan_rejected: Optional[npt.NDArray[np.bool_]] = ...,
+    scan_redness: Optional[npt.NDArray[np.float64]] = ...,
+    scan_voxel: float = ...,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],
@@ -160,12 +162,3 @@ def lzf_decompress(data: bytes, expected: int) -> bytes: ...
 def lzf_compress(data: bytes) -> bytes: ...
 def set_cancelled(value: bool) -> None: ...
 def is_cancelled() -> bool: ...
-
-def rejected_near(
-    xyz: _Points,
-    rejected: npt.NDArray[np.bool_],
-    redness: npt.NDArray[np.float64],
-    near: _Points,
-    reach: float,
-    voxel_size: float,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...

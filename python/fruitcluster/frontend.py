@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from . import _checks, _guards, _native
+from . import _checks, _guards
 from .clustering import red_minus_green_above, remove_outliers, voxel_downsample
 from .params import FrontEndParams
 
@@ -26,11 +26,6 @@ __all__ = ["FrontEnd", "run_front_end"]
 #: What the front end decides is logged here (``logging.getLogger("fruitcluster")`` shows
 #: it): dropped NaN/inf points, skipped stages, stages that leave nothing.
 log = logging.getLogger(__name__)
-
-#: How far from the fruit points the colour-rejected points are kept for the refinement's
-#: completion of colour-cut fruit (metres, at least): the green part of a bicolour fruit up
-#: to about half a long fruit's length (9 cm) beyond its red part.
-REJECTED_REACH = 0.08
 
 
 @dataclass(frozen=True, repr=False)
@@ -49,7 +44,7 @@ class FrontEnd:
         keep: (M,) bool, rows of ``cloud`` kept by outlier removal (Eqs. 2-4).
         points: (P, 3) float64, ``cloud[keep]``: what a method works on, metres.
         voxelized: whether ``cloud`` holds voxel centroids.
-        xyz: (N, 3) float64, the checked input points, metres (for :meth:`rejected_near`).
+        xyz: (N, 3) the checked input points, metres (for :meth:`rejected`).
         voxel_size: the voxel grid's edge (None: no grid), metres.
     """
 
@@ -94,18 +89,16 @@ class FrontEnd:
             cloud_col = fruit_col
         return np.asarray(cloud_col[self.keep])
 
-    def rejected_near(self, reach: float = REJECTED_REACH) -> tuple[np.ndarray, np.ndarray]:
-        """The valid input points the colour filter rejected within ``reach`` metres (at least;
-        up to twice that) of :attr:`points`, voxelized like the fruit points (4 mm without a
-        grid): (V, 3) float64 centroids, metres, and (V,) float64 mean R - G (0..255). What
-        lets the refinement put a bicolour fruit's green part back into its reported body
-        (docs/ACCURACY.md, "Colour-cut fruit completed in the core")."""
-        if self.xyz is None or self.points.shape[0] == 0:
-            return np.zeros((0, 3)), np.zeros(0)
-        rejected = self.valid & ~self.fruit_mask
-        redness = np.ascontiguousarray(self.colors[:, 0] - self.colors[:, 1])
-        return _native.rejected_near(self.xyz, rejected, redness, self.points, float(reach),
-                                     float(self.voxel_size or 0.004))
+    def rejected(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The valid input points the colour filter rejected, for the refinement's completion
+        of colour-cut fruit (:class:`fruitcluster.refine.ColourRejected`'s fields): the (N, 3)
+        input points (metres; not copied), the (N,) bool mask of the rejected ones, (N,)
+        float64 R - G of every point (0..255), and the voxel edge by which the refinement
+        down-samples those near a fruit (the front end's grid, 4 mm without one, metres).
+        docs/ACCURACY.md, "Colour-cut fruit completed in the core"."""
+        xyz = self.xyz if self.xyz is not None else np.zeros((self.n, 3))
+        return (xyz, self.valid & ~self.fruit_mask, self.colors[:, 0] - self.colors[:, 1],
+                float(self.voxel_size or 0.004))
 
     def inlier_mask(self) -> np.ndarray:
         """(N,) bool: input points whose voxel survived outlier removal."""

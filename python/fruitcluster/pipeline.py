@@ -107,7 +107,7 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams, *, complete_cut: bool =
     """:func:`detect` with its parameters already grouped (:class:`fruitcluster.params.DetectParams`).
 
     ``complete_cut``: with the ellipsoid refinement, pass the colour-rejected points near the
-    fruit (:meth:`fruitcluster.frontend.FrontEnd.rejected_near`) to the refinement, which
+    fruit (:meth:`fruitcluster.frontend.FrontEnd.rejected`) to the refinement, which
     completes a colour-cut fruit's reported body with its green part (report only: the
     detections, counts and labels do not change; docs/ACCURACY.md, "Colour-cut fruit
     completed in the core"). Off in :func:`detect` until the tiled path
@@ -129,7 +129,8 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams, *, complete_cut: bool =
     if params.refine:
         t0 = time.perf_counter()
         # looked up at call time (not imported by name), so that a wrapped refine_detections is used
-        rejected = fe.rejected_near() if complete_cut and params.refinement.fruit_model == "ellipsoid" else None
+        rejected = (refine.ColourRejected(*fe.rejected())
+                    if complete_cut and params.refinement.fruit_model == "ellipsoid" else None)
         ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), rejected=rejected,
                                        **params.refinement.kwargs())
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels

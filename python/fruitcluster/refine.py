@@ -51,7 +51,7 @@ import numpy as np
 
 from . import _checks, _native
 
-__all__ = ["SphereFit", "EllipsoidFit", "Refined", "RefineOptions", "fit_sphere", "fit_ellipsoid",
+__all__ = ["SphereFit", "EllipsoidFit", "ColourRejected", "Refined", "RefineOptions", "fit_sphere", "fit_ellipsoid",
            "refine_detections", "FRUIT_MODELS"]
 
 #: The fruit bodies ``refine_detections`` can fit (``fruit_model``).
@@ -200,6 +200,33 @@ def fit_ellipsoid(xyz: np.ndarray, *, axis_prior: float = 0.04, prior_weight: fl
                             float("inf"), 0.0, 0, False)
     return EllipsoidFit(np.array(center), np.array(axes), np.array(rot), rms, frac, n, True,
                         taper, np.array(bend), length, width, arc, volume, extent)
+
+
+@dataclass(frozen=True)
+class ColourRejected:
+    """The scan's points the colour filter rejected, for the completion of colour-cut fruit
+    (:func:`refine_detections`' ``rejected``): ``xyz`` (N, 3) float64 every point of the scan,
+    metres; ``mask`` (N,) bool, True where the colour filter rejected the point (and it is
+    valid); ``redness`` (N,) float64 each point's R - G (0..255); ``voxel_size`` (metres): the
+    rejected points near an elongated fruit are voxelized by it (the front end's grid)."""
+
+    xyz: np.ndarray
+    mask: np.ndarray
+    redness: np.ndarray
+    voxel_size: float = 0.004
+
+    def __post_init__(self) -> None:
+        xyz = np.ascontiguousarray(np.asarray(self.xyz, dtype=np.float64)).reshape(-1, 3)
+        n = xyz.shape[0]
+        mask = np.ascontiguousarray(np.asarray(self.mask, dtype=bool)).reshape(-1)
+        red = np.ascontiguousarray(np.asarray(self.redness, dtype=np.float64)).reshape(-1)
+        if mask.shape[0] != n or red.shape[0] != n:
+            raise ValueError(f"rejected: expected one flag and one R - G per point ({n}), "
+                             f"got {mask.shape[0]} and {red.shape[0]}")
+        object.__setattr__(self, "xyz", xyz)
+        object.__setattr__(self, "mask", mask)
+        object.__setattr__(self, "redness", red)
+        object.__setattr__(self, "voxel_size", _checks.real(self.voxel_size, "voxel_size", positive=True))
 
 
 @dataclass(frozen=True)
@@ -382,7 +409,7 @@ _INTEGERS = ("min_points", "reassign")
 def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optional[np.ndarray] = None,
                       potentials: Optional[np.ndarray] = None, rgb: Optional[np.ndarray] = None,
                       options: Optional[RefineOptions] = None,
-                      rejected: Optional[tuple[np.ndarray, np.ndarray]] = None, **settings: Any) -> Refined:
+                      rejected: Optional[ColourRejected] = None, **settings: Any) -> Refined:
     """Merge cluster centres into fruits and fit a body to each (see the module docstring).
 
     Parameters
@@ -398,13 +425,13 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
     options:
         The settings (:class:`RefineOptions`; default: its defaults).
     rejected:
-        Optional ``(points, redness)``: (V, 3) points the colour filter rejected near the
-        fruit (metres; :meth:`fruitcluster.frontend.FrontEnd.rejected_near` makes them,
-        voxel centroids) and (V,) their R - G (0..255). With the ellipsoid model the reported
-        body of a fruit (centre, semi-axes, axis, length, width, volume, radius, RMS) is then
-        completed with those that continue its surface from a fading seam (a bicolour
-        fruit's green part, which the colour filter removed); nothing else changes
-        (rust/core/src/refine/complete.rs, docs/ACCURACY.md).
+        Optional :class:`ColourRejected`: the scan's points the colour filter rejected
+        (:meth:`fruitcluster.frontend.FrontEnd.rejected` makes it). With the ellipsoid model
+        the reported body of an elongated fruit (centre, semi-axes, axis, length, width,
+        volume, radius, RMS) is then completed with the rejected points that continue its
+        surface from a fading seam (a bicolour fruit's green part, which the colour filter
+        removed); nothing else changes (rust/core/src/refine/complete.rs,
+        docs/ACCURACY.md "Colour-cut fruit completed in the core").
     **settings:
         Single settings by name (``fruit_model="ellipsoid"``, ``r_max=0.08``, ...: the fields
         of :class:`RefineOptions`), replacing those of ``options``; another name raises
@@ -434,17 +461,15 @@ def refine_detections(xyz: np.ndarray, clusters: Any = None, *, centers: Optiona
             raise ValueError(f"rgb: expected shape ({m}, 3) to match xyz, got {col.shape}")
         redness = np.ascontiguousarray(col[:, 0] - col[:, 1])
         red_ratio = redness / np.maximum(col[:, 0], 1.0)
-    rej = rej_red = None
+    scan: dict[str, Any] = {}
     if rejected is not None:
-        rp, rr = rejected
-        rej = np.ascontiguousarray(np.asarray(rp, dtype=np.float64)).reshape(-1, 3)
-        rej_red = np.ascontiguousarray(np.asarray(rr, dtype=np.float64)).reshape(-1)
-        if rej_red.shape[0] != rej.shape[0]:
-            raise ValueError(f"rejected: expected one R - G per point ({rej.shape[0]}), got {rej_red.shape[0]}")
+        if not isinstance(rejected, ColourRejected):
+            raise TypeError(f"rejected: expected a ColourRejected, got {type(rejected).__name__}")
+        scan = dict(scan_xyz=rejected.xyz, scan_rejected=rejected.mask, scan_redness=rejected.redness,
+                    scan_voxel=rejected.voxel_size)
     (cen, radii, paper, pot, n_points, rms, frac, group, labels, red,
      (lengths, widths, axes, semi, volumes)) = _native.refine(p, centers, potentials, redness, red_ratio,
-                                                                 rejected=rej, rejected_redness=rej_red,
-                                                                 **opts.native())
+                                                                 **scan, **opts.native())
     return Refined(centers=cen, radii=radii, paper_centers=paper, potentials=pot, n_points=n_points,
                    rms=rms, inlier_fraction=frac, group=group, labels=labels, redness=red,
                    lengths=lengths, widths=widths, axes=axes, semi_axes=semi, volumes=volumes)

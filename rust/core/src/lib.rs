@@ -51,7 +51,7 @@ pub use interrupt::{never, Interrupt};
 pub use knn::knn_mean_distance;
 pub use outliers::{inlier_mask, remove_outliers};
 pub use point::Point;
-pub use refine::{refine, refine_completed, rejected_near, FruitModel, RefineParams, Refined};
+pub use refine::{refine, refine_completed, FruitModel, RefineParams, Refined, ScanRejected};
 pub use spatial::current_threads;
 pub use sphere::{fit_sphere, SphereFit, SphereParams};
 pub use subtractive::{subtractive_clustering, Clusters, Params};

@@ -570,8 +570,8 @@ fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, P
 #[pyo3(signature = (xyz, centers, potentials, redness, red_ratio=None, *, r_min, r_max, radius_prior, prior_weight,
     assign_radius, inlier_tol, merge_fraction, accept_fraction, min_points, reassign, adjacency_distance,
     duplicate_distance, merge_rms_ratio, absorb_fraction, accept_rms, min_redness, flat_ratio, merge_max_rms,
-    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight, min_red_ratio=0.0, rejected=None,
-    rejected_redness=None))]
+    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight, min_red_ratio=0.0, scan_xyz=None,
+    scan_rejected=None, scan_redness=None, scan_voxel=0.004))]
 #[allow(clippy::too_many_arguments)]
 fn refine<'py>(
     py: Python<'py>,
@@ -604,8 +604,10 @@ fn refine<'py>(
     symmetry_weight: f64,
     axis_prior_weight: f64,
     min_red_ratio: f64,
-    rejected: Option<&Bound<'py, PyAny>>,
-    rejected_redness: Option<PyReadonlyArray1<'py, f64>>,
+    scan_xyz: Option<&Bound<'py, PyAny>>,
+    scan_rejected: Option<PyReadonlyArray1<'py, bool>>,
+    scan_redness: Option<PyReadonlyArray1<'py, f64>>,
+    scan_voxel: f64,
 ) -> PyResult<RefineArrays<'py>> {
     let model = match model {
         "sphere" => fc::FruitModel::Sphere,
@@ -649,16 +651,21 @@ fn refine<'py>(
         symmetry_weight,
         axis_prior_weight,
     };
-    let rej = rejected.map(|r| points(r, "rejected")).transpose()?;
-    let rej = rej.as_ref().map(|r| r.rows()).transpose()?;
-    let rej_red: Option<Vec<f64>> =
-        rejected_redness.map(|r| r.as_array().iter().copied().collect());
-    let rejected = match (rej, rej_red.as_deref()) {
-        (Some(p), Some(r)) => Some((p, r)),
-        (None, None) => None,
+    let scan = scan_xyz.map(|r| points(r, "scan_xyz")).transpose()?;
+    let scan = scan.as_ref().map(|r| r.rows()).transpose()?;
+    let flags = scan_rejected.as_ref().map(|r| r.as_slice()).transpose()?;
+    let scan_red = scan_redness.as_ref().map(|r| r.as_slice()).transpose()?;
+    let rejected = match (scan, flags, scan_red) {
+        (Some(xyz), Some(rejected), Some(redness)) => Some(fc::ScanRejected {
+            xyz,
+            rejected,
+            redness,
+            voxel: scan_voxel,
+        }),
+        (None, None, None) => None,
         _ => {
             return Err(PyValueError::new_err(
-                "rejected and rejected_redness: expected both or neither",
+                "scan_xyz, scan_rejected and scan_redness: expected all three or none",
             ))
         }
     };
@@ -693,32 +700,6 @@ fn refine<'py>(
             r.volumes.into_pyarray(py),
         ),
     ))
-}
-
-type RejectedArrays<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>);
-
-/// The colour-rejected points (`rejected` (N,) bool) near the points `near` (within `reach`
-/// metres at least), voxelized by `voxel_size`: (centroids (V, 3), mean `redness` (V,)).
-#[pyfunction]
-fn rejected_near<'py>(
-    py: Python<'py>,
-    xyz: &Bound<'py, PyAny>,
-    rejected: PyReadonlyArray1<'py, bool>,
-    redness: PyReadonlyArray1<'py, f64>,
-    near: &Bound<'py, PyAny>,
-    reach: f64,
-    voxel_size: f64,
-) -> PyResult<RejectedArrays<'py>> {
-    let pts = points(xyz, "xyz")?;
-    let pts = pts.rows()?;
-    let nb = points(near, "near")?;
-    let nb = nb.rows()?;
-    let mask = rejected.as_slice()?;
-    let red = redness.as_slice()?;
-    let (p, r) = detached(py, |_| {
-        fc::rejected_near(pts, mask, red, nb, reach, voxel_size)
-    })?;
-    Ok((point_array(py, p)?, r.into_pyarray(py)))
 }
 
 /// LZF-decompresses `data` into exactly `expected` bytes (PCD binary_compressed). `expected`
@@ -789,7 +770,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fit_sphere, m)?)?;
     m.add_function(wrap_pyfunction!(fit_ellipsoid, m)?)?;
     m.add_function(wrap_pyfunction!(refine, m)?)?;
-    m.add_function(wrap_pyfunction!(rejected_near, m)?)?;
     m.add_function(wrap_pyfunction!(exact_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add_class::<ClusterArrays>()?;

@@ -1,8 +1,10 @@
 //! Stage 6: acceptance tests (size, shape, residual, share on the surface, flatness,
 //! redness; a narrow fruit by its narrow body) and the per-fruit report, strongest first.
 
+use super::complete::{Rejected, ScanRejected};
 use super::shape::Fit;
 use super::{Ctx, Group, Refined};
+use crate::error::Result;
 use crate::point::Point;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -31,9 +33,9 @@ fn plane_rms(p: &[Point], idx: &[usize]) -> f64 {
 pub(super) struct Colour<'a> {
     pub(super) redness: Option<&'a [f64]>,
     pub(super) red_ratio: Option<&'a [f64]>,
-    /// The colour-rejected points near the fruit, which complete a colour-cut fruit's
-    /// reported body (complete.rs).
-    pub(super) rejected: Option<&'a super::complete::Rejected>,
+    /// The scan's colour-rejected points, which complete a colour-cut fruit's reported body
+    /// (complete.rs).
+    pub(super) rejected: Option<&'a super::complete::ScanRejected<'a>>,
 }
 
 /// Mean of `v` over the points `idx`.
@@ -81,7 +83,7 @@ pub(super) fn accept(
     potentials: &[f64],
     colour: Colour<'_>,
     empty: Refined,
-) -> Refined {
+) -> Result<Refined> {
     let prm = &ctx.prm;
     let redness = colour.redness;
     let final_groups: Vec<(usize, &Group)> = groups.iter().map(|(&k, g)| (k, g)).collect();
@@ -127,21 +129,7 @@ pub(super) fn accept(
                 }
             }
             let body = ctx.report_fit(&g.idx, fit);
-            // (completed with the green part of a colour-cut fruit, complete.rs)
-            let done = colour
-                .rejected
-                .and_then(|rej| ctx.complete(&g.idx, &body, rej, colour.red_ratio));
-            let (body, (length, centre)) = match done {
-                Some(c) => {
-                    let sub = Ctx {
-                        p: &c.points,
-                        ..*ctx
-                    };
-                    let all: Vec<usize> = (0..c.points.len()).collect();
-                    (c.body, sub.observed(&all, &c.body))
-                }
-                None => (body, ctx.observed(&g.idx, &body)),
-            };
+            let (length, centre) = ctx.observed(&g.idx, &body);
             Some(Det {
                 key,
                 paper: centers[lead],
@@ -155,6 +143,9 @@ pub(super) fn accept(
         })
         .collect();
     let mut dets: Vec<Det> = checked.into_iter().flatten().collect();
+    if let Some(scan) = colour.rejected {
+        complete_cut(ctx, groups, &mut dets, scan, colour.red_ratio)?;
+    }
     // strongest first, like the clustering (stable: ties keep the key order)
     dets.sort_by(|a, b| b.potential.total_cmp(&a.potential));
     let mut out = empty;
@@ -197,7 +188,47 @@ pub(super) fn accept(
             }
         }
     }
-    out
+    Ok(out)
+}
+
+/// The reported bodies of colour-cut fruit completed with the scan's rejected points near
+/// them (complete.rs): the rejected points within reach of the elongated bodies gathered
+/// once, each fruit completed on its own.
+fn complete_cut(
+    ctx: &Ctx,
+    groups: &BTreeMap<usize, Group>,
+    dets: &mut [Det],
+    scan: &ScanRejected,
+    red_ratio: Option<&[f64]>,
+) -> Result<()> {
+    let bodies: Vec<Fit> = dets
+        .iter()
+        .filter(|d| ctx.completes(&d.body))
+        .map(|d| d.body)
+        .collect();
+    if bodies.is_empty() {
+        return Ok(());
+    }
+    let rejected = Rejected::gather(scan, &bodies)?;
+    let done: Vec<Option<(Fit, f64, Point)>> = dets
+        .par_iter()
+        .map(|d| {
+            let c = ctx.complete(&groups[&d.key].idx, &d.body, &rejected, red_ratio)?;
+            let sub = Ctx {
+                p: &c.points,
+                ..*ctx
+            };
+            let all: Vec<usize> = (0..c.points.len()).collect();
+            let (length, centre) = sub.observed(&all, &c.body);
+            Some((c.body, length, centre))
+        })
+        .collect();
+    for (d, c) in dets.iter_mut().zip(done) {
+        if let Some((body, length, centre)) = c {
+            (d.body, d.length, d.centre) = (body, length, centre);
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -160,6 +160,15 @@ fn median(mut v: Vec<f64>) -> Option<f64> {
 }
 
 impl Ctx<'_> {
+    /// Whether the reported body `body` is one the completion tries: an ellipsoid at least
+    /// ELONGATED times as long as wide.
+    pub(super) fn completes(&self, body: &Fit) -> bool {
+        body.ok
+            && body
+                .ell
+                .is_some_and(|e| e.axes[0] >= ELONGATED * e.mean_equatorial())
+    }
+
     /// The completion of the accepted fruit with points `idx` and reported body `body` (see
     /// the module docs); `ratio`: the points' red shares (R - G) / R, when given.
     pub(super) fn complete(
@@ -169,8 +178,7 @@ impl Ctx<'_> {
         rejected: &Rejected,
         ratio: Option<&[f64]>,
     ) -> Option<Completed> {
-        let e = body.ell.as_ref()?;
-        if !body.ok || e.axes[0] < ELONGATED * e.mean_equatorial() {
+        if !self.completes(body) {
             return None;
         }
         let own: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
@@ -223,9 +231,6 @@ impl Ctx<'_> {
             if new.len() < MIN_ADDED || new.iter().all(|j| added.binary_search(j).is_ok()) {
                 break;
             }
-            let Some(g) = self.test_union(&own, &new, rejected, &added, own_rms, body) else {
-                break;
-            };
             if let (Some(share), Some(r)) = (fruit_share, ratio) {
                 // the fruit's points at the seam: its red share fades toward the green part
                 let at_seam: Vec<f64> = idx
@@ -241,6 +246,9 @@ impl Ctx<'_> {
                     break;
                 }
             }
+            let Some(g) = self.test_union(&own, &new, rejected, &added, own_rms, body) else {
+                break;
+            };
             added = new;
             cur = g;
         }
@@ -324,68 +332,160 @@ impl Ctx<'_> {
 
 const FAILED_FIT: Fit = super::shape::FAILED;
 
-/// The colour-rejected points (`rejected` true) within `reach` of a point of `near` (at least
-/// that, up to twice it: cells of `reach`, the 27 around each of `near`'s), voxelized by
-/// cells of `voxel` (centroids, as [`crate::voxel_downsample`]) with each voxel's mean
-/// `redness`. The input of [`super::refine_completed`] that lets a bicolour fruit's green part
-/// reach the report.
-pub fn rejected_near(
-    xyz: &[Point],
-    rejected: &[bool],
-    redness: &[f64],
-    near: &[Point],
-    reach: f64,
-    voxel: f64,
-) -> Result<(Vec<Point>, Vec<f64>)> {
-    check_positive(reach, "reach")?;
-    check_positive(voxel, "voxel_size")?;
-    check_finite(near, "near")?;
-    if rejected.len() != xyz.len() || redness.len() != xyz.len() {
-        return Err(invalid(
-            "rejected",
-            format!("must have one value per point ({})", xyz.len()),
-        ));
+/// The scan's points the colour filter rejected (the input of
+/// [`super::refine_completed`]): every point `xyz` (metres), whether the colour filter
+/// rejected it (`rejected`), its R - G (`redness`, 0..255), and the voxel edge (metres) by
+/// which those near a fruit are down-sampled (the front end's grid).
+#[derive(Debug, Clone, Copy)]
+pub struct ScanRejected<'a> {
+    pub xyz: &'a [Point],
+    pub rejected: &'a [bool],
+    pub redness: &'a [f64],
+    pub voxel: f64,
+}
+
+/// Cells of the coarse grid by which the rejected points near the bodies are found, metres.
+const GATHER_CELL: f64 = 0.04;
+/// ... a dense grid over the bodies' bounding box up to this many cells (hashed beyond).
+const DENSE_CELLS: u64 = 1 << 22;
+
+impl ScanRejected<'_> {
+    /// The argument checks: one flag and one R - G per point, a positive voxel edge, finite
+    /// rejected points.
+    pub(super) fn check(&self) -> Result<()> {
+        check_positive(self.voxel, "voxel_size")?;
+        let n = self.xyz.len();
+        if self.rejected.len() != n || self.redness.len() != n {
+            return Err(invalid(
+                "rejected",
+                format!(
+                    "expected one flag and one R - G per point ({n}), got {} and {}",
+                    self.rejected.len(),
+                    self.redness.len()
+                ),
+            ));
+        }
+        let bad = (0..n).into_par_iter().any(|i| {
+            self.rejected[i]
+                && (!self.redness[i].is_finite() || self.xyz[i].iter().any(|v| !v.is_finite()))
+        });
+        if bad {
+            return Err(invalid(
+                "rejected",
+                "the rejected points must have finite coordinates and R - G",
+            ));
+        }
+        Ok(())
     }
-    let mut cells: HashSet<[i64; 3], std::hash::BuildHasherDefault<crate::grid::CellHasher>> =
-        HashSet::default();
-    let mut seen: HashSet<[i64; 3], std::hash::BuildHasherDefault<crate::grid::CellHasher>> =
-        HashSet::default();
-    for q in near {
-        let c = cell_of(q, reach);
-        if seen.insert(c) {
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        cells.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
+}
+
+/// Half the extent along each world axis of the box about a body's centre that holds its
+/// surface stretched STRETCH times along the main axis (the equatorial semi-axes widened by
+/// the taper, the bend's offset of the stretched ends added) plus SURFACE_TOL, metres; the
+/// sphere of the body's extent for a body without an ellipsoid.
+fn reach_box(f: &Fit) -> [f64; 3] {
+    let Some(e) = &f.ell else {
+        return [STRETCH * f.radius + SURFACE_TOL; 3];
+    };
+    let a0 = STRETCH * e.axes[0];
+    let widen = 1.0 + e.taper.max(0.0);
+    let bend = 0.5 * e.bend[0].hypot(e.bend[1]) * a0 * STRETCH;
+    let s = [a0, e.axes[1] * widen + bend, e.axes[2] * widen + bend];
+    std::array::from_fn(|w| {
+        (0..3)
+            .map(|k| (s[k] * e.rotation[k][w]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+            + SURFACE_TOL
+    })
+}
+
+impl Rejected {
+    /// The rejected points of `scan` within reach of the bodies `bodies` (the boxes that
+    /// hold their stretched surfaces, [`reach_box`]; found on cells of GATHER_CELL), voxelized by the scan's voxel edge (centroids, as
+    /// [`crate::voxel_downsample`], each voxel's mean R - G).
+    pub(super) fn gather(scan: &ScanRejected, bodies: &[Fit]) -> Result<Rejected> {
+        // the cells of GATHER_CELL that hold each body's reach, on a dense grid over their
+        // bounding box (or hashed when that is huge)
+        let boxes: Vec<([i64; 3], [i64; 3])> = bodies
+            .iter()
+            .map(|f| {
+                let half = reach_box(f);
+                (
+                    cell_of(&std::array::from_fn(|a| f.center[a] - half[a]), GATHER_CELL),
+                    cell_of(&std::array::from_fn(|a| f.center[a] + half[a]), GATHER_CELL),
+                )
+            })
+            .collect();
+        let mut lo = [i64::MAX; 3];
+        let mut hi = [i64::MIN; 3];
+        for (l, h) in &boxes {
+            for a in 0..3 {
+                lo[a] = lo[a].min(l[a]);
+                hi[a] = hi[a].max(h[a]);
+            }
+        }
+        let dim: [u64; 3] = std::array::from_fn(|a| hi[a].abs_diff(lo[a]).saturating_add(1));
+        let total = dim[0].saturating_mul(dim[1]).saturating_mul(dim[2]);
+        let flat = |c: &[i64; 3]| -> Option<usize> {
+            let mut k = 0u64;
+            for a in 0..3 {
+                if c[a] < lo[a] || c[a] > hi[a] {
+                    return None;
+                }
+                k = k * dim[a] + c[a].abs_diff(lo[a]);
+            }
+            usize::try_from(k).ok()
+        };
+        type CellSet = HashSet<[i64; 3], std::hash::BuildHasherDefault<crate::grid::CellHasher>>;
+        let (mut dense, mut hashed) = (Vec::new(), CellSet::default());
+        let use_dense = total <= DENSE_CELLS;
+        if use_dense {
+            dense = vec![false; total as usize];
+        }
+        for (l, h) in &boxes {
+            for x in l[0]..=h[0] {
+                for y in l[1]..=h[1] {
+                    for z in l[2]..=h[2] {
+                        match flat(&[x, y, z]) {
+                            Some(k) if use_dense => dense[k] = true,
+                            _ => {
+                                hashed.insert([x, y, z]);
+                            }
+                        }
                     }
                 }
             }
         }
+        let near = |q: &Point| {
+            let c = cell_of(q, GATHER_CELL);
+            if use_dense {
+                flat(&c).is_some_and(|k| dense[k])
+            } else {
+                hashed.contains(&c)
+            }
+        };
+        let pick: Vec<usize> = (0..scan.xyz.len())
+            .into_par_iter()
+            .filter(|&i| scan.rejected[i] && near(&scan.xyz[i]))
+            .collect();
+        let pts: Vec<Point> = pick.iter().map(|&i| scan.xyz[i]).collect();
+        let v = crate::voxel::voxel_downsample(&pts, scan.voxel)?;
+        let mut red = vec![0.0; v.centroids.len()];
+        for (k, &i) in pick.iter().enumerate() {
+            red[v.inverse[k]] += scan.redness[i];
+        }
+        for (r, &c) in red.iter_mut().zip(&v.counts) {
+            *r /= c as f64;
+        }
+        Rejected::new(&v.centroids, &red)
     }
-    if cells.is_empty() {
-        return Ok((vec![], vec![]));
-    }
-    let pick: Vec<usize> = (0..xyz.len())
-        .into_par_iter()
-        .filter(|&i| rejected[i] && cells.contains(&cell_of(&xyz[i], reach)))
-        .collect();
-    let pts: Vec<Point> = pick.iter().map(|&i| xyz[i]).collect();
-    check_finite(&pts, "xyz")?;
-    let v = crate::voxel::voxel_downsample(&pts, voxel)?;
-    let mut red = vec![0.0; v.centroids.len()];
-    for (k, &i) in pick.iter().enumerate() {
-        red[v.inverse[k]] += redness[i];
-    }
-    for (r, &c) in red.iter_mut().zip(&v.counts) {
-        *r /= c as f64;
-    }
-    Ok((v.centroids, red))
 }
 
 #[cfg(test)]
 mod tests {
     use super::super::{refine, refine_completed, RefineParams, Refined};
-    use super::rejected_near;
+    use super::ScanRejected;
     use crate::interrupt::never;
     use crate::point::Point;
     use crate::test_rng::uniform;
@@ -446,8 +546,26 @@ mod tests {
         b
     }
 
-    fn run(b: &Bicolour, rejected: Option<(&[Point], &[f64])>) -> Refined {
+    /// The scan of `b`: its red points (not rejected) and its green ones (rejected).
+    fn scan(b: &Bicolour, green: &[Point], redness: &[f64]) -> (Vec<Point>, Vec<bool>, Vec<f64>) {
+        let mut xyz = b.red.clone();
+        xyz.extend_from_slice(green);
+        let mut rej = vec![false; b.red.len()];
+        rej.resize(xyz.len(), true);
+        let mut red = b.redness.clone();
+        red.extend_from_slice(redness);
+        (xyz, rej, red)
+    }
+
+    fn run(b: &Bicolour, green: Option<(&[Point], &[f64])>) -> Refined {
         let centre = [b.red[b.red.len() / 2]];
+        let s = green.map(|(g, r)| scan(b, g, r));
+        let rejected = s.as_ref().map(|(xyz, rej, red)| ScanRejected {
+            xyz,
+            rejected: rej,
+            redness: red,
+            voxel: 0.004,
+        });
         refine_completed(
             &b.red,
             &centre,
@@ -523,13 +641,19 @@ mod tests {
         };
         let centre = [b.red[b.red.len() / 2]];
         let plain = refine(&b.red, &centre, &[1.0], None, None, &sphere, &never).unwrap();
+        let (xyz, rej, red) = scan(&b, &b.green, &b.green_redness);
         let with = refine_completed(
             &b.red,
             &centre,
             &[1.0],
             None,
             None,
-            Some((&b.green, &b.green_redness)),
+            Some(ScanRejected {
+                xyz: &xyz,
+                rejected: &rej,
+                redness: &red,
+                voxel: 0.004,
+            }),
             &sphere,
             &never,
         )
@@ -608,24 +732,49 @@ mod tests {
     }
 
     #[test]
-    fn rejected_near_keeps_the_rejected_points_near_the_fruit_voxelized() {
+    fn the_rejected_points_near_the_bodies_are_gathered_voxelized() {
         let xyz = [
             [0.0, 0.0, 0.0],
             [0.001, 0.001, 0.001], // same 4 mm voxel as the first
             [0.05, 0.0, 0.0],
-            [0.5, 0.5, 0.5], // far
+            [0.9, 0.9, 0.9], // far
             [0.02, 0.0, 0.0],
         ];
         let rejected = [true, true, true, true, false];
         let red = [10.0, 20.0, -5.0, 0.0, 99.0];
-        let (p, r) =
-            rejected_near(&xyz, &rejected, &red, &[[0.02, 0.0, 0.0]], 0.08, 0.004).unwrap();
-        assert_eq!(p.len(), 2);
-        assert_eq!(r, vec![15.0, -5.0]);
-        assert!((p[0][0] - 0.0005).abs() < 1e-12);
-        assert!(rejected_near(&xyz, &rejected[..2], &red, &[], 0.08, 0.004).is_err());
-        assert!(rejected_near(&xyz, &rejected, &red, &[], 0.0, 0.004).is_err());
-        let (p, _) = rejected_near(&xyz, &rejected, &red, &[], 0.08, 0.004).unwrap();
-        assert!(p.is_empty());
+        let scan = ScanRejected {
+            xyz: &xyz,
+            rejected: &rejected,
+            redness: &red,
+            voxel: 0.004,
+        };
+        scan.check().unwrap();
+        let body = super::Fit {
+            center: [0.02, 0.0, 0.0],
+            radius: 0.05,
+            rms: 0.001,
+            ok: true,
+            ell: None,
+        };
+        let r = super::Rejected::gather(&scan, &[body]).unwrap();
+        assert_eq!(r.points.len(), 2);
+        let mut got: Vec<f64> = r.redness.clone();
+        got.sort_by(f64::total_cmp);
+        assert_eq!(got, vec![-5.0, 15.0]);
+        assert!(r.points.iter().any(|p| (p[0] - 0.0005).abs() < 1e-12));
+        let short = ScanRejected {
+            rejected: &rejected[..2],
+            ..scan
+        };
+        assert!(short.check().is_err());
+        let nan = [[f64::NAN; 3]];
+        let bad = ScanRejected {
+            xyz: &nan,
+            rejected: &[true],
+            redness: &[0.0],
+            voxel: 0.004,
+        };
+        assert!(bad.check().is_err());
+        assert!(ScanRejected { voxel: 0.0, ..scan }.check().is_err());
     }
 }

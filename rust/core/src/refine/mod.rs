@@ -32,7 +32,7 @@ mod merge;
 mod segments;
 mod shape;
 
-pub use complete::rejected_near;
+pub use complete::ScanRejected;
 pub use shape::FruitModel;
 
 use crate::check::{check_finite, check_positive};
@@ -326,12 +326,11 @@ pub fn refine(
     )
 }
 
-/// [`refine`], with the colour-rejected points near the fruit (`rejected`: voxel centroids,
-/// metres, and their mean R - G, 0..255; [`rejected_near`] makes them): with the ellipsoid
-/// model each accepted fruit's reported body (centre, semi-axes, axis, length, width,
-/// volume, radius, RMS) is then completed with those that continue its surface (a bicolour
-/// fruit's green part, refine/complete.rs). Nothing else changes (the decisions, the counts,
-/// the labels); the result does not depend on the order of the rejected points either.
+/// [`refine`], with the scan's colour-rejected points (`rejected`, [`ScanRejected`]): with
+/// the ellipsoid model each accepted elongated fruit's reported body (centre, semi-axes,
+/// axis, length, width, volume, radius, RMS) is then completed with the rejected points that
+/// continue its surface (a bicolour fruit's green part, refine/complete.rs). Nothing else
+/// changes (the decisions, the counts, the labels).
 #[allow(clippy::too_many_arguments)]
 pub fn refine_completed(
     xyz: &[Point],
@@ -339,19 +338,15 @@ pub fn refine_completed(
     potentials: &[f64],
     redness: Option<&[f64]>,
     red_ratio: Option<&[f64]>,
-    rejected: Option<(&[Point], &[f64])>,
+    rejected: Option<ScanRejected>,
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
     validate(xyz, centers, potentials, redness, prm)?;
-    let rejected = match rejected {
-        Some((p, r)) if prm.model == FruitModel::Ellipsoid => Some(complete::Rejected::new(p, r)?),
-        Some((p, r)) => {
-            complete::Rejected::new(p, r)?; // checked alike, unused by the sphere
-            None
-        }
-        None => None,
-    };
+    if let Some(r) = &rejected {
+        r.check()?;
+    }
+    let rejected = rejected.filter(|_| prm.model == FruitModel::Ellipsoid);
     if red_ratio.is_some_and(|q| q.len() != xyz.len()) {
         return Err(invalid(
             "rgb",
@@ -388,7 +383,7 @@ fn refine_canonical(
     potentials: &[f64],
     redness: Option<&[f64]>,
     red_ratio: Option<&[f64]>,
-    rejected: Option<&complete::Rejected>,
+    rejected: Option<&ScanRejected>,
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
@@ -506,9 +501,7 @@ fn refine_canonical(
         red_ratio,
         rejected,
     };
-    Ok(accept::accept(
-        &ctx, &groups, centers, potentials, colour, empty,
-    ))
+    accept::accept(&ctx, &groups, centers, potentials, colour, empty)
 }
 
 #[cfg(test)]
