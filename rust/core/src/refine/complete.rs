@@ -6,8 +6,9 @@
 //! body of each accepted fruit is refitted to its own points plus the rejected points that
 //! continue its surface:
 //!
-//! * on the surface of the current body stretched [`STRETCH`] times along its main axis
-//!   (within [`SURFACE_TOL`]; a cut body closes a little past the cut);
+//! * on the surface of the current body or of that body stretched [`STRETCH`] times along
+//!   its main axis (within [`SURFACE_TOL`]; a cut body closes a little past the cut, and
+//!   each round's body a little past the green points it holds);
 //! * reached from the fruit's points through steps of at most [`STEP`], the chain starting
 //!   at a *seam* of rejected points whose R - G is above [`SEAM`] (a bicolour fruit's ripening
 //!   gradient; leaves, stems and green neighbours meet a red fruit with R - G well below 0);
@@ -207,8 +208,11 @@ impl Ctx<'_> {
             // the points added before) in steps of at most STEP
             let mut on: HashMap<usize, bool> = HashMap::new();
             let mut on_surface = |j: usize| {
-                *on.entry(j)
-                    .or_insert_with(|| stretched_distance(&cur, &rejected.points[j]) < SURFACE_TOL)
+                *on.entry(j).or_insert_with(|| {
+                    let q = &rejected.points[j];
+                    self.surface_distance(q, &cur) < SURFACE_TOL
+                        || stretched_distance(&cur, q) < SURFACE_TOL
+                })
             };
             let mut reached: HashSet<usize> = HashSet::new();
             let mut stack: Vec<usize> = seam
@@ -346,6 +350,10 @@ pub struct ScanRejected<'a> {
 
 /// Cells of the coarse grid by which the rejected points near the bodies are found, metres.
 const GATHER_CELL: f64 = 0.04;
+/// The rejected points are gathered within the body stretched this much along its main
+/// axis: more than STRETCH, since each round's body grows toward the green end (a green part
+/// as long as the red part's body, and half again).
+const GATHER_STRETCH: f64 = 2.5;
 /// ... a dense grid over the bodies' bounding box up to this many cells (hashed beyond).
 const DENSE_CELLS: u64 = 1 << 22;
 
@@ -380,16 +388,16 @@ impl ScanRejected<'_> {
 }
 
 /// Half the extent along each world axis of the box about a body's centre that holds its
-/// surface stretched STRETCH times along the main axis (the equatorial semi-axes widened by
-/// the taper, the bend's offset of the stretched ends added) plus SURFACE_TOL, metres; the
-/// sphere of the body's extent for a body without an ellipsoid.
+/// surface stretched GATHER_STRETCH times along the main axis (the equatorial semi-axes
+/// widened by the taper, the bend's offset of the stretched ends added) plus SURFACE_TOL,
+/// metres; the sphere of the body's extent for a body without an ellipsoid.
 fn reach_box(f: &Fit) -> [f64; 3] {
     let Some(e) = &f.ell else {
         return [STRETCH * f.radius + SURFACE_TOL; 3];
     };
-    let a0 = STRETCH * e.axes[0];
+    let a0 = GATHER_STRETCH * e.axes[0];
     let widen = 1.0 + e.taper.max(0.0);
-    let bend = 0.5 * e.bend[0].hypot(e.bend[1]) * a0 * STRETCH;
+    let bend = 0.5 * e.bend[0].hypot(e.bend[1]) * a0;
     let s = [a0, e.axes[1] * widen + bend, e.axes[2] * widen + bend];
     std::array::from_fn(|w| {
         (0..3)
