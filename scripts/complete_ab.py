@@ -15,6 +15,7 @@ centre moved more than 1 mm.
     python scripts/complete_ab.py --split tuning
     python scripts/complete_ab.py --split none --seeds 200-239 --families bell/rgbd-single
     python scripts/complete_ab.py --split validation --families ALL   # read once per candidate
+    python scripts/complete_ab.py --cost /tmp/acc_scene1e6.npz        # seconds, without / with
 """
 
 from __future__ import annotations
@@ -83,6 +84,27 @@ def scene_rows(fam: str, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def cost(path: str, rounds: int = 5) -> None:
+    """run_detect on the scene `path` (an .npz of xyz, rgb) without and with the completion,
+    alternating, `rounds` times each (after one warm-up): total and refine seconds."""
+    import time
+
+    z = np.load(path)
+    xyz, rgb = z["xyz"], z["rgb"]
+    params = DetectParams.from_kwargs()
+    run_detect(xyz, rgb, params, complete_cut=True)
+    res: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    for _ in range(rounds):
+        for c in (False, True):
+            t = time.perf_counter()
+            d = run_detect(xyz, rgb, params, complete_cut=c)
+            res[c].append((time.perf_counter() - t, d.timings["refine"]))
+    a, b = np.array(res[False]), np.array(res[True])
+    print(f"{xyz.shape[0]} points, {len(d)} detections; without: total median {np.median(a[:, 0]):.3f} s "
+          f"(refine {np.median(a[:, 1]):.3f}); with: {np.median(b[:, 0]):.3f} s (refine {np.median(b[:, 1]):.3f}); "
+          f"B/A per round {np.round(b[:, 0] / a[:, 0], 3).tolist()}, median {np.median(b[:, 0] / a[:, 0]):.3f}")
+
+
 def parse_seeds(text: str) -> Optional[list[int]]:
     out: list[int] = []
     for part in (s for s in text.split(",") if s):
@@ -98,7 +120,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seeds", default="", help="comma-separated seeds or ranges (200-239)")
     ap.add_argument("--list", action="store_true", help="every fruit whose centre moved more than 1 mm")
     ap.add_argument("--json", default="", help="write the per-fruit rows here")
+    ap.add_argument("--cost", default="", help="time the completion on this .npz scene (xyz, rgb) instead")
     a = ap.parse_args(argv)
+    if a.cost:
+        cost(a.cost)
+        return 0
     fams = [s for s in a.families.split(",") if s]
     if fams == ["ALL"]:
         from fruitcluster.scenes.families import FAMILIES
