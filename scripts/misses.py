@@ -1,11 +1,12 @@
 """Which stage of detect() lost each missed fruit (issue 13; docs/ACCURACY.md "Misses").
 
 For every counted fruit of the chosen scenes that detect() misses, the points it has after each
-stage (scan, colour filter, voxels, outlier removal), whether a cluster centre lies on it, and
-what the refinement did with its points: merged into a detection of another fruit, or rejected
-by an acceptance test (found by re-running the refinement with that test relaxed alone; the
-acceptance tests run after every merge, so relaxing them changes nothing else). A voxel belongs
-to the fruit most of its points were measured on.
+stage (scan, colour filter, voxels, outlier removal: how many of its voxels the rule removed as
+too sparse or too dense, against the scan's bounds mu +- alpha sigma), whether a cluster centre
+lies on it, and what the refinement did with its points: merged into a detection of another
+fruit, or rejected by an acceptance test (found by re-running the refinement with that test
+relaxed alone; the acceptance tests run after every merge, so relaxing them changes nothing
+else). A voxel belongs to the fruit most of its points were measured on.
 
     python scripts/misses.py --split tuning                       # every tuning family
     python scripts/misses.py --split tuning --families bell/rgbd-single --params '{"alpha": 1.0}'
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from fruitcluster import evaluate
-from fruitcluster.clustering import subtractive_clustering
+from fruitcluster.clustering import knn_mean_distance, subtractive_clustering
 from fruitcluster.frontend import run_front_end
 from fruitcluster.params import DetectParams
 from fruitcluster.refine import refine_detections
@@ -61,6 +62,14 @@ def classify(scene: Any, params: DetectParams) -> list[dict[str, Any]]:
     row_fid = counts.argmax(axis=1) - 1
     kept_fid = row_fid[fe.keep]
     cen_fid = kept_fid[cl.center_indices]
+    # the outlier rule's bounds (Eqs. 2-4 over the whole scan), to say why a fruit voxel went
+    fp = params.front_end
+    if fp.alpha is not None and m:
+        dl = knn_mean_distance(fe.cloud, fp.k)
+        mu, sd = float(dl.mean()), float(dl.std())
+        hi, lo = mu + fp.alpha * sd, (mu - fp.alpha * sd if fp.two_sided else -np.inf)
+    else:
+        dl, hi, lo = np.zeros(m), np.inf, -np.inf
     relaxed = {name: refine_detections(fe.points, cl, rgb=col, **{**kw, **over}) for name, over in RELAX.items()}
     every = {k: v for over in RELAX.values() for k, v in over.items()}
     relaxed["all"] = refine_detections(fe.points, cl, rgb=col, **{**kw, **every})
@@ -69,11 +78,18 @@ def classify(scene: Any, params: DetectParams) -> list[dict[str, Any]]:
         fi = int(gidx[j])
         rec: dict[str, Any] = dict(
             fruit=fi, radius=float(f.radii[fi]), visible=float(f.visible_fraction[fi]),
+            kind=["red", "bicolour", "green"][int(f.kind[fi])],
             scan=int(np.count_nonzero(scene.fruit_id == fi)),
             colour=int(np.count_nonzero(fid_fruit == fi)),
             voxels=int(np.count_nonzero(row_fid == fi)),
             inliers=int(np.count_nonzero(kept_fid == fi)),
             centres=int(np.count_nonzero(cen_fid == fi)))
+        vox = row_fid == fi
+        # fruit voxels the outlier rule removed as too sparse (d_l >= mu + alpha sigma) or too
+        # dense (d_l <= mu - alpha sigma), the median d_l of its voxels and the scan's bounds (mm)
+        rec.update(sparse=int(np.count_nonzero(vox & (dl >= hi))), dense=int(np.count_nonzero(vox & (dl <= lo))),
+                   d_mm=round(1e3 * float(np.median(dl[vox])), 1) if vox.any() else None,
+                   hi_mm=round(1e3 * hi, 1), lo_mm=round(1e3 * lo, 1))
         mine = kept_fid == fi
         lab = ref.labels[mine]
         on = lab[lab >= 0]
@@ -143,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     per = collections.Counter((r["family"], r["stage"]) for r in recs)
     for (fam, st), v in sorted(per.items()):
         print(f"  {fam:22s} {st:12s} {v}")
+    kinds = collections.Counter((r["stage"], r["kind"], "scan<20" if r["scan"] < 20 else "scan>=20") for r in recs)
+    for (st, kind, sz), v in sorted(kinds.items()):
+        print(f"  {st:12s} {kind:9s} {sz:9s} {v}")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(recs, fh, indent=1)
