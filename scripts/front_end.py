@@ -13,8 +13,10 @@ outlier, flying pixel ...).
 
 ``--keep-groups LINK,N`` replays detect() with one more rule emulated in Python (scipy) after the
 paper's: voxels the rule removed are kept again when they form a group of at least N such voxels
-linked at LINK metres (an isolated compact cap rather than sparse noise); it prints the tallies
-of both and the scenes whose counts differ. A measurement, not a detect() option.
+linked at LINK metres (an isolated compact cap rather than sparse noise; ``LINK,N,all``: when the
+LINK-linked component of the whole cloud they lie in has at least N voxels); ``--min-points N``
+replays it with the refinement's ``min_points`` set to N (alone or with ``--keep-groups``). It
+prints the tallies of both and the scenes whose counts differ. A measurement, not a detect() option.
 
     python scripts/front_end.py --split tuning
     python scripts/front_end.py --split none --families bell/rgbd-single,lamuyo/rgbd-single,\\
@@ -32,6 +34,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 import fruitcluster.frontend as frontend
+import fruitcluster.refine as refine
 from fruitcluster import evaluate
 from fruitcluster.clustering import knn_mean_distance
 from fruitcluster.params import DetectParams
@@ -120,8 +123,9 @@ def table(recs: list[dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
-def keep_groups(link: float, n_min: int) -> Callable[..., np.ndarray]:
-    """The paper's outlier rule, then voxels it removed kept again in groups of >= n_min linked at link m."""
+def keep_groups(link: float, n_min: int, whole: bool = False) -> Callable[..., np.ndarray]:
+    """The paper's outlier rule, then voxels it removed kept again in groups of >= n_min linked at
+    ``link`` metres (groups of removed voxels, or with ``whole`` components of the whole cloud)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -132,10 +136,12 @@ def keep_groups(link: float, n_min: int) -> Callable[..., np.ndarray]:
         keep = np.array(paper(cloud, k, alpha, two_sided, allow_large=allow_large))
         rem = np.flatnonzero(~keep)
         if rem.size:
-            pairs = cKDTree(cloud[rem]).query_pairs(link, output_type="ndarray")
-            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(rem.size, rem.size))
+            pts = cloud if whole else cloud[rem]
+            pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
+            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
             _, lab = connected_components(g, directed=False)
-            keep[rem[np.bincount(lab)[lab] >= n_min]] = True
+            size = np.bincount(lab)[lab]
+            keep[rem[(size[rem] if whole else size) >= n_min]] = True
         return keep
     return rule
 
@@ -163,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--families", default=None, help="comma-separated")
     ap.add_argument("--seeds", default=None, help="comma-separated, ranges a-b allowed")
     ap.add_argument("--params", default="{}", help="detect() keywords as JSON")
-    ap.add_argument("--keep-groups", default=None, help="LINK,N: also replay with that rule (see above)")
+    ap.add_argument("--keep-groups", default=None, help="LINK,N or LINK,N,all: also replay with that rule (see above)")
+    ap.add_argument("--min-points", type=int, default=None, help="also replay with this refinement min_points")
     ap.add_argument("--json", default=None, help="write the per-fruit records here")
     a = ap.parse_args(argv)
     params = DetectParams.from_kwargs(**json.loads(a.params))
@@ -184,24 +191,33 @@ def main(argv: list[str] | None = None) -> int:
     names = sorted({p for p, _ in parts}, key=lambda p: -parts[(p, "voxels")])
     print("voxels (removed by the outlier rule) by part: "
           + ", ".join(f"{p} {parts[(p, 'voxels')]} ({parts[(p, 'removed')]})" for p in names))
-    if a.keep_groups:
-        link, n_min = a.keep_groups.split(",")
-        rule = keep_groups(float(link), int(n_min))
+    if a.keep_groups or a.min_points is not None:
         paper = frontend.remove_outliers
+        rule = paper
+        if a.keep_groups:
+            g = a.keep_groups.split(",")
+            rule = keep_groups(float(g[0]), int(g[1]), whole=g[2:] == ["all"])  # type: ignore[assignment]
+        refine_detections = refine.refine_detections
+
+        def with_min_points(*args: Any, **kw: Any) -> Any:
+            return refine_detections(*args, **{**kw, "min_points": a.min_points})
         tot = np.zeros((2, 3), np.int64)
         for fam, seed in pairs:
             sc = cached_scene(fam, seed)
             t0 = _tally(sc, params)
             frontend.remove_outliers = rule  # type: ignore[assignment]
+            if a.min_points is not None:
+                refine.refine_detections = with_min_points  # type: ignore[assignment]
             try:
                 t1 = _tally(sc, params)
             finally:
                 frontend.remove_outliers = paper
+                refine.refine_detections = refine_detections  # type: ignore[assignment]
             tot += np.array([t0, t1])
             if t0 != t1:
                 print(f"  {fam} {seed}: TP/FP/FN {t0} -> {t1}")
         print(f"TP/FP/FN paper rule {tuple(int(x) for x in tot[0])}, with --keep-groups {a.keep_groups} "
-              f"{tuple(int(x) for x in tot[1])}")
+              f"--min-points {a.min_points}: {tuple(int(x) for x in tot[1])}")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(recs, fh, indent=1)
