@@ -669,6 +669,22 @@ mod tests {
         assert_eq!(format!("{plain:?}"), format!("{with:?}"));
     }
 
+    #[test]
+    fn the_completion_gives_the_same_bits_on_any_thread_count() {
+        let c = [0.2, -0.1, 0.9];
+        let b = bicolour(&half_seen(c, 0.08, 0.04, 4000), c[0] - 0.02);
+        crate::test_pool::assert_same_bits(&[2, 3], || {
+            let r = run(&b, Some((&b.green, &b.green_redness)));
+            let mut v: Vec<f64> = r.centers.iter().flatten().copied().collect();
+            v.extend(&r.lengths);
+            v.extend(&r.widths);
+            v.extend(r.semi_axes.iter().flatten());
+            v.extend(&r.volumes);
+            v.extend(&r.rms);
+            v
+        });
+    }
+
     /// The red fruit of the counter-cases: a whole 16 x 8 cm fruit seen from one side, red
     /// share even (no fading seam).
     fn red_fruit(c: Point) -> Bicolour {
