@@ -129,10 +129,10 @@ def run_detect(xyz: Any, rgb: Any, params: DetectParams, *, complete_cut: bool =
     if params.refine:
         t0 = time.perf_counter()
         # looked up at call time (not imported by name), so that a wrapped refine_detections is used
-        rejected = (refine.ColourRejected(*fe.rejected())
-                    if complete_cut and params.refinement.fruit_model == "ellipsoid" else None)
-        ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), rejected=rejected,
-                                       **params.refinement.kwargs())
+        kw = params.refinement.kwargs()
+        if complete_cut and params.refinement.fruit_model == "ellipsoid":
+            kw["rejected"] = refine.ColourRejected(*fe.rejected())
+        ref = refine.refine_detections(fe.points, clusters, rgb=fe.point_colors(), **kw)
         centers, potentials, point_labels = ref.centers, ref.potentials, ref.labels
         fruits = FruitModels(centers=ref.centers, radii=ref.radii, n_points=ref.n_points,
                              paper_centers=ref.paper_centers, lengths=ref.lengths, widths=ref.widths,
