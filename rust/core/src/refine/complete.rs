@@ -1,9 +1,10 @@
 //! Report-only completion of colour-cut fruit: a bicolour fruit's green part fails the colour
 //! filter (Eq. 1) before the refinement sees a point of it, so its body is fitted to the red
 //! part only and its centre slides along the axis to the red part's middle
-//! (docs/ACCURACY.md, "Colour-cut fruit completed in the core"). Given the colour-rejected
-//! points near the fruit ([`Rejected`]: voxel centroids and their mean R - G), the reported
-//! body of each accepted fruit is refitted to its own points plus the rejected points that
+//! (docs/ACCURACY.md, "Colour-cut fruit completed in the core"). Given the scan's
+//! colour-rejected points ([`ScanRejected`]), those near the accepted elongated fruit are
+//! gathered ([`Rejected::gather`]: voxel centroids and their mean R - G), and the reported
+//! body of each such fruit is refitted to its own points plus the rejected points that
 //! continue its surface:
 //!
 //! * on the surface of the current body or of that body stretched [`STRETCH`] times along
@@ -55,13 +56,13 @@ const ROUNDS: usize = 6;
 const MIN_ADDED: usize = 3;
 /// Bodies at least this elongated (main semi-axis over the mean equatorial one) are
 /// completed: the slide of the centre along the axis is a property of elongated bodies,
-/// whose reported centre is read along the axis (0: every body).
+/// whose reported centre is read along the axis.
 const ELONGATED: f64 = 1.25;
 /// The union's body at least this elongated (main semi-axis over the mean equatorial one) ...
 const PROLATE: f64 = 1.0;
 /// ... its main axis within about 30 degrees of the fruit's (|cos| at least this).
 const AXIS_COS: f64 = 0.866;
-/// The fruit's points at the seam (within STEP of an added seam point) have a median red
+/// The fruit's points at the seam (within STEP of an added point) have a median red
 /// share (R - G) / R at most this times the fruit's median (a fading gradient).
 const FADE: f64 = 0.9;
 
