@@ -462,6 +462,57 @@ pub(super) fn merge_touching(
     Ok(())
 }
 
+/// Stage 3b (the ellipsoid pass, after re-assignment): groups that re-assignment brought
+/// within the ellipsoid pass' bridge of each other, which stage 2 never tested (`tested`:
+/// the pairs it tested, by the keys of the groups it started from), merge as in stage 2
+/// (the same tests: common body, waist, crease, narrow body). Re-assignment hands each
+/// point to the plausible body it lies closest to, so the points between two parts of one
+/// fruit that a group without a plausible body held (a strip along a leaf's edge, a
+/// fragment) now belong to those parts, which touch across that strip where stage 2 saw a
+/// gap wider than the bridge. Pairs stage 2 refused are not tested again.
+pub(super) fn merge_reassigned(
+    ctx: &Ctx,
+    tested: &BTreeSet<(usize, usize)>,
+    n_c: usize,
+    groups: &mut BTreeMap<usize, Group>,
+    stop: &mut Stop,
+) -> Result<()> {
+    let Some(reach) = ctx.crease_reach else {
+        return Ok(());
+    };
+    // the key of the group holding each of stage 2's groups now (by their clusters)
+    let mut key_of = vec![usize::MAX; n_c];
+    for (&k, g) in groups.iter() {
+        for &id in &g.ids {
+            if let Some(slot) = key_of.get_mut(id) {
+                *slot = k;
+            }
+        }
+    }
+    let key = |a: usize| key_of.get(a).copied().filter(|&k| k != usize::MAX);
+    let before: BTreeSet<(usize, usize)> = tested
+        .iter()
+        .filter_map(|&(a, b)| {
+            let (ka, kb) = (key(a)?, key(b)?);
+            (ka != kb).then_some((ka.min(kb), ka.max(kb)))
+        })
+        .collect();
+    let mut label = vec![-1i64; ctx.p.len()];
+    for (&k, g) in groups.iter() {
+        for &i in &g.idx {
+            label[i] = k as i64;
+        }
+    }
+    let fresh: BTreeSet<(usize, usize)> = super::segments::adjacent_pairs(ctx.p, &label, reach)
+        .into_iter()
+        .filter(|pair| !before.contains(pair))
+        .collect();
+    if fresh.is_empty() {
+        return Ok(());
+    }
+    merge_touching(ctx, &fresh, n_c, groups, stop)
+}
+
 /// Stage 5: plausible bodies whose centres are closer than duplicate_distance times the
 /// smaller one's size are one fruit (closest pair first, ties by index), until none is left.
 pub(super) fn merge_duplicates(
@@ -735,6 +786,77 @@ pub(super) mod tests {
             (eq - 0.025).abs() < 0.004 && (e.axes[0] - 0.1).abs() < 0.01,
             "{e:?}"
         );
+    }
+
+    /// The groups left after stage 3b ([`super::merge_reassigned`]) of the ellipsoid pass on
+    /// two groups (keys 0 and 1) of the points `pts` split by `side`, each with its own
+    /// ellipsoid fit (as re-assignment leaves them), stage 2 having tested `tested`.
+    fn after_reassigned(
+        pts: &[Point],
+        side: impl Fn(&Point) -> bool,
+        tested: &[(usize, usize)],
+    ) -> Vec<Vec<usize>> {
+        let prm = RefineParams::default();
+        let ctx = Ctx {
+            p: pts,
+            prm,
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(2.0 * prm.adjacency_distance),
+        };
+        let mut groups = std::collections::BTreeMap::new();
+        for k in 0..2 {
+            let idx: Vec<usize> = (0..pts.len())
+                .filter(|&i| side(&pts[i]) == (k == 1))
+                .collect();
+            let fit = ctx.fit(&idx, None, 150);
+            assert!(ctx.plausible(&fit), "{fit:?}");
+            groups.insert(
+                k,
+                Group {
+                    ids: vec![k],
+                    idx,
+                    fit,
+                },
+            );
+        }
+        let never = || false;
+        let mut stop = super::super::Stop {
+            step: 0,
+            interrupt: &never,
+        };
+        let tested: std::collections::BTreeSet<(usize, usize)> = tested.iter().copied().collect();
+        super::merge_reassigned(&ctx, &tested, 2, &mut groups, &mut stop).unwrap();
+        groups.into_values().map(|g| g.idx).collect()
+    }
+
+    #[test]
+    fn parts_of_one_fruit_reassignment_brought_together_merge() {
+        // a fruit 10 x 8 cm seen from one side, in two parts that touch (re-assignment
+        // handed them the strip between them): stage 3b merges them
+        let pts: Vec<Point> = sphere([0.0; 3], 1.0, 4000)
+            .iter()
+            .map(|q| [0.2 + 0.05 * q[0], 0.1 + 0.04 * q[1], 0.9 + 0.04 * q[2]])
+            .filter(|q| q[2] > 0.89)
+            .collect();
+        let side = |q: &Point| q[0] > 0.21;
+        let merged = after_reassigned(&pts, side, &[]);
+        assert_eq!(merged.len(), 1);
+        assert_eq!(merged[0].len(), pts.len());
+        // ... but a pair stage 2 already tested (and refused) is not tested again
+        assert_eq!(after_reassigned(&pts, side, &[(0, 1)]).len(), 2);
+    }
+
+    #[test]
+    fn touching_fruits_reassignment_brought_together_stay_two() {
+        // two 8 cm fruits touching, seen from one side; and two pointed fruits side by side
+        let mut pts: Vec<Point> = sphere([0.0; 3], 0.04, 3000);
+        pts.extend(sphere([0.079, 0.0, 0.0], 0.04, 3000));
+        pts.retain(|q| q[2] > -0.01);
+        assert_eq!(after_reassigned(&pts, |q| q[0] > 0.0395, &[]).len(), 2);
+        let mut pts = thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.0, 0.0005);
+        pts.extend(thin_fruit([0.0, 0.05, 0.0], 0.1, 0.025, 0.7, 0.0, 0.0005));
+        assert_eq!(after_reassigned(&pts, |q| q[1] > 0.025, &[]).len(), 2);
     }
 
     #[test]

@@ -396,6 +396,8 @@ fn refine_canonical(
         },
     };
     let mut stop = Stop { step: 0, interrupt };
+    // the ellipsoid pass' tested pairs (by the keys of the sphere pass' groups)
+    let mut tested: Option<BTreeSet<(usize, usize)>> = None;
     let mut groups = match prm.model {
         FruitModel::Sphere => {
             let (seg, mut groups) = segments::segments(&ctx, centers);
@@ -460,10 +462,14 @@ fn refine_canonical(
             // no lower than the ellipsoid's; on the tuning families the same scores as with
             // ellipsoid refits, with a third fewer ellipsoid fits)
             merge::merge_touching(&ctx, &touching, n_c, &mut groups, &mut stop)?;
+            tested = Some(touching);
             groups
         }
     };
     segments::reassign(&ctx, &mut groups, interrupt)?;
+    if let Some(tested) = &tested {
+        merge::merge_reassigned(&ctx, tested, n_c, &mut groups, &mut stop)?;
+    }
     absorb::absorb_fragments(&ctx, &mut groups, &mut stop)?;
     merge::merge_duplicates(&ctx, &mut groups, &mut stop)?;
     let colour = accept::Colour { redness, red_ratio };
