@@ -91,12 +91,20 @@ pub(super) fn accept(
                 // a narrow fruit whose per-axis body the size prior widened or lengthened past
                 // the tests (a 24 cm pointed fruit fitted 32 cm long): its narrow body decides
                 // (the ellipsoid pass merges its parts by that body, merge.rs)
+                // (and failing that, its free body: the narrow body without size prior, the
+                // long-fruit aspect bound, merge.rs `free_fit`)
                 None if ctx.may_be_narrow(&g.fit) => {
                     let narrow = ctx.narrow_fit(&g.idx, ctx.fit_points);
-                    if !ctx.is_narrow(&narrow) {
-                        return None;
+                    let tested = |c: &Ctx, f: &Fit| {
+                        c.is_narrow(f).then(|| body_tests(c, &g.idx, f)).flatten()
+                    };
+                    match tested(ctx, &narrow) {
+                        Some(frac) => (narrow, frac),
+                        None => {
+                            let (free_ctx, free) = ctx.free_fit(&g.idx, ctx.fit_points);
+                            (free, tested(&free_ctx, &free)?)
+                        }
                     }
-                    (narrow, body_tests(ctx, &g.idx, &narrow)?)
                 }
                 None => return None,
             };

@@ -153,6 +153,11 @@ const NARROW_ASPECT: f64 = 1.5;
 /// ... the narrow body's RMS at most this share of a per-axis body that failed the fit tests.
 const NARROW_GAIN: f64 = 0.9;
 
+/// The free body's aspect bound (see [`Ctx::free_fit`]): pointed (Palermo / Ramiro-like)
+/// fruit are 15-25 cm long and 4-6 cm wide (issue 13, after seed catalogues), up to 6.25
+/// times as long as wide, beyond the per-axis body's max_aspect (5).
+const FREE_ASPECT: f64 = 6.5;
+
 /// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
 const CONTACT_SAMPLES: usize = 32;
 
@@ -295,13 +300,57 @@ impl Ctx<'_> {
             return None; // the parts lie off the body: not a body too wide for them
         }
         let narrow = self.narrow_fit(&union, self.merge_points);
-        if !self.is_narrow(&narrow) || !self.explains_both(a, b, &narrow) {
+        if let Some(f) = self.narrow_merges(a, b, &fit, fitted, &narrow, reach) {
+            return Some(f);
+        }
+        if narrow.ok && !self.waist_allows(a, b, &narrow, reach) {
+            return None; // a waist under the narrow body: two fruits, whatever their body
+        }
+        // the free body: the same tests, the long-fruit aspect bound
+        let (free_ctx, free) = self.free_fit(&union, self.merge_points);
+        free_ctx.narrow_merges(a, b, &fit, fitted, &free, reach)
+    }
+
+    /// Whether the narrow body `narrow` of groups a and b merges them (see
+    /// [`Ctx::try_merge`]; `fit`: their per-axis common body, `fitted`: whether it passed
+    /// the fit tests).
+    fn narrow_merges(
+        &self,
+        a: &Group,
+        b: &Group,
+        fit: &Fit,
+        fitted: bool,
+        narrow: &Fit,
+        reach: f64,
+    ) -> Option<Fit> {
+        if !self.is_narrow(narrow) || !self.explains_both(a, b, narrow) {
             return None;
         }
         if !fitted && fit.ok && narrow.rms > NARROW_GAIN * fit.rms {
             return None; // no better explanation than the body that failed
         }
-        self.waist_allows(a, b, &narrow, reach).then_some(narrow)
+        self.waist_allows(a, b, narrow, reach).then_some(*narrow)
+    }
+
+    /// The free body of the points `idx`: the narrow fruit's body ([`Ctx::narrow_fit`])
+    /// without a size prior, and the context that judges it, whose aspect bound is a long
+    /// fruit's ([`FREE_ASPECT`]); at most `max_points` points. Tried after the narrow body
+    /// (merges, acceptance) when that fails: two parts of a long curved fruit fix its length
+    /// and its bend, and any pull toward the typical size, even on the scale alone, holds the
+    /// fit of such a fruit in a wide body bent the wrong way (a 24.7 x 4.4 cm curved fruit on
+    /// the tuning families: 4.4-5.0 mm RMS under every prior weight tried, 0.9 mm and
+    /// 24.2 x 4.8 cm without; docs/ACCURACY.md "Second detections"). The range, aspect,
+    /// symmetry, taper and bend priors stay.
+    pub(super) fn free_fit(&self, idx: &[usize], max_points: usize) -> (Ctx<'_>, Fit) {
+        let ctx = Ctx {
+            prm: super::RefineParams {
+                max_aspect: self.prm.max_aspect.max(FREE_ASPECT),
+                ..self.prm
+            },
+            ..*self
+        };
+        let f = ctx.narrow_fit_weighted(idx, max_points, 0.0);
+        (ctx, f)
     }
 
     /// The fit tests of a common body `fit` of groups a and b: plausible, holding at least
@@ -857,6 +906,87 @@ pub(super) mod tests {
         let mut pts = thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.0, 0.0005);
         pts.extend(thin_fruit([0.0, 0.05, 0.0], 0.1, 0.025, 0.7, 0.0, 0.0005));
         assert_eq!(after_reassigned(&pts, |q| q[1] > 0.025, &[]).len(), 2);
+    }
+
+    /// The ellipsoid pass' context (defaults) and two groups of the points `pts` split by
+    /// `side`, with their own ellipsoid fits.
+    fn two_groups(pts: &[Point], side: impl Fn(&Point) -> bool) -> (Ctx<'_>, Group, Group) {
+        let prm = RefineParams::default();
+        let ctx = Ctx {
+            p: pts,
+            prm,
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(2.0 * prm.adjacency_distance),
+        };
+        let group = |want: bool| {
+            let idx: Vec<usize> = (0..pts.len()).filter(|&i| side(&pts[i]) == want).collect();
+            let fit = ctx.fit(&idx, None, 150);
+            Group {
+                ids: vec![usize::from(want)],
+                idx,
+                fit,
+            }
+        };
+        let (a, b) = (group(false), group(true));
+        (ctx, a, b)
+    }
+
+    #[test]
+    fn a_long_curved_fruit_merges_by_its_free_body() {
+        // a pointed fruit 25 x 4.4 cm (aspect 5.7, beyond the per-axis max_aspect),
+        // tapered and curved (end slope 0.45), seen from one side, in two parts
+        let pts = thin_fruit([0.2, 0.1, 0.8], 0.125, 0.022, 0.6, 0.45, 0.0005);
+        let (ctx, a, b) = two_groups(&pts, |q| q[0] > 0.22);
+        let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
+        // the premise: no body with a size prior explains the two parts
+        let fit = ctx.fit(&union, None, 150);
+        assert!(!ctx.explains_both(&a, &b, &fit), "{fit:?}");
+        let narrow = ctx.narrow_fit(&union, 150);
+        assert!(
+            !(ctx.is_narrow(&narrow) && ctx.explains_both(&a, &b, &narrow)),
+            "{narrow:?}"
+        );
+        let f = ctx.try_merge(&a, &b).expect("one fruit");
+        let e = f.ell.expect("an ellipsoid");
+        assert!(
+            (e.axes[0] - 0.125).abs() < 0.015 && (e.mean_equatorial() - 0.022).abs() < 0.005,
+            "{e:?}"
+        );
+        // ... and the acceptance takes it as one fruit (by the same free body)
+        let r = super::super::refine(
+            &pts,
+            &[pts[100], pts[pts.len() - 100]],
+            &[1.0, 1.0],
+            None,
+            None,
+            &RefineParams::default(),
+            &crate::interrupt::never,
+        )
+        .unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+    }
+
+    #[test]
+    fn long_thin_fruits_touching_stay_two_under_the_free_body() {
+        // two pointed fruits 25 x 4.4 cm side by side, touching: a wide body, no free body
+        let mut pts = thin_fruit([0.0; 3], 0.125, 0.022, 0.6, 0.0, 0.0005);
+        pts.extend(thin_fruit(
+            [0.0, 0.044, 0.0],
+            0.125,
+            0.022,
+            0.6,
+            0.0,
+            0.0005,
+        ));
+        let (ctx, a, b) = two_groups(&pts, |q| q[1] > 0.022);
+        assert!(ctx.try_merge(&a, &b).is_none());
+        // ... and two 14 x 4.4 cm fruits tip to tip (the second mirrored), which one thin
+        // body 28 cm long within the free body's aspect bound could span: the waist
+        let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.022, -0.6, 0.0, 0.0005);
+        pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.022, 0.6, 0.0, 0.0005));
+        let (ctx, a, b) = two_groups(&pts, |q| q[0] > 0.0);
+        assert!(ctx.try_merge(&a, &b).is_none());
     }
 
     #[test]

@@ -169,9 +169,20 @@ impl Ctx<'_> {
     /// of them. The reported body ([`Ctx::report_fit`]) and the ellipsoid pass' narrow-fruit
     /// decisions (refine/merge.rs, accept.rs) share it.
     pub(super) fn narrow_fit(&self, idx: &[usize], max_points: usize) -> Fit {
+        self.narrow_fit_weighted(idx, max_points, REPORT_SIZE_WEIGHT)
+    }
+
+    /// [`Ctx::narrow_fit`] with the scale prior's weight `size_weight` (0: no size prior;
+    /// refine/merge.rs [`Ctx::free_fit`]).
+    pub(super) fn narrow_fit_weighted(
+        &self,
+        idx: &[usize],
+        max_points: usize,
+        size_weight: f64,
+    ) -> Fit {
         let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
         let prm = EllipsoidParams {
-            prior_weight: REPORT_SIZE_WEIGHT,
+            prior_weight: size_weight,
             taper_weight: REPORT_TAPER_WEIGHT,
             size_prior: SizePrior::Mean,
             ..self.ellipsoid_params(max_points)
