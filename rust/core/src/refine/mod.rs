@@ -30,6 +30,7 @@ mod accept;
 mod merge;
 mod segments;
 mod shape;
+mod view;
 
 pub use shape::FruitModel;
 
