@@ -41,7 +41,7 @@ fn mean_over(v: &[f64], idx: &[usize]) -> f64 {
 /// The shape tests of the body `fit` of the points `idx`: a plausible body with at least
 /// accept_fraction of the points on its surface, RMS at most accept_rms, and no plane that
 /// explains the points better (flat_ratio); the share on the surface if it passes.
-pub(super) fn body_tests(ctx: &Ctx, idx: &[usize], fit: &Fit) -> Option<f64> {
+fn body_tests(ctx: &Ctx, idx: &[usize], fit: &Fit) -> Option<f64> {
     let prm = &ctx.prm;
     if !ctx.plausible(fit) {
         return None;
@@ -132,26 +132,6 @@ pub(super) fn accept(
         })
         .collect();
     let mut dets: Vec<Det> = checked.into_iter().flatten().collect();
-    // a one-sided scan: no body in front of the surface it was fitted to (refine/view.rs)
-    if prm.model == super::FruitModel::Ellipsoid {
-        let items: Vec<_> = dets
-            .iter()
-            .map(|d| {
-                let idx = &groups[&d.key].idx;
-                let (mean, _) = super::view::centroid_normal(ctx.p, idx);
-                (mean, d.body.center, idx.len() >= super::view::VIEW_POINTS)
-            })
-            .collect();
-        if let Some(sensor) = super::view::sensor_position(&items) {
-            for d in &mut dets {
-                let idx = &groups[&d.key].idx;
-                if let Some((body, frac)) = super::view::behind_fit(ctx, idx, &d.body, &sensor) {
-                    d.body = body;
-                    d.frac = frac;
-                }
-            }
-        }
-    }
     // strongest first, like the clustering (stable: ties keep the key order)
     dets.sort_by(|a, b| b.potential.total_cmp(&a.potential));
     let mut out = empty;

@@ -31,7 +31,6 @@ mod accept;
 mod merge;
 mod segments;
 mod shape;
-mod view;
 
 pub use shape::FruitModel;
 
