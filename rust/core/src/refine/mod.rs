@@ -15,9 +15,8 @@
 //! 3. re-assignment of points to the body they fit best, and re-fitting — [`segments`];
 //! 4. absorption of fragments lying mostly inside bigger bodies, smallest first — [`absorb`];
 //! 5. merging of bodies whose centres nearly coincide — [`merge`];
-//! 6. acceptance tests (size, shape, residual, share on the surface, flatness, redness), on a
-//!    one-sided scan no body in front of its points ([`view`]), and the per-fruit report —
-//!    [`accept`].
+//! 6. acceptance tests (size, shape, residual, share on the surface, flatness, redness) and
+//!    the per-fruit report — [`accept`].
 //!
 //! With the sphere model every step follows the NumPy implementation it replaced (kept as the
 //! test reference, tests/reference_refine.py) decision for decision, including orders and
