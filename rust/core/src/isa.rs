@@ -3,8 +3,8 @@
 //!
 //! Every SIMD kernel is written once, as plain Rust the compiler vectorises, behind the
 //! [`Kernel`] trait; [`run`] compiles it three times on x86-64 (baseline SSE2, AVX2 + FMA,
-//! AVX-512 F/DQ + FMA) and calls the widest build the running CPU supports, so one wheel
-//! runs everywhere and uses the wide units where they exist. The level is detected once
+//! AVX-512 F/DQ + FMA; both wide ones with POPCNT) and calls the widest build the running
+//! CPU supports, so one wheel runs everywhere and uses the wide units where they exist. The level is detected once
 //! per process ([`detected`]); the kernels' entry points also take it explicitly, so that
 //! tests can run each kernel at every level the CPU has.
 
@@ -50,14 +50,18 @@ pub fn detected() -> Isa {
 fn detect() -> Isa {
     #[cfg(target_arch = "x86_64")]
     {
+        // (POPCNT: every CPU with AVX2 has it, but `avx2` does not imply it for the compiler,
+        // which would otherwise count bits in a dozen instructions.)
+        let popcnt = is_x86_feature_detected!("popcnt");
         if is_x86_feature_detected!("avx512f")
             && is_x86_feature_detected!("avx512dq")
             && is_x86_feature_detected!("avx2")
             && is_x86_feature_detected!("fma")
+            && popcnt
         {
             return Isa::Avx512;
         }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && popcnt {
             return Isa::Avx2;
         }
     }
@@ -80,25 +84,25 @@ pub(crate) fn run<K: Kernel>(level: Isa, kernel: K) -> K::Output {
     match level.min(detected()) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `detected()` returned Avx512 (or wider) only after `is_x86_feature_detected!`
-        // found avx512f, avx512dq, avx2 and fma on this CPU: exactly the features
+        // found avx512f, avx512dq, avx2, fma and popcnt on this CPU: exactly the features
         // `avx512` enables.
         Isa::Avx512 => unsafe { avx512(kernel) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `detected()` returned Avx2 or wider only after `is_x86_feature_detected!`
-        // found avx2 and fma on this CPU: the features `avx2` enables.
+        // found avx2, fma and popcnt on this CPU: the features `avx2` enables.
         Isa::Avx2 => unsafe { avx2(kernel) },
         _ => kernel.run::<false>(),
     }
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+#[target_feature(enable = "avx512f,avx512dq,avx2,fma,popcnt")]
 fn avx512<K: Kernel>(kernel: K) -> K::Output {
     kernel.run::<true>()
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
+#[target_feature(enable = "avx2,fma,popcnt")]
 fn avx2<K: Kernel>(kernel: K) -> K::Output {
     kernel.run::<true>()
 }

@@ -241,6 +241,17 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     if s.copies != copies {
         threshold(s, limit);
     }
+    // Single copies and few kept (nearly every point): the kept distances alone, in
+    // registers-sized arrays of fixed length, so that no loop after this has a variable trip
+    // count or a vector tail.
+    if s.unit && copies as usize <= FIXED {
+        let mut sd = [f64::INFINITY; FIXED];
+        compact_fixed(&s.masks, &s.d2, &mut sd);
+        let (n, m) = (copies as usize, need as usize);
+        if let Some(found) = fixed_single_copies(&sd, n, m, k, (short, limit)) {
+            return Some(found);
+        }
+    }
     // The kept distances alone when every candidate is a single copy (their places are
     // needed only for copies and ties, and then compacted again).
     let n = compact(s, !s.unit);
@@ -280,6 +291,98 @@ fn compact(s: &mut Scratch, places: bool) -> usize {
         }
     }
     n
+}
+
+/// Kept candidates up to which [`nearest`] works on fixed-length arrays
+/// ([`fixed_single_copies`]); a little over k = 16 keeps ~20.
+pub(super) const FIXED: usize = 32;
+
+/// [`compact`] of at most [`FIXED`] marked candidates' distances into `sd` (the rest of it
+/// left as it was).
+#[inline(always)]
+fn compact_fixed(masks: &[u64], d2: &[f64], sd: &mut [f64; FIXED]) {
+    let mut n = 0;
+    for (c, &mask) in masks.iter().enumerate() {
+        let mut mask = mask;
+        while mask != 0 {
+            let j = c * 64 + mask.trailing_zeros() as usize;
+            // (n < FIXED: at most FIXED are marked.)
+            sd[n & (FIXED - 1)] = d2[j];
+            n += 1;
+            mask &= mask - 1;
+        }
+    }
+}
+
+/// [`nearest_single_copies`] for at most [`FIXED`] kept distances (`sd[..n]`, candidate
+/// order; infinite beyond) parted by a threshold ([`split_fixed`]; `short` keeps fewer
+/// than `m`, `limit` all `n`): every loop but the sum runs over the whole array
+/// (the padding never lies under a finite threshold), without a branch. `None` where the
+/// split declines (the ranking then decides, [`nearest_single_copies`]).
+#[inline(always)]
+pub(super) fn fixed_single_copies(
+    sd: &[f64; FIXED],
+    n: usize,
+    m: usize,
+    k: usize,
+    (short, limit): (f64, f64),
+) -> Option<(f64, f64)> {
+    let t = split_fixed(sd, n, m, short, limit)?;
+    // The m under `t`, in candidate order (the write index never passes the lane's own, so
+    // it stays below FIXED), then zeros: the lane after them may hold one left out.
+    let mut kept = [0.0f64; FIXED + 1];
+    let mut at = 0;
+    for &d in sd {
+        kept[at & (FIXED - 1)] = d;
+        at += (d <= t) as usize;
+    }
+    kept[m] = 0.0;
+    let mut roots = [0.0f64; FIXED];
+    for (r, &d) in roots.iter_mut().zip(&kept) {
+        *r = d.sqrt();
+    }
+    let sum = roots[..m].iter().fold(0.0, |sum, &root| sum + root);
+    // The farthest of them, in four lanes (`x > acc` selects are `maxpd`: no NaN here).
+    let mut far = [0.0f64; 4];
+    for four in kept[..FIXED].chunks_exact(4) {
+        for (f, &d) in far.iter_mut().zip(four) {
+            *f = if d > *f { d } else { *f };
+        }
+    }
+    let farthest = far.iter().fold(0.0, |a: f64, &f| if f > a { f } else { a });
+    Some((sum / k as f64, farthest))
+}
+
+/// [`split_at`] over a fixed-length array whose first `n` values are the kept (infinite
+/// beyond, never under a finite threshold): the same threshold, without a vector tail.
+#[inline(always)]
+pub(super) fn split_fixed(
+    sd: &[f64; FIXED],
+    n: usize,
+    m: usize,
+    short: f64,
+    limit: f64,
+) -> Option<f64> {
+    if n == m {
+        return Some(limit);
+    }
+    let (mut lo, mut hi) = (short, limit);
+    for _ in 0..SPLIT_STEPS {
+        let mid = 0.5 * (lo + hi);
+        if !(mid > lo && mid < hi) {
+            return None;
+        }
+        let c = sd.iter().fold(0usize, |c, &d| c + (d <= mid) as usize);
+        if c == m {
+            return Some(mid);
+        }
+        // Which side moves is a coin toss: chosen on the bits, not by a branch.
+        let above = 0u64.wrapping_sub((c > m) as u64);
+        let (mid, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
+        hi = f64::from_bits((mid & above) | (h & !above));
+        lo = f64::from_bits((l & above) | (mid & !above));
+    }
+    None
 }
 
 /// Bisection steps [`split_at`] takes before it leaves a point to the ranking.

@@ -405,3 +405,57 @@ fn threshold_split_parts_exactly_m_or_declines() {
     // All kept are wanted: the limit itself.
     assert_eq!(split_at(&[0.4, 0.1], 2, 0.0, 0.5), Some(0.5));
 }
+
+#[test]
+fn fixed_length_selection_is_the_sorted_rule_or_declines() {
+    use super::block::{fixed_single_copies, split_fixed, FIXED};
+    // Kept distances (candidate order) padded with infinities: the m nearest's roots summed
+    // in candidate order, bit for bit, and the farthest of them; ties at the m-th place (and
+    // values an ulp apart) decline, leaving the point to the ranking.
+    let mut rng = Rng(17);
+    let mut parted = 0;
+    for trial in 0..2000 {
+        let n = 1 + (rng.uniform() * FIXED as f64) as usize;
+        let m = 1 + (rng.uniform() * n as f64) as usize;
+        let mut sd = [f64::INFINITY; FIXED];
+        for d in &mut sd[..n] {
+            // Every fourth trial on a coarse lattice of values: ties.
+            *d = if trial % 4 == 0 {
+                (rng.uniform() * 6.0).floor() * 0.25
+            } else {
+                rng.uniform()
+            };
+        }
+        let limit = sd[..n].iter().fold(0.0, |a: f64, &d| a.max(d));
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| sd[a].total_cmp(&sd[b]).then(a.cmp(&b)));
+        let tie = m < n && sd[order[m - 1]] == sd[order[m]];
+        let split = split_fixed(&sd, n, m, 0.0, limit);
+        if let Some(t) = split {
+            assert_eq!(sd.iter().filter(|&&d| d <= t).count(), m, "trial {trial}");
+        }
+        match fixed_single_copies(&sd, n, m, m, (0.0, limit)) {
+            Some((mean, farthest)) => {
+                assert!(!tie, "trial {trial}: a tie at the m-th place was parted");
+                parted += 1;
+                let mut chosen = order[..m].to_vec();
+                chosen.sort_unstable();
+                let sum = chosen.iter().fold(0.0, |s, &j| s + sd[j].sqrt());
+                assert_eq!(mean.to_bits(), (sum / m as f64).to_bits(), "trial {trial}");
+                assert_eq!(farthest, sd[order[m - 1]], "trial {trial}");
+            }
+            None => assert!(split.is_none(), "trial {trial}"),
+        }
+    }
+    assert!(parted > 1000, "{parted}");
+    // All kept wanted: the limit itself; a full array.
+    let mut full = [0.0; FIXED];
+    for (i, d) in full.iter_mut().enumerate() {
+        *d = (FIXED - i) as f64;
+    }
+    let want = full.iter().fold(0.0, |s: f64, &d| s + d.sqrt()) / FIXED as f64;
+    assert_eq!(
+        fixed_single_copies(&full, FIXED, FIXED, FIXED, (0.0, FIXED as f64)),
+        Some((want, FIXED as f64))
+    );
+}
