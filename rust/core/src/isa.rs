@@ -4,9 +4,9 @@
 //! Every SIMD kernel is written once, as plain Rust the compiler vectorises, behind the
 //! [`Kernel`] trait; [`run`] compiles it three times on x86-64 (baseline SSE2, AVX2 + FMA,
 //! AVX-512 F/DQ + FMA; both wide ones with POPCNT) and calls the widest build the running
-//! CPU supports, so one wheel runs everywhere and uses the wide units where they exist. The level is detected once
-//! per process ([`detected`]); the kernels' entry points also take it explicitly, so that
-//! tests can run each kernel at every level the CPU has.
+//! CPU supports, so one wheel runs everywhere and uses the wide units where they exist. The
+//! level is detected once per process ([`detected`]); the kernels' entry points also take
+//! it explicitly, so that tests can run each kernel at every level the CPU has.
 
 use std::sync::OnceLock;
 

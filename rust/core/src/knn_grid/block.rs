@@ -133,8 +133,12 @@ pub(super) fn gather(soa: &Soa, ranges: &[(usize, usize)], s: &mut Scratch) {
     // whole masks of 64, needs its NaN.
     s.d2.resize(total.div_ceil(64) * 64, f64::NAN);
     s.d2[padded..].fill(f64::NAN);
-    s.sel.resize(total, 0);
-    s.sd.resize(total, 0.0);
+    s.masks.resize(total.div_ceil(64), 0);
+    // (Grown only: they are written before they are read, up to `total`.)
+    if s.sel.len() < total {
+        s.sel.resize(total, 0);
+        s.sd.resize(total, 0.0);
+    }
 }
 
 /// The k-NN mean of sorted position `p` over the gathered candidates (`at`: its own place
@@ -227,8 +231,14 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
     }
     // Far more than needed (a poor guess): halve the threshold's excess a few times, so
     // that ranking stays cheap. Any threshold keeping enough gives the same answer.
+    // (For k up to 16, down to what the fixed-length arrays below hold.)
+    let most = if need <= 16 {
+        (2 * need + 16).min(FIXED as u64)
+    } else {
+        2 * need + 16
+    };
     let mut tries = 0;
-    while copies > 2 * need + 16 && tries < 6 {
+    while copies > most && tries < 6 {
         let mid = 0.5 * (short + limit);
         let c = threshold(s, mid);
         if c >= need {
@@ -248,8 +258,16 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
         let mut sd = [f64::INFINITY; FIXED];
         compact_fixed(&s.masks, &s.d2, &mut sd);
         let (n, m) = (copies as usize, need as usize);
-        if let Some(found) = fixed_single_copies(&sd, n, m, k, (short, limit)) {
-            return Some(found);
+        // (The shortest of four lengths that holds them: a little over k kept.)
+        let ends = (short, limit);
+        let found = match n {
+            0..=8 => fixed_single_copies::<8>(&sd, n, m, k, ends),
+            9..=16 => fixed_single_copies::<16>(&sd, n, m, k, ends),
+            17..=24 => fixed_single_copies::<24>(&sd, n, m, k, ends),
+            _ => fixed_single_copies::<FIXED>(&sd, n, m, k, ends),
+        };
+        if found.is_some() {
+            return found;
         }
     }
     // The kept distances alone when every candidate is a single copy (their places are
@@ -314,22 +332,24 @@ fn compact_fixed(masks: &[u64], d2: &[f64], sd: &mut [f64; FIXED]) {
     }
 }
 
-/// [`nearest_single_copies`] for at most [`FIXED`] kept distances (`sd[..n]`, candidate
-/// order; infinite beyond) parted by a threshold ([`split_fixed`]; `short` keeps fewer
-/// than `m`, `limit` all `n`): every loop but the sum runs over the whole array
-/// (the padding never lies under a finite threshold), without a branch. `None` where the
-/// split declines (the ranking then decides, [`nearest_single_copies`]).
+/// [`nearest_single_copies`] for at most `L` (a multiple of 8, at most [`FIXED`]) kept
+/// distances (`sd[..n]`, candidate order; infinite beyond) parted by a threshold
+/// ([`split_fixed`]; `short` keeps fewer than `m`, `limit` all `n`): every loop but the sum
+/// runs over the first `L` lanes (the padding never lies under a finite threshold), without
+/// a branch. `None` where the split declines (the ranking then decides,
+/// [`nearest_single_copies`]).
 #[inline(always)]
-pub(super) fn fixed_single_copies(
+pub(super) fn fixed_single_copies<const L: usize>(
     sd: &[f64; FIXED],
     n: usize,
     m: usize,
     k: usize,
     (short, limit): (f64, f64),
 ) -> Option<(f64, f64)> {
+    let sd: &[f64; L] = sd[..L].try_into().ok()?;
     let t = split_fixed(sd, n, m, short, limit)?;
     // The m under `t`, in candidate order (the write index never passes the lane's own, so
-    // it stays below FIXED), then zeros: the lane after them may hold one left out.
+    // it stays below L), then zeros: the lane after them may hold one left out.
     let mut kept = [0.0f64; FIXED + 1];
     let mut at = 0;
     for &d in sd {
@@ -337,14 +357,14 @@ pub(super) fn fixed_single_copies(
         at += (d <= t) as usize;
     }
     kept[m] = 0.0;
-    let mut roots = [0.0f64; FIXED];
+    let mut roots = [0.0f64; L];
     for (r, &d) in roots.iter_mut().zip(&kept) {
         *r = d.sqrt();
     }
     let sum = roots[..m].iter().fold(0.0, |sum, &root| sum + root);
     // The farthest of them, in four lanes (`x > acc` selects are `maxpd`: no NaN here).
     let mut far = [0.0f64; 4];
-    for four in kept[..FIXED].chunks_exact(4) {
+    for four in kept[..L].chunks_exact(4) {
         for (f, &d) in far.iter_mut().zip(four) {
             *f = if d > *f { d } else { *f };
         }
@@ -356,8 +376,8 @@ pub(super) fn fixed_single_copies(
 /// [`split_at`] over a fixed-length array whose first `n` values are the kept (infinite
 /// beyond, never under a finite threshold): the same threshold, without a vector tail.
 #[inline(always)]
-pub(super) fn split_fixed(
-    sd: &[f64; FIXED],
+pub(super) fn split_fixed<const L: usize>(
+    sd: &[f64; L],
     n: usize,
     m: usize,
     short: f64,
@@ -509,16 +529,18 @@ pub(super) fn rank_lanes<const L: usize>(of: &[f32], all: &[f32], rank: &mut [u3
 #[inline(always)]
 pub(super) fn threshold(s: &mut Scratch, limit: f64) -> u64 {
     let total = s.total;
-    s.masks.clear();
-    s.masks.extend(s.d2.chunks_exact(64).map(|chunk| {
-        let mut mask = 0u64;
+    // (In place: `gather` sized the masks for the block.)
+    let mut ones = 0;
+    for (mask, chunk) in s.masks.iter_mut().zip(s.d2.chunks_exact(64)) {
+        let mut bits = 0u64;
         for (b, &d) in chunk.iter().enumerate().take(64) {
-            mask |= ((d <= limit) as u64) << b;
+            bits |= ((d <= limit) as u64) << b;
         }
-        mask
-    }));
+        *mask = bits;
+        ones += bits.count_ones() as u64;
+    }
     s.copies = if s.unit {
-        s.masks.iter().map(|m| m.count_ones() as u64).sum()
+        ones
     } else {
         s.d2[..total]
             .iter()

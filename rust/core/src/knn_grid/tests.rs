@@ -434,7 +434,14 @@ fn fixed_length_selection_is_the_sorted_rule_or_declines() {
         if let Some(t) = split {
             assert_eq!(sd.iter().filter(|&&d| d <= t).count(), m, "trial {trial}");
         }
-        match fixed_single_copies(&sd, n, m, m, (0.0, limit)) {
+        let lanes = n.div_ceil(8) * 8;
+        let got = match lanes {
+            8 => fixed_single_copies::<8>(&sd, n, m, m, (0.0, limit)),
+            16 => fixed_single_copies::<16>(&sd, n, m, m, (0.0, limit)),
+            24 => fixed_single_copies::<24>(&sd, n, m, m, (0.0, limit)),
+            _ => fixed_single_copies::<FIXED>(&sd, n, m, m, (0.0, limit)),
+        };
+        match got {
             Some((mean, farthest)) => {
                 assert!(!tie, "trial {trial}: a tie at the m-th place was parted");
                 parted += 1;
@@ -455,7 +462,7 @@ fn fixed_length_selection_is_the_sorted_rule_or_declines() {
     }
     let want = full.iter().fold(0.0, |s: f64, &d| s + d.sqrt()) / FIXED as f64;
     assert_eq!(
-        fixed_single_copies(&full, FIXED, FIXED, FIXED, (0.0, FIXED as f64)),
+        fixed_single_copies::<FIXED>(&full, FIXED, FIXED, FIXED, (0.0, FIXED as f64)),
         Some((want, FIXED as f64))
     );
 }
