@@ -259,7 +259,8 @@ pub(super) fn nearest(s: &mut Scratch, need: u64, k: usize, cert2: f64) -> Optio
         compact_fixed(&s.masks, &s.d2, &mut sd);
         let (n, m) = (copies as usize, need as usize);
         // (The shortest of four lengths that holds them: a little over k kept.)
-        let ends = (short, limit);
+        // (The first split at the previous point's farthest: about where the m-th lies.)
+        let ends = (short, s.guess2, limit);
         let found = match n {
             0..=8 => fixed_single_copies::<8>(&sd, n, m, k, ends),
             9..=16 => fixed_single_copies::<16>(&sd, n, m, k, ends),
@@ -334,7 +335,8 @@ fn compact_fixed(masks: &[u64], d2: &[f64], sd: &mut [f64; FIXED]) {
 
 /// [`nearest_single_copies`] for at most `L` (a multiple of 8, at most [`FIXED`]) kept
 /// distances (`sd[..n]`, candidate order; infinite beyond) parted by a threshold
-/// ([`split_fixed`]; `short` keeps fewer than `m`, `limit` all `n`): every loop but the sum
+/// ([`split_fixed`]; `short` keeps fewer than `m`, `limit` all `n`, `first`: where to split
+/// first): every loop but the sum
 /// runs over the first `L` lanes (the padding never lies under a finite threshold), without
 /// a branch. `None` where the split declines (the ranking then decides,
 /// [`nearest_single_copies`]).
@@ -344,10 +346,10 @@ pub(super) fn fixed_single_copies<const L: usize>(
     n: usize,
     m: usize,
     k: usize,
-    (short, limit): (f64, f64),
+    (short, first, limit): (f64, f64, f64),
 ) -> Option<(f64, f64)> {
     let sd: &[f64; L] = sd[..L].try_into().ok()?;
-    let t = split_fixed(sd, n, m, short, limit)?;
+    let t = split_fixed(sd, n, m, (short, first), limit)?;
     // The m under `t`, in candidate order (the write index never passes the lane's own, so
     // it stays below L), then zeros: the lane after them may hold one left out.
     let mut kept = [0.0f64; FIXED + 1];
@@ -374,21 +376,28 @@ pub(super) fn fixed_single_copies<const L: usize>(
 }
 
 /// [`split_at`] over a fixed-length array whose first `n` values are the kept (infinite
-/// beyond, never under a finite threshold): the same threshold, without a vector tail.
+/// beyond, never under a finite threshold), without a vector tail, its first split at
+/// `first` if that lies inside the interval (the previous point's farthest: about where
+/// the m-th lies). Which threshold is found changes only the work: any under which exactly
+/// `m` lie parts the same `m`.
 #[inline(always)]
 pub(super) fn split_fixed<const L: usize>(
     sd: &[f64; L],
     n: usize,
     m: usize,
-    short: f64,
+    (short, first): (f64, f64),
     limit: f64,
 ) -> Option<f64> {
     if n == m {
         return Some(limit);
     }
     let (mut lo, mut hi) = (short, limit);
+    let mut mid = if first > lo && first < hi {
+        first
+    } else {
+        0.5 * (lo + hi)
+    };
     for _ in 0..SPLIT_STEPS {
-        let mid = 0.5 * (lo + hi);
         if !(mid > lo && mid < hi) {
             return None;
         }
@@ -398,9 +407,10 @@ pub(super) fn split_fixed<const L: usize>(
         }
         // Which side moves is a coin toss: chosen on the bits, not by a branch.
         let above = 0u64.wrapping_sub((c > m) as u64);
-        let (mid, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
-        hi = f64::from_bits((mid & above) | (h & !above));
-        lo = f64::from_bits((l & above) | (mid & !above));
+        let (b, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
+        hi = f64::from_bits((b & above) | (h & !above));
+        lo = f64::from_bits((l & above) | (b & !above));
+        mid = 0.5 * (lo + hi);
     }
     None
 }

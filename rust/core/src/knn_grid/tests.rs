@@ -430,16 +430,18 @@ fn fixed_length_selection_is_the_sorted_rule_or_declines() {
         let mut order: Vec<usize> = (0..n).collect();
         order.sort_by(|&a, &b| sd[a].total_cmp(&sd[b]).then(a.cmp(&b)));
         let tie = m < n && sd[order[m - 1]] == sd[order[m]];
-        let split = split_fixed(&sd, n, m, 0.0, limit);
+        // The first split anywhere (inside the interval or not): only the work changes.
+        let first = rng.uniform() * 1.2 * limit;
+        let split = split_fixed(&sd, n, m, (0.0, first), limit);
         if let Some(t) = split {
             assert_eq!(sd.iter().filter(|&&d| d <= t).count(), m, "trial {trial}");
         }
         let lanes = n.div_ceil(8) * 8;
         let got = match lanes {
-            8 => fixed_single_copies::<8>(&sd, n, m, m, (0.0, limit)),
-            16 => fixed_single_copies::<16>(&sd, n, m, m, (0.0, limit)),
-            24 => fixed_single_copies::<24>(&sd, n, m, m, (0.0, limit)),
-            _ => fixed_single_copies::<FIXED>(&sd, n, m, m, (0.0, limit)),
+            8 => fixed_single_copies::<8>(&sd, n, m, m, (0.0, first, limit)),
+            16 => fixed_single_copies::<16>(&sd, n, m, m, (0.0, first, limit)),
+            24 => fixed_single_copies::<24>(&sd, n, m, m, (0.0, first, limit)),
+            _ => fixed_single_copies::<FIXED>(&sd, n, m, m, (0.0, first, limit)),
         };
         match got {
             Some((mean, farthest)) => {
@@ -462,7 +464,33 @@ fn fixed_length_selection_is_the_sorted_rule_or_declines() {
     }
     let want = full.iter().fold(0.0, |s: f64, &d| s + d.sqrt()) / FIXED as f64;
     assert_eq!(
-        fixed_single_copies::<FIXED>(&full, FIXED, FIXED, FIXED, (0.0, FIXED as f64)),
+        fixed_single_copies::<FIXED>(&full, FIXED, FIXED, FIXED, (0.0, 1.0, FIXED as f64)),
         Some((want, FIXED as f64))
     );
+}
+
+#[test]
+fn every_kept_length_matches_the_scan_bit_for_bit() {
+    // k from 1 to 33 (kept counts on both sides of each fixed length, 8 to 32, and past it)
+    // on leaves with copies, a line of points, and a lattice on the faces of power-of-two
+    // cells of the bounding cube (exact ties, points on cell borders), plus sparse points
+    // (k beyond their cell's population): the grid against the whole-cloud scan.
+    let mut pts = scan_like(1400, 29);
+    pts.extend((0..150).map(|i| [0.6 + i as f64 * 1e-3, -0.4, 0.1]));
+    pts.extend((0..216).map(|i| {
+        let c = |v: usize| -0.5 + v as f64 * 0.125;
+        [c(i % 6), c(i / 6 % 6), c(i / 36)]
+    }));
+    let cloud = SortedCloud::new(&pts, [1.0; 3]).unwrap();
+    for k in [1, 2, 3, 7, 8, 9, 12, 15, 16, 17, 20, 24, 25, 31, 32, 33] {
+        let grid = grid_knn(&cloud, k, &never).unwrap();
+        for (p, g) in grid.iter().enumerate() {
+            let want = brute_knn(&cloud, p, k);
+            assert_eq!(
+                g.to_bits(),
+                want.to_bits(),
+                "k={k} point {p}: {g} vs {want}"
+            );
+        }
+    }
 }
