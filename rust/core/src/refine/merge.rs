@@ -371,6 +371,14 @@ impl Ctx<'_> {
 /// Stage 2: touching groups (keys, `touching`: pairs whose points come within
 /// adjacency_distance) merge while one body explains both, best common fit first; after a merge only the new group's pairs are
 /// re-tested (older candidates of the two groups go stale by version).
+///
+/// A merge changes only the two groups and their pairs, so the groups connected by touching
+/// pairs (a component) merge among themselves whatever happens elsewhere: the components run
+/// side by side (rayon), each with its own candidate heap. The merges are those of one heap
+/// over all of them: the candidates of a component come off the global heap in the order of
+/// the component's own heap (the same total order; the push count, the last tie-break, is
+/// never reached, as no two candidates share a pair and its versions), and no other
+/// component's merge adds, removes or changes one of them.
 pub(super) fn merge_touching(
     ctx: &Ctx,
     touching: &BTreeSet<(usize, usize)>,
@@ -385,13 +393,76 @@ pub(super) fn merge_touching(
             adjacency[b].insert(a);
         }
     }
-    let mut version = vec![0u64; n_c];
+    // the components of the touching graph (union-find over the keys, root: the smallest)
+    let mut root: Vec<usize> = (0..n_c).collect();
+    fn find(root: &mut [usize], mut x: usize) -> usize {
+        while root[x] != x {
+            root[x] = root[root[x]];
+            x = root[x];
+        }
+        x
+    }
+    for (a, nbs) in adjacency.iter().enumerate() {
+        for &b in nbs {
+            let (ra, rb) = (find(&mut root, a), find(&mut root, b));
+            if ra != rb {
+                root[ra.max(rb)] = ra.min(rb);
+            }
+        }
+    }
+    let mut parts: BTreeMap<usize, Part> = BTreeMap::new();
+    let keys: Vec<usize> = groups.keys().copied().collect();
+    for k in keys {
+        if adjacency[k].is_empty() {
+            continue; // touches nothing: stays as it is
+        }
+        let r = find(&mut root, k);
+        let part = parts.entry(r).or_default();
+        if let Some(g) = groups.remove(&k) {
+            part.groups.insert(k, g);
+        }
+        part.adjacency.insert(k, std::mem::take(&mut adjacency[k]));
+    }
+    // the biggest first (rayon's halves of the list then balance better)
+    let mut parts: Vec<Part> = parts.into_values().collect();
+    parts.sort_by_key(|p| Reverse(p.groups.len()));
+    let interrupt = stop.interrupt;
+    let merged: Vec<Result<(BTreeMap<usize, Group>, usize)>> = parts
+        .into_par_iter()
+        .map(|part| {
+            let mut own = Stop { step: 0, interrupt };
+            let g = merge_part(ctx, part, &mut own)?;
+            Ok((g, own.step))
+        })
+        .collect();
+    for m in merged {
+        let (g, steps) = m?;
+        stop.step += steps;
+        groups.extend(g);
+    }
+    Ok(())
+}
+
+/// One component of the touching graph: its groups and their touching neighbours.
+#[derive(Default)]
+struct Part {
+    groups: BTreeMap<usize, Group>,
+    adjacency: BTreeMap<usize, BTreeSet<usize>>,
+}
+
+/// [`merge_touching`] within one component; its groups after the merges.
+fn merge_part(ctx: &Ctx, part: Part, stop: &mut Stop) -> Result<BTreeMap<usize, Group>> {
+    let Part {
+        mut groups,
+        mut adjacency,
+    } = part;
+    let mut version: BTreeMap<usize, u64> = groups.keys().map(|&k| (k, 0)).collect();
     let mut heap: BinaryHeap<Reverse<Candidate>> = BinaryHeap::new();
     let mut merge_fits: Vec<Fit> = Vec::new();
     // Tests the pairs (in order, in parallel) and pushes the mergeable ones (in order).
     let push_all = |pairs: Vec<(usize, usize)>,
                     groups: &BTreeMap<usize, Group>,
-                    version: &[u64],
+                    version: &BTreeMap<usize, u64>,
                     heap: &mut BinaryHeap<Reverse<Candidate>>,
                     merge_fits: &mut Vec<Fit>| {
         let found: Vec<Option<Fit>> = pairs
@@ -409,30 +480,25 @@ pub(super) fn merge_touching(
                     rms: f.rms,
                     a,
                     b,
-                    va: version[a],
-                    vb: version[b],
+                    va: version[&a],
+                    vb: version[&b],
                     pushed,
                 }));
             }
         }
     };
-    let initial: Vec<(usize, usize)> = groups
-        .keys()
-        .flat_map(|&i| {
-            adjacency[i]
-                .iter()
-                .filter(move |&&j| i < j)
-                .map(move |&j| (i, j))
-        })
+    let initial: Vec<(usize, usize)> = adjacency
+        .iter()
+        .flat_map(|(&i, nbs)| nbs.iter().filter(move |&&j| i < j).map(move |&j| (i, j)))
         .collect();
-    push_all(initial, groups, &version, &mut heap, &mut merge_fits);
+    push_all(initial, &groups, &version, &mut heap, &mut merge_fits);
     while let Some(Reverse(c)) = heap.pop() {
         stop.tick()?;
         let (i, j) = (c.a, c.b);
         if !groups.contains_key(&i)
             || !groups.contains_key(&j)
-            || version[i] != c.va
-            || version[j] != c.vb
+            || version[&i] != c.va
+            || version[&j] != c.vb
         {
             continue; // stale: a group changed since the test
         }
@@ -445,21 +511,25 @@ pub(super) fn merge_touching(
         gi.ids.extend(gj.ids);
         gi.idx.extend(gj.idx);
         gi.fit = merge_fits[c.pushed];
-        version[i] += 1;
-        let from_j = std::mem::take(&mut adjacency[j]);
-        let mut adj_i = std::mem::take(&mut adjacency[i]);
+        if let Some(v) = version.get_mut(&i) {
+            *v += 1;
+        }
+        let from_j = adjacency.remove(&j).unwrap_or_default();
+        let mut adj_i = adjacency.remove(&i).unwrap_or_default();
         adj_i.extend(from_j);
         adj_i.remove(&i);
         adj_i.remove(&j);
         for &nb in &adj_i {
-            adjacency[nb].remove(&j);
-            adjacency[nb].insert(i);
+            if let Some(a) = adjacency.get_mut(&nb) {
+                a.remove(&j);
+                a.insert(i);
+            }
         }
         let pairs: Vec<(usize, usize)> = adj_i.iter().map(|&nb| (i.min(nb), i.max(nb))).collect();
-        adjacency[i] = adj_i;
-        push_all(pairs, groups, &version, &mut heap, &mut merge_fits);
+        adjacency.insert(i, adj_i);
+        push_all(pairs, &groups, &version, &mut heap, &mut merge_fits);
     }
-    Ok(())
+    Ok(groups)
 }
 
 /// Stage 5: plausible bodies whose centres are closer than duplicate_distance times the
