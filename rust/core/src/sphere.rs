@@ -83,23 +83,32 @@ impl Kernel for SphereKernel<'_> {
     }
 }
 
-/// The input's evenly strided subset, centred on its mean.
-struct Centred<'a> {
-    points: &'a [Point],
-    stride: usize,
+/// The input's evenly strided subset, centred on its mean, as coordinate arrays padded with
+/// zeros to whole blocks (the padding is computed in the blocks, never summed).
+struct Centred {
+    x: [Vec<f64>; 3],
     n: usize,
     mean: [f64; 3],
 }
 
-impl Centred<'_> {
+impl Centred {
+    fn new(points: &[Point], stride: usize, n: usize, mean: [f64; 3]) -> Centred {
+        let len = n.div_ceil(BLOCK) * BLOCK;
+        let x = std::array::from_fn(|a| {
+            let mut v: Vec<f64> = points
+                .iter()
+                .step_by(stride)
+                .map(|p| p[a] - mean[a])
+                .collect();
+            v.resize(len, 0.0);
+            v
+        });
+        Centred { x, n, mean }
+    }
+
     #[inline(always)]
     fn get(&self, i: usize) -> [f64; 3] {
-        let p = &self.points[i * self.stride];
-        [
-            p[0] - self.mean[0],
-            p[1] - self.mean[1],
-            p[2] - self.mean[2],
-        ]
+        [self.x[0][i], self.x[1][i], self.x[2][i]]
     }
 }
 
@@ -118,53 +127,47 @@ fn normal_equations(
     radius: f64,
     huber: f64,
 ) -> ([[f64; 4]; 4], [f64; 4]) {
-    let mut h = [0.0f64; 16];
+    let mut h = [[0.0f64; 4]; 4];
     let mut g = [0.0f64; 4];
     let mut start = 0;
     while start < q.n {
         let len = (q.n - start).min(BLOCK);
-        // the block's offsets from the centre (lanes past `len` stay at the centre: computed,
-        // never summed)
+        // the block's offsets from the centre, side by side
         let mut d = [[0.0f64; BLOCK]; 3];
-        for l in 0..len {
-            let v = q.get(start + l);
-            for a in 0..3 {
-                d[a][l] = v[a] - c[a];
+        for a in 0..3 {
+            let xs = &q.x[a][start..start + BLOCK];
+            for l in 0..BLOCK {
+                d[a][l] = xs[l] - c[a];
             }
         }
-        let mut jac = [[0.0f64; BLOCK]; 3];
-        let mut wt = [0.0f64; BLOCK];
-        let mut err = [0.0f64; BLOCK];
+        // each point's Jacobian row j = (-d / dist, -1), its weight w, w j and w e
+        let mut jt = [[0.0f64; 4]; BLOCK];
+        let mut wjt = [[0.0f64; 4]; BLOCK];
+        let mut we = [0.0f64; BLOCK];
         for l in 0..BLOCK {
             let dist = norm_sq([d[0][l], d[1][l], d[2][l]]).sqrt().max(1e-9);
             let e = dist - radius;
-            wt[l] = (huber / e.abs().max(1e-12)).min(1.0);
-            err[l] = e;
-            for a in 0..3 {
-                jac[a][l] = -d[a][l] / dist;
-            }
+            let w = (huber / e.abs().max(1e-12)).min(1.0);
+            let j = [-d[0][l] / dist, -d[1][l] / dist, -d[2][l] / dist, -1.0];
+            jt[l] = j;
+            wjt[l] = j.map(|v| v * w);
+            we[l] = w * e;
         }
+        // h[r][k] += j[r] (w j)[k] and g[r] += j[r] (w e), point after point
         for l in 0..len {
-            let j = [jac[0][l], jac[1][l], jac[2][l], -1.0];
-            let w = wt[l];
-            let jw = j.map(|v| v * w);
-            let we = w * err[l];
-            // h[r][k] += j[r] jw[k], as 16 lanes side by side (4 vector multiply-adds)
-            let left: [f64; 16] = std::array::from_fn(|t| j[t / 4]);
-            let right: [f64; 16] = std::array::from_fn(|t| jw[t % 4]);
-            for t in 0..16 {
-                h[t] += left[t] * right[t];
+            let (j, wj) = (&jt[l], &wjt[l]);
+            for r in 0..4 {
+                for k in 0..4 {
+                    h[r][k] += j[r] * wj[k];
+                }
             }
             for r in 0..4 {
-                g[r] += j[r] * we;
+                g[r] += j[r] * we[l];
             }
         }
         start += len;
     }
-    (
-        std::array::from_fn(|r| std::array::from_fn(|k| h[4 * r + k])),
-        g,
-    )
+    (h, g)
 }
 
 #[allow(clippy::needless_range_loop)]
@@ -185,12 +188,7 @@ fn fit(points: &[Point], params: &SphereParams) -> SphereFit {
             sum[a] += p[a];
         }
     }
-    let q = Centred {
-        points,
-        stride,
-        n,
-        mean: sum.map(|v| v / n as f64),
-    };
+    let q = Centred::new(points, stride, n, sum.map(|v| v / n as f64));
     let scale = ((0..n).map(|i| norm_sq(q.get(i))).sum::<f64>() / n as f64).sqrt();
     if !(scale.is_finite() && scale > 0.0) {
         return BAD;
