@@ -278,7 +278,7 @@ fn canonical_order(
     use rayon::prelude::*;
     use std::cmp::Ordering;
     // (as the voxel grid computes its keys; a saturating cast far out: still a total order)
-    let cell = |v: f64| (v / ORDER_CELL).floor() as i64;
+    let cell = |v: f64| segments::floor_i64(v / ORDER_CELL);
     let cells: Vec<[i64; 3]> = xyz
         .par_iter()
         .map(|q| [cell(q[0]), cell(q[1]), cell(q[2])])

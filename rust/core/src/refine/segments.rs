@@ -10,11 +10,24 @@ use crate::point::Point;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 
+/// `t.floor() as i64` (saturating, NaN to 0) without the call to libm's `floor` that the
+/// portable build makes for it (no rounding instruction before SSE4.1): the truncation, one
+/// less where it rounded up.
+#[inline]
+pub(super) fn floor_i64(t: f64) -> i64 {
+    let i = t as i64;
+    if (i as f64) > t {
+        i.saturating_sub(1)
+    } else {
+        i
+    }
+}
+
 pub(super) fn cell_of(p: &Point, h: f64) -> [i64; 3] {
     [
-        (p[0] / h).floor() as i64,
-        (p[1] / h).floor() as i64,
-        (p[2] / h).floor() as i64,
+        floor_i64(p[0] / h),
+        floor_i64(p[1] / h),
+        floor_i64(p[2] / h),
     ]
 }
 
@@ -289,8 +302,42 @@ pub(super) fn reassign(
 
 #[cfg(test)]
 mod tests {
-    use super::adjacent_pairs;
+    use super::{adjacent_pairs, floor_i64};
     use crate::point::Point;
+
+    #[test]
+    fn floor_i64_is_floor_then_cast() {
+        let mut u = crate::test_rng::uniform(0x0f10_0123);
+        let mut cases = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            -1.0 - f64::EPSILON,
+            1.0 - f64::EPSILON / 2.0,
+            -1e-300,
+            4503599627370495.5,
+            -4503599627370495.5,
+            9.3e18,
+            -9.3e18,
+            -9.223372036854775808e18,
+            f64::MAX,
+            f64::MIN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ];
+        for _ in 0..10000 {
+            let t = (u() - 0.5) * 10f64.powi((u() * 40.0) as i32 - 10);
+            cases.push(t);
+            cases.push(t.round());
+        }
+        for t in cases {
+            assert_eq!(floor_i64(t), t.floor() as i64, "{t:e}");
+        }
+    }
 
     /// Two small segments whose nearest points are `gap` apart along a diagonal, moved by
     /// `shift` (so the grid falls anywhere across them).
