@@ -50,6 +50,7 @@ mod start;
 #[cfg(test)]
 mod tests;
 
+use crate::isa::{self, Kernel};
 use crate::point::Point;
 use crate::sphere::{fit_sphere, SphereParams};
 use model::Shape;
@@ -231,6 +232,21 @@ impl EllipsoidFit {
         }
     }
 
+    /// [`EllipsoidFit::residual`] of each point of `pts`, in their order: four points side by
+    /// side (at the widest instruction-set level, [`crate::isa`]), the same bits.
+    pub fn residuals<'a>(&self, pts: impl Iterator<Item = &'a Point>) -> Vec<(f64, f64)> {
+        self.residuals_at(isa::detected(), pts)
+    }
+
+    /// [`EllipsoidFit::residuals`] at `level` (tests run every level).
+    fn residuals_at<'a>(
+        &self,
+        level: isa::Isa,
+        pts: impl Iterator<Item = &'a Point>,
+    ) -> Vec<(f64, f64)> {
+        isa::run(level, Residuals { fit: self, pts })
+    }
+
     /// Coordinate of `p` along the main axis (metres from the centre, > 0 toward the wider
     /// end): the fruit's extent along its axis is that of its points' coordinates.
     #[inline]
@@ -314,7 +330,57 @@ impl EllipsoidFit {
     }
 }
 
+/// Points per chunk of [`EllipsoidFit::residuals`].
+const CHUNK: usize = 8;
+
+/// The kernel of [`EllipsoidFit::residuals`].
+struct Residuals<'f, I> {
+    fit: &'f EllipsoidFit,
+    pts: I,
+}
+
+impl<'a, I: Iterator<Item = &'a Point>> Kernel for Residuals<'_, I> {
+    type Output = Vec<(f64, f64)>;
+    #[inline(always)]
+    fn run<const FMA: bool>(self) -> Vec<(f64, f64)> {
+        let fit = self.fit;
+        let sh = fit.shape();
+        let at_centre = {
+            let a = fit.axes[0].min(fit.axes[1]).min(fit.axes[2]);
+            (-a, a)
+        };
+        let (c, r) = (&fit.center, &fit.rotation);
+        let mut out = Vec::with_capacity(self.pts.size_hint().0);
+        let mut pts = self.pts.peekable();
+        while pts.peek().is_some() {
+            // a chunk of up to CHUNK points (the rest of the last one at the centre: computed,
+            // not kept), computed point by point in a loop the compiler vectorises
+            let mut d = [[0.0f64; CHUNK]; 3];
+            let mut len = 0;
+            for (l, p) in pts.by_ref().take(CHUNK).enumerate() {
+                for a in 0..3 {
+                    d[a][l] = p[a] - c[a];
+                }
+                len = l + 1;
+            }
+            let (mut e, mut surf, mut ok) = ([0.0f64; CHUNK], [0.0f64; CHUNK], [false; CHUNK]);
+            for l in 0..CHUNK {
+                let d = [d[0][l], d[1][l], d[2][l]];
+                // as EllipsoidFit::local sums them
+                let u: [f64; 3] =
+                    std::array::from_fn(|i| r[i][0] * d[0] + r[i][1] * d[1] + r[i][2] * d[2]);
+                (e[l], surf[l], ok[l]) = model::distance_l::<f64>(u, &sh);
+            }
+            for l in 0..len {
+                out.push(if ok[l] { (e[l], surf[l]) } else { at_centre });
+            }
+        }
+        out
+    }
+}
+
 impl EllipsoidParams {
+    /// The largest distanceimpl EllipsoidParams {
     /// The largest distance from its centre at which the surface of a body with main
     /// semi-axis <= `main`, equatorial ones <= `equatorial` and deformations within these
     /// parameters' bounds can lie, metres.
@@ -471,8 +537,7 @@ fn finish(st: &State, mean: Vector3<f64>, sub: &[Point], params: &EllipsoidParam
     let cap = (3.0 * params.huber).powi(2);
     let mut sq = 0.0;
     let mut on = 0usize;
-    for p in sub {
-        let (e, surf) = fit.residual(p);
+    for (e, surf) in fit.residuals(sub.iter()) {
         sq += (e * e).min(cap);
         if e.abs() <= params.tol.unwrap_or(0.25 * surf) {
             on += 1;

@@ -165,6 +165,48 @@ fn radial<const COS: bool>(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64, f
     Some((fw.e, surf, fw.s, c))
 }
 
+/// [`normal_cosine`] of [`LANES`](super::lanes::LANES) points (or one), bit for bit.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn normal_cosine_l<R: Real>(
+    sh: &Shape,
+    zeta: R,
+    f: R,
+    clamped: R::Mask,
+    r: [R; 2],
+    m: [R; 3],
+    mm: R,
+) -> R {
+    let sp = R::splat;
+    let [a0, a1, a2] = sh.a.map(sp);
+    let fp = R::select(clamped, sp(0.0), sp(sh.t) / (a0 * f));
+    let dr1 = -(sp(sh.k[0]) * zeta / f + r[0] * a1 * fp) / a1;
+    let dr2 = -(sp(sh.k[1]) * zeta / f + r[1] * a2 * fp) / a2;
+    let gz = zeta / a0 + r[0] * dr1 + r[1] * dr2;
+    let g1 = r[0] / (f * a1);
+    let g2 = r[1] / (f * a2);
+    let gn = (gz * gz + g1 * g1 + g2 * g2).sqrt();
+    let c = (m[0] * gz + m[1] * g1 + m[2] * g2).abs() / (mm * gn);
+    // f64::clamp(COS_MIN, 1.0) (c is finite where it is kept)
+    let lo = R::select(sp(COS_MIN).le(c), c, sp(COS_MIN));
+    let cl = R::select(lo.le(sp(1.0)), lo, sp(1.0));
+    R::select(c.is_finite(), cl, sp(1.0))
+}
+
+/// [`distance`] of [`LANES`](super::lanes::LANES) points (or one): `e`, the surface point's
+/// distance from the centre, and whether they are defined (else [`distance`] is `None` and
+/// the values are anything), bit for bit [`distance`]'s.
+#[inline(always)]
+pub(super) fn distance_l<R: Real>(u: [R; 3], sh: &Shape) -> (R, R, R::Mask) {
+    let fw = forward(u, sh);
+    let [z, m1, m2] = fw.m;
+    let fac = R::splat(1.0) - fw.sig;
+    let (p0, p1, p2) = (z - fac * z, u[1] - fac * m1, u[2] - fac * m2);
+    let surf = (p0 * p0 + p1 * p1 + p2 * p2).sqrt();
+    let c = normal_cosine_l(sh, fw.zeta, fw.f, fw.clamped, fw.r, fw.m, fw.mm);
+    (fw.e * c, surf, fw.valid)
+}
+
 /// Distance `e` of the point `u` (local coordinates) from the surface (metres, > 0 outside),
 /// distance `|D(w / s)|` of its surface point from the centre, and its scaled norm `s`.
 /// `None` at the centre (`s` or `|m|` zero) or for non-finite values.

@@ -832,3 +832,61 @@ fn observed_extent_is_the_fruit_span_along_the_axis() {
     let (len, c) = f.observed_extent([].iter(), 1.2, 0.5);
     assert!((len - 0.2).abs() < 1e-12 && dist3(c, f.center) == 0.0);
 }
+
+#[test]
+fn batched_residuals_are_the_per_point_ones_bit_for_bit() {
+    // tapered (beyond +-1 the taper factor clamps at a tip), bent, turned bodies; points
+    // near and far, inside and out, one at the centre; every batch length up to three chunks
+    let mut u = crate::test_rng::uniform(0x0e11_1a5e);
+    let mut cases = 0;
+    for trial in 0..80 {
+        let rot = nalgebra::Rotation3::new(nalgebra::Vector3::new(u(), u(), u()) * 6.0);
+        let m = rot.matrix();
+        let f = EllipsoidFit {
+            center: [u() - 0.5, u() - 0.5, 1.0 + u()],
+            axes: [0.02 + 0.1 * u(), 0.015 + 0.05 * u(), 0.015 + 0.05 * u()],
+            rotation: std::array::from_fn(|k| [m[(0, k)], m[(1, k)], m[(2, k)]]),
+            taper: if trial % 4 == 0 {
+                0.0
+            } else {
+                2.5 * (u() - 0.5)
+            },
+            bend: if trial % 3 == 0 {
+                [0.0; 2]
+            } else {
+                [u() - 0.5, u() - 0.5]
+            },
+            rms: 0.0,
+            inlier_fraction: 1.0,
+            n: 10,
+            ok: true,
+        };
+        let n = trial % 25;
+        let mut pts: Vec<Point> = (0..n)
+            .map(|_| {
+                let s = [0.02, 0.1, 0.3][(u() * 3.0) as usize % 3];
+                std::array::from_fn(|a| f.center[a] + s * (u() - 0.5))
+            })
+            .collect();
+        if n > 3 && trial % 5 == 0 {
+            pts[n / 2] = f.center; // no residual: the smallest semi-axis
+        }
+        let want: Vec<(u64, u64)> = pts
+            .iter()
+            .map(|p| {
+                let (e, s) = f.residual(p);
+                (e.to_bits(), s.to_bits())
+            })
+            .collect();
+        for level in crate::isa::supported_levels() {
+            let got: Vec<(u64, u64)> = f
+                .residuals_at(level, pts.iter())
+                .into_iter()
+                .map(|(e, s)| (e.to_bits(), s.to_bits()))
+                .collect();
+            assert_eq!(got, want, "trial {trial}, {level:?}");
+            cases += n;
+        }
+    }
+    assert!(cases > 800);
+}

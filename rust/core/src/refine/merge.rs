@@ -251,11 +251,7 @@ impl Ctx<'_> {
 
     /// Share of the points `idx` on the surface of `f`.
     pub(super) fn share_on_surface(&self, idx: &[usize], f: &Fit) -> f64 {
-        let on = idx
-            .iter()
-            .filter(|&&i| self.on_surface(&self.p[i], f))
-            .count();
-        on as f64 / idx.len() as f64
+        self.count_on_surface(idx, f) as f64 / idx.len() as f64
     }
 
     /// The common body of groups a and b if they should merge: plausible, holding at least

@@ -242,6 +242,20 @@ impl Ctx<'_> {
         }
     }
 
+    /// How many of the points `idx` are on the body's surface ([`Ctx::on_surface`]; for the
+    /// ellipsoid from [`EllipsoidFit::residuals`], four points side by side).
+    pub(crate) fn count_on_surface(&self, idx: &[usize], f: &Fit) -> usize {
+        let pts = idx.iter().map(|&i| &self.p[i]);
+        match &f.ell {
+            None => pts.filter(|q| self.on_surface(q, f)).count(),
+            Some(e) => e
+                .residuals(pts)
+                .into_iter()
+                .filter(|&(r, surf)| r.abs() <= self.prm.inlier_tol * surf)
+                .count(),
+        }
+    }
+
     /// How deep `q` is in the body relative to its size: 1 on the surface (distance over the
     /// radius for the sphere, the scaled norm for the ellipsoid).
     #[inline]
