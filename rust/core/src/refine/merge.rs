@@ -141,6 +141,37 @@ fn near_points(
         .collect()
 }
 
+/// The bounding box of the points `idx` (lowest and highest coordinates).
+fn bounds(p: &[Point], idx: &[usize]) -> ([f64; 3], [f64; 3]) {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for &i in idx {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[i][a]);
+            hi[a] = hi[a].max(p[i][a]);
+        }
+    }
+    (lo, hi)
+}
+
+/// The points of `a` within Euclidean distance r of some point of `b`, in `a`'s order, then
+/// those of `b` within r of `a`: [`near_points`] both ways, on the points of each that lie
+/// near the other's bounding box only (a point within r of another is, per axis, within r of
+/// it, so within r of any box that holds it; the test compares coordinate differences, which
+/// round no farther than the distance's own, with a relative margin of 1e-9). The same
+/// points, the same cells: the same result as on all of them, for a fraction of the lookups.
+fn contact_points(p: &[Point], a: &[usize], b: &[usize], r: f64) -> Vec<usize> {
+    let margin = r * (1.0 + 1e-9);
+    let near_box = |(lo, hi): ([f64; 3], [f64; 3])| {
+        move |&i: &usize| (0..3).all(|k| lo[k] - p[i][k] <= margin && p[i][k] - hi[k] <= margin)
+    };
+    let fa: Vec<usize> = a.iter().copied().filter(near_box(bounds(p, b))).collect();
+    let fb: Vec<usize> = b.iter().copied().filter(near_box(bounds(p, a))).collect();
+    let (ca, cb) = (cell_map(p, &fa, r), cell_map(p, &fb, r));
+    let mut c = near_points(p, &fa, &cb, r);
+    c.extend(near_points(p, &fb, &ca, r));
+    c
+}
+
 /// The waist test: two groups whose contact lies on average deeper inside their common body
 /// than this many times the body's residual RMS are two convex bodies (the body spans the
 /// concave waist where they meet), never one fruit.
@@ -226,12 +257,7 @@ impl Ctx<'_> {
     /// is the concave waist between them, inside the body.
     pub(super) fn contact_depth(&self, a: &Group, b: &Group, f: &Fit, reach: f64) -> Option<f64> {
         let p = self.p;
-        let contact = |r: f64| {
-            let (ca, cb) = (cell_map(p, &a.idx, r), cell_map(p, &b.idx, r));
-            let mut c = near_points(p, &a.idx, &cb, r);
-            c.extend(near_points(p, &b.idx, &ca, r));
-            c
-        };
+        let contact = |r: f64| contact_points(p, &a.idx, &b.idx, r);
         let h = self.prm.adjacency_distance;
         let mut c = contact(h);
         if c.len() < 3 && reach > h {
@@ -813,5 +839,47 @@ pub(super) mod tests {
         let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.025, -0.7, 0.0, 0.0005);
         pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.025, 0.7, 0.0, 0.0005));
         assert!(narrow_case(&pts, |q| q[0] > 0.0).is_none());
+    }
+
+    #[test]
+    fn contact_points_are_every_point_near_the_other_group() {
+        // two random groups (boxes overlapping or not, points on grid lines that put pairs
+        // at exactly the reach): the points of each within r of the other, by all pairs
+        let mut u = crate::test_rng::uniform(0xc0a7_ac75);
+        let mut found = 0;
+        for trial in 0..60 {
+            let r = [0.015, 0.03][trial % 2];
+            let grid = |v: f64| {
+                if trial % 3 == 0 {
+                    (v / r * 4.0).round() * r / 4.0
+                } else {
+                    v
+                }
+            };
+            let shift = 0.08 * u();
+            let mut pts: Vec<Point> = Vec::new();
+            let (na, nb) = (1 + (u() * 60.0) as usize, 1 + (u() * 60.0) as usize);
+            for k in 0..na + nb {
+                let off = if k < na { 0.0 } else { shift };
+                pts.push([grid(off + 0.06 * u()), grid(0.06 * u()), grid(0.04 * u())]);
+            }
+            let a: Vec<usize> = (0..na).collect();
+            let b: Vec<usize> = (na..na + nb).collect();
+            let near = |from: &[usize], to: &[usize]| -> Vec<usize> {
+                from.iter()
+                    .copied()
+                    .filter(|&i| to.iter().any(|&j| super::dist(&pts[i], &pts[j]) <= r))
+                    .collect()
+            };
+            let mut want = near(&a, &b);
+            want.extend(near(&b, &a));
+            assert_eq!(
+                super::contact_points(&pts, &a, &b, r),
+                want,
+                "trial {trial}"
+            );
+            found += want.len();
+        }
+        assert!(found > 200, "{found}");
     }
 }
