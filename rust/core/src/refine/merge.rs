@@ -153,19 +153,25 @@ fn bounds(p: &[Point], idx: &[usize]) -> ([f64; 3], [f64; 3]) {
     (lo, hi)
 }
 
+/// The points of `idx` (in their order) within r, per axis, of the bounding box of the points
+/// `of`, with a relative margin of 1e-9: every point of `idx` within Euclidean distance r of a
+/// point of `of` among them (a coordinate difference rounds no farther than the distance).
+fn facing(p: &[Point], idx: &[usize], of: &[usize], r: f64) -> Vec<usize> {
+    let margin = r * (1.0 + 1e-9);
+    let (lo, hi) = bounds(p, of);
+    idx.iter()
+        .copied()
+        .filter(|&i| (0..3).all(|k| lo[k] - p[i][k] <= margin && p[i][k] - hi[k] <= margin))
+        .collect()
+}
+
 /// The points of `a` within Euclidean distance r of some point of `b`, in `a`'s order, then
 /// those of `b` within r of `a`: [`near_points`] both ways, on the points of each that lie
-/// near the other's bounding box only (a point within r of another is, per axis, within r of
-/// it, so within r of any box that holds it; the test compares coordinate differences, which
-/// round no farther than the distance's own, with a relative margin of 1e-9). The same
-/// points, the same cells: the same result as on all of them, for a fraction of the lookups.
+/// near the other's bounding box only ([`facing`]: a point within r of another is, per axis,
+/// within r of it, so within r of any box that holds it). The same points, the same cells:
+/// the same result as on all of them, for a fraction of the lookups.
 fn contact_points(p: &[Point], a: &[usize], b: &[usize], r: f64) -> Vec<usize> {
-    let margin = r * (1.0 + 1e-9);
-    let near_box = |(lo, hi): ([f64; 3], [f64; 3])| {
-        move |&i: &usize| (0..3).all(|k| lo[k] - p[i][k] <= margin && p[i][k] - hi[k] <= margin)
-    };
-    let fa: Vec<usize> = a.iter().copied().filter(near_box(bounds(p, b))).collect();
-    let fb: Vec<usize> = b.iter().copied().filter(near_box(bounds(p, a))).collect();
+    let (fa, fb) = (facing(p, a, b, r), facing(p, b, a, r));
     let (ca, cb) = (cell_map(p, &fa, r), cell_map(p, &fb, r));
     let mut c = near_points(p, &fa, &cb, r);
     c.extend(near_points(p, &fb, &ca, r));
@@ -209,12 +215,19 @@ impl Ctx<'_> {
         let h = self.prm.adjacency_distance;
         let reach = reach.max(h);
         let p = self.p;
-        let cs = cell_map(p, &small.idx, h);
-        let cb = cell_map(p, &big.idx, h);
-        let wide = (reach > h).then(|| cell_map(p, &big.idx, reach));
+        // only the points near the other group's box take part ([`facing`]): a small point
+        // with a big one within reach, that big point, and their neighbours within h (within
+        // reach + h of the box; reach + 2 h leaves room for the rounding of the chained
+        // distances at any coordinate scale), so the normals' sums run over the same points in
+        // the same order
+        let fs = facing(p, &small.idx, &big.idx, reach + 2.0 * h);
+        let fb = facing(p, &big.idx, &small.idx, reach + 2.0 * h);
+        let cs = cell_map(p, &fs, h);
+        let cb = cell_map(p, &fb, h);
+        let wide = (reach > h).then(|| cell_map(p, &fb, reach));
         let near_big = wide.as_ref().unwrap_or(&cb);
         let mut contact: Vec<(usize, usize)> = Vec::new();
-        for &i in &small.idx {
+        for &i in &fs {
             let q = &p[i];
             let mut best: Option<(f64, usize)> = None;
             for_near(near_big, q, reach, |j| {
@@ -881,5 +894,104 @@ pub(super) mod tests {
             found += want.len();
         }
         assert!(found > 200, "{found}");
+    }
+
+    /// The crease statistic as it was computed before [`super::facing`]: every point of both
+    /// groups hashed and searched.
+    fn crease_all(ctx: &Ctx, a: &Group, b: &Group, reach: f64) -> Option<f64> {
+        use super::{cell_map, centroid, for_near, local_normal, CONTACT_SAMPLES};
+        let (small, big) = if a.idx.len() <= b.idx.len() {
+            (a, b)
+        } else {
+            (b, a)
+        };
+        let h = ctx.prm.adjacency_distance;
+        let reach = reach.max(h);
+        let p = ctx.p;
+        let cs = cell_map(p, &small.idx, h);
+        let cb = cell_map(p, &big.idx, h);
+        let wide = (reach > h).then(|| cell_map(p, &big.idx, reach));
+        let near_big = wide.as_ref().unwrap_or(&cb);
+        let mut contact: Vec<(usize, usize)> = Vec::new();
+        for &i in &small.idx {
+            let q = &p[i];
+            let mut best: Option<(f64, usize)> = None;
+            for_near(near_big, q, reach, |j| {
+                let d = super::dist(q, &p[j]);
+                if d <= reach && best.is_none_or(|(bd, bj)| d < bd || (d == bd && j < bj)) {
+                    best = Some((d, j));
+                }
+            });
+            if let Some((_, j)) = best {
+                contact.push((i, j));
+            }
+        }
+        if contact.len() < 3 {
+            return None;
+        }
+        let (ins, inb) = (centroid(p, &small.idx), centroid(p, &big.idx));
+        let step = contact.len().div_ceil(CONTACT_SAMPLES);
+        let mut dots: Vec<f64> = contact
+            .iter()
+            .step_by(step)
+            .filter_map(|&(i, j)| {
+                let ns = local_normal(p, &cs, &p[i], h, &ins)?;
+                let nb = local_normal(p, &cb, &p[j], h, &inb)?;
+                Some(ns[0] * nb[0] + ns[1] * nb[1] + ns[2] * nb[2])
+            })
+            .collect();
+        if dots.len() < 3 {
+            return None;
+        }
+        dots.sort_by(f64::total_cmp);
+        Some(dots[dots.len() / 2])
+    }
+
+    #[test]
+    fn the_crease_statistic_from_the_facing_points_is_the_whole_groups_one() {
+        let mut cases: Vec<(Vec<Point>, f64, f64)> = Vec::new();
+        let mut two = sphere([0.0, 0.0, 0.0], 0.04, 3000);
+        two.extend(sphere([0.079, 0.0, 0.0], 0.04, 3000));
+        cases.push((two, 0.0395, 0.012));
+        let mut gap = sphere([0.0, 0.0, 0.0], 0.04, 3000);
+        gap.extend(sphere([0.095, 0.0, 0.0], 0.04, 3000));
+        cases.push((gap, 0.0475, 0.024));
+        let long: Vec<Point> = sphere([0.3, -0.2, 1.1], 1.0, 6000)
+            .iter()
+            .map(|q| {
+                [
+                    0.3 + 0.09 * (q[0] - 0.3),
+                    -0.2 + 0.035 * (q[1] + 0.2),
+                    1.1 + 0.035 * (q[2] - 1.1),
+                ]
+            })
+            .collect();
+        cases.push((long, 0.31, 0.024));
+        let mut n = 0;
+        for (pts, cut, reach) in &cases {
+            let ctx = Ctx {
+                p: pts,
+                prm: RefineParams::default(),
+                merge_points: 150,
+                fit_points: 150,
+                crease_reach: Some(*reach),
+            };
+            let group = |want: bool| Group {
+                ids: vec![usize::from(want)],
+                idx: (0..pts.len())
+                    .filter(|&i| (pts[i][0] > *cut) == want)
+                    .collect(),
+                fit: FAILED,
+            };
+            let (a, b) = (group(false), group(true));
+            let got = ctx.contact_normals(&a, &b, *reach);
+            assert!(got.is_some());
+            assert_eq!(
+                got.map(f64::to_bits),
+                crease_all(&ctx, &a, &b, *reach).map(f64::to_bits)
+            );
+            n += 1;
+        }
+        assert_eq!(n, 3);
     }
 }
