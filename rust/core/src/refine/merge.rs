@@ -141,6 +141,43 @@ fn near_points(
         .collect()
 }
 
+/// The bounding box of the points `idx` (lowest and highest coordinates).
+fn bounds(p: &[Point], idx: &[usize]) -> ([f64; 3], [f64; 3]) {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for &i in idx {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[i][a]);
+            hi[a] = hi[a].max(p[i][a]);
+        }
+    }
+    (lo, hi)
+}
+
+/// The points of `idx` (in their order) within r, per axis, of the bounding box of the points
+/// `of`, with a relative margin of 1e-9: every point of `idx` within Euclidean distance r of a
+/// point of `of` among them (a coordinate difference rounds no farther than the distance).
+fn facing(p: &[Point], idx: &[usize], of: &[usize], r: f64) -> Vec<usize> {
+    let margin = r * (1.0 + 1e-9);
+    let (lo, hi) = bounds(p, of);
+    idx.iter()
+        .copied()
+        .filter(|&i| (0..3).all(|k| lo[k] - p[i][k] <= margin && p[i][k] - hi[k] <= margin))
+        .collect()
+}
+
+/// The points of `a` within Euclidean distance r of some point of `b`, in `a`'s order, then
+/// those of `b` within r of `a`: [`near_points`] both ways, on the points of each that lie
+/// near the other's bounding box only ([`facing`]: a point within r of another is, per axis,
+/// within r of it, so within r of any box that holds it). The same points, the same cells:
+/// the same result as on all of them, for a fraction of the lookups.
+fn contact_points(p: &[Point], a: &[usize], b: &[usize], r: f64) -> Vec<usize> {
+    let (fa, fb) = (facing(p, a, b, r), facing(p, b, a, r));
+    let (ca, cb) = (cell_map(p, &fa, r), cell_map(p, &fb, r));
+    let mut c = near_points(p, &fa, &cb, r);
+    c.extend(near_points(p, &fb, &ca, r));
+    c
+}
+
 /// The waist test: two groups whose contact lies on average deeper inside their common body
 /// than this many times the body's residual RMS are two convex bodies (the body spans the
 /// concave waist where they meet), never one fruit.
@@ -152,6 +189,11 @@ pub(super) const WAIST_DEPTH: f64 = 1.5;
 const NARROW_ASPECT: f64 = 1.5;
 /// ... the narrow body's RMS at most this share of a per-axis body that failed the fit tests.
 const NARROW_GAIN: f64 = 0.9;
+
+/// The free body's aspect bound (see [`Ctx::free_fit`]): pointed (Palermo / Ramiro-like)
+/// fruit are 15-25 cm long and 4-6 cm wide (issue 13, after seed catalogues), up to 6.25
+/// times as long as wide, beyond the per-axis body's max_aspect (5).
+const FREE_ASPECT: f64 = 6.5;
 
 /// At most this many contact points (evenly strided) are read by [`Ctx::contact_normals`].
 const CONTACT_SAMPLES: usize = 32;
@@ -178,12 +220,19 @@ impl Ctx<'_> {
         let h = self.prm.adjacency_distance;
         let reach = reach.max(h);
         let p = self.p;
-        let cs = cell_map(p, &small.idx, h);
-        let cb = cell_map(p, &big.idx, h);
-        let wide = (reach > h).then(|| cell_map(p, &big.idx, reach));
+        // only the points near the other group's box take part ([`facing`]): a small point
+        // with a big one within reach, that big point, and their neighbours within h (within
+        // reach + h of the box; reach + 2 h leaves room for the rounding of the chained
+        // distances at any coordinate scale), so the normals' sums run over the same points in
+        // the same order
+        let fs = facing(p, &small.idx, &big.idx, reach + 2.0 * h);
+        let fb = facing(p, &big.idx, &small.idx, reach + 2.0 * h);
+        let cs = cell_map(p, &fs, h);
+        let cb = cell_map(p, &fb, h);
+        let wide = (reach > h).then(|| cell_map(p, &fb, reach));
         let near_big = wide.as_ref().unwrap_or(&cb);
         let mut contact: Vec<(usize, usize)> = Vec::new();
-        for &i in &small.idx {
+        for &i in &fs {
             let q = &p[i];
             let mut best: Option<(f64, usize)> = None;
             for_near(near_big, q, reach, |j| {
@@ -226,12 +275,7 @@ impl Ctx<'_> {
     /// is the concave waist between them, inside the body.
     pub(super) fn contact_depth(&self, a: &Group, b: &Group, f: &Fit, reach: f64) -> Option<f64> {
         let p = self.p;
-        let contact = |r: f64| {
-            let (ca, cb) = (cell_map(p, &a.idx, r), cell_map(p, &b.idx, r));
-            let mut c = near_points(p, &a.idx, &cb, r);
-            c.extend(near_points(p, &b.idx, &ca, r));
-            c
-        };
+        let contact = |r: f64| contact_points(p, &a.idx, &b.idx, r);
         let h = self.prm.adjacency_distance;
         let mut c = contact(h);
         if c.len() < 3 && reach > h {
@@ -251,11 +295,7 @@ impl Ctx<'_> {
 
     /// Share of the points `idx` on the surface of `f`.
     pub(super) fn share_on_surface(&self, idx: &[usize], f: &Fit) -> f64 {
-        let on = idx
-            .iter()
-            .filter(|&&i| self.on_surface(&self.p[i], f))
-            .count();
-        on as f64 / idx.len() as f64
+        self.count_on_surface(idx, f) as f64 / idx.len() as f64
     }
 
     /// The common body of groups a and b if they should merge: plausible, holding at least
@@ -295,13 +335,57 @@ impl Ctx<'_> {
             return None; // the parts lie off the body: not a body too wide for them
         }
         let narrow = self.narrow_fit(&union, self.merge_points);
-        if !self.is_narrow(&narrow) || !self.explains_both(a, b, &narrow) {
+        if let Some(f) = self.narrow_merges(a, b, &fit, fitted, &narrow, reach) {
+            return Some(f);
+        }
+        if narrow.ok && !self.waist_allows(a, b, &narrow, reach) {
+            return None; // a waist under the narrow body: two fruits, whatever their body
+        }
+        // the free body: the same tests, the long-fruit aspect bound
+        let (free_ctx, free) = self.free_fit(&union, self.merge_points);
+        free_ctx.narrow_merges(a, b, &fit, fitted, &free, reach)
+    }
+
+    /// Whether the narrow body `narrow` of groups a and b merges them (see
+    /// [`Ctx::try_merge`]; `fit`: their per-axis common body, `fitted`: whether it passed
+    /// the fit tests).
+    fn narrow_merges(
+        &self,
+        a: &Group,
+        b: &Group,
+        fit: &Fit,
+        fitted: bool,
+        narrow: &Fit,
+        reach: f64,
+    ) -> Option<Fit> {
+        if !self.is_narrow(narrow) || !self.explains_both(a, b, narrow) {
             return None;
         }
         if !fitted && fit.ok && narrow.rms > NARROW_GAIN * fit.rms {
             return None; // no better explanation than the body that failed
         }
-        self.waist_allows(a, b, &narrow, reach).then_some(narrow)
+        self.waist_allows(a, b, narrow, reach).then_some(*narrow)
+    }
+
+    /// The free body of the points `idx`: the narrow fruit's body ([`Ctx::narrow_fit`])
+    /// without a size prior, and the context that judges it, whose aspect bound is a long
+    /// fruit's ([`FREE_ASPECT`]); at most `max_points` points. Tried after the narrow body
+    /// (merges, acceptance) when that fails: two parts of a long curved fruit fix its length
+    /// and its bend, and any pull toward the typical size, even on the scale alone, holds the
+    /// fit of such a fruit in a wide body bent the wrong way (a 24.7 x 4.4 cm curved fruit on
+    /// the tuning families: 4.4-5.0 mm RMS under every prior weight tried, 0.9 mm and
+    /// 24.2 x 4.8 cm without; docs/ACCURACY.md "Second detections"). The range, aspect,
+    /// symmetry, taper and bend priors stay.
+    pub(super) fn free_fit(&self, idx: &[usize], max_points: usize) -> (Ctx<'_>, Fit) {
+        let ctx = Ctx {
+            prm: super::RefineParams {
+                max_aspect: self.prm.max_aspect.max(FREE_ASPECT),
+                ..self.prm
+            },
+            ..*self
+        };
+        let f = ctx.narrow_fit_weighted(idx, max_points, 0.0);
+        (ctx, f)
     }
 
     /// The fit tests of a common body `fit` of groups a and b: plausible, holding at least
@@ -371,6 +455,14 @@ impl Ctx<'_> {
 /// Stage 2: touching groups (keys, `touching`: pairs whose points come within
 /// adjacency_distance) merge while one body explains both, best common fit first; after a merge only the new group's pairs are
 /// re-tested (older candidates of the two groups go stale by version).
+///
+/// A merge changes only the two groups and their pairs, so the groups connected by touching
+/// pairs (a component) merge among themselves whatever happens elsewhere: the components run
+/// side by side (rayon), each with its own candidate heap. The merges are those of one heap
+/// over all of them: the candidates of a component come off the global heap in the order of
+/// the component's own heap (the same total order; the push count, the last tie-break, is
+/// never reached, as no two candidates share a pair and its versions), and no other
+/// component's merge adds, removes or changes one of them.
 pub(super) fn merge_touching(
     ctx: &Ctx,
     touching: &BTreeSet<(usize, usize)>,
@@ -385,13 +477,76 @@ pub(super) fn merge_touching(
             adjacency[b].insert(a);
         }
     }
-    let mut version = vec![0u64; n_c];
+    // the components of the touching graph (union-find over the keys, root: the smallest)
+    let mut root: Vec<usize> = (0..n_c).collect();
+    fn find(root: &mut [usize], mut x: usize) -> usize {
+        while root[x] != x {
+            root[x] = root[root[x]];
+            x = root[x];
+        }
+        x
+    }
+    for (a, nbs) in adjacency.iter().enumerate() {
+        for &b in nbs {
+            let (ra, rb) = (find(&mut root, a), find(&mut root, b));
+            if ra != rb {
+                root[ra.max(rb)] = ra.min(rb);
+            }
+        }
+    }
+    let mut parts: BTreeMap<usize, Part> = BTreeMap::new();
+    let keys: Vec<usize> = groups.keys().copied().collect();
+    for k in keys {
+        if adjacency[k].is_empty() {
+            continue; // touches nothing: stays as it is
+        }
+        let r = find(&mut root, k);
+        let part = parts.entry(r).or_default();
+        if let Some(g) = groups.remove(&k) {
+            part.groups.insert(k, g);
+        }
+        part.adjacency.insert(k, std::mem::take(&mut adjacency[k]));
+    }
+    // the biggest first (rayon's halves of the list then balance better)
+    let mut parts: Vec<Part> = parts.into_values().collect();
+    parts.sort_by_key(|p| Reverse(p.groups.len()));
+    let interrupt = stop.interrupt;
+    let merged: Vec<Result<(BTreeMap<usize, Group>, usize)>> = parts
+        .into_par_iter()
+        .map(|part| {
+            let mut own = Stop { step: 0, interrupt };
+            let g = merge_part(ctx, part, &mut own)?;
+            Ok((g, own.step))
+        })
+        .collect();
+    for m in merged {
+        let (g, steps) = m?;
+        stop.step += steps;
+        groups.extend(g);
+    }
+    Ok(())
+}
+
+/// One component of the touching graph: its groups and their touching neighbours.
+#[derive(Default)]
+struct Part {
+    groups: BTreeMap<usize, Group>,
+    adjacency: BTreeMap<usize, BTreeSet<usize>>,
+}
+
+/// [`merge_touching`] within one component; its groups after the merges.
+fn merge_part(ctx: &Ctx, part: Part, stop: &mut Stop) -> Result<BTreeMap<usize, Group>> {
+    let Part {
+        mut groups,
+        mut adjacency,
+    } = part;
+    let mut version: BTreeMap<usize, u64> = groups.keys().map(|&k| (k, 0)).collect();
     let mut heap: BinaryHeap<Reverse<Candidate>> = BinaryHeap::new();
     let mut merge_fits: Vec<Fit> = Vec::new();
     // Tests the pairs (in order, in parallel) and pushes the mergeable ones (in order).
     let push_all = |pairs: Vec<(usize, usize)>,
                     groups: &BTreeMap<usize, Group>,
-                    version: &[u64],
+                    version: &BTreeMap<usize, u64>,
                     heap: &mut BinaryHeap<Reverse<Candidate>>,
                     merge_fits: &mut Vec<Fit>| {
         let found: Vec<Option<Fit>> = pairs
@@ -409,30 +564,25 @@ pub(super) fn merge_touching(
                     rms: f.rms,
                     a,
                     b,
-                    va: version[a],
-                    vb: version[b],
+                    va: version[&a],
+                    vb: version[&b],
                     pushed,
                 }));
             }
         }
     };
-    let initial: Vec<(usize, usize)> = groups
-        .keys()
-        .flat_map(|&i| {
-            adjacency[i]
-                .iter()
-                .filter(move |&&j| i < j)
-                .map(move |&j| (i, j))
-        })
+    let initial: Vec<(usize, usize)> = adjacency
+        .iter()
+        .flat_map(|(&i, nbs)| nbs.iter().filter(move |&&j| i < j).map(move |&j| (i, j)))
         .collect();
-    push_all(initial, groups, &version, &mut heap, &mut merge_fits);
+    push_all(initial, &groups, &version, &mut heap, &mut merge_fits);
     while let Some(Reverse(c)) = heap.pop() {
         stop.tick()?;
         let (i, j) = (c.a, c.b);
         if !groups.contains_key(&i)
             || !groups.contains_key(&j)
-            || version[i] != c.va
-            || version[j] != c.vb
+            || version[&i] != c.va
+            || version[&j] != c.vb
         {
             continue; // stale: a group changed since the test
         }
@@ -445,21 +595,76 @@ pub(super) fn merge_touching(
         gi.ids.extend(gj.ids);
         gi.idx.extend(gj.idx);
         gi.fit = merge_fits[c.pushed];
-        version[i] += 1;
-        let from_j = std::mem::take(&mut adjacency[j]);
-        let mut adj_i = std::mem::take(&mut adjacency[i]);
+        if let Some(v) = version.get_mut(&i) {
+            *v += 1;
+        }
+        let from_j = adjacency.remove(&j).unwrap_or_default();
+        let mut adj_i = adjacency.remove(&i).unwrap_or_default();
         adj_i.extend(from_j);
         adj_i.remove(&i);
         adj_i.remove(&j);
         for &nb in &adj_i {
-            adjacency[nb].remove(&j);
-            adjacency[nb].insert(i);
+            if let Some(a) = adjacency.get_mut(&nb) {
+                a.remove(&j);
+                a.insert(i);
+            }
         }
         let pairs: Vec<(usize, usize)> = adj_i.iter().map(|&nb| (i.min(nb), i.max(nb))).collect();
-        adjacency[i] = adj_i;
-        push_all(pairs, groups, &version, &mut heap, &mut merge_fits);
+        adjacency.insert(i, adj_i);
+        push_all(pairs, &groups, &version, &mut heap, &mut merge_fits);
     }
-    Ok(())
+    Ok(groups)
+}
+
+/// Stage 3b (the ellipsoid pass, after re-assignment): groups that re-assignment brought
+/// within the ellipsoid pass' bridge of each other, which stage 2 never tested (`tested`:
+/// the pairs it tested, by the keys of the groups it started from), merge as in stage 2
+/// (the same tests: common body, waist, crease, narrow body). Re-assignment hands each
+/// point to the plausible body it lies closest to, so the points between two parts of one
+/// fruit that a group without a plausible body held (a strip along a leaf's edge, a
+/// fragment) now belong to those parts, which touch across that strip where stage 2 saw a
+/// gap wider than the bridge. Pairs stage 2 refused are not tested again.
+pub(super) fn merge_reassigned(
+    ctx: &Ctx,
+    tested: &BTreeSet<(usize, usize)>,
+    n_c: usize,
+    groups: &mut BTreeMap<usize, Group>,
+    stop: &mut Stop,
+) -> Result<()> {
+    let Some(reach) = ctx.crease_reach else {
+        return Ok(());
+    };
+    // the key of the group holding each of stage 2's groups now (by their clusters)
+    let mut key_of = vec![usize::MAX; n_c];
+    for (&k, g) in groups.iter() {
+        for &id in &g.ids {
+            if let Some(slot) = key_of.get_mut(id) {
+                *slot = k;
+            }
+        }
+    }
+    let key = |a: usize| key_of.get(a).copied().filter(|&k| k != usize::MAX);
+    let before: BTreeSet<(usize, usize)> = tested
+        .iter()
+        .filter_map(|&(a, b)| {
+            let (ka, kb) = (key(a)?, key(b)?);
+            (ka != kb).then_some((ka.min(kb), ka.max(kb)))
+        })
+        .collect();
+    let mut label = vec![-1i64; ctx.p.len()];
+    for (&k, g) in groups.iter() {
+        for &i in &g.idx {
+            label[i] = k as i64;
+        }
+    }
+    let fresh: BTreeSet<(usize, usize)> = super::segments::adjacent_pairs(ctx.p, &label, reach)
+        .into_iter()
+        .filter(|pair| !before.contains(pair))
+        .collect();
+    if fresh.is_empty() {
+        return Ok(());
+    }
+    merge_touching(ctx, &fresh, n_c, groups, stop)
 }
 
 /// Stage 5: plausible bodies whose centres are closer than duplicate_distance times the
@@ -737,6 +942,158 @@ pub(super) mod tests {
         );
     }
 
+    /// The groups left after stage 3b ([`super::merge_reassigned`]) of the ellipsoid pass on
+    /// two groups (keys 0 and 1) of the points `pts` split by `side`, each with its own
+    /// ellipsoid fit (as re-assignment leaves them), stage 2 having tested `tested`.
+    fn after_reassigned(
+        pts: &[Point],
+        side: impl Fn(&Point) -> bool,
+        tested: &[(usize, usize)],
+    ) -> Vec<Vec<usize>> {
+        let prm = RefineParams::default();
+        let ctx = Ctx {
+            p: pts,
+            prm,
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(2.0 * prm.adjacency_distance),
+        };
+        let mut groups = std::collections::BTreeMap::new();
+        for k in 0..2 {
+            let idx: Vec<usize> = (0..pts.len())
+                .filter(|&i| side(&pts[i]) == (k == 1))
+                .collect();
+            let fit = ctx.fit(&idx, None, 150);
+            assert!(ctx.plausible(&fit), "{fit:?}");
+            groups.insert(
+                k,
+                Group {
+                    ids: vec![k],
+                    idx,
+                    fit,
+                },
+            );
+        }
+        let never = || false;
+        let mut stop = super::super::Stop {
+            step: 0,
+            interrupt: &never,
+        };
+        let tested: std::collections::BTreeSet<(usize, usize)> = tested.iter().copied().collect();
+        super::merge_reassigned(&ctx, &tested, 2, &mut groups, &mut stop).unwrap();
+        groups.into_values().map(|g| g.idx).collect()
+    }
+
+    #[test]
+    fn parts_of_one_fruit_reassignment_brought_together_merge() {
+        // a fruit 10 x 8 cm seen from one side, in two parts that touch (re-assignment
+        // handed them the strip between them): stage 3b merges them
+        let pts: Vec<Point> = sphere([0.0; 3], 1.0, 4000)
+            .iter()
+            .map(|q| [0.2 + 0.05 * q[0], 0.1 + 0.04 * q[1], 0.9 + 0.04 * q[2]])
+            .filter(|q| q[2] > 0.89)
+            .collect();
+        let side = |q: &Point| q[0] > 0.21;
+        let merged = after_reassigned(&pts, side, &[]);
+        assert_eq!(merged.len(), 1);
+        assert_eq!(merged[0].len(), pts.len());
+        // ... but a pair stage 2 already tested (and refused) is not tested again
+        assert_eq!(after_reassigned(&pts, side, &[(0, 1)]).len(), 2);
+    }
+
+    #[test]
+    fn touching_fruits_reassignment_brought_together_stay_two() {
+        // two 8 cm fruits touching, seen from one side; and two pointed fruits side by side
+        let mut pts: Vec<Point> = sphere([0.0; 3], 0.04, 3000);
+        pts.extend(sphere([0.079, 0.0, 0.0], 0.04, 3000));
+        pts.retain(|q| q[2] > -0.01);
+        assert_eq!(after_reassigned(&pts, |q| q[0] > 0.0395, &[]).len(), 2);
+        let mut pts = thin_fruit([0.0; 3], 0.1, 0.025, 0.7, 0.0, 0.0005);
+        pts.extend(thin_fruit([0.0, 0.05, 0.0], 0.1, 0.025, 0.7, 0.0, 0.0005));
+        assert_eq!(after_reassigned(&pts, |q| q[1] > 0.025, &[]).len(), 2);
+    }
+
+    /// The ellipsoid pass' context (defaults) and two groups of the points `pts` split by
+    /// `side`, with their own ellipsoid fits.
+    fn two_groups(pts: &[Point], side: impl Fn(&Point) -> bool) -> (Ctx<'_>, Group, Group) {
+        let prm = RefineParams::default();
+        let ctx = Ctx {
+            p: pts,
+            prm,
+            merge_points: 150,
+            fit_points: 150,
+            crease_reach: Some(2.0 * prm.adjacency_distance),
+        };
+        let group = |want: bool| {
+            let idx: Vec<usize> = (0..pts.len()).filter(|&i| side(&pts[i]) == want).collect();
+            let fit = ctx.fit(&idx, None, 150);
+            Group {
+                ids: vec![usize::from(want)],
+                idx,
+                fit,
+            }
+        };
+        let (a, b) = (group(false), group(true));
+        (ctx, a, b)
+    }
+
+    #[test]
+    fn a_long_curved_fruit_merges_by_its_free_body() {
+        // a pointed fruit 25 x 4.4 cm (aspect 5.7, beyond the per-axis max_aspect),
+        // tapered and curved (end slope 0.45), seen from one side, in two parts
+        let pts = thin_fruit([0.2, 0.1, 0.8], 0.125, 0.022, 0.6, 0.45, 0.0005);
+        let (ctx, a, b) = two_groups(&pts, |q| q[0] > 0.22);
+        let union: Vec<usize> = a.idx.iter().chain(&b.idx).copied().collect();
+        // the premise: no body with a size prior explains the two parts
+        let fit = ctx.fit(&union, None, 150);
+        assert!(!ctx.explains_both(&a, &b, &fit), "{fit:?}");
+        let narrow = ctx.narrow_fit(&union, 150);
+        assert!(
+            !(ctx.is_narrow(&narrow) && ctx.explains_both(&a, &b, &narrow)),
+            "{narrow:?}"
+        );
+        let f = ctx.try_merge(&a, &b).expect("one fruit");
+        let e = f.ell.expect("an ellipsoid");
+        assert!(
+            (e.axes[0] - 0.125).abs() < 0.015 && (e.mean_equatorial() - 0.022).abs() < 0.005,
+            "{e:?}"
+        );
+        // ... and the acceptance takes it as one fruit (by the same free body)
+        let r = super::super::refine(
+            &pts,
+            &[pts[100], pts[pts.len() - 100]],
+            &[1.0, 1.0],
+            None,
+            None,
+            &RefineParams::default(),
+            &crate::interrupt::never,
+        )
+        .unwrap();
+        assert_eq!(r.centers.len(), 1, "{r:?}");
+    }
+
+    #[test]
+    fn long_thin_fruits_touching_stay_two_under_the_free_body() {
+        // two pointed fruits 25 x 4.4 cm side by side, touching: a wide body, no free body
+        let mut pts = thin_fruit([0.0; 3], 0.125, 0.022, 0.6, 0.0, 0.0005);
+        pts.extend(thin_fruit(
+            [0.0, 0.044, 0.0],
+            0.125,
+            0.022,
+            0.6,
+            0.0,
+            0.0005,
+        ));
+        let (ctx, a, b) = two_groups(&pts, |q| q[1] > 0.022);
+        assert!(ctx.try_merge(&a, &b).is_none());
+        // ... and two 14 x 4.4 cm fruits tip to tip (the second mirrored), which one thin
+        // body 28 cm long within the free body's aspect bound could span: the waist
+        let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.022, -0.6, 0.0, 0.0005);
+        pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.022, 0.6, 0.0, 0.0005));
+        let (ctx, a, b) = two_groups(&pts, |q| q[0] > 0.0);
+        assert!(ctx.try_merge(&a, &b).is_none());
+    }
+
     #[test]
     fn touching_thin_fruits_stay_two_under_the_narrow_body() {
         // two pointed fruits hanging side by side, touching: their common body is wide
@@ -747,5 +1104,146 @@ pub(super) mod tests {
         let mut pts = thin_fruit([-0.07, 0.0, 0.0], 0.07, 0.025, -0.7, 0.0, 0.0005);
         pts.extend(thin_fruit([0.07, 0.0, 0.0], 0.07, 0.025, 0.7, 0.0, 0.0005));
         assert!(narrow_case(&pts, |q| q[0] > 0.0).is_none());
+    }
+
+    #[test]
+    fn contact_points_are_every_point_near_the_other_group() {
+        // two random groups (boxes overlapping or not, points on grid lines that put pairs
+        // at exactly the reach): the points of each within r of the other, by all pairs
+        let mut u = crate::test_rng::uniform(0xc0a7_ac75);
+        let mut found = 0;
+        for trial in 0..60 {
+            let r = [0.015, 0.03][trial % 2];
+            let grid = |v: f64| {
+                if trial % 3 == 0 {
+                    (v / r * 4.0).round() * r / 4.0
+                } else {
+                    v
+                }
+            };
+            let shift = 0.08 * u();
+            let mut pts: Vec<Point> = Vec::new();
+            let (na, nb) = (1 + (u() * 60.0) as usize, 1 + (u() * 60.0) as usize);
+            for k in 0..na + nb {
+                let off = if k < na { 0.0 } else { shift };
+                pts.push([grid(off + 0.06 * u()), grid(0.06 * u()), grid(0.04 * u())]);
+            }
+            let a: Vec<usize> = (0..na).collect();
+            let b: Vec<usize> = (na..na + nb).collect();
+            let near = |from: &[usize], to: &[usize]| -> Vec<usize> {
+                from.iter()
+                    .copied()
+                    .filter(|&i| to.iter().any(|&j| super::dist(&pts[i], &pts[j]) <= r))
+                    .collect()
+            };
+            let mut want = near(&a, &b);
+            want.extend(near(&b, &a));
+            assert_eq!(
+                super::contact_points(&pts, &a, &b, r),
+                want,
+                "trial {trial}"
+            );
+            found += want.len();
+        }
+        assert!(found > 200, "{found}");
+    }
+
+    /// The crease statistic as it was computed before [`super::facing`]: every point of both
+    /// groups hashed and searched.
+    fn crease_all(ctx: &Ctx, a: &Group, b: &Group, reach: f64) -> Option<f64> {
+        use super::{cell_map, centroid, for_near, local_normal, CONTACT_SAMPLES};
+        let (small, big) = if a.idx.len() <= b.idx.len() {
+            (a, b)
+        } else {
+            (b, a)
+        };
+        let h = ctx.prm.adjacency_distance;
+        let reach = reach.max(h);
+        let p = ctx.p;
+        let cs = cell_map(p, &small.idx, h);
+        let cb = cell_map(p, &big.idx, h);
+        let wide = (reach > h).then(|| cell_map(p, &big.idx, reach));
+        let near_big = wide.as_ref().unwrap_or(&cb);
+        let mut contact: Vec<(usize, usize)> = Vec::new();
+        for &i in &small.idx {
+            let q = &p[i];
+            let mut best: Option<(f64, usize)> = None;
+            for_near(near_big, q, reach, |j| {
+                let d = super::dist(q, &p[j]);
+                if d <= reach && best.is_none_or(|(bd, bj)| d < bd || (d == bd && j < bj)) {
+                    best = Some((d, j));
+                }
+            });
+            if let Some((_, j)) = best {
+                contact.push((i, j));
+            }
+        }
+        if contact.len() < 3 {
+            return None;
+        }
+        let (ins, inb) = (centroid(p, &small.idx), centroid(p, &big.idx));
+        let step = contact.len().div_ceil(CONTACT_SAMPLES);
+        let mut dots: Vec<f64> = contact
+            .iter()
+            .step_by(step)
+            .filter_map(|&(i, j)| {
+                let ns = local_normal(p, &cs, &p[i], h, &ins)?;
+                let nb = local_normal(p, &cb, &p[j], h, &inb)?;
+                Some(ns[0] * nb[0] + ns[1] * nb[1] + ns[2] * nb[2])
+            })
+            .collect();
+        if dots.len() < 3 {
+            return None;
+        }
+        dots.sort_by(f64::total_cmp);
+        Some(dots[dots.len() / 2])
+    }
+
+    #[test]
+    fn the_crease_statistic_from_the_facing_points_is_the_whole_groups_one() {
+        let mut cases: Vec<(Vec<Point>, f64, f64)> = Vec::new();
+        let mut two = sphere([0.0, 0.0, 0.0], 0.04, 3000);
+        two.extend(sphere([0.079, 0.0, 0.0], 0.04, 3000));
+        cases.push((two, 0.0395, 0.012));
+        let mut gap = sphere([0.0, 0.0, 0.0], 0.04, 3000);
+        gap.extend(sphere([0.095, 0.0, 0.0], 0.04, 3000));
+        cases.push((gap, 0.0475, 0.024));
+        let long: Vec<Point> = sphere([0.3, -0.2, 1.1], 1.0, 6000)
+            .iter()
+            .map(|q| {
+                [
+                    0.3 + 0.09 * (q[0] - 0.3),
+                    -0.2 + 0.035 * (q[1] + 0.2),
+                    1.1 + 0.035 * (q[2] - 1.1),
+                ]
+            })
+            .collect();
+        cases.push((long, 0.31, 0.024));
+        let mut n = 0;
+        for (pts, cut, reach) in &cases {
+            let ctx = Ctx {
+                p: pts,
+                prm: RefineParams::default(),
+                merge_points: 150,
+                fit_points: 150,
+                crease_reach: Some(*reach),
+            };
+            let group = |want: bool| Group {
+                ids: vec![usize::from(want)],
+                idx: (0..pts.len())
+                    .filter(|&i| (pts[i][0] > *cut) == want)
+                    .collect(),
+                fit: FAILED,
+            };
+            let (a, b) = (group(false), group(true));
+            let got = ctx.contact_normals(&a, &b, *reach);
+            assert!(got.is_some());
+            assert_eq!(
+                got.map(f64::to_bits),
+                crease_all(&ctx, &a, &b, *reach).map(f64::to_bits)
+            );
+            n += 1;
+        }
+        assert_eq!(n, 3);
     }
 }

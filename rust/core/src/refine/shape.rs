@@ -169,9 +169,20 @@ impl Ctx<'_> {
     /// of them. The reported body ([`Ctx::report_fit`]) and the ellipsoid pass' narrow-fruit
     /// decisions (refine/merge.rs, accept.rs) share it.
     pub(super) fn narrow_fit(&self, idx: &[usize], max_points: usize) -> Fit {
+        self.narrow_fit_weighted(idx, max_points, REPORT_SIZE_WEIGHT)
+    }
+
+    /// [`Ctx::narrow_fit`] with the scale prior's weight `size_weight` (0: no size prior;
+    /// refine/merge.rs [`Ctx::free_fit`]).
+    pub(super) fn narrow_fit_weighted(
+        &self,
+        idx: &[usize],
+        max_points: usize,
+        size_weight: f64,
+    ) -> Fit {
         let pts: Vec<Point> = idx.iter().map(|&i| self.p[i]).collect();
         let prm = EllipsoidParams {
-            prior_weight: REPORT_SIZE_WEIGHT,
+            prior_weight: size_weight,
             taper_weight: REPORT_TAPER_WEIGHT,
             size_prior: SizePrior::Mean,
             ..self.ellipsoid_params(max_points)
@@ -239,6 +250,20 @@ impl Ctx<'_> {
                 let (r, surf) = e.residual(q);
                 r.abs() <= self.prm.inlier_tol * surf
             }
+        }
+    }
+
+    /// How many of the points `idx` are on the body's surface ([`Ctx::on_surface`]; for the
+    /// ellipsoid from [`EllipsoidFit::residuals`], four points side by side).
+    pub(crate) fn count_on_surface(&self, idx: &[usize], f: &Fit) -> usize {
+        let pts = idx.iter().map(|&i| &self.p[i]);
+        match &f.ell {
+            None => pts.filter(|q| self.on_surface(q, f)).count(),
+            Some(e) => e
+                .residuals(pts)
+                .into_iter()
+                .filter(|&(r, surf)| r.abs() <= self.prm.inlier_tol * surf)
+                .count(),
         }
     }
 
