@@ -133,6 +133,10 @@ def refine(
     symmetry_weight: float,
     axis_prior_weight: float,
     min_red_ratio: float = ...,
+    scan_xyz: Optional[_Points] = ...,
+    scan_rejected: Optional[npt.NDArray[np.bool_]] = ...,
+    scan_redness: Optional[npt.NDArray[np.float64]] = ...,
+    scan_voxel: float = ...,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
@@ -44,6 +44,8 @@ class FrontEnd:
         keep: (M,) bool, rows of ``cloud`` kept by outlier removal (Eqs. 2-4).
         points: (P, 3) float64, ``cloud[keep]``: what a method works on, metres.
         voxelized: whether ``cloud`` holds voxel centroids.
+        xyz: (N, 3) the checked input points, metres (for :meth:`rejected`).
+        voxel_size: the voxel grid's edge (None: no grid), metres.
     """
 
     n: int
@@ -56,6 +58,8 @@ class FrontEnd:
     keep: np.ndarray
     points: np.ndarray
     voxelized: bool
+    xyz: Optional[np.ndarray] = None
+    voxel_size: Optional[float] = None
 
     def __repr__(self) -> str:
         return (f"FrontEnd(n={self.n}, fruit={self.fruit_idx.size}, cloud={self.cloud.shape[0]}, "
@@ -84,6 +88,17 @@ class FrontEnd:
         else:
             cloud_col = fruit_col
         return np.asarray(cloud_col[self.keep])
+
+    def rejected(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The valid input points the colour filter rejected, for the refinement's completion
+        of colour-cut fruit (:class:`fruitcluster.refine.ColourRejected`'s fields): the (N, 3)
+        input points (metres; not copied), the (N,) bool mask of the rejected ones, (N,)
+        float64 R - G of every point (0..255), and the voxel edge by which the refinement
+        down-samples those near a fruit (the front end's grid, 4 mm without one, metres).
+        docs/ACCURACY.md, "Colour-cut fruit completed in the core"."""
+        xyz = self.xyz if self.xyz is not None else np.zeros((self.n, 3))
+        return (xyz, self.valid & ~self.fruit_mask, self.colors[:, 0] - self.colors[:, 1],
+                float(self.voxel_size or 0.004))
 
     def inlier_mask(self) -> np.ndarray:
         """(N,) bool: input points whose voxel survived outlier removal."""
@@ -149,4 +164,5 @@ def run_front_end(xyz: Any, rgb: Any, params: FrontEndParams, timings: dict[str,
         log.debug("outlier removal skipped (alpha=None)")
     timings["outliers"] = time.perf_counter() - t0
     return FrontEnd(n=n, valid=valid, colors=col, fruit_mask=fruit_mask, fruit_idx=fruit_idx, cloud=cloud,
-                    inverse=inverse, keep=keep, points=cloud[keep], voxelized=params.voxel_size is not None)
+                    inverse=inverse, keep=keep, points=cloud[keep], voxelized=params.voxel_size is not None,
+                    xyz=pts, voxel_size=params.voxel_size)

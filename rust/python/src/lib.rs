@@ -570,7 +570,8 @@ fn point_array<'py>(py: Python<'py>, v: Vec<fc::Point>) -> PyResult<Bound<'py, P
 #[pyo3(signature = (xyz, centers, potentials, redness, red_ratio=None, *, r_min, r_max, radius_prior, prior_weight,
     assign_radius, inlier_tol, merge_fraction, accept_fraction, min_points, reassign, adjacency_distance,
     duplicate_distance, merge_rms_ratio, absorb_fraction, accept_rms, min_redness, flat_ratio, merge_max_rms,
-    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight, min_red_ratio=0.0))]
+    model, max_axis, max_aspect, symmetry_weight, axis_prior_weight, min_red_ratio=0.0, scan_xyz=None,
+    scan_rejected=None, scan_redness=None, scan_voxel=0.004))]
 #[allow(clippy::too_many_arguments)]
 fn refine<'py>(
     py: Python<'py>,
@@ -603,6 +604,10 @@ fn refine<'py>(
     symmetry_weight: f64,
     axis_prior_weight: f64,
     min_red_ratio: f64,
+    scan_xyz: Option<&Bound<'py, PyAny>>,
+    scan_rejected: Option<PyReadonlyArray1<'py, bool>>,
+    scan_redness: Option<PyReadonlyArray1<'py, f64>>,
+    scan_voxel: f64,
 ) -> PyResult<RefineArrays<'py>> {
     let model = match model {
         "sphere" => fc::FruitModel::Sphere,
@@ -646,8 +651,35 @@ fn refine<'py>(
         symmetry_weight,
         axis_prior_weight,
     };
+    let scan = scan_xyz.map(|r| points(r, "scan_xyz")).transpose()?;
+    let scan = scan.as_ref().map(|r| r.rows()).transpose()?;
+    let flags = scan_rejected.as_ref().map(|r| r.as_slice()).transpose()?;
+    let scan_red = scan_redness.as_ref().map(|r| r.as_slice()).transpose()?;
+    let rejected = match (scan, flags, scan_red) {
+        (Some(xyz), Some(rejected), Some(redness)) => Some(fc::ScanRejected {
+            xyz,
+            rejected,
+            redness,
+            voxel: scan_voxel,
+        }),
+        (None, None, None) => None,
+        _ => {
+            return Err(PyValueError::new_err(
+                "scan_xyz, scan_rejected and scan_redness: expected all three or none",
+            ))
+        }
+    };
     let r = detached(py, |stop| {
-        fc::refine(pts, cen, &pot, red.as_deref(), ratio.as_deref(), &prm, stop)
+        fc::refine_completed(
+            pts,
+            cen,
+            &pot,
+            red.as_deref(),
+            ratio.as_deref(),
+            rejected,
+            &prm,
+            stop,
+        )
     })?;
     Ok((
         point_array(py, r.centers)?,

@@ -27,10 +27,12 @@
 
 mod absorb;
 mod accept;
+mod complete;
 mod merge;
 mod segments;
 mod shape;
 
+pub use complete::ScanRejected;
 pub use shape::FruitModel;
 
 use crate::check::{check_finite, check_positive};
@@ -319,7 +321,32 @@ pub fn refine(
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
+    refine_completed(
+        xyz, centers, potentials, redness, red_ratio, None, prm, interrupt,
+    )
+}
+
+/// [`refine`], with the scan's colour-rejected points (`rejected`, [`ScanRejected`]): with
+/// the ellipsoid model each accepted elongated fruit's reported body (centre, semi-axes,
+/// axis, length, width, volume, radius, RMS) is then completed with the rejected points that
+/// continue its surface (a bicolour fruit's green part, refine/complete.rs). Nothing else
+/// changes (the decisions, the counts, the labels).
+#[allow(clippy::too_many_arguments)]
+pub fn refine_completed(
+    xyz: &[Point],
+    centers: &[Point],
+    potentials: &[f64],
+    redness: Option<&[f64]>,
+    red_ratio: Option<&[f64]>,
+    rejected: Option<ScanRejected>,
+    prm: &RefineParams,
+    interrupt: Interrupt,
+) -> Result<Refined> {
     validate(xyz, centers, potentials, redness, prm)?;
+    if let Some(r) = &rejected {
+        r.check()?;
+    }
+    let rejected = rejected.filter(|_| prm.model == FruitModel::Ellipsoid);
     if red_ratio.is_some_and(|q| q.len() != xyz.len()) {
         return Err(invalid(
             "rgb",
@@ -336,6 +363,7 @@ pub fn refine(
         potentials,
         red.as_deref(),
         ratio.as_deref(),
+        rejected.as_ref(),
         prm,
         interrupt,
     )?;
@@ -348,12 +376,14 @@ pub fn refine(
 }
 
 /// [`refine`] on points in canonical order (arguments checked).
+#[allow(clippy::too_many_arguments)]
 fn refine_canonical(
     xyz: &[Point],
     centers: &[Point],
     potentials: &[f64],
     redness: Option<&[f64]>,
     red_ratio: Option<&[f64]>,
+    rejected: Option<&ScanRejected>,
     prm: &RefineParams,
     interrupt: Interrupt,
 ) -> Result<Refined> {
@@ -472,10 +502,12 @@ fn refine_canonical(
     }
     absorb::absorb_fragments(&ctx, &mut groups, &mut stop)?;
     merge::merge_duplicates(&ctx, &mut groups, &mut stop)?;
-    let colour = accept::Colour { redness, red_ratio };
-    Ok(accept::accept(
-        &ctx, &groups, centers, potentials, colour, empty,
-    ))
+    let colour = accept::Colour {
+        redness,
+        red_ratio,
+        rejected,
+    };
+    accept::accept(&ctx, &groups, centers, potentials, colour, empty)
 }
 
 #[cfg(test)]
