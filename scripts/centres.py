@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -37,11 +37,11 @@ from fruitcluster.validation import cached_scene, detection_sizes, select
 FAMILIES = "bell/rgbd-single,lamuyo/rgbd-single,conical/rgbd-single"
 
 
-def detect_seen(fam: str, seed: int) -> tuple[Any, Any, Any, np.ndarray]:
-    """detect() with its defaults on one cached scene, and what its refinement saw.
+def seen_by_refine(call: Callable[[], Any]) -> tuple[Any, Any, np.ndarray]:
+    """Run `call` (a detect() of some kind) and capture what its refinement saw.
 
-    Returns (scene, detection, the refinement's result, the refinement's input points (M, 3),
-    metres). Shared with scripts/colour_cut.py.
+    Returns (call's result, the refinement's result, the refinement's input points (M, 3),
+    metres). Shared with scripts/colour_cut.py and scripts/complete_ab.py.
     """
     seen: dict[str, Any] = {}
     original = fr.refine_detections
@@ -53,11 +53,21 @@ def detect_seen(fam: str, seed: int) -> tuple[Any, Any, Any, np.ndarray]:
 
     fr.refine_detections = keep
     try:
-        sc = cached_scene(fam, seed)
-        det = detect(sc.xyz, sc.rgb)
+        out = call()
     finally:
         fr.refine_detections = original
-    return sc, det, seen["refined"], seen["points"]
+    return out, seen["refined"], seen["points"]
+
+
+def detect_seen(fam: str, seed: int) -> tuple[Any, Any, Any, np.ndarray]:
+    """detect() with its defaults on one cached scene, and what its refinement saw.
+
+    Returns (scene, detection, the refinement's result, the refinement's input points (M, 3),
+    metres).
+    """
+    sc = cached_scene(fam, seed)
+    det, refined, points = seen_by_refine(lambda: detect(sc.xyz, sc.rgb))
+    return sc, det, refined, points
 
 
 def fruit_rows(fam: str, seed: int) -> list[dict[str, Any]]:

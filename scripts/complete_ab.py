@@ -27,11 +27,12 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-import fruitcluster.refine as fr
 from fruitcluster.params import DetectParams
 from fruitcluster.pipeline import run_detect
 from fruitcluster.evaluate import evaluate
 from fruitcluster.validation import cached_scene, detection_sizes, select
+
+from centres import seen_by_refine  # scripts/centres.py (run as python scripts/complete_ab.py)
 
 TUNING = ("bell/rgbd-multi,bell/rgbd-single,bell/photo,lamuyo/rgbd-multi,lamuyo/rgbd-single,lamuyo/photo,"
           "pointed/rgbd-multi,pointed/photo,conical/rgbd-multi,conical/rgbd-single")
@@ -40,20 +41,8 @@ TUNING = ("bell/rgbd-multi,bell/rgbd-single,bell/photo,lamuyo/rgbd-multi,lamuyo/
 def run(sc: Any, complete: bool) -> tuple[Any, Any, np.ndarray]:
     """detect()'s defaults on scene `sc` (run_detect), the refinement's result and input points;
     `complete`: with the completion of colour-cut fruit (``run_detect(complete_cut=True)``)."""
-    seen: dict[str, Any] = {}
-    original = fr.refine_detections
-
-    def keep(points: Any, clusters: Any = None, **kw: Any) -> Any:
-        r = original(points, clusters, **kw)
-        seen["points"], seen["refined"] = np.asarray(points, np.float64), r
-        return r
-
-    fr.refine_detections = keep
-    try:
-        det = run_detect(sc.xyz, sc.rgb, DetectParams.from_kwargs(), complete_cut=complete)
-    finally:
-        fr.refine_detections = original
-    return det, seen["refined"], seen["points"]
+    return seen_by_refine(
+        lambda: run_detect(sc.xyz, sc.rgb, DetectParams.from_kwargs(), complete_cut=complete))
 
 
 def scene_rows(fam: str, seed: int) -> list[dict[str, Any]]:
