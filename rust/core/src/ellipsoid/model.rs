@@ -46,39 +46,6 @@ pub(super) struct Shape {
 /// Smallest factor of [`normal_cosine`] (a ray at most about 78 degrees off the normal).
 const COS_MIN: f64 = 0.2;
 
-/// The cosine between the offset `m` (the point's offset from its surface point, up to the
-/// factor `1 - 1/s`) and the body's normal there, `|m . g| / (|m| |g|)` with `g` the gradient
-/// of the scaled norm `s` at the point (local coordinates), at least [`COS_MIN`]; 1 for the
-/// sphere. Inputs: the intermediates of [`radial`].
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn normal_cosine(
-    sh: &Shape,
-    zeta: f64,
-    f: f64,
-    clamped: bool,
-    r: [f64; 2],
-    m: [f64; 3],
-    mm: f64,
-) -> f64 {
-    let [a0, a1, a2] = sh.a;
-    // d s / d u: s = |(zeta, r1, r2)|, r_i = (u_i - k_i z^2 / (2 a0)) / (f a_i)
-    let fp = if clamped { 0.0 } else { sh.t / (a0 * f) };
-    let dr1 = -(sh.k[0] * zeta / f + r[0] * a1 * fp) / a1;
-    let dr2 = -(sh.k[1] * zeta / f + r[1] * a2 * fp) / a2;
-    let gz = zeta / a0 + r[0] * dr1 + r[1] * dr2;
-    let g1 = r[0] / (f * a1);
-    let g2 = r[1] / (f * a2);
-    // (the gradient's common factor 1 / s cancels)
-    let gn = (gz * gz + g1 * g1 + g2 * g2).sqrt();
-    let c = (m[0] * gz + m[1] * g1 + m[2] * g2).abs() / (mm * gn);
-    if c.is_finite() {
-        c.clamp(COS_MIN, 1.0)
-    } else {
-        1.0
-    }
-}
-
 /// The forward pass of [`radial`] that the fit's cost needs (also on lanes of points): the
 /// residual `e`, whether it is defined (`s` and `|m|` nonzero and finite, `e` finite), and the
 /// intermediates the rest of [`radial`] reads.
@@ -152,31 +119,36 @@ fn radial<const COS: bool>(u: &[f64; 3], sh: &Shape) -> Option<(f64, f64, f64, f
     if !fw.valid {
         return None;
     }
-    let [z, m1, m2] = fw.m;
-    // the surface point D(w / s) = u - (1 - 1/s) m
-    let fac = 1.0 - fw.sig;
-    let (p0, p1, p2) = (z - fac * z, u[1] - fac * m1, u[2] - fac * m2);
-    let surf = (p0 * p0 + p1 * p1 + p2 * p2).sqrt();
-    let c = if COS {
-        normal_cosine(sh, fw.zeta, fw.f, fw.clamped, fw.r, fw.m, fw.mm)
-    } else {
-        1.0
-    };
-    Some((fw.e, surf, fw.s, c))
+    let c = if COS { normal_cosine(sh, &fw) } else { 1.0 };
+    Some((fw.e, surface_norm(*u, &fw), fw.s, c))
 }
 
-/// [`normal_cosine`] of [`LANES`](super::lanes::LANES) points (or one), bit for bit.
-#[allow(clippy::too_many_arguments)]
+/// The distance of the point's surface point from the centre, `|D(w / s)|` with
+/// `D(w / s) = u - (1 - 1/s) m` (local coordinates; lanes or one point).
 #[inline(always)]
-fn normal_cosine_l<R: Real>(
-    sh: &Shape,
-    zeta: R,
-    f: R,
-    clamped: R::Mask,
-    r: [R; 2],
-    m: [R; 3],
-    mm: R,
-) -> R {
+fn surface_norm<R: Real>(u: [R; 3], fw: &Forward<R>) -> R {
+    let [z, m1, m2] = fw.m;
+    let fac = R::splat(1.0) - fw.sig;
+    let (p0, p1, p2) = (z - fac * z, u[1] - fac * m1, u[2] - fac * m2);
+    (p0 * p0 + p1 * p1 + p2 * p2).sqrt()
+}
+
+/// The cosine between the offset `m` (the point's offset from its surface point, up to the
+/// factor `1 - 1/s`) and the body's normal there, `|m . g| / (|m| |g|)` with `g` the gradient
+/// of the scaled norm `s` at the point (local coordinates), at least [`COS_MIN`]; 1 for the
+/// sphere. Inputs: the intermediates of [`forward`]; on
+/// [`LANES`](super::lanes::LANES) points or one (`R = f64`).
+#[inline(always)]
+fn normal_cosine<R: Real>(sh: &Shape, fw: &Forward<R>) -> R {
+    let Forward {
+        zeta,
+        f,
+        clamped,
+        r,
+        m,
+        mm,
+        ..
+    } = *fw;
     let sp = R::splat;
     let [a0, a1, a2] = sh.a.map(sp);
     let fp = R::select(clamped, sp(0.0), sp(sh.t) / (a0 * f));
@@ -187,7 +159,7 @@ fn normal_cosine_l<R: Real>(
     let g2 = r[1] / (f * a2);
     let gn = (gz * gz + g1 * g1 + g2 * g2).sqrt();
     let c = (m[0] * gz + m[1] * g1 + m[2] * g2).abs() / (mm * gn);
-    // f64::clamp(COS_MIN, 1.0) (c is finite where it is kept)
+    // c clamped to [COS_MIN, 1] (f64::clamp; c is finite where it is kept), else 1
     let lo = R::select(sp(COS_MIN).le(c), c, sp(COS_MIN));
     let cl = R::select(lo.le(sp(1.0)), lo, sp(1.0));
     R::select(c.is_finite(), cl, sp(1.0))
@@ -199,12 +171,11 @@ fn normal_cosine_l<R: Real>(
 #[inline(always)]
 pub(super) fn distance_l<R: Real>(u: [R; 3], sh: &Shape) -> (R, R, R::Mask) {
     let fw = forward(u, sh);
-    let [z, m1, m2] = fw.m;
-    let fac = R::splat(1.0) - fw.sig;
-    let (p0, p1, p2) = (z - fac * z, u[1] - fac * m1, u[2] - fac * m2);
-    let surf = (p0 * p0 + p1 * p1 + p2 * p2).sqrt();
-    let c = normal_cosine_l(sh, fw.zeta, fw.f, fw.clamped, fw.r, fw.m, fw.mm);
-    (fw.e * c, surf, fw.valid)
+    (
+        fw.e * normal_cosine(sh, &fw),
+        surface_norm(u, &fw),
+        fw.valid,
+    )
 }
 
 /// Distance `e` of the point `u` (local coordinates) from the surface (metres, > 0 outside),
