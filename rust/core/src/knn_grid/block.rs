@@ -391,28 +391,12 @@ pub(super) fn split_fixed<const L: usize>(
     if n == m {
         return Some(limit);
     }
-    let (mut lo, mut hi) = (short, limit);
-    let mut mid = if first > lo && first < hi {
+    let mid = if first > short && first < limit {
         first
     } else {
-        0.5 * (lo + hi)
+        0.5 * (short + limit)
     };
-    for _ in 0..SPLIT_STEPS {
-        if !(mid > lo && mid < hi) {
-            return None;
-        }
-        let c = sd.iter().fold(0usize, |c, &d| c + (d <= mid) as usize);
-        if c == m {
-            return Some(mid);
-        }
-        // Which side moves is a coin toss: chosen on the bits, not by a branch.
-        let above = 0u64.wrapping_sub((c > m) as u64);
-        let (b, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
-        hi = f64::from_bits((b & above) | (h & !above));
-        lo = f64::from_bits((l & above) | (b & !above));
-        mid = 0.5 * (lo + hi);
-    }
-    None
+    bisect(sd, m, (short, limit), mid)
 }
 
 /// Bisection steps [`split_at`] takes before it leaves a point to the ranking.
@@ -427,9 +411,15 @@ pub(super) fn split_at(sd: &[f64], m: usize, short: f64, limit: f64) -> Option<f
     if sd.len() == m {
         return Some(limit);
     }
-    let (mut lo, mut hi) = (short, limit);
+    bisect(sd, m, (short, limit), 0.5 * (short + limit))
+}
+
+/// The bisection of [`split_at`] and [`split_fixed`]: from the interval `(lo, hi)` and its
+/// first split `mid`, halve until exactly `m` of `sd` lie at or under the split. Inlined
+/// into [`split_fixed`] the count runs over its fixed length (no vector tail).
+#[inline(always)]
+fn bisect(sd: &[f64], m: usize, (mut lo, mut hi): (f64, f64), mut mid: f64) -> Option<f64> {
     for _ in 0..SPLIT_STEPS {
-        let mid = 0.5 * (lo + hi);
         if !(mid > lo && mid < hi) {
             return None;
         }
@@ -440,9 +430,10 @@ pub(super) fn split_at(sd: &[f64], m: usize, short: f64, limit: f64) -> Option<f
         // Which side moves is a coin toss: chosen on the bits (all ones or all zeros), not
         // by a branch.
         let above = 0u64.wrapping_sub((c > m) as u64);
-        let (mid, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
-        hi = f64::from_bits((mid & above) | (h & !above));
-        lo = f64::from_bits((l & above) | (mid & !above));
+        let (b, l, h) = (mid.to_bits(), lo.to_bits(), hi.to_bits());
+        hi = f64::from_bits((b & above) | (h & !above));
+        lo = f64::from_bits((l & above) | (b & !above));
+        mid = 0.5 * (lo + hi);
     }
     None
 }
